@@ -1,0 +1,164 @@
+"""Rigid transforms and pose conversions.
+
+Conventions (shared/DESIGN.md): ``T_a_b`` is a (4, 4) float64 homogeneous matrix that maps
+coordinates in frame b into frame a, ``p_a = T_a_b @ p_b``. Lengths in millimetres, angles in
+radians; degrees only in names ending ``_deg``. Quaternions name their order: ``quat_wxyz``.
+scipy's Rotation uses (x, y, z, w) order, so every conversion here is explicit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = [
+    "make_T",
+    "inv_T",
+    "is_rigid",
+    "orthonormalize",
+    "skew",
+    "exp_so3",
+    "log_so3",
+    "T_from_xyz_quat",
+    "T_to_xyz_quat",
+    "T_from_ur_pose",
+    "T_to_ur_pose",
+    "T_from_abb",
+    "T_to_abb",
+    "rotation_angle_deg",
+    "rotation_error_deg",
+    "euler_sum_error_deg",
+    "translation_error_mm",
+]
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Build a (4, 4) transform from a (3, 3) rotation and a (3,) translation (mm)."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=float).reshape(3)
+    return T
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (or a stack (..., 4, 4) of them), without a general inverse."""
+    T = np.asarray(T, dtype=float)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    Ti = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    Ti[..., :3, :3] = Rt
+    Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    Ti[..., 3, 3] = 1.0
+    return Ti
+
+
+def is_rigid(T: np.ndarray, tol: float = 1e-6) -> bool:
+    """True if T is a (4, 4) proper rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return (
+        np.allclose(R.T @ R, np.eye(3), atol=tol)
+        and abs(np.linalg.det(R) - 1.0) < tol
+        and np.allclose(T[3], [0, 0, 0, 1], atol=tol)
+    )
+
+
+def orthonormalize(M: np.ndarray) -> np.ndarray:
+    """Nearest proper rotation (Frobenius norm) to a (3, 3) matrix, by SVD with det forced to +1."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3, 3) cross-product matrix of a (3,) vector: skew(a) @ b == cross(a, b)."""
+    x, y, z = np.asarray(v, dtype=float).reshape(3)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a (3,) rotation vector (axis * angle, rad)."""
+    return Rotation.from_rotvec(np.asarray(w, dtype=float).reshape(3)).as_matrix()
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector (axis * angle, rad, angle in [0, pi]) of a (3, 3) rotation."""
+    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+
+
+def T_from_xyz_quat(xyz_mm, quat_wxyz) -> np.ndarray:
+    """Transform from a position (3,) in mm and a unit quaternion in (w, x, y, z) order.
+
+    The quaternion is normalised; a zero or non-finite one raises ValueError.
+    """
+    q = np.asarray(quat_wxyz, dtype=float).reshape(4)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f"quaternion {list(q)} is not a rotation (norm {n})")
+    w, x, y, z = q / n
+    return make_T(Rotation.from_quat([x, y, z, w]).as_matrix(), xyz_mm)
+
+
+def T_to_xyz_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz_mm (3,), quat_wxyz (4,)) of a transform; the quaternion has w >= 0."""
+    x, y, z, w = Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat()
+    q = np.array([w, x, y, z])
+    if q[0] < 0:
+        q = -q
+    return np.asarray(T)[:3, 3].copy(), q
+
+
+def T_from_ur_pose(pose) -> np.ndarray:
+    """Transform (mm) from a UR pose ``[x, y, z, rx, ry, rz]``: metres and a rotation vector (rad)."""
+    p = np.asarray(pose, dtype=float).reshape(6)
+    return make_T(exp_so3(p[3:]), p[:3] * 1000.0)
+
+
+def T_to_ur_pose(T: np.ndarray) -> list[float]:
+    """UR pose ``[x, y, z, rx, ry, rz]`` (metres, rotation vector in rad) of a transform in mm."""
+    T = np.asarray(T, dtype=float)
+    return [*(T[:3, 3] / 1000.0).tolist(), *log_so3(T[:3, :3]).tolist()]
+
+
+def T_from_abb(trans_mm, rot_q1234) -> np.ndarray:
+    """Transform from an ABB robtarget's ``trans`` (mm) and ``rot`` [q1, q2, q3, q4] (q1 is the scalar)."""
+    return T_from_xyz_quat(trans_mm, rot_q1234)
+
+
+def T_to_abb(T: np.ndarray) -> tuple[list[float], list[float]]:
+    """(trans [x, y, z] mm, rot [q1, q2, q3, q4] with q1 the scalar part >= 0) of a transform."""
+    xyz, q = T_to_xyz_quat(T)
+    return xyz.tolist(), q.tolist()
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Rotation angle (deg, in [0, 180]) of a (3, 3) rotation matrix."""
+    c = (np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
+    """Geodesic angle (deg) between two rotations (3, 3) or transforms (4, 4)."""
+    R_est = np.asarray(R_est)[:3, :3]
+    R_true = np.asarray(R_true)[:3, :3]
+    return float(np.degrees(np.linalg.norm(log_so3(R_est @ R_true.T))))
+
+
+def euler_sum_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
+    """The paper's E_R (deg): sum over x, y, z of |Euler angle difference|.
+
+    Euler angles are scipy's extrinsic 'xyz' (roll about x, then pitch about y, then yaw about z,
+    all about fixed axes); each difference is wrapped into [-180, 180) before its absolute value.
+    """
+    e1 = Rotation.from_matrix(np.asarray(R_est)[:3, :3]).as_euler("xyz", degrees=True)
+    e2 = Rotation.from_matrix(np.asarray(R_true)[:3, :3]).as_euler("xyz", degrees=True)
+    d = (e1 - e2 + 180.0) % 360.0 - 180.0
+    return float(np.sum(np.abs(d)))
+
+
+def translation_error_mm(T_est: np.ndarray, T_true: np.ndarray) -> float:
+    """The paper's E_T (mm): Euclidean distance between the translations of two transforms."""
+    return float(np.linalg.norm(np.asarray(T_est)[:3, 3] - np.asarray(T_true)[:3, 3]))
