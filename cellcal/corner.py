@@ -26,7 +26,7 @@ from itertools import permutations
 import numpy as np
 
 from .errors import DegenerateScanError
-from .geometry import make_T, orthonormalize
+from .geometry import exp_so3, make_T, orthonormalize
 
 __all__ = [
     "FLOOR",
@@ -35,6 +35,7 @@ __all__ = [
     "CornerLines",
     "CornerCandidate",
     "corner_pose",
+    "corner_pose_planes",
     "corner_candidates",
     "labellings",
     "orthocentre",
@@ -202,3 +203,51 @@ def corner_candidates(lines: CornerLines, kind: str, scan="?") -> list[CornerCan
     if not out:
         raise first_error or DegenerateScanError(scan, "no corner pose under any face labelling")
     return out
+
+
+def corner_pose_planes(
+    lines_by_face: np.ndarray,
+    normals_corner: np.ndarray,
+    T_lidar_corner0: np.ndarray,
+    scan="?",
+    max_iterations: int = 20,
+    tol: float = 1e-12,
+) -> np.ndarray:
+    """T_lidar_corner (4, 4, mm) for a corner whose faces are not exactly perpendicular.
+
+    lines_by_face: (3, 2, 2) per face (FLOOR, WALL_XZ, WALL_YZ): [point (2,), unit direction
+    (2,)] of its scan line in the lidar frame, mm. normals_corner: (3, 3) unit normals of the
+    three faces in the corner frame; all three planes pass through the vertex (the origin).
+    T_lidar_corner0: a nearby pose (the orthogonal closed form) to start Gauss-Newton from.
+
+    Each line lying in its plane gives two equations (its point and its direction), six in all
+    for the six pose parameters: with the fixture's true angles the pose is exact again, where
+    the orthogonal closed form is off by about the angle errors.
+    """
+    L = np.asarray(lines_by_face, dtype=float)
+    m = np.asarray(normals_corner, dtype=float)
+    p3 = np.column_stack([L[:, 0], np.zeros(3)])
+    d3 = np.column_stack([L[:, 1], np.zeros(3)])
+    T = np.linalg.inv(np.asarray(T_lidar_corner0, dtype=float))  # T_corner_lidar
+    for _ in range(max_iterations):
+        R, t = T[:3, :3], T[:3, 3]
+        q = p3 @ R.T + t  # line points in the corner frame
+        v = d3 @ R.T
+        r = np.concatenate([np.sum(m * q, axis=1), np.sum(m * v, axis=1)])
+        # Perturbation T <- [exp(w) | e] T: dq = w x q + e, dv = w x v.
+        J = np.zeros((6, 6))
+        J[:3, :3] = np.cross(q, m)
+        J[:3, 3:] = m
+        J[3:, :3] = np.cross(v, m)
+        try:
+            step = np.linalg.solve(J, -r)
+        except np.linalg.LinAlgError:
+            raise DegenerateScanError(scan, "the scan lines do not fix the corner pose (singular system)") from None
+        dR = exp_so3(step[:3])
+        T = make_T(dR @ R, dR @ t + step[3:])
+        if np.linalg.norm(step) < tol:
+            break
+    if not np.all(np.isfinite(T)):
+        raise DegenerateScanError(scan, "corner pose did not converge")
+    return np.linalg.inv(T)
+

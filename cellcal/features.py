@@ -147,7 +147,7 @@ class FeatureParams:
     inlier_k: float = 4.0
     max_gap_beams: int = 6
     corner_tolerance_mm: float = 15.0
-    min_angle_between_lines_deg: float = 15.0
+    min_angle_between_lines_deg: float = 8.0
     min_grazing_deg: float = 5.0
     min_segment_points: int = 3
     split_gain_sigma2: float = 25.0

@@ -627,12 +627,25 @@ def _propose_outer(cell: SimCell, rng, standoff_mm, cone_half_angle_rad) -> np.n
 
 
 def _propose_lidar_pose(
-    cell: SimCell, rng: np.random.Generator, standoff_mm: tuple[float, float], cone_half_angle_rad: float
+    cell: SimCell,
+    rng: np.random.Generator,
+    standoff_mm: tuple[float, float],
+    cone_half_angle_rad: float,
+    yaw_rad: float = 0.0,
 ) -> np.ndarray:
     """A random T_corner_lidar (4, 4, mm): origin in a cone about the viewing diagonal, the
-    centre of the fan aimed near the vertex."""
+    centre of the fan aimed near the vertex, then turned about the lidar's own z axis by up to
+    +-yaw_rad, so the fixture is seen off the fan's centre: the scan plane stays, the beam
+    directions in the base frame change, which is what decouples the rotation about the centre
+    beam from the plane tilts in the refinement."""
     propose = _propose_inner if cell.fixture.kind == "inner" else _propose_outer
-    return propose(cell, rng, standoff_mm, cone_half_angle_rad)
+    T = propose(cell, rng, standoff_mm, cone_half_angle_rad)
+    if yaw_rad > 0.0:
+        a = rng.uniform(-yaw_rad, yaw_rad)
+        c, s = np.cos(a), np.sin(a)
+        T = T.copy()
+        T[:3, :3] = T[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return T
 
 
 def sample_tool_poses(
@@ -643,7 +656,8 @@ def sample_tool_poses(
     max_tries: int | None = None,
     *,
     standoff_mm: tuple[float, float] = (900.0, 2000.0),
-    cone_half_angle_rad: float = radians(25.0),
+    cone_half_angle_rad: float = radians(40.0),
+    yaw_rad: float = radians(25.0),
     min_cos_incidence: float = 0.25,
     min_corner_angle_rad: float = radians(10.0),
 ) -> np.ndarray:
@@ -654,7 +668,8 @@ def sample_tool_poses(
     near the vertex. Inner corner: any roll about the centre beam, so the scan plane crosses the
     z, x or y axis line behind the corner (each for about a third of the poses). Outer corner:
     the scan plane through the lidar and random points of both floor edges, either side up (a
-    free roll almost never shows floor, wall, wall, floor). Either way the poses turn about
+    free roll almost never shows floor, wall, wall, floor). Then the lidar turns about its own
+    z axis by up to +-yaw_rad (the fixture off the fan's centre). Either way the poses turn about
     several axes, as AX = XB needs. A pose is kept when its noise-free scan shows the expected segments
     (inner: one per face; outer: floor, wall, wall, floor) with at least min_points_per_face
     beams each, every plate hit inside the working range, no plate hidden by clutter,
@@ -673,7 +688,7 @@ def sample_tool_poses(
     tries = 0
     while len(out) < n and tries < max_tries:
         tries += 1
-        T_cl = _propose_lidar_pose(cell, rng, standoff_mm, cone_half_angle_rad)
+        T_cl = _propose_lidar_pose(cell, rng, standoff_mm, cone_half_angle_rad, yaw_rad)
         if _pose_ok(cell, T_cl, rules):
             out.append(cell.T_base_corner @ T_cl @ T_lidar_tool)
     if len(out) < n:

@@ -181,3 +181,27 @@ def test_non_acute_triangle_rejected():
 
     with pytest.raises(DegenerateScanError, match="not acute"):
         corner_pose(line(P1, P2), line(P1, P3), line(P2, P3), scan=3)
+
+
+def test_corner_pose_planes_is_exact_for_a_non_square_fixture():
+    from cellcal.corner import corner_pose_planes
+    from cellcal.sim import PAPER_FIXTURE_ERRORS_DEG, lidar_corner_pose, paper_cell, simulate_campaign
+
+    cell = paper_cell("inner", plane_error_deg=PAPER_FIXTURE_ERRORS_DEG)
+    sim = simulate_campaign(cell, 8, np.random.default_rng(2))
+    worst_closed, worst_planes = 0.0, 0.0
+    for k in range(8):
+        xy, f = sim.scans[k].points_xy(), sim.faces[k]
+        fits = []
+        for face in (FLOOR, WALL_XZ, WALL_YZ):
+            pts = xy[f == face]
+            c = pts.mean(axis=0)
+            fits.append((c, np.linalg.svd(pts - c)[2][0], pts))
+        truth = lidar_corner_pose(cell, sim.T_base_tool[k])
+        T0 = corner_pose(*fits)
+        T1 = corner_pose_planes(np.array([[p, d] for p, d, _ in fits]), cell.fixture.normals(), T0, scan=k)
+        worst_closed = max(worst_closed, rotation_error_deg(T0, truth))
+        worst_planes = max(worst_planes, rotation_error_deg(T1, truth))
+        assert np.linalg.norm(T1[:3, 3] - truth[:3, 3]) < 1e-6  # mm
+    assert worst_planes < 1e-6  # deg: exact with the fixture's true normals
+    assert worst_closed > 0.3  # deg: the orthogonal closed form is biased by the 0.4-1.3 deg errors

@@ -483,9 +483,9 @@ BOWL = [(-500, 1000), (-150, 1500), (150, 1500)]  # two concave-meeting walls se
 
 
 def test_nearly_parallel_lines_raise_degenerate_scan_error_with_the_angle():
-    tan10 = np.tan(np.radians(10))
-    with pytest.raises(DegenerateScanError, match=r"lines nearly parallel \(10\.0 deg\)"):
-        extract_corner(polyline_scan(BOWL + [(450, 1500 - 300 * tan10)]), scan_id=5)
+    tan6 = np.tan(np.radians(6))
+    with pytest.raises(DegenerateScanError, match=r"lines nearly parallel \(6\.0 deg\)"):
+        extract_corner(polyline_scan(BOWL + [(450, 1500 - 300 * tan6)]), scan_id=5)
     # A U: first and last lines 5 deg apart, each joint fine on its own.
     with pytest.raises(DegenerateScanError, match=r"lines nearly parallel \(5\.0 deg\)"):
         extract_corner(
