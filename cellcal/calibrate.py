@@ -15,9 +15,9 @@ import numpy as np
 
 from .corner import FLOOR, WALL_XZ, WALL_YZ, CornerLines, corner_candidates, corner_pose_planes
 from .dataset import Campaign, read_campaign
-from .errors import CalibrationError, FeatureError, HandEyeError
+from .errors import CalibrationError, FeatureError
 from .features import CornerFeature, FeatureParams, extract_corner
-from .geometry import T_to_xyz_quat, inv_T, log_so3, rotation_angle_deg
+from .geometry import T_to_xyz_quat, rotation_angle_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .labelling import resolve_labelling
 from .observations import PlaneObservations

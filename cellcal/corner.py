@@ -123,7 +123,7 @@ def corner_pose(
     segments or a badly non-orthogonal fixture), the apex height is not positive, or the face
     points do not fix an axis sign.
     """
-    (p1, d1, q1), (p2, d2, q2), (p3, d3, q3) = floor, wall_xz, wall_yz
+    (p1, d1, _), (p2, d2, q2), (p3, d3, q3) = floor, wall_xz, wall_yz
     p1, d1, p2, d2, p3, d3 = (np.asarray(v, dtype=float) for v in (p1, d1, p2, d2, p3, d3))
     P1 = _intersect(p1, d1, p2, d2, scan, ("L1 (floor)", "L2 (x-z face)"))
     P2 = _intersect(p1, d1, p3, d3, scan, ("L1 (floor)", "L3 (y-z face)"))

@@ -70,7 +70,6 @@ def random_views(seed, outer=False, n=400):
 
 def crossing_config(T_lc):
     """Which axis line the scan plane crosses on its negative half (-1 if none)."""
-    R, t = T_lc[:3, :3], T_lc[:3, 3]
     # scan plane in corner frame: normal = lidar z; intercept along axis k: (n . o) / n_k
     T_cl = inv_T(T_lc)
     n, o = T_cl[:3, 2], T_cl[:3, 3]

@@ -1,0 +1,178 @@
+"""The ``cellcal`` command line: simulate, solve, demo.
+
+Exit status: 0 on success, 2 on bad input (one line on stderr saying what and where), 1 on an
+unexpected internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """Bad command-line input, reported as one line and exit status 2."""
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cellcal",
+        description="Hand-eye calibration of a 2D LiDAR on a robot flange with an orthogonal-corner fixture.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("simulate", help="write a simulated campaign directory (with truth.json)")
+    s.add_argument("out_dir", metavar="OUT_DIR")
+    s.add_argument("--poses", type=int, default=50, help="number of robot poses (default 50)")
+    s.add_argument("--noise-mm", type=float, default=2.0, help="range noise: lambda of U[-l, l] or sigma (default 2.0)")
+    s.add_argument("--noise", choices=("uniform", "gauss"), default="uniform")
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--fixture", choices=("inner", "outer"), default="inner")
+    s.add_argument(
+        "--plane-error-deg", type=float, nargs=3, metavar=("A", "B", "C"), default=(0.0, 0.0, 0.0),
+        help="fixture dihedral angles minus 90 deg: (floor, x-z), (floor, y-z), (x-z, y-z); "
+        "the paper's real fixture: -0.49 -1.30 -0.41",
+    )
+    s.add_argument("--clutter", action="store_true", help="background, posts, mixed edge points and spikes")
+    s.add_argument("--force", action="store_true", help="overwrite an existing campaign in OUT_DIR")
+
+    v = sub.add_parser("solve", help="calibrate a campaign directory")
+    v.add_argument("dir", metavar="DIR")
+    v.add_argument("--method", default="paper", help="paper (default) or handeye (AX = XB only)")
+    v.add_argument("--iterations", type=int, default=10, help="refinement iteration limit (default 10)")
+    v.add_argument("--handeye", default="shah", help="initial estimate: shah (robot-world AX = ZB, default), or AX = XB by tsai, park, daniilidis")
+    v.add_argument("--json", action="store_true", help="print one JSON object")
+
+    d = sub.add_parser("demo", help="simulate a 50-pose campaign on the paper's cell, calibrate, compare with the truth")
+    d.add_argument("--json", action="store_true", help="print one JSON object")
+    d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--poses", type=int, default=50)
+    d.add_argument("--keep", metavar="DIR", help="keep the simulated campaign in DIR")
+    return p
+
+
+def _simulate(out_dir, poses, noise_mm, noise, seed, fixture, plane_error_deg, clutter, exist_ok=False) -> Path:
+    from cellcal.sim import paper_cell, simulate_campaign
+    from cellcal.simdata import write_sim_campaign
+
+    if poses < 3:
+        raise UsageError(f"--poses {poses}: a campaign needs at least 3 poses")
+    if not np.isfinite(noise_mm) or noise_mm < 0:
+        raise UsageError(f"--noise-mm {noise_mm}: must be a finite number >= 0")
+    cell = paper_cell(kind=fixture, plane_error_deg=tuple(plane_error_deg), clutter=clutter)
+    rng = np.random.default_rng(seed)
+    sim = simulate_campaign(cell, poses, rng, noise_mm=noise_mm, noise=noise)
+    return write_sim_campaign(out_dir, sim, exist_ok=exist_ok, seed=seed, noise_mm=noise_mm, noise=noise)
+
+
+def _errors(T_est, T_true) -> dict:
+    from cellcal.geometry import euler_sum_error_deg, rotation_error_deg, translation_error_mm
+
+    return {
+        "error_rot_deg": rotation_error_deg(T_est, T_true),
+        "error_euler_sum_deg": euler_sum_error_deg(T_est, T_true),
+        "error_trans_mm": translation_error_mm(T_est, T_true),
+    }
+
+
+def _summary(result, truth=None) -> str:
+    from cellcal.geometry import T_to_xyz_quat
+
+    xyz, q = T_to_xyz_quat(result.T_tool_lidar)
+    lines = [
+        f"method           {result.method} (AX = XB: {result.handeye_method}), {result.iterations} iterations"
+        + ("" if result.converged else " (iteration limit reached)"),
+        f"scans            {len(result.scans_used)} used, {len(result.scans_rejected)} rejected",
+    ]
+    for r in result.scans_rejected:
+        lines.append(f"  rejected scan {r.index}: {r.reason}")
+    lines.append("T_tool_lidar (mm)")
+    for row in result.T_tool_lidar:
+        lines.append("  [" + "  ".join(f"{v:12.6f}" for v in row) + "]")
+    lines.append(f"xyz_mm           {xyz[0]:.3f} {xyz[1]:.3f} {xyz[2]:.3f}")
+    lines.append(f"quat_wxyz        {q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}")
+    if result.rms_mm is not None:
+        lines.append(f"plane residual   {result.rms_mm:.3f} mm RMS")
+    angles = result.plane_angles_deg()
+    if angles:
+        lines.append("fixture angles   " + " ".join(f"{a:.3f}" for a in angles) + " deg")
+    if truth is not None:
+        e = _errors(result.T_tool_lidar, truth)
+        e0 = _errors(result.T_tool_lidar_initial, truth)
+        lines.append(
+            f"error vs truth   rotation {e['error_rot_deg']:.4f} deg (Euler sum {e['error_euler_sum_deg']:.4f} deg), "
+            f"translation {e['error_trans_mm']:.3f} mm"
+        )
+        lines.append(
+            f"  AX = XB start  rotation {e0['error_rot_deg']:.4f} deg, translation {e0['error_trans_mm']:.3f} mm"
+        )
+    return "\n".join(lines)
+
+
+def _cmd_simulate(a) -> int:
+    path = _simulate(a.out_dir, a.poses, a.noise_mm, a.noise, a.seed, a.fixture, a.plane_error_deg, a.clutter, a.force)
+    print(f"wrote {a.poses} samples to {path}")
+    return 0
+
+
+def _cmd_solve(a) -> int:
+    from cellcal.calibrate import solve
+    from cellcal.dataset import read_campaign
+
+    campaign = read_campaign(a.dir)
+    result = solve(campaign, method=a.method, iterations=a.iterations, handeye_method=a.handeye)
+    truth = campaign.truth_T_tool_lidar
+    if a.json:
+        out = result.to_json()
+        if truth is not None:
+            out.update(_errors(result.T_tool_lidar, truth))
+        print(json.dumps(out))
+    else:
+        print(_summary(result, truth))
+    return 0
+
+
+def _cmd_demo(a) -> int:
+    from cellcal.calibrate import solve
+    from cellcal.dataset import read_campaign
+
+    with tempfile.TemporaryDirectory(prefix="cellcal-demo-") as tmp:
+        out = Path(a.keep) if a.keep else Path(tmp) / "campaign"
+        if not a.json:
+            print(f"simulating {a.poses} poses on the paper's cell (lambda = 2 mm uniform range noise) ...", flush=True)
+        _simulate(out, a.poses, 2.0, "uniform", a.seed, "inner", (0.0, 0.0, 0.0), False, exist_ok=bool(a.keep))
+        campaign = read_campaign(out)
+        result = solve(campaign, method="paper", iterations=10)
+        truth = campaign.truth_T_tool_lidar
+    if a.json:
+        obj = result.to_json()
+        obj.update(_errors(result.T_tool_lidar, truth))
+        print(json.dumps(obj))
+    else:
+        print(_summary(result, truth))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    from cellcal.errors import CalibrationError
+
+    handlers = {"simulate": _cmd_simulate, "solve": _cmd_solve, "demo": _cmd_demo}
+    try:
+        return handlers[args.command](args)
+    except (UsageError, CalibrationError, ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"cellcal {args.command}: {msg}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
