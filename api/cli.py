@@ -87,7 +87,7 @@ def _summary(result, truth=None) -> str:
 
     xyz, q = T_to_xyz_quat(result.T_tool_lidar)
     lines = [
-        f"method           {result.method} (AX = XB: {result.handeye_method}), {result.iterations} iterations"
+        f"method           {result.method} (start: {result.handeye_method}), {result.iterations} iterations"
         + ("" if result.converged else " (iteration limit reached)"),
         f"scans            {len(result.scans_used)} used, {len(result.scans_rejected)} rejected",
     ]
@@ -111,7 +111,7 @@ def _summary(result, truth=None) -> str:
             f"translation {e['error_trans_mm']:.3f} mm"
         )
         lines.append(
-            f"  AX = XB start  rotation {e0['error_rot_deg']:.4f} deg, translation {e0['error_trans_mm']:.3f} mm"
+            f"  hand-eye start rotation {e0['error_rot_deg']:.4f} deg, translation {e0['error_trans_mm']:.3f} mm"
         )
     return "\n".join(lines)
 

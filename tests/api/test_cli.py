@@ -57,7 +57,7 @@ def test_solve_json(sim_dir, capsys):
 
 def test_solve_readable_summary_and_options(sim_dir, capsys):
     code, out, _ = run(capsys, "solve", str(sim_dir), "--method", "handeye", "--handeye", "park")
-    assert code == 0 and "T_tool_lidar (mm)" in out and "AX = XB: park" in out and "error vs truth" in out
+    assert code == 0 and "T_tool_lidar (mm)" in out and "start: park" in out and "error vs truth" in out
     code, out, _ = run(capsys, "solve", str(sim_dir), "--iterations", "3", "--json")
     assert json.loads(out)["iterations"] == 3
 
