@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from .corner import FLOOR, WALL_XZ, WALL_YZ, CornerLines, corner_candidates, corner_pose_planes
+from .corner import FLOOR, WALL_XZ, WALL_YZ, CornerLines, corner_candidates_many, corner_poses_planes
 from .dataset import Campaign, read_campaign
 from .errors import CalibrationError, FeatureError
 from .features import CornerFeature, FeatureParams, extract_corner
@@ -122,18 +122,25 @@ def extract_observations(
     feats: list[CornerFeature] = []
     cands = []
     samples = campaign.samples
+    lines = []
     for n, s in enumerate(samples):
         try:
             f = extract_corner(s.scan, kind=kind, scan_id=s.index, params=feature_params)
-            c = corner_candidates(_corner_lines(f, s.scan), kind, scan=s.index)
         except FeatureError as e:
             rejected.append(RejectedScan(s.index, e.reason))
             continue
         kept.append(n)
         feats.append(f)
-        cands.append(c)
+        lines.append(_corner_lines(f, s.scan))
         if progress:
             progress("features", n + 1, len(samples))
+    poses = corner_candidates_many(lines, kind, [samples[n].index for n in kept])
+    bad = [k for k, c in enumerate(poses) if isinstance(c, FeatureError)]
+    for k in bad:
+        rejected.append(RejectedScan(samples[kept[k]].index, poses[k].reason))
+    kept = [n for k, n in enumerate(kept) if k not in bad]
+    feats = [f for k, f in enumerate(feats) if k not in bad]
+    cands = [c for k, c in enumerate(poses) if k not in bad]
     if len(kept) < MIN_SCANS:
         raise CalibrationError(
             f"only {len(kept)} of {len(samples)} scans show the corner (need {MIN_SCANS}): "
@@ -241,9 +248,7 @@ def fixture_aware_estimate(
     for _ in range(passes):
         T_base_corner = _consensus(T_base_tool @ X @ T_lc)
         m = fixture_normals_corner(obs, X, T_base_corner)
-        T_lc = np.array(
-            [corner_pose_planes(lines_by_face[k], m, T_lc[k], scan=ids[k]) for k in range(len(T_lc))]
-        )
+        T_lc = corner_poses_planes(lines_by_face, m, T_lc, scans=ids)
         X = initial_estimate(T_base_tool, T_lc, handeye_method)
     return X
 

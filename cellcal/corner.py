@@ -25,8 +25,10 @@ from itertools import permutations
 
 import numpy as np
 
+from scipy.spatial.transform import Rotation
+
 from .errors import DegenerateScanError
-from .geometry import exp_so3, make_T, orthonormalize
+from .geometry import inv_T, make_T, orthonormalize
 
 __all__ = [
     "FLOOR",
@@ -36,7 +38,9 @@ __all__ = [
     "CornerCandidate",
     "corner_pose",
     "corner_pose_planes",
+    "corner_poses_planes",
     "corner_candidates",
+    "corner_candidates_many",
     "labellings",
     "orthocentre",
 ]
@@ -77,36 +81,103 @@ class CornerCandidate:
         return 1 if inversions % 2 == 0 else -1
 
 
-def _intersect(p1, d1, p2, d2, scan, names) -> np.ndarray:
-    """Intersection (2,) of two lines p + s d in the plane; rejects nearly parallel lines."""
-    cross = d1[0] * d2[1] - d1[1] * d2[0]
-    angle = np.degrees(np.arcsin(min(1.0, abs(cross))))
-    if angle < MIN_LINE_ANGLE_DEG:
-        raise DegenerateScanError(
-            scan, f"lines {names[0]} and {names[1]} nearly parallel ({angle:.1f} deg, need {MIN_LINE_ANGLE_DEG:g})"
-        )
-    w = p2 - p1
-    s = (w[0] * d2[1] - w[1] * d2[0]) / cross
-    return p1 + s * d1
-
-
 def orthocentre(P1: np.ndarray, P2: np.ndarray, P3: np.ndarray) -> np.ndarray:
-    """Orthocentre (2,) of the triangle P1 P2 P3 (each (2,), mm).
+    """Orthocentre (..., 2) of the triangle P1 P2 P3 (each (..., 2), mm).
 
     Solves (H - P1) . (P3 - P2) = 0 and (H - P2) . (P3 - P1) = 0 (the altitudes from P1 and P2),
-    which is the paper's eqs. (3)-(4) written as a 2 x 2 linear system.
+    which is the paper's eqs. (3)-(4) written as a 2 x 2 linear system (Cramer's rule).
     """
-    A = np.array([P3 - P2, P3 - P1])
-    b = np.array([P1 @ (P3 - P2), P2 @ (P3 - P1)])
-    return np.linalg.solve(A, b)
+    a, b = P3 - P2, P3 - P1
+    r1 = np.sum(P1 * a, axis=-1)
+    r2 = np.sum(P2 * b, axis=-1)
+    det = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return np.stack([(r1 * b[..., 1] - a[..., 1] * r2) / det, (a[..., 0] * r2 - r1 * b[..., 0]) / det], axis=-1)
 
 
-def _triangle_angles_deg(P1, P2, P3) -> np.ndarray:
-    def ang(a, b, c):
-        u, v = b - a, c - a
-        return np.degrees(np.arccos(np.clip(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)), -1, 1)))
+def _cross2(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
-    return np.array([ang(P1, P2, P3), ang(P2, P1, P3), ang(P3, P1, P2)])
+
+_PAIRS = ((0, 1, "L1 (floor)", "L2 (x-z face)"), (0, 2, "L1 (floor)", "L3 (y-z face)"), (1, 2, "L2 (x-z face)", "L3 (y-z face)"))
+
+
+def corner_poses(points: np.ndarray, directions: np.ndarray, wall_sums: np.ndarray, wall_counts: np.ndarray):
+    """Closed-form T_lidar_corner of N scans at once.
+
+    points, directions: (N, 3, 2) a point and the unit direction of each scan's line per face
+    (FLOOR, WALL_XZ, WALL_YZ), lidar frame, mm. wall_sums: (N, 2, 2) sum of the measured points
+    on the x-z and the y-z face; wall_counts: (N, 2) their numbers (the axis signs only need
+    these sums). Returns (T (N, 4, 4), reasons): reasons[k] is None for a good scan, else why
+    the scan gives no pose (T[k] is then NaN).
+    """
+    p = np.asarray(points, dtype=float)
+    d = np.asarray(directions, dtype=float)
+    N = p.shape[0]
+    reasons: list[str | None] = [None] * N
+    P = np.empty((N, 3, 2))
+    for n, (a, b, na, nb) in enumerate(_PAIRS):
+        cross = _cross2(d[:, a], d[:, b])
+        angle = np.degrees(np.arcsin(np.minimum(1.0, np.abs(cross))))
+        for k in np.flatnonzero(angle < MIN_LINE_ANGLE_DEG):
+            reasons[k] = reasons[k] or f"lines {na} and {nb} nearly parallel ({angle[k]:.1f} deg, need {MIN_LINE_ANGLE_DEG:g})"
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = _cross2(p[:, b] - p[:, a], d[:, b]) / cross
+        P[:, n] = p[:, a] + s[:, None] * d[:, a]
+    P1, P2, P3 = P[:, 0], P[:, 1], P[:, 2]
+
+    def ang(A, B, Cc):
+        u, v = B - A, Cc - A
+        c = np.sum(u * v, axis=-1) / (np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1))
+        return np.degrees(np.arccos(np.clip(c, -1, 1)))
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        angles = np.stack([ang(P1, P2, P3), ang(P2, P1, P3), ang(P3, P1, P2)], axis=1)
+        H = orthocentre(P1, P2, P3)
+    h2 = np.sum((H - P1) * (P2 - H), axis=-1)
+    for k in range(N):
+        if reasons[k]:
+            continue
+        a = angles[k]
+        if np.any(a >= 90.0) or np.any(a < MIN_TRIANGLE_ANGLE_DEG) or not np.all(np.isfinite(a)):
+            i = int(np.argmax(a)) if np.any(a >= 90.0) else int(np.argmin(a))
+            reasons[k] = (
+                f"triangle P1 P2 P3 is not acute (angle at P{i + 1} is {a[i]:.2f} deg): "
+                "the three lines are not the cuts of an orthogonal corner"
+            )
+        elif not h2[k] > 0.0:
+            reasons[k] = f"apex height^2 {h2[k]:.3g} mm^2 <= 0: no vertex above the scan plane"
+    h = np.sqrt(np.maximum(h2, 0.0))
+
+    P3d = np.concatenate([P, np.zeros((N, 3, 1))], axis=2)  # (N, 3 axes, 3)
+    S = np.concatenate([np.asarray(wall_sums, dtype=float), np.zeros((N, 2, 1))], axis=2)  # (N, 2, 3)
+    m = np.asarray(wall_counts, dtype=float)
+    # Which wall(s) fix each axis' sign: x from the x-z face, y from the y-z face, z from both.
+    use = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    T = np.full((N, 4, 4), np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for sigma in (1.0, -1.0):
+            O = np.concatenate([H, (sigma * h)[:, None]], axis=1)  # (N, 3)
+            u = P3d - O[:, None, :]  # (N, axis, 3): along the axis lines, unsigned yet
+            # sum over a face's points of (p - O) . u = (S - m O) . u
+            rel = S - m[:, :, None] * O[:, None, :]  # (N, wall, 3)
+            s = np.einsum("aw,nwc,nac->na", use, rel, u)
+            signs = np.sign(s)
+            R = signs[:, None, :] * np.swapaxes(u, 1, 2) / np.linalg.norm(u, axis=2)[:, None, :]
+            pick = (np.linalg.det(R) > 0) & np.isnan(T[:, 0, 0])
+            T[pick, :3, :3] = R[pick]
+            T[pick, :3, 3] = O[pick]
+            T[pick, 3] = (0.0, 0.0, 0.0, 1.0)
+    for k in range(N):
+        if reasons[k] is None and np.isnan(T[k, 0, 0]):
+            reasons[k] = "the face points do not fix the axis signs (no right-handed corner frame)"
+    good = np.array([r is None for r in reasons])
+    if np.any(good):
+        U, _, Vt = np.linalg.svd(T[good, :3, :3])
+        D = np.ones((U.shape[0], 3))
+        D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+        T[good, :3, :3] = (U * D[:, None, :]) @ Vt
+    T[~good] = np.nan
+    return T, reasons
 
 
 def corner_pose(
@@ -121,51 +192,18 @@ def corner_pose(
     plane, mm. Raises DegenerateScanError (naming ``scan``) when lines are nearly parallel,
     the triangle P1 P2 P3 is not acute (impossible for an orthogonal corner: a sign of wrong
     segments or a badly non-orthogonal fixture), the apex height is not positive, or the face
-    points do not fix an axis sign.
+    points do not fix an axis sign. See corner_poses for many scans at once.
     """
-    (p1, d1, _), (p2, d2, q2), (p3, d3, q3) = floor, wall_xz, wall_yz
-    p1, d1, p2, d2, p3, d3 = (np.asarray(v, dtype=float) for v in (p1, d1, p2, d2, p3, d3))
-    P1 = _intersect(p1, d1, p2, d2, scan, ("L1 (floor)", "L2 (x-z face)"))
-    P2 = _intersect(p1, d1, p3, d3, scan, ("L1 (floor)", "L3 (y-z face)"))
-    P3 = _intersect(p2, d2, p3, d3, scan, ("L2 (x-z face)", "L3 (y-z face)"))
-
-    angles = _triangle_angles_deg(P1, P2, P3)
-    if np.any(angles >= 90.0) or np.any(angles < MIN_TRIANGLE_ANGLE_DEG):
-        k = int(np.argmax(angles)) if np.any(angles >= 90.0) else int(np.argmin(angles))
-        raise DegenerateScanError(
-            scan,
-            f"triangle P1 P2 P3 is not acute (angle at P{k + 1} is {angles[k]:.2f} deg): "
-            "the three lines are not the cuts of an orthogonal corner",
-        )
-    H = orthocentre(P1, P2, P3)
-    h2 = (H - P1) @ (P2 - H)
-    if not h2 > 0.0:
-        raise DegenerateScanError(scan, f"apex height^2 {h2:.3g} mm^2 <= 0: no vertex above the scan plane")
-    h = np.sqrt(h2)
-
-    q2 = np.asarray(q2, dtype=float).reshape(-1, 2)
-    q3 = np.asarray(q3, dtype=float).reshape(-1, 2)
-    Pk = [np.append(P, 0.0) for P in (P1, P2, P3)]
-    best = None
-    for sigma in (1.0, -1.0):
-        O = np.array([H[0], H[1], sigma * h])
-        u = [P - O for P in Pk]  # along the x, y, z axis lines, unsigned yet
-        signs = []
-        # Axis sign: the face points on a face spanned by this axis lie on its positive side.
-        for axis, pts in ((0, q2), (1, q3), (2, np.vstack([q2, q3]))):
-            rel = np.column_stack([pts, np.zeros(len(pts))]) - O
-            s = float(np.sum(rel @ u[axis]))
-            if s == 0.0 or not np.isfinite(s):
-                raise DegenerateScanError(scan, f"face points do not fix the sign of the {'xyz'[axis]} axis")
-            signs.append(np.sign(s))
-        R = np.column_stack([signs[k] * u[k] / np.linalg.norm(u[k]) for k in range(3)])
-        if np.linalg.det(R) > 0:
-            best = (R, O)
-            break
-    if best is None:
-        raise DegenerateScanError(scan, "neither root gives a right-handed corner frame")
-    R, O = best
-    return make_T(orthonormalize(R), O)
+    lines = (floor, wall_xz, wall_yz)
+    pts = np.array([np.asarray(l[0], dtype=float) for l in lines])[None]
+    dirs = np.array([np.asarray(l[1], dtype=float) for l in lines])[None]
+    walls = [np.asarray(l[2], dtype=float).reshape(-1, 2) for l in (wall_xz, wall_yz)]
+    sums = np.array([w.sum(axis=0) for w in walls])[None]
+    counts = np.array([len(w) for w in walls], dtype=float)[None]
+    T, reasons = corner_poses(pts, dirs, sums, counts)
+    if reasons[0]:
+        raise DegenerateScanError(scan, reasons[0])
+    return T[0]
 
 
 def labellings(kind: str) -> list[tuple[int, int, int]]:
@@ -185,23 +223,64 @@ def labellings(kind: str) -> list[tuple[int, int, int]]:
 def corner_candidates(lines: CornerLines, kind: str, scan="?") -> list[CornerCandidate]:
     """All admissible readings of one scan, each with its corner pose.
 
-    Raises DegenerateScanError if no labelling gives a pose (the geometry is degenerate under
-    every reading); readings that fail individually are left out.
+    Raises DegenerateScanError when the geometry gives no pose (it does not depend on the
+    reading: the three intersection points are the same). See corner_candidates_many.
     """
-    out: list[CornerCandidate] = []
-    first_error: DegenerateScanError | None = None
-    for faces in labellings(kind):
-        by_face = [None, None, None]
-        for line, face in enumerate(faces):
-            by_face[face] = (lines.points[line], lines.directions[line], lines.face_points[line])
-        try:
-            T = corner_pose(by_face[FLOOR], by_face[WALL_XZ], by_face[WALL_YZ], scan=scan)
-        except DegenerateScanError as e:
-            first_error = first_error or e
+    out = corner_candidates_many([lines], kind, [scan])[0]
+    if isinstance(out, DegenerateScanError):
+        raise out
+    return out
+
+
+def corner_candidates_many(lines: list[CornerLines], kind: str, scans=None) -> list:
+    """corner_candidates for many scans in one batched closed-form solve.
+
+    Only two closed-form solves per scan are needed: an even relabelling (a 120 deg turn about
+    the diagonal) keeps the vertex and permutes the axes, so each reading's pose follows from the
+    identity reading (even permutations) or one wall swap (odd ones) by permuting columns.
+    Returns, per scan, its list of CornerCandidate or the DegenerateScanError that rejects it.
+    """
+    labs = labellings(kind)
+    names = list(range(len(lines))) if scans is None else list(scans)
+    base = ((FLOOR, WALL_XZ, WALL_YZ), (FLOOR, WALL_YZ, WALL_XZ))  # parity +1, -1
+    n = len(lines)
+    pts = np.empty((n, 2, 3, 2))
+    dirs = np.empty((n, 2, 3, 2))
+    sums = np.empty((n, 2, 2, 2))
+    counts = np.empty((n, 2, 2))
+    for k, L in enumerate(lines):
+        line_sums = [np.asarray(fp, dtype=float).reshape(-1, 2).sum(axis=0) for fp in L.face_points]
+        line_counts = [len(fp) for fp in L.face_points]
+        for b, faces in enumerate(base):
+            line_of = {face: line for line, face in enumerate(faces)}
+            for face in range(3):
+                pts[k, b, face] = L.points[line_of[face]]
+                dirs[k, b, face] = L.directions[line_of[face]]
+            for w, face in enumerate((WALL_XZ, WALL_YZ)):
+                sums[k, b, w] = line_sums[line_of[face]]
+                counts[k, b, w] = line_counts[line_of[face]]
+    T, reasons = corner_poses(pts.reshape(-1, 3, 2), dirs.reshape(-1, 3, 2), sums.reshape(-1, 2, 2), counts.reshape(-1, 2))
+    T = T.reshape(n, 2, 4, 4)
+    out: list = []
+    for k in range(n):
+        why = reasons[2 * k] or reasons[2 * k + 1]
+        if why:
+            out.append(DegenerateScanError(names[k], why))
             continue
-        out.append(CornerCandidate(tuple(int(f) for f in faces), T))
-    if not out:
-        raise first_error or DegenerateScanError(scan, "no corner pose under any face labelling")
+        if kind in ("outer", "outer-corner"):
+            out.append([CornerCandidate(base[b], T[k, b]) for b in range(2)])
+            continue
+        cands = []
+        for faces in labs:
+            c = CornerCandidate(tuple(int(f) for f in faces), np.eye(4))
+            b = 0 if c.parity == 1 else 1
+            # Face base[b][line] of the base reading is face faces[line] here: its normal axis moves.
+            Tc = np.eye(4)
+            Tc[:3, 3] = T[k, b, :3, 3]
+            for line in range(3):
+                Tc[:3, 2 - faces[line]] = T[k, b, :3, 2 - base[b][line]]
+            cands.append(CornerCandidate(c.faces, Tc))
+        out.append(cands)
     return out
 
 
@@ -222,32 +301,58 @@ def corner_pose_planes(
 
     Each line lying in its plane gives two equations (its point and its direction), six in all
     for the six pose parameters: with the fixture's true angles the pose is exact again, where
-    the orthogonal closed form is off by about the angle errors.
+    the orthogonal closed form is off by about the angle errors. See corner_poses_planes for many
+    scans at once.
+    """
+    return corner_poses_planes(
+        np.asarray(lines_by_face, dtype=float)[None], normals_corner, np.asarray(T_lidar_corner0)[None],
+        scans=[scan], max_iterations=max_iterations, tol=tol,
+    )[0]
+
+
+def corner_poses_planes(
+    lines_by_face: np.ndarray,
+    normals_corner: np.ndarray,
+    T_lidar_corner0: np.ndarray,
+    scans=None,
+    max_iterations: int = 20,
+    tol: float = 1e-12,
+) -> np.ndarray:
+    """(N, 4, 4) T_lidar_corner of N scans at once: corner_pose_planes, batched.
+
+    lines_by_face: (N, 3, 2, 2); normals_corner: (3, 3); T_lidar_corner0: (N, 4, 4); scans: N names
+    for error messages.
     """
     L = np.asarray(lines_by_face, dtype=float)
     m = np.asarray(normals_corner, dtype=float)
-    p3 = np.column_stack([L[:, 0], np.zeros(3)])
-    d3 = np.column_stack([L[:, 1], np.zeros(3)])
-    T = np.linalg.inv(np.asarray(T_lidar_corner0, dtype=float))  # T_corner_lidar
+    N = L.shape[0]
+    zeros = np.zeros((N, 3, 1))
+    p3 = np.concatenate([L[:, :, 0], zeros], axis=2)  # (N, 3, 3): line point per face
+    d3 = np.concatenate([L[:, :, 1], zeros], axis=2)
+    T = inv_T(np.asarray(T_lidar_corner0, dtype=float))  # T_corner_lidar
+    mm = np.broadcast_to(m, (N, 3, 3))
     for _ in range(max_iterations):
-        R, t = T[:3, :3], T[:3, 3]
-        q = p3 @ R.T + t  # line points in the corner frame
-        v = d3 @ R.T
-        r = np.concatenate([np.sum(m * q, axis=1), np.sum(m * v, axis=1)])
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        q = np.einsum("nab,nfb->nfa", R, p3) + t[:, None, :]  # line points in the corner frame
+        v = np.einsum("nab,nfb->nfa", R, d3)
+        r = np.concatenate([np.sum(m * q, axis=2), np.sum(m * v, axis=2)], axis=1)  # (N, 6)
         # Perturbation T <- [exp(w) | e] T: dq = w x q + e, dv = w x v.
-        J = np.zeros((6, 6))
-        J[:3, :3] = np.cross(q, m)
-        J[:3, 3:] = m
-        J[3:, :3] = np.cross(v, m)
-        try:
-            step = np.linalg.solve(J, -r)
-        except np.linalg.LinAlgError:
-            raise DegenerateScanError(scan, "the scan lines do not fix the corner pose (singular system)") from None
-        dR = exp_so3(step[:3])
-        T = make_T(dR @ R, dR @ t + step[3:])
-        if np.linalg.norm(step) < tol:
+        J = np.zeros((N, 6, 6))
+        J[:, :3, :3] = np.cross(q, mm)
+        J[:, :3, 3:] = mm
+        J[:, 3:, :3] = np.cross(v, mm)
+        ok = np.linalg.cond(J) < 1e12
+        if not np.all(ok):
+            bad = int(np.flatnonzero(~ok)[0])
+            name = scans[bad] if scans is not None else bad
+            raise DegenerateScanError(name, "the scan lines do not fix the corner pose (singular system)")
+        step = np.linalg.solve(J, -r[..., None])[..., 0]
+        dR = Rotation.from_rotvec(step[:, :3]).as_matrix()
+        T = T.copy()
+        T[:, :3, :3] = dR @ R
+        T[:, :3, 3] = np.einsum("nab,nb->na", dR, t) + step[:, 3:]
+        if np.max(np.linalg.norm(step, axis=1)) < tol:
             break
     if not np.all(np.isfinite(T)):
-        raise DegenerateScanError(scan, "corner pose did not converge")
-    return np.linalg.inv(T)
-
+        raise DegenerateScanError("?", "corner pose did not converge")
+    return inv_T(T)

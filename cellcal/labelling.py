@@ -50,12 +50,16 @@ class LabellingResult:
 
 
 def resolve_labelling(
-    T_base_tool: np.ndarray, candidates: list[list[CornerCandidate]], polish_rounds: int = 3
+    T_base_tool: np.ndarray,
+    candidates: list[list[CornerCandidate]],
+    polish_rounds: int = 3,
+    max_references: int = 16,
 ) -> LabellingResult:
     """Pick one reading per scan so that all scans agree.
 
     T_base_tool: (N, 4, 4) flange poses in the base frame, mm. candidates: for each scan, its
-    admissible readings (cellcal.corner.corner_candidates), non-empty. Needs N >= 3.
+    admissible readings (cellcal.corner.corner_candidates), non-empty. Needs N >= 3. Each scan is
+    compared with up to max_references scans spread over the campaign (all of them if fewer).
     """
     T_base_tool = np.asarray(T_base_tool, dtype=float)
     N = len(candidates)
@@ -65,7 +69,7 @@ def resolve_labelling(
         raise HandEyeError(f"{N} usable scans: hand-eye calibration needs at least 3")
     C = max(len(c) for c in candidates)
     # Candidate poses padded to C per scan; a missing candidate gets an infinite cost.
-    T = np.tile(np.eye(4), (N, C, 1, 1))
+    T = np.broadcast_to(np.eye(4), (N, C, 4, 4)).copy()
     present = np.zeros((N, C), dtype=bool)
     parity = np.zeros((N, C), dtype=int)
     for k, cands in enumerate(candidates):
@@ -73,42 +77,42 @@ def resolve_labelling(
             T[k, c] = cand.T_lidar_corner
             present[k, c] = True
             parity[k, c] = cand.parity
+    refs = np.unique(np.linspace(0, N - 1, min(N, max_references)).round().astype(int))
+    M = refs.size
 
-    # A_ij = inv(T_base_tool_j) T_base_tool_i: invariants (N, N).
-    A = np.einsum("jab,ibc->ijac", inv_T(T_base_tool), T_base_tool)
+    # A_kr = inv(T_base_tool_r) T_base_tool_k: invariants (N, M).
+    A = np.einsum("rab,kbc->krac", inv_T(T_base_tool[refs]), T_base_tool)
     angle_A, pitch_A = screw_invariants(A)
-    # B_ij(c_i, c_j) = T_j[c_j] inv(T_i[c_i]): invariants (N, C, N, C).
-    B = np.einsum("jdab,icbe->icjdae", T, inv_T(T))
+    # B_kr(c, d) = T_r[d] inv(T_k[c]): invariants (N, C, M, C).
+    B = np.einsum("rdab,kcbe->kcrdae", T[refs], inv_T(T))
     angle_B, pitch_B = screw_invariants(B)
     cost = _pair_cost(angle_A[:, None, :, None], pitch_A[:, None, :, None], angle_B, pitch_B)
-    cost = np.where(present[:, :, None, None] & present[None, None, :, :], cost, np.inf)
+    cost = np.where(present[:, :, None, None] & present[refs][None, None, :, :], cost, np.inf)
+    not_self = refs[None, :] != np.arange(N)[:, None]  # (N, M)
+
+    def medians(choice):
+        """(N, C): median cost of each reading of each scan against the references as chosen."""
+        chosen = cost[:, :, np.arange(M), choice[refs]]  # (N, C, M)
+        chosen = np.where(not_self[:, None, :], chosen, np.nan)
+        return np.nanmedian(chosen, axis=2)
 
     best: LabellingResult | None = None
-    ref = 0
+    ref = int(refs[0])
     for ref_parity in (1, -1):
         ref_choices = [c for c in range(C) if present[ref, c] and parity[ref, c] == ref_parity]
         if not ref_choices:
             continue
-        choice = np.empty(N, dtype=int)
+        choice = np.argmin(cost[:, :, 0, ref_choices[0]], axis=1)
         choice[ref] = ref_choices[0]
-        others = np.arange(N) != ref
-        choice[others] = np.argmin(cost[ref, choice[ref]][others], axis=1)
         for _ in range(polish_rounds):
-            # Median over the other scans' current choices is robust to a few bad ones.
-            chosen = cost[:, :, np.arange(N), choice]  # (N, C, N): scan k with reading c vs scan j as chosen
-            mask = ~np.eye(N, dtype=bool)
-            med = np.array([np.median(chosen[k][:, mask[k]], axis=1) for k in range(N)])  # (N, C)
-            new = np.argmin(med, axis=1)
-            # Keep the reference's parity class: the reference itself may still move within it.
-            allowed = parity[ref] == ref_parity
-            if not allowed[new[ref]]:
+            new = np.argmin(medians(choice), axis=1)
+            # Keep the reference's parity class: the reference itself may move within it.
+            if parity[ref, new[ref]] != ref_parity:
                 new[ref] = choice[ref]
             if np.array_equal(new, choice):
                 break
             choice = new
-        chosen = cost[np.arange(N), choice][:, np.arange(N), choice]  # (N, N)
-        mask = ~np.eye(N, dtype=bool)
-        per_scan = np.array([np.median(chosen[k][mask[k]]) for k in range(N)])
+        per_scan = medians(choice)[np.arange(N), choice]
         total = float(np.sum(per_scan))
         if best is None or total < best.total_cost:
             best = LabellingResult(choice=choice, cost=per_scan, total_cost=total)
