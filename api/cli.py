@@ -45,7 +45,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("solve", help="calibrate a campaign directory")
     v.add_argument("dir", metavar="DIR")
-    v.add_argument("--method", default="paper", help="paper (default) or handeye (AX = XB only)")
+    v.add_argument("--method", default="paper", help="paper (default), carlson, or handeye (the start only)")
+    v.add_argument("--holdout", type=int, default=0, metavar="K", help="keep K scans out of the solve to validate it")
     v.add_argument("--iterations", type=int, default=10, help="refinement iteration limit (default 10)")
     v.add_argument("--handeye", default="shah", help="initial estimate: shah (robot-world AX = ZB, default), or AX = XB by tsai, park, daniilidis")
     v.add_argument("--json", action="store_true", help="print one JSON object")
@@ -103,6 +104,14 @@ def _summary(result, truth=None) -> str:
     angles = result.plane_angles_deg()
     if angles:
         lines.append("fixture angles   " + " ".join(f"{a:.3f}" for a in angles) + " deg")
+    v = result.validation
+    if v is not None and v.faces:
+        lines.append(f"held out         {len(v.held_out)} scans: " + " ".join(str(i) for i in v.held_out))
+        lines.append("  face  points     E_d    sd_d  E_|d|  sd_|d|   (mm, point to fitted plane)")
+        for f in v.faces:
+            lines.append(f"  {f.face + 1:4d}  {f.points:6d}  {f.E_d:6.3f}  {f.sd_d:6.3f}  {f.E_abs_d:5.3f}  {f.sd_abs_d:6.3f}")
+    if v is not None and v.outliers:
+        lines.append("outlier scans    " + ", ".join(f"{i} ({v.scan_rms_mm[i]:.2f} mm RMS)" for i in v.outliers))
     if truth is not None:
         e = _errors(result.T_tool_lidar, truth)
         e0 = _errors(result.T_tool_lidar_initial, truth)
@@ -127,7 +136,7 @@ def _cmd_solve(a) -> int:
     from cellcal.dataset import read_campaign
 
     campaign = read_campaign(a.dir)
-    result = solve(campaign, method=a.method, iterations=a.iterations, handeye_method=a.handeye)
+    result = solve(campaign, method=a.method, iterations=a.iterations, handeye_method=a.handeye, holdout=a.holdout)
     truth = campaign.truth_T_tool_lidar
     if a.json:
         out = result.to_json()

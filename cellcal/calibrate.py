@@ -21,11 +21,16 @@ from .geometry import T_to_xyz_quat, rotation_angle_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .labelling import resolve_labelling
 from .observations import PlaneObservations
+from .carlson import refine_carlson
 from .refine import refine_paper
+from .validation import Validation, holdout_indices, scan_rms, validate
 
-__all__ = ["CalibrationResult", "RejectedScan", "METHODS", "HANDEYE_METHODS", "solve", "extract_observations", "initial_estimate"]
+__all__ = [
+    "CalibrationResult", "Extraction", "RejectedScan", "METHODS", "HANDEYE_METHODS", "solve", "extract",
+    "start_estimate", "initial_estimate", "fixture_aware_estimate", "fit_planes_tls",
+]
 
-METHODS = ("paper", "handeye")
+METHODS = ("paper", "carlson", "handeye")
 MIN_SCANS = 3
 # A scan whose corner pose, mapped to the base with the AX = XB estimate, is this far from the
 # consensus fixture pose is not the same fixture reading as the others (wrong segments, a
@@ -60,6 +65,7 @@ class CalibrationResult:
     rms_mm: float | None
     history: tuple[np.ndarray, ...] = ()
     handeye_method: str = "shah"
+    validation: Validation | None = None
     extras: dict = field(default_factory=dict)
 
     def plane_angles_deg(self) -> list[float] | None:
@@ -88,6 +94,8 @@ class CalibrationResult:
             "rms_mm": self.rms_mm,
             "plane_angles_deg": self.plane_angles_deg(),
         }
+        if self.validation is not None:
+            out["validation"] = self.validation.to_json()
         out.update(self.extras)
         return out
 
@@ -104,23 +112,36 @@ def _corner_lines(feature: CornerFeature, scan) -> CornerLines:
     )
 
 
-def extract_observations(
+@dataclass(frozen=True, eq=False)
+class Extraction:
+    """Everything the scans of a campaign give before any fitting of T_tool_lidar.
+
+    obs:            labelled points of every usable scan, faces read consistently (N scans).
+    sample_index:   (N,) the campaign sample index of each scan.
+    T_lidar_corner: (N, 4, 4) closed-form corner pose of each scan under the chosen reading, mm.
+    lines_by_face:  (N, 3, 2, 2) per scan and face: line point and unit direction, lidar frame.
+    rejected:       scans left out, with the reason.
+    """
+
+    obs: PlaneObservations
+    sample_index: np.ndarray
+    T_lidar_corner: np.ndarray
+    lines_by_face: np.ndarray
+    rejected: tuple[RejectedScan, ...]
+
+
+def extract(
     campaign: Campaign,
     feature_params: FeatureParams | None = None,
     handeye_method: str = "shah",
     progress: Callable[[str, int, int], None] | None = None,
-    fixture_aware: bool = True,
-):
-    """Features, per-scan corner poses, one consistent face reading, and the AX = XB estimate.
-
-    Returns (T_tool_lidar_initial (4, 4), PlaneObservations with consistent face labels,
-    used sample indices, rejected scans).
-    """
+) -> Extraction:
+    """Features, per-scan corner poses, one consistent face reading, and the consistency check
+    (every scan must see the fixture at one place in the base frame)."""
     kind = _feature_kind(campaign)
     rejected: list[RejectedScan] = []
     kept: list[int] = []
     feats: list[CornerFeature] = []
-    cands = []
     samples = campaign.samples
     lines = []
     for n, s in enumerate(samples):
@@ -135,74 +156,97 @@ def extract_observations(
         if progress:
             progress("features", n + 1, len(samples))
     poses = corner_candidates_many(lines, kind, [samples[n].index for n in kept])
-    bad = [k for k, c in enumerate(poses) if isinstance(c, FeatureError)]
-    for k in bad:
-        rejected.append(RejectedScan(samples[kept[k]].index, poses[k].reason))
+    bad = {k for k, c in enumerate(poses) if isinstance(c, FeatureError)}
+    rejected += [RejectedScan(samples[kept[k]].index, poses[k].reason) for k in sorted(bad)]
     kept = [n for k, n in enumerate(kept) if k not in bad]
     feats = [f for k, f in enumerate(feats) if k not in bad]
     cands = [c for k, c in enumerate(poses) if k not in bad]
     if len(kept) < MIN_SCANS:
         raise CalibrationError(
             f"only {len(kept)} of {len(samples)} scans show the corner (need {MIN_SCANS}): "
-            + "; ".join(f"scan {r.index}: {r.reason}" for r in rejected[:5])
+            + "; ".join(f"scan {r.index}: {r.reason}" for r in sorted(rejected, key=lambda r: r.index)[:5])
         )
     T_base_tool = np.array([samples[n].T_base_tool for n in kept])
-
     labels = resolve_labelling(T_base_tool, cands)
-    T_lidar_corner = np.array([cands[k][labels.choice[k]].T_lidar_corner for k in range(len(kept))])
-    X0 = initial_estimate(T_base_tool, T_lidar_corner, handeye_method)
+    chosen = [cands[k][labels.choice[k]] for k in range(len(kept))]
+    T_lidar_corner = np.array([c.T_lidar_corner for c in chosen])
 
-    # Consistency: every scan should see the same fixture pose in the base frame.
-    T_base_corner = T_base_tool @ X0 @ T_lidar_corner
-    good = np.ones(len(kept), dtype=bool)
+    good = _consistent_scans(T_base_tool, T_lidar_corner, handeye_method)
+    for k in np.flatnonzero(~good.mask):
+        rejected.append(
+            RejectedScan(
+                samples[kept[k]].index,
+                f"corner pose disagrees with the other scans by {good.d_rot[k]:.2f} deg / {good.d_t[k]:.1f} mm",
+            )
+        )
+    use = np.flatnonzero(good.mask)
+
+    scan_ids, faces, xy, rays = [], [], [], []
+    lines_by_face = np.zeros((use.size, 3, 2, 2))
+    for new_k, k in enumerate(use):
+        f, s = feats[k], samples[kept[k]].scan
+        face_of_line = np.array(chosen[k].faces)
+        beams = np.flatnonzero(f.labels >= 0)
+        scan_ids.append(np.full(beams.size, new_k))
+        faces.append(face_of_line[f.labels[beams]])
+        xy.append(s.points_xy()[beams])
+        rays.append(s.directions()[beams])
+        for line, face in enumerate(chosen[k].faces):
+            lines_by_face[new_k, face] = (f.lines[line].point_mm, f.lines[line].direction)
+    obs = PlaneObservations(
+        T_base_tool[use], np.concatenate(scan_ids), np.concatenate(faces), np.concatenate(xy), np.concatenate(rays)
+    )
+    return Extraction(
+        obs=obs,
+        sample_index=np.array([samples[kept[k]].index for k in use]),
+        T_lidar_corner=T_lidar_corner[use],
+        lines_by_face=lines_by_face,
+        rejected=tuple(sorted(rejected, key=lambda r: r.index)),
+    )
+
+
+@dataclass(frozen=True)
+class _Consistency:
+    mask: np.ndarray
+    d_rot: np.ndarray
+    d_t: np.ndarray
+
+
+def _consistent_scans(T_base_tool, T_lidar_corner, handeye_method) -> _Consistency:
+    """Scans whose fixture pose in the base frame agrees with the consensus (iterated: the
+    hand-eye estimate is redone without the outliers)."""
+    good = np.ones(len(T_base_tool), dtype=bool)
     for _ in range(3):
+        X = initial_estimate(T_base_tool[good], T_lidar_corner[good], handeye_method)
+        T_base_corner = T_base_tool @ X @ T_lidar_corner
         ref = _consensus(T_base_corner[good])
         d_rot = np.array([rotation_angle_deg(ref[:3, :3].T @ T[:3, :3]) for T in T_base_corner])
         d_t = np.linalg.norm(T_base_corner[:, :3, 3] - ref[:3, 3], axis=1)
         new_good = (d_rot < OUTLIER_ROT_DEG) & (d_t < OUTLIER_TRANS_MM)
         if new_good.sum() < MIN_SCANS:
             raise CalibrationError(
-                f"the corner poses of the {len(kept)} scans do not agree on one fixture pose "
+                f"the corner poses of the {len(T_base_tool)} scans do not agree on one fixture pose "
                 f"(only {int(new_good.sum())} within {OUTLIER_ROT_DEG} deg / {OUTLIER_TRANS_MM} mm)"
             )
         if np.array_equal(new_good, good):
             break
         good = new_good
-        X0 = initial_estimate(T_base_tool[good], T_lidar_corner[good], handeye_method)
-        T_base_corner = T_base_tool @ X0 @ T_lidar_corner
-    for k in np.flatnonzero(~good):
-        rejected.append(
-            RejectedScan(
-                samples[kept[k]].index,
-                f"corner pose disagrees with the other scans by {d_rot[k]:.2f} deg / {d_t[k]:.1f} mm",
-            )
-        )
-    use = np.flatnonzero(good)
+    return _Consistency(good, d_rot, d_t)
 
-    scan_ids, faces, xy, rays = [], [], [], []
-    for new_k, k in enumerate(use):
-        f, s = feats[k], samples[kept[k]].scan
-        face_of_line = np.array(cands[k][labels.choice[k]].faces)
-        on = f.labels >= 0
-        beams = np.flatnonzero(on)
-        scan_ids.append(np.full(beams.size, new_k))
-        faces.append(face_of_line[f.labels[on]])
-        xy.append(s.points_xy()[beams])
-        rays.append(s.directions()[beams])
-    obs = PlaneObservations(
-        T_base_tool[use], np.concatenate(scan_ids), np.concatenate(faces), np.concatenate(xy), np.concatenate(rays)
-    )
+
+def start_estimate(ex: Extraction, scans=None, handeye_method: str = "shah", fixture_aware: bool = True) -> np.ndarray:
+    """The refinement's start T_tool_lidar (4, 4, mm) from the given scans (positions into ex;
+    all by default): the hand-eye solve of their corner poses, then (fixture_aware) the same
+    redone with corner poses re-solved against the fitted face normals."""
+    scans = np.arange(ex.obs.n_scans) if scans is None else np.asarray(scans)
+    obs = ex.obs.subset(scans)
+    X = initial_estimate(obs.T_base_tool, ex.T_lidar_corner[scans], handeye_method)
     if fixture_aware:
-        lines_by_face = np.zeros((use.size, 3, 2, 2))
-        for new_k, k in enumerate(use):
-            for line, face in enumerate(cands[k][labels.choice[k]].faces):
-                lines_by_face[new_k, face] = (feats[k].lines[line].point_mm, feats[k].lines[line].direction)
-        X0 = fixture_aware_estimate(
-            obs, X0, T_lidar_corner[use], lines_by_face, handeye_method, scan_ids=[samples[kept[k]].index for k in use]
+        X = fixture_aware_estimate(
+            obs, X, ex.T_lidar_corner[scans], ex.lines_by_face[scans], handeye_method,
+            scan_ids=[int(i) for i in ex.sample_index[scans]],
         )
-    used_indices = tuple(samples[kept[k]].index for k in use)
-    rejected.sort(key=lambda r: r.index)
-    return X0, obs, used_indices, tuple(rejected)
+    return X
 
 
 def fixture_normals_corner(obs: PlaneObservations, T_tool_lidar: np.ndarray, T_base_corner: np.ndarray) -> np.ndarray:
@@ -288,6 +332,8 @@ def solve(
     iterations: int = 10,
     *,
     handeye_method: str = "shah",
+    holdout: int = 0,
+    fixture_aware: bool = True,
     tol_rot_rad: float = 1e-12,
     tol_trans_mm: float = 1e-9,
     feature_params: FeatureParams | None = None,
@@ -295,28 +341,67 @@ def solve(
 ) -> CalibrationResult:
     """Calibrate T_tool_lidar from a campaign directory (or an already read Campaign).
 
-    method: "paper" (corner + AX = XB + the paper's three-stage refinement) or "handeye" (corner
-    + AX = XB only). iterations: refinement iteration limit; the refinement stops earlier once
-    an iteration changes the rotation by less than tol_rot_rad and the translation by less than
-    tol_trans_mm. progress(stage, done, total) is called as work proceeds.
+    method: "paper" (corner + hand-eye + the paper's three-stage refinement), "carlson" (the same
+    start, then Carlson et al.'s alternation of PCA planes and a relaxed linear pose solve, the
+    paper's comparator) or "handeye" (corner + hand-eye only). iterations: refinement iteration limit; the refinement stops
+    earlier once an iteration changes the rotation by less than tol_rot_rad and the translation
+    by less than tol_trans_mm. holdout: number of usable scans, spread over the campaign, kept
+    out of the solve and used to validate it (result.validation). fixture_aware: redo the start
+    against the fitted face normals (see fixture_aware_estimate). progress(stage, done, total)
+    is called as work proceeds.
     Raises CalibrationError (a ValueError) when the campaign cannot be calibrated, naming why.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
     if not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
+    if handeye_method not in HANDEYE_METHODS:
+        raise ValueError(f"unknown hand-eye method {handeye_method!r}: choose one of {', '.join(HANDEYE_METHODS)}")
     campaign = source if isinstance(source, Campaign) else read_campaign(source)
-    X0, obs, used, rejected = extract_observations(campaign, feature_params, handeye_method, progress)
+    ex = extract(campaign, feature_params, handeye_method, progress)
+    n = ex.obs.n_scans
+    test = holdout_indices(n, holdout)
+    train = np.setdiff1d(np.arange(n), test)
+    used = tuple(int(i) for i in ex.sample_index[train])
+    X0 = start_estimate(ex, train, handeye_method, fixture_aware)
+    common = dict(
+        method=method, scans_used=used, scans_rejected=ex.rejected, T_tool_lidar_initial=X0,
+        handeye_method=handeye_method,
+    )
     if method == "handeye":
+        planes = fit_planes_tls(ex.obs.subset(train), X0)
         return CalibrationResult(
-            T_tool_lidar=X0, method=method, iterations=0, converged=True, scans_used=used,
-            scans_rejected=rejected, T_tool_lidar_initial=X0, planes=None, rms_mm=None,
-            history=(X0,), handeye_method=handeye_method,
+            T_tool_lidar=X0, iterations=0, converged=True, planes=planes, rms_mm=_rms(ex.obs.subset(train), X0, planes),
+            history=(X0,), validation=validate(ex.obs, ex.sample_index, test, X0, planes), **common,
         )
     cb = (lambda k, T: progress("refine", k, iterations)) if progress else None
-    r = refine_paper(obs, X0, iterations=iterations, tol_rot_rad=tol_rot_rad, tol_trans_mm=tol_trans_mm, callback=cb)
-    return CalibrationResult(
-        T_tool_lidar=r.T_tool_lidar, method=method, iterations=r.iterations, converged=r.converged,
-        scans_used=used, scans_rejected=rejected, T_tool_lidar_initial=X0, planes=r.planes,
-        rms_mm=r.rms_mm, history=r.history, handeye_method=handeye_method,
+    refine = refine_carlson if method == "carlson" else refine_paper
+    r = refine(
+        ex.obs.subset(train), X0, iterations=iterations, tol_rot_rad=tol_rot_rad, tol_trans_mm=tol_trans_mm, callback=cb
     )
+    return CalibrationResult(
+        T_tool_lidar=r.T_tool_lidar, iterations=r.iterations, converged=r.converged, planes=r.planes,
+        rms_mm=r.rms_mm, history=r.history, validation=validate(ex.obs, ex.sample_index, test, r.T_tool_lidar, r.planes),
+        **common,
+    )
+
+
+def fit_planes_tls(obs: PlaneObservations, T_tool_lidar: np.ndarray) -> np.ndarray:
+    """(F, 4) planes (unit n, d; n . p = d, base frame, mm) fitted by total least squares to each
+    face's points mapped with T_tool_lidar; n points away from the base origin's side... as the
+    fit gives it, with d >= 0."""
+    P = obs.points_base(T_tool_lidar)
+    out = np.zeros((obs.n_faces, 4))
+    for j in range(obs.n_faces):
+        q = P[obs.face == j]
+        c = q.mean(axis=0)
+        n = np.linalg.svd(q - c, full_matrices=False)[2][2]
+        d = n @ c
+        out[j] = (*n, d) if d >= 0 else (*-n, -d)
+    return out
+
+
+def _rms(obs, T_tool_lidar, planes) -> float:
+    r = scan_rms(obs, T_tool_lidar, planes)
+    counts = np.bincount(obs.scan, minlength=obs.n_scans)
+    return float(np.sqrt(np.nansum(r**2 * counts) / counts.sum()))

@@ -118,3 +118,17 @@ def test_console_script_runs_demo():
     p = subprocess.run(cmd + ["demo"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "error vs truth" in p.stdout and "T_tool_lidar (mm)" in p.stdout
+
+
+def test_solve_holdout_and_carlson(sim_dir, capsys):
+    code, out, _ = run(capsys, "solve", str(sim_dir), "--holdout", "5", "--json")
+    obj = json.loads(out)
+    assert code == 0 and obj["scans_used"] == 15 and len(obj["validation"]["table3"]) == 3
+    assert len(obj["validation"]["held_out"]) == 5
+    code, out, _ = run(capsys, "solve", str(sim_dir), "--holdout", "5")
+    assert "held out         5 scans" in out and "E_|d|" in out
+    code, out, _ = run(capsys, "solve", str(sim_dir), "--method", "carlson", "--iterations", "30", "--json")
+    obj = json.loads(out)
+    assert code == 0 and obj["method"] == "carlson" and obj["error_trans_mm"] < 1.0
+    code, _, err = run(capsys, "solve", str(sim_dir), "--holdout", "19")
+    assert code == 2 and "at least 3" in err
