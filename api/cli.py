@@ -1,7 +1,8 @@
 """The ``cellcal`` command line: simulate, solve, demo.
 
-Exit status: 0 on success, 2 on bad input (one line on stderr saying what and where), 1 on an
-unexpected internal error.
+Exit status: 0 on success, 2 on bad input (one line on stderr saying what and where), 3 when
+a calibration was computed but is too uncertain to trust (one line saying why and what pose to
+add), 1 on an unexpected internal error.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 EXIT_BAD_INPUT = 2
+EXIT_UNTRUSTED = 3
 
 
 class UsageError(Exception):
@@ -45,9 +47,11 @@ def _build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("solve", help="calibrate a campaign directory")
     v.add_argument("dir", metavar="DIR")
-    v.add_argument("--method", default="paper", help="paper (default), carlson, or handeye (the start only)")
+    v.add_argument("--method", default="joint", help="joint (default), paper, carlson, or handeye (the start only)")
+    v.add_argument("--loss", default="linear", help="joint only: linear (default) or huber (robust to outlier points)")
+    v.add_argument("--no-trust-check", action="store_true", help="return the result even if its uncertainty is too large")
     v.add_argument("--holdout", type=int, default=0, metavar="K", help="keep K scans out of the solve to validate it")
-    v.add_argument("--iterations", type=int, default=10, help="refinement iteration limit (default 10)")
+    v.add_argument("--iterations", type=int, default=10, help="iteration limit (default 10; joint converges in ~3-5)")
     v.add_argument("--handeye", default="shah", help="initial estimate: shah (robot-world AX = ZB, default), or AX = XB by tsai, park, daniilidis")
     v.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -100,7 +104,13 @@ def _summary(result, truth=None) -> str:
     lines.append(f"xyz_mm           {xyz[0]:.3f} {xyz[1]:.3f} {xyz[2]:.3f}")
     lines.append(f"quat_wxyz        {q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}")
     if result.rms_mm is not None:
-        lines.append(f"plane residual   {result.rms_mm:.3f} mm RMS")
+        lines.append(f"plane residual   {result.rms_mm:.3f} mm RMS, range noise sigma {result.sigma_hat_mm:.3f} mm")
+    u = result.uncertainty
+    if u is not None:
+        lines.append("uncertainty (1 sd)  rotation about tool x y z " + " ".join(f"{v:.4f}" for v in u.sd_rot_deg) + " deg")
+        lines.append("                    translation along tool x y z " + " ".join(f"{v:.3f}" for v in u.sd_trans_mm) + " mm")
+        for w in u.warnings:
+            lines.append(f"warning: {w}")
     angles = result.plane_angles_deg()
     if angles:
         lines.append("fixture angles   " + " ".join(f"{a:.3f}" for a in angles) + " deg")
@@ -132,11 +142,14 @@ def _cmd_simulate(a) -> int:
 
 
 def _cmd_solve(a) -> int:
-    from cellcal.calibrate import solve
+    from cellcal.calibrate import TrustLimits, solve
     from cellcal.dataset import read_campaign
 
     campaign = read_campaign(a.dir)
-    result = solve(campaign, method=a.method, iterations=a.iterations, handeye_method=a.handeye, holdout=a.holdout)
+    result = solve(
+        campaign, method=a.method, iterations=a.iterations, handeye_method=a.handeye, holdout=a.holdout,
+        loss=a.loss, trust=None if a.no_trust_check else TrustLimits(),
+    )
     truth = campaign.truth_T_tool_lidar
     if a.json:
         out = result.to_json()
@@ -158,7 +171,7 @@ def _cmd_demo(a) -> int:
             print(f"simulating {a.poses} poses on the paper's cell (lambda = 2 mm uniform range noise) ...", flush=True)
         _simulate(out, a.poses, 2.0, "uniform", a.seed, "inner", (0.0, 0.0, 0.0), False, exist_ok=bool(a.keep))
         campaign = read_campaign(out)
-        result = solve(campaign, method="paper", iterations=10)
+        result = solve(campaign, method="joint", iterations=10)
         truth = campaign.truth_T_tool_lidar
     if a.json:
         obj = result.to_json()
@@ -172,11 +185,14 @@ def _cmd_demo(a) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
-    from cellcal.errors import CalibrationError
+    from cellcal.errors import CalibrationError, UntrustedResultError
 
     handlers = {"simulate": _cmd_simulate, "solve": _cmd_solve, "demo": _cmd_demo}
     try:
         return handlers[args.command](args)
+    except UntrustedResultError as e:
+        print(f"cellcal {args.command}: {e}", file=sys.stderr)
+        return EXIT_UNTRUSTED
     except (UsageError, CalibrationError, ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"cellcal {args.command}: {msg}", file=sys.stderr)

@@ -15,22 +15,25 @@ import numpy as np
 
 from .corner import FLOOR, WALL_XZ, WALL_YZ, CornerLines, corner_candidates_many, corner_poses_planes
 from .dataset import Campaign, read_campaign
-from .errors import CalibrationError, FeatureError
+from .errors import CalibrationError, FeatureError, UntrustedResultError
 from .features import CornerFeature, FeatureParams, extract_corner
 from .geometry import T_to_xyz_quat, rotation_angle_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .labelling import resolve_labelling
 from .observations import PlaneObservations
 from .carlson import refine_carlson
+from .joint import fit_planes_tls, range_residuals, solve_joint
+from .quality import Uncertainty, bound, uncertainty
 from .refine import refine_paper
 from .validation import Validation, holdout_indices, scan_rms, validate
 
 __all__ = [
     "CalibrationResult", "Extraction", "RejectedScan", "METHODS", "HANDEYE_METHODS", "solve", "extract",
-    "start_estimate", "initial_estimate", "fixture_aware_estimate", "fit_planes_tls",
+    "start_estimate", "initial_estimate", "fixture_aware_estimate",
 ]
 
-METHODS = ("paper", "carlson", "handeye")
+METHODS = ("joint", "paper", "carlson", "handeye")
+LOSSES = ("linear", "huber")
 MIN_SCANS = 3
 # A scan whose corner pose, mapped to the base with the AX = XB estimate, is this far from the
 # consensus fixture pose is not the same fixture reading as the others (wrong segments, a
@@ -66,6 +69,8 @@ class CalibrationResult:
     history: tuple[np.ndarray, ...] = ()
     handeye_method: str = "shah"
     validation: Validation | None = None
+    uncertainty: Uncertainty | None = None
+    sigma_hat_mm: float | None = None
     extras: dict = field(default_factory=dict)
 
     def plane_angles_deg(self) -> list[float] | None:
@@ -85,8 +90,8 @@ class CalibrationResult:
             "T_tool_lidar": {"matrix": self.T_tool_lidar.tolist(), "xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()},
             "method": self.method,
             "handeye_method": self.handeye_method,
-            "iterations": self.iterations,
-            "converged": self.converged,
+            "iterations": int(self.iterations),
+            "converged": bool(self.converged),
             "scans_used": len(self.scans_used),
             "scans_used_indices": list(self.scans_used),
             "scans_rejected": [{"index": r.index, "reason": r.reason} for r in self.scans_rejected],
@@ -96,8 +101,34 @@ class CalibrationResult:
         }
         if self.validation is not None:
             out["validation"] = self.validation.to_json()
+        if self.uncertainty is not None:
+            u = self.uncertainty
+            out["sigma_hat_mm"] = float(self.sigma_hat_mm)
+            out["uncertainty"] = {
+                "sd_rot_deg": u.sd_rot_deg.tolist(),
+                "sd_trans_mm": u.sd_trans_mm.tolist(),
+                "covariance": _finite_or_none(u.covariance),
+                "correlation": _finite_or_none(u.correlation),
+                "condition_number": float(u.condition_number) if np.isfinite(u.condition_number) else None,
+                "warnings": list(u.warnings),
+                "frame": "rotation about tool x, y, z (rad), translation along tool x, y, z (mm)",
+            }
         out.update(self.extras)
         return out
+
+
+def _finite_or_none(a: np.ndarray) -> list:
+    return [[float(v) if np.isfinite(v) else None for v in row] for row in np.asarray(a)]
+
+
+@dataclass(frozen=True)
+class TrustLimits:
+    """A result is returned only if its standard deviations are within these limits (every
+    axis) and the data determine every parameter; otherwise solve raises UntrustedResultError.
+    The defaults are an order of magnitude above what 20 or more good poses give."""
+
+    max_sd_rot_deg: float = 0.05
+    max_sd_trans_mm: float = 0.5
 
 
 def _feature_kind(campaign: Campaign) -> str:
@@ -328,9 +359,11 @@ def _consensus(T: np.ndarray) -> np.ndarray:
 
 def solve(
     source: str | Path | Campaign,
-    method: str = "paper",
+    method: str = "joint",
     iterations: int = 10,
     *,
+    loss: str = "linear",
+    trust: TrustLimits | None = TrustLimits(),
     handeye_method: str = "shah",
     holdout: int = 0,
     fixture_aware: bool = True,
@@ -341,20 +374,28 @@ def solve(
 ) -> CalibrationResult:
     """Calibrate T_tool_lidar from a campaign directory (or an already read Campaign).
 
-    method: "paper" (corner + hand-eye + the paper's three-stage refinement), "carlson" (the same
+    method: "joint" (default: corner + hand-eye start, then one Gauss-Newton / Levenberg-Marquardt
+    over T_tool_lidar and the three planes with range residuals, cellcal.joint), "paper"
+    (the same start, then the paper's three-stage refinement), "carlson" (the same
     start, then Carlson et al.'s alternation of PCA planes and a relaxed linear pose solve, the
     paper's comparator) or "handeye" (corner + hand-eye only). iterations: refinement iteration limit; the refinement stops
     earlier once an iteration changes the rotation by less than tol_rot_rad and the translation
     by less than tol_trans_mm. holdout: number of usable scans, spread over the campaign, kept
     out of the solve and used to validate it (result.validation). fixture_aware: redo the start
     against the fitted face normals (see fixture_aware_estimate). progress(stage, done, total)
-    is called as work proceeds.
-    Raises CalibrationError (a ValueError) when the campaign cannot be calibrated, naming why.
+    is called as work proceeds. loss: "linear" or "huber" (joint only: robust to outlier
+    points). trust: limits on the result's standard deviations; None returns any result.
+    Every result carries its uncertainty (covariance scaled by the residual variance, with
+    observability warnings) and its validation.
+    Raises CalibrationError (a ValueError) when the campaign cannot be calibrated, naming why,
+    and UntrustedResultError (a CalibrationError) when the result is not to be trusted.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
     if not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}: choose one of {', '.join(LOSSES)}")
     if handeye_method not in HANDEYE_METHODS:
         raise ValueError(f"unknown hand-eye method {handeye_method!r}: choose one of {', '.join(HANDEYE_METHODS)}")
     campaign = source if isinstance(source, Campaign) else read_campaign(source)
@@ -368,37 +409,49 @@ def solve(
         method=method, scans_used=used, scans_rejected=ex.rejected, T_tool_lidar_initial=X0,
         handeye_method=handeye_method,
     )
-    if method == "handeye":
-        planes = fit_planes_tls(ex.obs.subset(train), X0)
-        return CalibrationResult(
-            T_tool_lidar=X0, iterations=0, converged=True, planes=planes, rms_mm=_rms(ex.obs.subset(train), X0, planes),
-            history=(X0,), validation=validate(ex.obs, ex.sample_index, test, X0, planes), **common,
-        )
+    obs = ex.obs.subset(train)
     cb = (lambda k, T: progress("refine", k, iterations)) if progress else None
-    refine = refine_carlson if method == "carlson" else refine_paper
-    r = refine(
-        ex.obs.subset(train), X0, iterations=iterations, tol_rot_rad=tol_rot_rad, tol_trans_mm=tol_trans_mm, callback=cb
-    )
-    return CalibrationResult(
-        T_tool_lidar=r.T_tool_lidar, iterations=r.iterations, converged=r.converged, planes=r.planes,
-        rms_mm=r.rms_mm, history=r.history, validation=validate(ex.obs, ex.sample_index, test, r.T_tool_lidar, r.planes),
+    if method == "joint":
+        j = solve_joint(obs, X0, loss=loss, max_iterations=iterations, callback=cb)
+        X, planes, n_it, conv, hist = j.T_tool_lidar, j.planes, j.iterations, j.converged, j.history
+        unc, sigma = uncertainty(j), j.sigma_hat_mm
+    else:
+        if method == "handeye":
+            X, planes, n_it, conv, hist = X0, fit_planes_tls(obs, X0), 0, True, (X0,)
+        else:
+            refine = refine_carlson if method == "carlson" else refine_paper
+            r = refine(obs, X0, iterations=iterations, tol_rot_rad=tol_rot_rad, tol_trans_mm=tol_trans_mm, callback=cb)
+            X, planes, n_it, conv, hist = r.T_tool_lidar, r.planes, r.iterations, r.converged, r.history
+        # Covariance of the estimate from the range-residual information at it, scaled by the
+        # residual variance (the optimal estimator's; the alternating methods scatter more).
+        res = range_residuals(obs, X, planes)
+        sigma = float(np.sqrt(np.sum(res**2) / max(1, res.size - 15)))
+        unc = bound(obs, X, planes, sigma)
+    result = CalibrationResult(
+        T_tool_lidar=X, iterations=n_it, converged=conv, planes=planes, rms_mm=_rms(obs, X, planes), history=hist,
+        validation=validate(ex.obs, ex.sample_index, test, X, planes), uncertainty=unc, sigma_hat_mm=sigma,
         **common,
     )
+    if trust is not None:
+        _check_trust(result, trust)
+    return result
 
 
-def fit_planes_tls(obs: PlaneObservations, T_tool_lidar: np.ndarray) -> np.ndarray:
-    """(F, 4) planes (unit n, d; n . p = d, base frame, mm) fitted by total least squares to each
-    face's points mapped with T_tool_lidar; n points away from the base origin's side... as the
-    fit gives it, with d >= 0."""
-    P = obs.points_base(T_tool_lidar)
-    out = np.zeros((obs.n_faces, 4))
-    for j in range(obs.n_faces):
-        q = P[obs.face == j]
-        c = q.mean(axis=0)
-        n = np.linalg.svd(q - c, full_matrices=False)[2][2]
-        d = n @ c
-        out[j] = (*n, d) if d >= 0 else (*-n, -d)
-    return out
+def _check_trust(result: CalibrationResult, trust: TrustLimits) -> None:
+    u = result.uncertainty
+    problems = []
+    if np.any(~np.isfinite(u.sd_rot_deg)) or np.any(~np.isfinite(u.sd_trans_mm)):
+        problems.append("the scans do not determine every parameter")
+    else:
+        if u.sd_rot_deg.max() > trust.max_sd_rot_deg:
+            problems.append(f"rotation sd {u.sd_rot_deg.max():.3f} deg > {trust.max_sd_rot_deg:g} deg")
+        if u.sd_trans_mm.max() > trust.max_sd_trans_mm:
+            problems.append(f"translation sd {u.sd_trans_mm.max():.3f} mm > {trust.max_sd_trans_mm:g} mm")
+    if problems:
+        advice = f" ({u.warnings[0]})" if u.warnings else ""
+        raise UntrustedResultError(
+            f"calibration not trusted from {len(result.scans_used)} scans: " + "; ".join(problems) + advice, result
+        )
 
 
 def _rms(obs, T_tool_lidar, planes) -> float:

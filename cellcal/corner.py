@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import DegenerateScanError
-from .geometry import inv_T, make_T, orthonormalize
+from .geometry import inv_T
 
 __all__ = [
     "FLOOR",

@@ -9,6 +9,7 @@ __all__ = [
     "DegenerateScanError",
     "HandEyeError",
     "RefinementError",
+    "UntrustedResultError",
 ]
 
 
@@ -51,3 +52,12 @@ class HandEyeError(CalibrationError):
 
 class RefinementError(CalibrationError):
     """The plane-based refinement cannot proceed (too few points or scans, singular system)."""
+
+
+class UntrustedResultError(CalibrationError):
+    """A calibration was computed but is not to be trusted (too uncertain, undetermined
+    parameters). ``result`` holds it, for inspection only."""
+
+    def __init__(self, message: str, result=None):
+        self.result = result
+        super().__init__(message)

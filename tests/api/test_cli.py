@@ -50,7 +50,8 @@ def test_solve_json(sim_dir, capsys):
     assert code == 0 and err == ""
     obj = json.loads(out)
     assert REQUIRED_T <= set(obj["T_tool_lidar"]) and np.array(obj["T_tool_lidar"]["matrix"]).shape == (4, 4)
-    assert obj["method"] == "paper" and obj["iterations"] == 10 and obj["scans_used"] == 20
+    assert obj["method"] == "joint" and obj["converged"] and obj["scans_used"] == 20
+    assert len(obj["uncertainty"]["sd_rot_deg"]) == 3 and obj["uncertainty"]["warnings"] == []
     assert obj["scans_rejected"] == []
     assert obj["error_trans_mm"] < 1.0 and obj["error_rot_deg"] < 0.05  # mm, deg against truth.json
 
@@ -132,3 +133,13 @@ def test_solve_holdout_and_carlson(sim_dir, capsys):
     assert code == 0 and obj["method"] == "carlson" and obj["error_trans_mm"] < 1.0
     code, _, err = run(capsys, "solve", str(sim_dir), "--holdout", "19")
     assert code == 2 and "at least 3" in err
+
+
+def test_untrusted_result_exits_3(tmp_path, capsys):
+    d = tmp_path / "few"
+    assert main(["simulate", str(d), "--poses", "3", "--seed", "5", "--noise-mm", "3"]) == 0
+    capsys.readouterr()
+    code, out, err = run(capsys, "solve", str(d))
+    assert code == 3 and out == "" and "not trusted from 3 scans" in err and err.count("\n") == 1
+    code, out, _ = run(capsys, "solve", str(d), "--no-trust-check", "--json")
+    assert code == 0 and json.loads(out)["scans_used"] == 3

@@ -167,3 +167,59 @@ def test_bad_arguments():
         solve(c, iterations=-1)
     with pytest.raises(ValueError, match="unknown hand-eye method 'x'"):
         solve(c, handeye_method="x")
+
+
+def test_joint_is_the_default_and_beats_the_paper_method():
+    Ej, Ep = [], []
+    for s in range(8):
+        c = campaign(seed=300 + s)
+        j = solve(c)
+        assert j.method == "joint" and j.converged and j.iterations <= 8
+        p = solve(c, "paper", 10)
+        Ej.append(errors(j.T_tool_lidar, c.truth_T_tool_lidar))
+        Ep.append(errors(p.T_tool_lidar, c.truth_T_tool_lidar))
+    Ej, Ep = np.array(Ej), np.array(Ep)
+    assert Ej[:, 0].mean() < Ep[:, 0].mean() and Ej[:, 1].mean() < Ep[:, 1].mean()
+
+
+def test_every_result_carries_its_uncertainty():
+    c = campaign(seed=31)
+    for method in ("joint", "paper", "carlson", "handeye"):
+        r = solve(c, method, 10)
+        u = r.uncertainty
+        assert u.sd_rot_deg.shape == (3,) and u.sd_trans_mm.shape == (3,)
+        assert np.all(u.sd_rot_deg < 0.01) and np.all(u.sd_trans_mm < 0.2)  # deg, mm at 50 poses
+        assert 1.0 < r.sigma_hat_mm < 1.35 or method == "handeye"  # 2 / sqrt 3 = 1.155 mm
+        js = r.to_json()["uncertainty"]
+        assert len(js["covariance"]) == 6 and js["warnings"] == []
+
+
+def test_an_untrusted_result_is_refused_not_returned():
+    from cellcal.errors import UntrustedResultError
+
+    c = campaign(seed=32, n=6)
+    with pytest.raises(UntrustedResultError, match="not trusted from 6 scans: .*sd") as e:
+        solve(c, trust=cellcal.calibrate.TrustLimits(max_sd_rot_deg=1e-4, max_sd_trans_mm=1e-3))
+    assert e.value.result is not None
+    r = solve(c, trust=None)  # asked for explicitly, the result is still there
+    assert r.uncertainty.sd_rot_deg.max() > 1e-4
+
+
+def test_huber_loss_resists_outlier_points():
+    c = campaign(seed=33)
+    rng = np.random.default_rng(1)
+    samples = []
+    for s in c.samples:
+        r = s.scan.ranges_mm.copy()
+        hit = np.flatnonzero(r > 0)
+        # 5 % of the returns read 5-8 mm long (e.g. multipath): inside the extractor's band, so
+        # they reach the estimator, and one-sided, so they bias a least-squares fit.
+        wild = rng.choice(hit, size=hit.size // 20, replace=False)
+        r[wild] += rng.uniform(5, 8, wild.size)
+        samples.append(type(s)(index=s.index, T_base_tool=s.T_base_tool, scan=Scan(r, s.scan.start_angle_rad, s.scan.step_rad)))
+    bad = Campaign(None, c.meta, tuple(samples), c.truth_T_tool_lidar)
+    e_l = errors(solve(bad, loss="linear").T_tool_lidar, c.truth_T_tool_lidar)
+    e_h = errors(solve(bad, loss="huber").T_tool_lidar, c.truth_T_tool_lidar)
+    assert e_h[1] < 0.6 * e_l[1] and e_h[0] < e_l[0]  # measured 0.09 vs 0.22 mm, 0.003 vs 0.006 deg
+    with pytest.raises(ValueError, match="unknown loss"):
+        solve(c, loss="cauchy")
