@@ -162,3 +162,32 @@ def euler_sum_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
 def translation_error_mm(T_est: np.ndarray, T_true: np.ndarray) -> float:
     """The paper's E_T (mm): Euclidean distance between the translations of two transforms."""
     return float(np.linalg.norm(np.asarray(T_est)[:3, 3] - np.asarray(T_true)[:3, 3]))
+
+
+def rotvecs(R: np.ndarray) -> np.ndarray:
+    """(M, 3) rotation vectors (axis * angle, angle in [0, pi]) of a (M, 3, 3) stack of rotations.
+
+    The same as scipy's Rotation.from_matrix(R).as_rotvec() to ~1e-12 rad, several times faster
+    on large stacks (the labelling and hand-eye solvers call it on thousands of motions): the
+    angle is atan2(|v| / 2, (trace - 1) / 2) with v the antisymmetric part, the axis v / |v|,
+    and near 180 deg (where v vanishes) the axis comes from the symmetric part instead.
+    """
+    R = np.asarray(R, dtype=float)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s2 = np.linalg.norm(v, axis=1)  # 2 sin(angle)
+    c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
+    angle = np.arctan2(s2 / 2.0, c)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = v * np.where(s2 > 1e-300, angle / s2, 0.5)[:, None]
+    near_pi = angle > np.pi - 1e-3
+    if np.any(near_pi):
+        Rn = R[near_pi]
+        cn = c[near_pi]
+        B = (Rn + np.swapaxes(Rn, 1, 2)) / 2.0 - cn[:, None, None] * np.eye(3)  # (1 - c) a a^T
+        k = np.argmax(np.diagonal(B, axis1=1, axis2=2), axis=1)
+        a = B[np.arange(k.size), :, k]
+        a /= np.linalg.norm(a, axis=1)[:, None]
+        # The antisymmetric part still fixes the sign while the angle is short of pi.
+        sign = np.where(np.einsum("ij,ij->i", a, v[near_pi]) < 0, -1.0, 1.0)
+        out[near_pi] = a * (sign * angle[near_pi])[:, None]
+    return out

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import HandEyeError
-from .geometry import inv_T, make_T, orthonormalize
+from .geometry import inv_T, make_T, orthonormalize, rotvecs
 
 __all__ = [
     "AXXB_METHODS",
@@ -455,7 +455,7 @@ def _angle(R: np.ndarray) -> float:
 
 def _rotvecs(R: np.ndarray) -> np.ndarray:
     """(M, 3) rotation vectors (axis * angle, angle in [0, pi]) of (M, 3, 3) rotations."""
-    return Rotation.from_matrix(R).as_rotvec()
+    return rotvecs(R)
 
 
 def _quats_wxyz(R: np.ndarray) -> np.ndarray:

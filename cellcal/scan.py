@@ -27,9 +27,12 @@ class Scan:
     step_rad: float
     rssi: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        r = np.asarray(self.ranges_mm, dtype=float).reshape(-1)
+        # The ranges are copied and frozen so the cached points can never go stale.
+        r = np.array(self.ranges_mm, dtype=float).reshape(-1)
+        r.flags.writeable = False
         object.__setattr__(self, "ranges_mm", r)
         if self.rssi is not None:
             s = np.asarray(self.rssi, dtype=float).reshape(-1)
@@ -55,11 +58,22 @@ class Scan:
         return np.isfinite(r) & (r > 0)
 
     def directions(self) -> np.ndarray:
-        """(n, 2) unit beam directions in the lidar frame's x-y plane."""
-        a = self.angles_rad()
-        return np.column_stack([np.cos(a), np.sin(a)])
+        """(n, 2) unit beam directions in the lidar frame's x-y plane (read-only, computed once)."""
+        d = self._cache.get("directions")
+        if d is None:
+            a = self.angles_rad()
+            d = np.column_stack([np.cos(a), np.sin(a)])
+            d.flags.writeable = False
+            self._cache["directions"] = d
+        return d
 
     def points_xy(self) -> np.ndarray:
-        """(n, 2) points in the lidar frame, mm; beams without a return give NaN."""
-        r = np.where(self.valid(), self.ranges_mm, np.nan)
-        return self.directions() * r[:, None]
+        """(n, 2) points in the lidar frame, mm; beams without a return give NaN (read-only,
+        computed once)."""
+        p = self._cache.get("points_xy")
+        if p is None:
+            r = np.where(self.valid(), self.ranges_mm, np.nan)
+            p = self.directions() * r[:, None]
+            p.flags.writeable = False
+            self._cache["points_xy"] = p
+        return p

@@ -222,8 +222,10 @@ def _skewed(rng):
 
 def _with_range(rng, i, value):
     s = make_sample(1, rng)
-    s.scan.ranges_mm[i] = value
-    return s
+    r = s.scan.ranges_mm.copy()  # a Scan's ranges are read-only
+    r[i] = value
+    scan = Scan(r, s.scan.start_angle_rad, s.scan.step_rad, rssi=s.scan.rssi, meta=s.scan.meta)
+    return Sample(s.index, s.T_base_tool, scan, s.robot_stamp_s, s.scan_stamp_s, s.extra)
 
 
 def _with_rssi_nan(rng):

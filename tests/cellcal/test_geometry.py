@@ -128,3 +128,17 @@ def test_is_rigid_rejects():
     assert not is_rigid(np.diag([1.0, 1.0, -1.0, 1.0]))
     assert not is_rigid(np.full((4, 4), np.nan))
     assert not is_rigid(np.eye(3))
+
+
+def test_fast_rotvecs_match_scipy_everywhere():
+    from cellcal.geometry import rotvecs
+
+    R = Rotation.random(2000, random_state=5).as_matrix()
+    edge = [np.eye(3), exp_so3([np.pi - 1e-6, 0, 0]), exp_so3([0, 1e-10, 0]),
+            exp_so3(np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5]) * (np.pi - 1e-4))]
+    R = np.concatenate([R, np.array(edge)])
+    ours = rotvecs(R)
+    np.testing.assert_allclose(ours, Rotation.from_matrix(R).as_rotvec(), atol=1e-10)
+    # exactly 180 deg: the axis sign is a convention, the rotation must be the same
+    half = exp_so3([0, 0, np.pi])[None]
+    np.testing.assert_allclose(Rotation.from_rotvec(rotvecs(half)).as_matrix(), half, atol=1e-12)
