@@ -1,0 +1,96 @@
+"""Speed of the calibration on a 50-scan simulated campaign: prints a table.
+
+    python benchmarks/bench_solve.py [--repeats 15]
+
+Rows: the whole solve (extraction + corner poses + reading + hand-eye start + refinement) per
+method; one refinement iteration per method; and the joint objective solved by
+scipy.optimize.least_squares (finite-difference Jacobian, the generic baseline) against
+cellcal.joint.solve_joint on the same data and start, as a ratio. Medians over repeats, on
+whatever machine runs it (the targets are for 2 cores: whole solve <= 30 ms, one joint
+iteration <= 2 ms, joint >= 5x faster than the baseline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from cellcal.calibrate import extract, solve, start_estimate
+from cellcal.carlson import refine_carlson
+from cellcal.geometry import rotation_error_deg, translation_error_mm
+from cellcal.joint import _retract, fit_planes_tls, range_residuals, solve_joint
+from cellcal.refine import refine_paper
+from cellcal.sim import paper_cell, simulate_campaign
+from cellcal.simdata import sim_to_campaign
+
+
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """(median, p90) wall time of fn() in ms, after one warm-up call."""
+    fn()
+    t = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    t = np.array(t) * 1e3
+    return float(np.median(t)), float(np.percentile(t, 90))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+
+    cell = paper_cell()
+    campaign = sim_to_campaign(simulate_campaign(cell, 50, np.random.default_rng(a.seed), noise_mm=2.0))
+    ex = extract(campaign)
+    obs = ex.obs
+    X0 = start_estimate(ex)
+    rows = []
+
+    for method, its in (("joint", 10), ("paper", 10), ("carlson", 10), ("handeye", 0)):
+        med, p90 = timed(lambda: solve(campaign, method, its, trust=None), a.repeats)
+        rows.append((f"whole 50-scan solve, {method}" + (f" ({its} it)" if its else ""), med, p90))
+    rows.append(("  of which extraction + reading + start", *timed(lambda: start_estimate(extract(campaign)), a.repeats)))
+
+    def per_iteration(fn, n=20):
+        one = timed(lambda: fn(1), a.repeats)[0]
+        many = timed(lambda: fn(n + 1), a.repeats)[0]
+        return (many - one) / n
+
+    rows.append(("one iteration, joint", per_iteration(lambda k: solve_joint(obs, X0, max_iterations=k, tol=1e-300)), None))
+    rows.append(("one iteration, paper", per_iteration(lambda k: refine_paper(obs, X0, iterations=k, tol_rot_rad=0, tol_trans_mm=0)), None))
+    rows.append(("one iteration, carlson", per_iteration(lambda k: refine_carlson(obs, X0, iterations=k, tol_rot_rad=0, tol_trans_mm=0)), None))
+
+    planes0 = fit_planes_tls(obs, X0)
+    j = solve_joint(obs, X0, planes0)
+    t_joint = timed(lambda: solve_joint(obs, X0, planes0), a.repeats)[0]
+
+    def residual(delta):
+        X, planes = _retract(X0, planes0, delta)
+        return range_residuals(obs, X, planes)
+
+    def baseline():
+        return least_squares(residual, np.zeros(15), method="trf", jac="2-point", x_scale="jac", xtol=1e-12, ftol=1e-12)
+
+    t_base = timed(baseline, max(3, a.repeats // 3))[0]
+    b = baseline()
+    Xb, _ = _retract(X0, planes0, b.x)
+    rows.append(("joint solve (solve_joint)", t_joint, None))
+    rows.append(("same objective, scipy least_squares", t_base, None))
+
+    print(f"{'what':52s} {'median ms':>10s} {'p90 ms':>8s}")
+    for name, med, p90 in rows:
+        print(f"{name:52s} {med:10.2f} {'' if p90 is None else f'{p90:8.2f}'}")
+    print(f"\nleast_squares / solve_joint time ratio: {t_base / t_joint:.1f}x "
+          f"({b.nfev} residual evaluations vs {j.iterations} joint iterations)")
+    print(f"agreement: {rotation_error_deg(Xb, j.T_tool_lidar):.2e} deg, {translation_error_mm(Xb, j.T_tool_lidar):.2e} mm")
+    print(f"points: {obs.scan.size} on {obs.n_scans} scans")
+
+
+if __name__ == "__main__":
+    main()
