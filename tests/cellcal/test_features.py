@@ -15,7 +15,16 @@ import numpy as np
 import pytest
 
 from cellcal.errors import DegenerateScanError, FeatureError
-from cellcal.features import CornerFeature, FeatureParams, Line2D, extract_corner, fit_line_tls
+from cellcal.features import (
+    CornerFeature,
+    FeatureParams,
+    Line2D,
+    _careful_extract,
+    _fast_extract,
+    _median,
+    extract_corner,
+    fit_line_tls,
+)
 from cellcal.scan import Scan
 
 FAN_FINE = (841, 55.0, 1.0 / 12.0)  # beams, start deg, step deg (LMS4121R)
@@ -533,3 +542,157 @@ def test_points_returns_each_lines_inliers():
         assert np.all(np.abs(L.distance_mm(xy)) <= BAND_MM)
     with pytest.raises(ValueError, match="beams"):
         feat.points(Scan(np.ones(10), 0.0, 0.01), 0)
+
+
+# ---------------------------------------------------------------------------- fast and careful pass
+#
+# extract_corner answers from a lean pass when its result passes every check the careful pass
+# makes, and leaves every other scan to the careful pass. These tests hold the two together.
+
+
+def assert_same_lines(a, b, tol_mm=1e-9, tol_dir=1e-12):
+    """Lines of features a and b equal to rounding (mm; unit-vector components)."""
+    for k, (la, lb) in enumerate(zip(a.lines, b.lines)):
+        assert la.n_points == lb.n_points, k
+        assert np.allclose(la.point_mm, lb.point_mm, rtol=0, atol=tol_mm), k
+        assert np.allclose(la.direction, lb.direction, rtol=0, atol=tol_dir), k
+        assert abs(la.rms_mm - lb.rms_mm) < tol_mm, k
+
+
+@pytest.mark.parametrize("iterations", [5, 1], ids=["settled", "one-assignment"])
+@pytest.mark.parametrize(
+    "T, patches, kind, fan",
+    [
+        (T_INNER_A, INNER, "inner", FAN_FINE),
+        (T_INNER_B, INNER, "inner", FAN_FINE),
+        (T_OUTER, OUTER, "outer", FAN_FINE),
+        (T_INNER_A, INNER, "inner", FAN_COARSE),
+        (T_OUTER, OUTER, "outer", FAN_COARSE),
+    ],
+    ids=["inner-A", "inner-B", "outer", "inner-A-coarse", "outer-coarse"],
+)
+def test_fast_pass_answers_noise_free_views_exactly_as_the_careful_pass(T, patches, kind, fan, iterations):
+    # One assignment (refit_iterations=1) is kept unsettled, as the careful pass keeps it.
+    scan, tr = make_scan(T, patches, fan)
+    p = FeatureParams(refit_iterations=iterations)
+    fast = _fast_extract(scan, kind, p)
+    assert fast is not None, "the fast pass gave a clean noise-free view to the careful pass"
+    careful = _careful_extract(scan, kind, "c", p)
+    assert np.array_equal(fast.labels, mapped_truth(tr["truth"], line_order(tr["truth"], kind)))
+    assert np.array_equal(fast.labels, careful.labels) and fast.segments == careful.segments
+    assert_same_lines(fast, careful)
+    public = extract_corner(scan, kind, params=p)
+    assert np.array_equal(public.labels, fast.labels) and public.segments == fast.segments
+
+
+def _random_inner_views(rng, n):
+    """n (scan, truth) inner-corner views in clutter, 2 mm noise, mixed edges, spikes, dropouts,
+    each showing three faces of >= 15 beams (as test_seeded_random_poses_in_clutter draws them)."""
+    edges = [lambda s: (s, 0, 0), lambda s: (0, s, 0), lambda s: (0, 0, s)]
+    views = []
+    while len(views) < n:
+        o = rng.uniform(0.3, 1.0, 3)
+        o *= rng.uniform(900, 1800) / np.linalg.norm(o)
+        e1, e2 = rng.choice(3, 2, replace=False)
+        T = pose(o, edges[e1](rng.uniform(60, 380)), edges[e2](rng.uniform(60, 380)))
+        _, clean = make_scan(T, INNER)
+        if min(np.sum(clean["face"] == f) for f in range(3)) < 15 or np.count_nonzero(np.diff(clean["face"])) != 4:
+            continue
+        views.append(make_scan(T, INNER + INNER_CLUTTER, lam=2.0, mixed=True, spikes=3, dropout=0.02, rng=rng))
+    return [(scan, "inner") for scan, _ in views]
+
+
+def test_fast_and_careful_pass_agree_on_noisy_cluttered_views_up_to_one_beam_at_a_joint():
+    views = _random_inner_views(np.random.default_rng(11), 30)
+    for seed in range(4):
+        for T, patches, clutter, kind in (
+            (T_INNER_A, INNER, INNER_CLUTTER, "inner"),
+            (T_INNER_B, INNER, INNER_CLUTTER, "inner"),
+            (T_OUTER, OUTER, OUTER_CLUTTER, "outer"),
+        ):
+            scan, _ = make_scan(
+                T, patches + clutter, lam=2.0, mixed=True, spikes=6, dropout=0.03, rng=np.random.default_rng(seed)
+            )
+            views.append((scan, kind))
+    answered = identical = 0
+    for i, (scan, kind) in enumerate(views):
+        fast = _fast_extract(scan, kind, FeatureParams())
+        if fast is None:
+            continue
+        answered += 1
+        careful = _careful_extract(scan, kind, i, FeatureParams())
+        assert [s[2] for s in fast.segments] == [s[2] for s in careful.segments], i
+        diff = np.flatnonzero(fast.labels != careful.labels)
+        if diff.size == 0:
+            identical += 1
+            assert fast.segments == careful.segments, i
+            assert_same_lines(fast, careful)
+            continue
+        # Noise can leave a beam beside a joint in the band of both lines; each pass then keeps
+        # the side its own start led it to. Anything else would be a different answer.
+        joints = np.array([b for first, last, _ in careful.segments for b in (first, last)])
+        assert diff.size <= 2 and all(np.min(np.abs(joints - b)) <= 1 for b in diff), (i, diff)
+        for la, lb in zip(fast.lines, careful.lines):
+            turn = np.degrees(np.arcsin(min(1.0, abs(la.direction @ lb.normal))))
+            # One beam more or less on a >= 15-beam face under 2 mm noise: measured <= 0.27 deg
+            # and 0.05 mm over 600 such views.
+            assert turn < 0.5 and abs(lb.distance_mm(la.point_mm)[0]) < 0.2, (i, turn)
+    assert answered >= 0.9 * len(views), f"the fast pass answered only {answered} of {len(views)} views"
+    assert identical >= 0.8 * answered
+
+
+def _failing_views():
+    """Scans the careful pass refuses (see the failure tests above), with the kind asked for."""
+    tan6, tan5 = np.tan(np.radians(6)), np.tan(np.radians(5))
+    short = polyline_scan(BOWL + [(159, 1486.5)])
+    return {
+        "two-faces": (make_scan(T_TWO_FACES, INNER + INNER_CLUTTER, lam=2.0)[0], "inner", FeatureParams()),
+        "outer-as-inner": (make_scan(T_OUTER, OUTER + OUTER_CLUTTER, lam=2.0)[0], "inner", FeatureParams()),
+        "inner-as-outer": (make_scan(T_INNER_A, INNER + INNER_CLUTTER, lam=2.0)[0], "outer", FeatureParams()),
+        "parallel-6deg": (polyline_scan(BOWL + [(450, 1500 - 300 * tan6)]), "inner", FeatureParams()),
+        "u-shape": (
+            polyline_scan([(-300, 1000), (-300, 1500), (300, 1500), (300 - 500 * tan5, 1000)]),
+            "inner",
+            FeatureParams(),
+        ),
+        "ridge": (polyline_scan([(-500, 1500), (-150, 1000), (150, 1000), (500, 1500)]), "inner", FeatureParams()),
+        "short-face": (
+            Scan(short.ranges_mm[::-1], np.radians(55 + 840 / 12), -np.radians(1 / 12)),
+            "inner",
+            FeatureParams(),
+        ),
+        "no-returns": (Scan(np.zeros(841), np.radians(55), np.radians(1 / 12)), "inner", FeatureParams()),
+        "out-of-range": (make_scan(T_INNER_A, INNER)[0], "inner", FeatureParams(max_range_mm=500.0)),
+    }
+
+
+@pytest.mark.parametrize("name", list(_failing_views()))
+def test_fast_pass_leaves_every_refusal_to_the_careful_pass(name):
+    scan, kind, p = _failing_views()[name]
+    with pytest.raises(FeatureError):  # the careful pass refuses it ...
+        _careful_extract(scan, kind, 0, p)
+    assert _fast_extract(scan, kind, p) is None  # ... so the fast pass must not answer
+
+
+def test_fast_pass_defers_when_a_neighbouring_segment_meets_the_chain():
+    # Four sides of a polygon around the lidar: every joint concave, two windows of three
+    # faces pass. The careful pass picks the one with more points; the fast pass, seeing a
+    # neighbour meet its chain, leaves the choice to it.
+    corner_deg = np.array([50.0, 72.0, 90.0, 106.0, 130.0])
+    a = np.radians(corner_deg)
+    scan = polyline_scan(np.column_stack([1400 * np.cos(a), 1400 * np.sin(a)]))
+    assert _fast_extract(scan, "inner", FeatureParams()) is None
+    feat = extract_corner(scan, "inner")
+    careful = _careful_extract(scan, "inner", 0, FeatureParams())
+    assert feat.segments == careful.segments and np.array_equal(feat.labels, careful.labels)
+    # Beams per side of the fan (55 deg + i/12 deg): the last three sides hold more beams.
+    vertex_beam = np.round((corner_deg[1:4] - 55.0) * 12).astype(int)  # the three inner corners
+    sides = np.diff(np.r_[0, vertex_beam, 840])
+    assert sides[1:].sum() > sides[:3].sum()
+    assert [s[1] for s in feat.segments[1:]] == [vertex_beam[2] - 1, 840]
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 6, 101, 840])
+def test_median_is_numpys(n):
+    a = np.random.default_rng(n).integers(0, 7, n).astype(float)  # ties on purpose
+    assert _median(a) == np.median(a)

@@ -1,0 +1,117 @@
+"""Time cellcal.features.extract_corner per scan on simulated campaigns (a script, not a test).
+
+    python benchmarks/bench_features.py [--poses 50] [--repeat 5] [--seed 2024] [--module FILE]
+
+Scenes, each for the inner and the outer corner of cellcal.sim.paper_cell:
+  clean    noise-free scans of the bare fixture;
+  noise2   U[-2, 2] mm range noise;
+  clutter  the cluttered cell (background, posts, mixed edge returns, stray spikes) with 2 mm
+           noise, 1 % extra spikes and 2 % dropouts.
+
+For each scene the table gives the median, 90th percentile and largest time of one
+extract_corner call (ms; every scan is timed --repeat times and its best time kept, so the
+figures show the algorithm rather than the other processes sharing the machine), how many
+scans gave a feature (ok) or a FeatureError (rej), and how many the fast pass answered
+(fast) or left to the careful pass (fallbk).
+
+--module FILE times another copy of features.py on the same scans, e.g. the committed one:
+    git show HEAD:cellcal/features.py > /tmp/features_head.py
+    python benchmarks/bench_features.py --module /tmp/features_head.py
+(its path columns read "-" when it has no fast pass).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cellcal import features as features_mod
+from cellcal.errors import FeatureError
+from cellcal.sim import paper_cell, simulate_campaign
+
+SCENES = {
+    "clean": {"clutter": False, "noise_mm": 0.0, "dropout": 0.0, "spikes": 0.0},
+    "noise2": {"clutter": False, "noise_mm": 2.0, "dropout": 0.0, "spikes": 0.0},
+    "clutter": {"clutter": True, "noise_mm": 2.0, "dropout": 0.02, "spikes": 0.01},
+}
+
+
+def load_module(path: str | None):
+    """cellcal.features, or the features.py at path loaded as a module of the cellcal package."""
+    if path is None:
+        return features_mod
+    spec = importlib.util.spec_from_file_location("cellcal._bench_features_alt", path)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "cellcal"  # its relative imports resolve against the installed package
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is built
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def time_scene(mod, scans, kind: str, repeat: int):
+    """Best-of-repeat time (s) of each scan, scans ok / rejected, and (fast, fallback) counts
+    (None when mod has no fast pass)."""
+    times = np.empty(len(scans))
+    ok = 0
+    for i, scan in enumerate(scans):
+        best = np.inf
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            try:
+                mod.extract_corner(scan, kind, scan_id=i)
+                good = True
+            except FeatureError:
+                good = False
+            best = min(best, time.perf_counter() - t0)
+        times[i] = best
+        ok += good
+    fast_pass = getattr(mod, "_fast_extract", None)
+    if fast_pass is None:
+        return times, ok, len(scans) - ok, None
+    fast = sum(fast_pass(scan, kind, mod.FeatureParams()) is not None for scan in scans)
+    return times, ok, len(scans) - ok, (fast, len(scans) - fast)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--poses", type=int, default=50, help="scans per scene (default 50)")
+    ap.add_argument("--repeat", type=int, default=5, help="timings per scan, best kept (default 5)")
+    ap.add_argument("--seed", type=int, default=2024, help="seed of the simulated campaigns")
+    ap.add_argument("--module", default=None, help="time this features.py instead of cellcal.features")
+    args = ap.parse_args(argv)
+    mod = load_module(args.module)
+
+    print(f"extract_corner of {Path(mod.__file__).resolve()}")
+    print(f"{args.poses} scans per scene, best of {args.repeat} timings per scan")
+    head = f"{'kind':6} {'scene':8} {'median ms':>10} {'p90 ms':>8} {'max ms':>8} {'ok':>4} {'rej':>4}"
+    head += f" {'fast':>5} {'fallbk':>6}"
+    print(head)
+    print("-" * len(head))
+    for kind in ("inner", "outer"):
+        for name, sc in SCENES.items():
+            camp = simulate_campaign(
+                paper_cell(kind, clutter=sc["clutter"]),
+                args.poses,
+                np.random.default_rng(args.seed),
+                noise_mm=sc["noise_mm"],
+                dropout=sc["dropout"],
+                spikes=sc["spikes"],
+            )
+            t, ok, rej, path = time_scene(mod, camp.scans, kind, args.repeat)
+            fast, fallback = ("-", "-") if path is None else path
+            ms = 1e3 * t
+            print(
+                f"{kind:6} {name:8} {np.median(ms):10.3f} {np.percentile(ms, 90):8.3f} {ms.max():8.3f}"
+                f" {ok:4d} {rej:4d} {fast!s:>5} {fallback!s:>6}"
+            )
+
+
+if __name__ == "__main__":
+    main()
