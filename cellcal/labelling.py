@@ -53,7 +53,7 @@ def resolve_labelling(
     T_base_tool: np.ndarray,
     candidates: list[list[CornerCandidate]],
     polish_rounds: int = 3,
-    max_references: int = 16,
+    max_references: int = 8,
 ) -> LabellingResult:
     """Pick one reading per scan so that all scans agree.
 
