@@ -1,4 +1,4 @@
-"""The ``cellcal`` command line: simulate, solve, demo.
+"""The ``cellcal`` command line: simulate, solve, demo, reproduce.
 
 Exit status: 0 on success, 2 on bad input (one line on stderr saying what and where), 3 when
 a calibration was computed but is too uncertain to trust (one line saying why and what pose to
@@ -60,6 +60,11 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=1)
     d.add_argument("--poses", type=int, default=50)
     d.add_argument("--keep", metavar="DIR", help="keep the simulated campaign in DIR")
+
+    r = sub.add_parser("reproduce", help="rerun the paper's simulation experiments (Fig. 6, Tables 1-2): report and plots")
+    r.add_argument("--quick", action="store_true", help="fewer draws (about a minute) instead of the paper's counts")
+    r.add_argument("--out", metavar="DIR", default="reproduce-out", help="output directory (default ./reproduce-out)")
+    r.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     return p
 
 
@@ -182,12 +187,22 @@ def _cmd_demo(a) -> int:
     return 0
 
 
+def _cmd_reproduce(a) -> int:
+    from api.reproduce import run
+
+    if a.workers < 1:
+        raise UsageError(f"--workers {a.workers}: must be >= 1")
+    paths = run(a.out, quick=a.quick, workers=a.workers, progress=lambda line: print(line, flush=True))
+    print(f"report: {paths['report']}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
     from cellcal.errors import CalibrationError, UntrustedResultError
 
-    handlers = {"simulate": _cmd_simulate, "solve": _cmd_solve, "demo": _cmd_demo}
+    handlers = {"simulate": _cmd_simulate, "solve": _cmd_solve, "demo": _cmd_demo, "reproduce": _cmd_reproduce}
     try:
         return handlers[args.command](args)
     except UntrustedResultError as e:
