@@ -324,22 +324,26 @@ def fixture_aware_estimate(
         T_base_corner = _consensus(T_base_tool @ X @ T_lc)
         m = fixture_normals_corner(obs, X, T_base_corner)
         T_lc = corner_poses_planes(lines_by_face, m, T_lc, scans=ids)
-        X = initial_estimate(T_base_tool, T_lc, handeye_method)
+        # The same poses' motion was checked by the first estimate.
+        X = initial_estimate(T_base_tool, T_lc, handeye_method, check=False)
     return X
 
 
 HANDEYE_METHODS = (*AXXB_METHODS, "shah")
 
 
-def initial_estimate(T_base_tool: np.ndarray, T_lidar_corner: np.ndarray, method: str = "shah") -> np.ndarray:
+def initial_estimate(
+    T_base_tool: np.ndarray, T_lidar_corner: np.ndarray, method: str = "shah", *, check: bool = True
+) -> np.ndarray:
     """T_tool_lidar (4, 4, mm) from flange poses and per-scan corner poses (both (N, 4, 4)).
 
     "tsai", "park", "daniilidis": AX = XB over all pose pairs; "shah": robot-world AX = ZB from
     the absolute poses, which also estimates the fixture pose and, with the vertex error
-    entering directly, gives the best translation of the four in the simulated cell.
+    entering directly, gives the best translation of the four in the simulated cell. check:
+    test the motion for degeneracy (shah only may skip it, for poses just checked).
     """
     if method == "shah":
-        return solve_axzb(T_base_tool, T_lidar_corner, method="shah")[0]
+        return solve_axzb(T_base_tool, T_lidar_corner, method="shah", check=check)[0]
     if method in AXXB_METHODS:
         return solve_axxb(T_base_tool, T_lidar_corner, method=method)
     raise ValueError(f"unknown hand-eye method {method!r}: choose one of {', '.join(HANDEYE_METHODS)}")

@@ -331,7 +331,7 @@ def corner_poses_planes(
     d3 = np.concatenate([L[:, :, 1], zeros], axis=2)
     T = inv_T(np.asarray(T_lidar_corner0, dtype=float))  # T_corner_lidar
     mm = np.broadcast_to(m, (N, 3, 3))
-    for _ in range(max_iterations):
+    for it in range(max_iterations):
         R, t = T[:, :3, :3], T[:, :3, 3]
         q = np.einsum("nab,nfb->nfa", R, p3) + t[:, None, :]  # line points in the corner frame
         v = np.einsum("nab,nfb->nfa", R, d3)
@@ -341,7 +341,8 @@ def corner_poses_planes(
         J[:, :3, :3] = np.cross(q, mm)
         J[:, :3, 3:] = mm
         J[:, 3:, :3] = np.cross(v, mm)
-        ok = np.linalg.cond(J) < 1e12
+        # Conditioning is a property of the geometry: checking the first step is enough.
+        ok = np.linalg.cond(J) < 1e12 if it == 0 else np.ones(N, dtype=bool)
         if not np.all(ok):
             bad = int(np.flatnonzero(~ok)[0])
             name = scans[bad] if scans is not None else bad

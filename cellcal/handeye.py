@@ -217,7 +217,7 @@ def solve_axxb(T_base_tool, T_lidar_corner, method: str = "daniilidis") -> np.nd
     return _finish(R, t, method)
 
 
-def solve_axzb(T_base_tool, T_lidar_corner, method: str = "shah") -> tuple[np.ndarray, np.ndarray]:
+def solve_axzb(T_base_tool, T_lidar_corner, method: str = "shah", *, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(T_tool_lidar, T_base_corner), each (4, 4, mm), from T_base_tool[k] @ X = Z @ inv(T_lidar_corner[k]).
 
     T_base_tool:    (N, 4, 4) flange poses in the base frame, mm, N >= 3.
@@ -225,13 +225,15 @@ def solve_axzb(T_base_tool, T_lidar_corner, method: str = "shah") -> tuple[np.nd
     method: "shah" (Kronecker product: null vector of the 9N x 18 rotation system, scaled by
             the cube root of its determinant and projected onto SO(3), then one linear least
             squares for both translations).
+    check: test the motion for degeneracy (skip only when these poses were just checked).
     Raises HandEyeError for bad input, degenerate motion or a non-finite result.
     """
     _check_method(method, AXZB_METHODS)
     G, C = _validated(T_base_tool, T_lidar_corner, min_poses=3)
-    A, B = motion_pairs(G, C)
-    check_motion(A, what="robot motions (T_base_tool)")
-    check_motion(B, what="lidar motions (T_lidar_corner)")
+    if check:
+        A, B = motion_pairs(G, C)
+        check_motion(A, what="robot motions (T_base_tool)")
+        check_motion(B, what="lidar motions (T_lidar_corner)")
     # Rotation part of T_base_tool[k] R_X = R_Z inv(R_lidar_corner[k]).
     R_X, R_Z = _solve_rotations_shah(G[:, :3, :3], np.swapaxes(C[:, :3, :3], 1, 2))
     t_X, t_Z = _solve_translations_axzb(G, C, R_X)

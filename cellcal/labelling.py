@@ -90,11 +90,16 @@ def resolve_labelling(
     cost = np.where(present[:, :, None, None] & present[refs][None, None, :, :], cost, np.inf)
     not_self = refs[None, :] != np.arange(N)[:, None]  # (N, M)
 
+    ref_rows = np.flatnonzero(~not_self.all(axis=1))  # scans that are references themselves
+
     def medians(choice):
-        """(N, C): median cost of each reading of each scan against the references as chosen."""
+        """(N, C): median cost of each reading of each scan against the references as chosen
+        (a reference is not compared with itself)."""
         chosen = cost[:, :, np.arange(M), choice[refs]]  # (N, C, M)
-        chosen = np.where(not_self[:, None, :], chosen, np.nan)
-        return np.nanmedian(chosen, axis=2)
+        med = np.median(chosen, axis=2)
+        for k in ref_rows:
+            med[k] = np.median(chosen[k][:, not_self[k]], axis=1)
+        return med
 
     best: LabellingResult | None = None
     ref = int(refs[0])
