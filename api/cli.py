@@ -65,6 +65,7 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quick", action="store_true", help="fewer draws (about a minute) instead of the paper's counts")
     r.add_argument("--out", metavar="DIR", default="reproduce-out", help="output directory (default ./reproduce-out)")
     r.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    _add_scanner_parser(sub)
     return p
 
 
@@ -197,12 +198,72 @@ def _cmd_reproduce(a) -> int:
     return 0
 
 
+# --- scanner: the SICK LMS4000 over CoLa-B (drivers/sick) ----------------------------------
+
+
+def _add_scanner_parser(sub) -> None:
+    sc = sub.add_parser("scanner", help="SICK LMS4121R tools: decode a raw CoLa-B byte stream")
+    scs = sc.add_subparsers(dest="scanner_command", required=True, metavar="SUBCOMMAND")
+    d = scs.add_parser("decode", help="decode a raw CoLa-B byte stream (as `nc HOST 2112 > FILE` saves it) into scans")
+    d.add_argument("file", metavar="FILE|-", help="the byte stream; - reads standard input")
+    d.add_argument("--jsonl", action="store_true", help="one JSON object per LMDscandata telegram (else one summary line per scan)")
+
+
+def _read_chunks(f, size: int = 1 << 16):
+    while chunk := f.read(size):
+        yield chunk
+
+
+def _scan_line(rec: dict) -> str:
+    s, dev = rec["scan"], rec["device"]
+    r = np.asarray(s["ranges_mm"])
+    return (
+        f"scan {dev['scan_counter']:5d}  telegram {dev['telegram_counter']:5d}  t {dev['time_since_startup_us']:10d} us  "
+        f"{r.size} beams from {s['start_angle_deg']:.4f} deg step {s['step_deg']:.6f} deg  {int((r > 0).sum())} returns"
+    )
+
+
+def _cmd_scanner(a) -> int:
+    import os
+
+    from drivers.errors import ProtocolError
+    from drivers.sick import FrameDecoder, decode_records
+
+    dec = FrameDecoder()
+    try:
+        f = sys.stdin.buffer if a.file == "-" else open(a.file, "rb")
+    except OSError as e:
+        raise UsageError(f"{a.file}: {e.strerror or e}") from e
+    try:
+        for rec in decode_records(_read_chunks(f), dec):
+            sys.stdout.write((json.dumps(rec) if a.jsonl else _scan_line(rec)) + "\n")
+    except ProtocolError as e:
+        raise UsageError(f"decode {a.file}: {e}") from e
+    except BrokenPipeError:
+        # The reader (e.g. `| head`) has had enough: stop quietly, as Unix filters do.
+        sys.stdout = open(os.devnull, "w")
+        return 0
+    except OSError as e:
+        raise UsageError(f"decode {a.file}: {e.strerror or e}") from e
+    finally:
+        if f is not sys.stdin.buffer:
+            f.close()
+    if dec.garbage_bytes:
+        print(
+            f"cellcal scanner: decode {a.file}: skipped {dec.garbage_bytes} bytes outside good frames "
+            f"({dec.bad_checksum} bad checksum, {dec.bad_length} bad length, {dec.truncated} truncated)",
+            file=sys.stderr,
+        )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
     from cellcal.errors import CalibrationError, UntrustedResultError
 
     handlers = {"simulate": _cmd_simulate, "solve": _cmd_solve, "demo": _cmd_demo, "reproduce": _cmd_reproduce}
+    handlers["scanner"] = _cmd_scanner
     try:
         return handlers[args.command](args)
     except UntrustedResultError as e:
