@@ -66,6 +66,7 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", metavar="DIR", default="reproduce-out", help="output directory (default ./reproduce-out)")
     r.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     _add_scanner_parser(sub)
+    _add_sim_parser(sub)
     return p
 
 
@@ -207,6 +208,7 @@ def _add_scanner_parser(sub) -> None:
     d = scs.add_parser("decode", help="decode a raw CoLa-B byte stream (as `nc HOST 2112 > FILE` saves it) into scans")
     d.add_argument("file", metavar="FILE|-", help="the byte stream; - reads standard input")
     d.add_argument("--jsonl", action="store_true", help="one JSON object per LMDscandata telegram (else one summary line per scan)")
+    _add_scanner_device_parsers(scs)
 
 
 def _read_chunks(f, size: int = 1 << 16):
@@ -257,6 +259,94 @@ def _cmd_scanner(a) -> int:
     return 0
 
 
+# --- scanner info / capture and sim scanner: the LMS4000 device and its fake ---------------
+# (drivers/sick/device.py, drivers/sim/scanner.py). Device errors (drivers.errors.DriverError:
+# no connection, timeout, sFA, ...) exit with status 4 and one line on stderr.
+
+EXIT_DEVICE = 4
+
+
+def _add_scanner_device_parsers(scs) -> None:
+    i = scs.add_parser("info", help="connect to a scanner, log in, print firmware, identity and serial (exit 4 on device errors)")
+    c = scs.add_parser("capture", help="stream scans from a scanner into a JSON-lines file (exit 4 on device errors)")
+    for q in (i, c):
+        q.add_argument("--host", required=True, help="scanner address")
+        q.add_argument("--port", type=int, default=2112, help="CoLa-B port (default 2112)")
+        q.add_argument("--timeout-s", type=float, default=5.0, help="reply timeout, s (default 5)")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(handler=_cmd_scanner_info)
+    c.add_argument("--count", type=int, required=True, metavar="N", help="number of scans to capture")
+    c.add_argument("--jsonl", required=True, metavar="FILE", help="output file, one JSON object per scan; - for stdout")
+    c.set_defaults(handler=_cmd_scanner_capture)
+
+
+def _add_sim_parser(sub) -> None:
+    from drivers.sim.scanner import add_arguments
+
+    sm = sub.add_parser("sim", help="run a protocol-level fake of a cell device on loopback")
+    sms = sm.add_subparsers(dest="sim_command", required=True, metavar="DEVICE")
+    fs = sms.add_parser("scanner", help="a fake SICK LMS4121R speaking CoLa-B; prints `ready` once it listens")
+    add_arguments(fs)
+    fs.set_defaults(handler=_cmd_sim_scanner)
+
+
+def _device_errors(fn):
+    def run(a) -> int:
+        from drivers.errors import DriverError
+
+        try:
+            return fn(a)
+        except DriverError as e:
+            print(f"cellcal scanner {a.scanner_command}: {e}", file=sys.stderr)
+            return EXIT_DEVICE
+
+    return run
+
+
+@_device_errors
+def _cmd_scanner_info(a) -> int:
+    from drivers.sick.device import SickLMS4000
+
+    with SickLMS4000(a.host, a.port, timeout_s=a.timeout_s, reconnect=False) as dev:
+        info = dev.info()
+    if a.json:
+        print(json.dumps({"firmware": info.firmware, "identity": info.identity, "serial": info.serial, **info.extra}))
+    else:
+        print(f"identity  {info.identity}\nfirmware  {info.firmware}\nserial    {info.serial}")
+    return 0
+
+
+@_device_errors
+def _cmd_scanner_capture(a) -> int:
+    from drivers.sick.device import SickLMS4000
+
+    if a.count < 1:
+        raise UsageError(f"--count {a.count}: must be >= 1")
+    try:
+        out = sys.stdout if a.jsonl == "-" else open(a.jsonl, "w", encoding="utf-8")
+    except OSError as e:
+        raise UsageError(f"--jsonl {a.jsonl}: {e.strerror or e}") from e
+    dev = SickLMS4000(a.host, a.port, timeout_s=a.timeout_s, buffer_size=min(max(1024, a.count), 1 << 16))
+    try:
+        dev.connect()
+        dev.start()
+        for _ in range(a.count):
+            out.write(json.dumps(dev.next_scan(a.timeout_s).to_record()) + "\n")
+    finally:
+        dev.close()
+        if out is not sys.stdout:
+            out.close()
+    print(f"cellcal scanner capture: {a.count} scans, {dev.dropped_total} dropped by a full buffer, "
+          f"{dev.link_drops} link drops, {dev.bad_frames} bad frames", file=sys.stderr)
+    return 0
+
+
+def _cmd_sim_scanner(a) -> int:
+    from drivers.sim.scanner import serve
+
+    return serve(a)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
@@ -265,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"simulate": _cmd_simulate, "solve": _cmd_solve, "demo": _cmd_demo, "reproduce": _cmd_reproduce}
     handlers["scanner"] = _cmd_scanner
     try:
-        return handlers[args.command](args)
+        return (getattr(args, "handler", None) or handlers[args.command])(args)
     except UntrustedResultError as e:
         print(f"cellcal {args.command}: {e}", file=sys.stderr)
         return EXIT_UNTRUSTED

@@ -1,0 +1,206 @@
+"""Map a device clock to host time (shared/DESIGN.md, "Time").
+
+A device such as the SICK LMS4000 stamps each scan with its own clock: microseconds since
+power-on in a uint32 that wraps every 2**32 us = 71.6 min. The host sees each stamp only when
+the telegram arrives, so every pair is
+
+    host_s = device_s * (1 + drift) + offset + delay,      delay >= 0, random,
+
+with a delay that is never negative but sometimes large (TCP bunching, a busy host). A least
+squares fit through all pairs would carry the mean delay and its jitter; the *lower envelope*
+of ``host_s - device_s`` carries only the smallest delay, which on a LAN is tens of
+microseconds. :class:`ClockMap` keeps the minimum of ``host_s - device_s`` in consecutive bins
+of device time (O(1) per update, so it keeps up with a 600 Hz stream), fits a straight line
+through the bin minima of the last ``window_bins`` bins (the drift is the slope) and maps any
+device stamp through that line.
+
+Pure: no clocks are read here; the host stamps come in as arguments (use a monotonic clock,
+since a wall clock stepped by NTP would look like a device clock jump).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+from cellcal.errors import CalibrationError
+
+__all__ = ["ClockMap", "unwrap_counter"]
+
+
+def unwrap_counter(prev_unwrapped: int, raw: int, bits: int = 32) -> int:
+    """The unwrapped value of ``raw`` (a ``bits``-wide counter reading) nearest ``prev_unwrapped``.
+
+    A modular step of less than half the range forward counts as forward, a larger one as a
+    small step back, so jitter or a reordered sample never adds a whole wrap.
+    """
+    m = 1 << bits
+    d = (int(raw) - int(prev_unwrapped)) % m
+    if d >= m >> 1:
+        d -= m
+    return int(prev_unwrapped) + d
+
+
+class ClockMap:
+    """Online estimate of offset and drift between a wrapping device clock and host time.
+
+    ``bin_s``: width of a bin of device time, s (one envelope point per bin; a bin needs at least
+    one sample with a small delay, so make it several sample periods long). ``window_bins``: how
+    many of the latest bins the line is fitted through (the estimate follows drift that changes
+    slower than ``bin_s * window_bins``). ``bits``: width of the device counter (32 for the
+    SICK microsecond clocks). ``min_span_s``: device time the bins must span before a drift is
+    fitted; until then the drift is taken as 0 and the offset is the smallest residual seen.
+    ``reset_s``: a device stamp more than this far behind the latest one (reboot), or a sample
+    more than this far *below* the fitted line (a negative delay: the device clock jumped ahead)
+    means the device clock was reset: the estimator starts again from that sample.
+
+    Device stamps are unwrapped relative to the first sample's raw value: ``device_s`` below means
+    (that raw value + the counted wraps and steps) * 1e-6.
+    """
+
+    def __init__(self, bin_s: float = 0.5, window_bins: int = 60, bits: int = 32,
+                 min_span_s: float = 2.0, reset_s: float = 1.0):
+        if not (math.isfinite(bin_s) and bin_s > 0):
+            raise CalibrationError(f"ClockMap: bin_s {bin_s} must be a positive number of seconds")
+        if int(window_bins) != window_bins or window_bins < 2:
+            raise CalibrationError(f"ClockMap: window_bins {window_bins} must be an integer >= 2")
+        if int(bits) != bits or not 8 <= bits <= 64:
+            raise CalibrationError(f"ClockMap: bits {bits} must be an integer in [8, 64]")
+        if not (math.isfinite(min_span_s) and min_span_s >= 0):
+            raise CalibrationError(f"ClockMap: min_span_s {min_span_s} must be >= 0")
+        if not (reset_s > 0):
+            raise CalibrationError(f"ClockMap: reset_s {reset_s} must be > 0")
+        self.bin_s = float(bin_s)
+        self.window_bins = int(window_bins)
+        self.bits = int(bits)
+        self.min_span_s = float(min_span_s)
+        self.reset_s = float(reset_s)
+        self.resets = 0
+        self._clear()
+
+    def _clear(self) -> None:
+        self._origin_us: int | None = None  # raw value of the first sample (device time 0 of the fit)
+        self._last_us = 0  # unwrapped device stamp of the latest sample
+        self._n = 0
+        # Each bin: [bin index, min residual host_s - device_s, device_s at that minimum].
+        self._bins: deque[list] = deque(maxlen=self.window_bins)
+        self._fit: tuple[float, float, float] | None = None  # (x_ref_s, y at x_ref, slope)
+
+    # ------------------------------------------------------------------ updates
+
+    def update(self, device_us: int, host_s: float) -> None:
+        """Add one pair: the device stamp ``device_us`` (raw counter reading, us) of a message the
+        host received at ``host_s`` (host seconds, monotonic)."""
+        host_s = float(host_s)
+        if not math.isfinite(host_s):
+            raise CalibrationError(f"clock sample {self._n}: host_s {host_s} is not finite")
+        raw = int(device_us)
+        if not 0 <= raw < (1 << self.bits):
+            raise CalibrationError(f"clock sample {self._n}: device_us {raw} is not a {self.bits}-bit counter value")
+        if self._origin_us is None:
+            self._origin_us = raw
+            self._last_us = raw
+        else:
+            u = unwrap_counter(self._last_us, raw, self.bits)
+            x = (u - self._origin_us) * 1e-6
+            jumped_back = u < self._last_us - self.reset_s * 1e6
+            if jumped_back or host_s - x < self._line(x) - self.reset_s:
+                self.resets += 1
+                self._clear()
+                self._origin_us = raw
+                self._last_us = raw
+            else:
+                self._last_us = max(self._last_us, u)
+                self._add(x, host_s - x)
+                return
+        self._add(0.0, host_s)
+
+    def _add(self, x: float, y: float) -> None:
+        self._n += 1
+        k = math.floor(x / self.bin_s)
+        bins = self._bins
+        for b in reversed(bins):
+            if b[0] == k:
+                if y < b[1]:
+                    b[1], b[2] = y, x
+                    self._fit = None
+                return
+            if b[0] < k:
+                break
+        if bins and k < bins[0][0]:
+            return  # older than the window: no longer part of the estimate
+        bins.append([k, y, x])
+        if len(bins) > 1 and bins[-2][0] > k:
+            # A reordered sample opened an older bin: keep the bins sorted by index.
+            ordered = sorted(bins, key=lambda b: b[0])
+            bins.clear()
+            bins.extend(ordered)
+        self._fit = None
+
+    # ------------------------------------------------------------------ the fit
+
+    def _line(self, x: float) -> float:
+        """Lower envelope of host_s - device_s at device time x (s since the origin)."""
+        x_ref, y_ref, slope = self._get_fit()
+        return y_ref + slope * (x - x_ref)
+
+    def _get_fit(self) -> tuple[float, float, float]:
+        if self._fit is None:
+            self._fit = self._compute_fit()
+        return self._fit
+
+    def _compute_fit(self) -> tuple[float, float, float]:
+        if not self._bins:
+            raise CalibrationError("ClockMap: no samples yet, cannot map device time to host time")
+        xs = [b[2] for b in self._bins]
+        ys = [b[1] for b in self._bins]
+        if len(xs) < 2 or xs[-1] - xs[0] < self.min_span_s:
+            i = min(range(len(ys)), key=ys.__getitem__)
+            return xs[i], ys[i], 0.0
+        n = len(xs)
+        mx = sum(xs) / n
+        my = sum(ys) / n
+        sxx = sum((x - mx) ** 2 for x in xs)
+        sxy = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
+        slope = sxy / sxx
+        # The bin minima still sit on their own small delays: shift the line down onto the
+        # lowest of them so that no sample lies below the envelope.
+        shift = min(y - (my + slope * (x - mx)) for x, y in zip(xs, ys))
+        return mx, my + shift, slope
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def samples(self) -> int:
+        """Pairs taken since the start (or the last reset)."""
+        return self._n
+
+    @property
+    def ready(self) -> bool:
+        """True once the drift is fitted (the bins span ``min_span_s`` of device time)."""
+        return len(self._bins) >= 2 and self._bins[-1][2] - self._bins[0][2] >= self.min_span_s
+
+    def to_host(self, device_us: int) -> float:
+        """Host time (s, the clock of the ``host_s`` arguments) at device stamp ``device_us`` (raw
+        counter reading, us; unwrapped to the value nearest the latest sample)."""
+        if self._origin_us is None:
+            raise CalibrationError("ClockMap: no samples yet, cannot map device time to host time")
+        u = unwrap_counter(self._last_us, int(device_us), self.bits)
+        x = (u - self._origin_us) * 1e-6
+        return x + self._line(x)
+
+    @property
+    def offset_s(self) -> float:
+        """host_s - device_s at the latest sample, s (device_s unwrapped from the first raw value)."""
+        if self._origin_us is None:
+            raise CalibrationError("ClockMap: no samples yet, no offset")
+        x = (self._last_us - self._origin_us) * 1e-6
+        return self._line(x) - self._origin_us * 1e-6
+
+    @property
+    def drift_ppm(self) -> float:
+        """How much faster host time runs than device time, ppm: d host_s / d device_s = 1 + drift_ppm * 1e-6
+        (0 until :attr:`ready`)."""
+        if self._origin_us is None:
+            return 0.0
+        return self._get_fit()[2] * 1e6

@@ -1,0 +1,199 @@
+"""The device interfaces the service uses (shared/DESIGN.md, "Devices"): :class:`Scanner`.
+
+A scanner driver delivers :class:`StampedScan` objects: a cellcal Scan plus its host time stamp
+(mapped from the device clock by cellcal.timesync) and the device's raw stamps and counters.
+Streaming scans go through a :class:`ScanBuffer`: bounded, so a slow consumer gets the latest
+scans and a count of what it missed, never a stale backlog.
+
+States: ``disconnected`` -> ``connected`` (read only: info, poll) -> ``streaming`` (subscribed
+to the scan stream). A scanner has no motion, so there is no ``armed`` state here.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import math
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+from cellcal.scan import Scan
+from drivers.errors import DriverTimeout
+
+__all__ = ["ScanBatch", "ScanBuffer", "Scanner", "ScannerInfo", "ScannerState", "StampedScan"]
+
+
+class ScannerState(str, enum.Enum):
+    DISCONNECTED = "disconnected"
+    CONNECTED = "connected"
+    STREAMING = "streaming"
+
+
+@dataclass(frozen=True)
+class ScannerInfo:
+    """What the device says it is: ``firmware`` version, ``identity`` (type and its version),
+    ``serial`` number, and any further device-specific fields in ``extra``."""
+
+    firmware: str
+    identity: str
+    serial: str
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class StampedScan:
+    """One scan with its times.
+
+    ``scan``: the cellcal Scan (lidar frame, mm, rad). ``scan_stamp_s``: host wall-clock time of
+    the scan's first shot, s (the device stamp mapped by cellcal.timesync). ``receive_stamp_s``:
+    host wall-clock time the telegram arrived, s. Raw device values: ``time_since_startup_us``
+    (u32 device clock at the first shot), ``time_of_transmission_us`` (u32), ``scan_counter`` and
+    ``telegram_counter`` (u16, they wrap), ``serial`` (device serial number), ``device_status``.
+    """
+
+    scan: Scan
+    scan_stamp_s: float
+    receive_stamp_s: float
+    scan_counter: int
+    telegram_counter: int
+    time_since_startup_us: int
+    time_of_transmission_us: int
+    serial: int = 0
+    device_status: int = 0
+
+    def to_record(self) -> dict:
+        """The JSON object of one scan as `cellcal scanner capture` writes it (issue 4):
+        {"scan": {start_angle_deg, step_deg, ranges_mm, rssi}, "scan_stamp_s", "device": {...}}."""
+        s = self.scan
+        return {
+            "scan": {
+                "start_angle_deg": math.degrees(s.start_angle_rad),
+                "step_deg": math.degrees(s.step_rad),
+                "ranges_mm": s.ranges_mm.tolist(),
+                "rssi": None if s.rssi is None else s.rssi.tolist(),
+            },
+            "scan_stamp_s": self.scan_stamp_s,
+            "device": {
+                "scan_counter": self.scan_counter,
+                "telegram_counter": self.telegram_counter,
+                "time_since_startup_us": self.time_since_startup_us,
+                "time_of_transmission_us": self.time_of_transmission_us,
+                "serial": self.serial,
+            },
+        }
+
+
+@dataclass(frozen=True)
+class ScanBatch:
+    """Scans taken from a buffer, oldest first, and how many arrived since the previous take
+    but were pushed out of the full buffer before anyone took them (``dropped``)."""
+
+    scans: list
+    dropped: int
+
+
+class ScanBuffer:
+    """A bounded, thread-safe FIFO of the latest ``capacity`` items (one producer thread, any
+    consumers). When full, the oldest item is discarded and counted in ``dropped``."""
+
+    def __init__(self, capacity: int = 1024):
+        if int(capacity) != capacity or capacity < 1:
+            raise ValueError(f"ScanBuffer: capacity {capacity} must be an integer >= 1")
+        self.capacity = int(capacity)
+        self._items: deque = deque()
+        self._cond = threading.Condition()
+        self._dropped_since_take = 0
+        self.dropped_total = 0
+        self.put_total = 0
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+    def put(self, item) -> None:
+        with self._cond:
+            if len(self._items) >= self.capacity:
+                self._items.popleft()
+                self._dropped_since_take += 1
+                self.dropped_total += 1
+            self._items.append(item)
+            self.put_total += 1
+            self._cond.notify_all()
+
+    def take(self, max_items: int | None = None) -> ScanBatch:
+        """Every buffered item (or the newest ``max_items``, counting the older ones as dropped),
+        without blocking."""
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            dropped = self._dropped_since_take
+            if max_items is not None and len(items) > max_items:
+                cut = len(items) - max(0, int(max_items))
+                dropped += cut
+                self.dropped_total += cut
+                items = items[cut:]
+            self._dropped_since_take = 0
+            return ScanBatch(items, dropped)
+
+    def get(self, timeout_s: float):
+        """The oldest buffered item, waiting at most ``timeout_s``; DriverTimeout if none came."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._items, timeout=timeout_s):
+                raise DriverTimeout(f"no scan arrived within {timeout_s:g} s")
+            return self._items.popleft()
+
+    def clear(self) -> None:
+        with self._cond:
+            self._items.clear()
+
+
+class Scanner(abc.ABC):
+    """A 2D scanner as the service uses it. Every blocking call takes a finite timeout and raises
+    DriverTimeout when it runs out; failures raise the drivers.errors tree. ``close`` is safe to
+    call twice; the scanner is a context manager (connects on enter, closes on exit)."""
+
+    @property
+    @abc.abstractmethod
+    def state(self) -> ScannerState:
+        """disconnected, connected or streaming."""
+
+    @abc.abstractmethod
+    def connect(self, timeout_s: float | None = None) -> None:
+        """Open the link, log in and read the device's identity (state -> connected)."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop streaming if needed and close the link (state -> disconnected). Idempotent."""
+
+    @abc.abstractmethod
+    def info(self) -> ScannerInfo:
+        """Firmware, identity and serial number."""
+
+    @abc.abstractmethod
+    def start(self, timeout_s: float | None = None) -> None:
+        """Configure the scan output, start measuring and subscribe to the stream (-> streaming)."""
+
+    @abc.abstractmethod
+    def stop(self, timeout_s: float | None = None) -> None:
+        """Unsubscribe from the stream (-> connected). Buffered scans stay readable."""
+
+    @abc.abstractmethod
+    def latest(self, max_scans: int | None = None) -> ScanBatch:
+        """The streamed scans buffered since the last call (oldest first) and how many were
+        dropped because the buffer was full. Never blocks."""
+
+    @abc.abstractmethod
+    def next_scan(self, timeout_s: float) -> StampedScan:
+        """The oldest buffered streamed scan, waiting up to ``timeout_s``."""
+
+    @abc.abstractmethod
+    def poll(self, timeout_s: float | None = None) -> StampedScan:
+        """Ask the device for one scan and return it (needs connected, works while streaming)."""
+
+    def __enter__(self):
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,732 @@
+"""A fake SICK LMS4121R on loopback: a TCP server that speaks the device's CoLa-B dialogue.
+
+It answers everything sick_scan_xd's LMS4xxx startup sequence sends (shared/reference/sick.md
+5.1), login (``sMN SetAccessMode`` with the level's password hash; a write or method at the
+wrong access level gets ``sFA 1``), identity (``DeviceIdent``), ``FirmwareVersion``,
+``SerialNumber``, the scan output configuration (``LMPoutputRange``, ``LMDscandatacfg``),
+``LMCstartmeas`` / ``LMCstopmeas`` / ``LMCstandby``, ``Run``, the subscription (``sEN
+LMDscandata 1`` -> ``sEA``, then ``sSN LMDscandata`` telegrams at ``rate_hz``, 600 Hz native),
+polling (``sRN LMDscandata`` -> ``sRA``), and ``sFA`` for unknown commands (2 unknown method,
+3 unknown variable, 12 unknown CoLa command, 15 unknown event). It also understands the few
+CoLa-A (ASCII) commands a client needs to switch a factory-set device to CoLa-B
+(``dialect="A"``: binary frames are ignored until ``sWN EIHstCola 1``).
+
+Scans are ray-cast in the simulated cell (cellcal.sim) from the current flange pose (settable,
+:meth:`FakeLMS4121R.set_pose`; default: one pose from sample_tool_poses with seed 7): DIST1 in
+tenths of a millimetre (scale 0.1), 841 beams from 55 deg (550000) in steps of 833, RSSI1 and the
+time block. The device clock and counters run from the server's start: scan k is taken at
+``t0 + k / rate_hz``; its scan and telegram counters are u16 and its microsecond stamps u32,
+starting close to their wrap so that tests see them wrap. Telegrams are encoded once per pose
+and configuration and only counters, stamps and checksum are patched per telegram.
+
+Faults, by method or over the control channel (a TCP port speaking one JSON object per line,
+each answered with one JSON line): ``{"cmd": "drop"}`` (reset every client connection),
+``{"cmd": "stall", "seconds": s}`` (answer nothing and stream nothing for s seconds; requests
+that arrive meanwhile are never answered), ``{"cmd": "fragment", "on": true}`` (write in random
+pieces), ``{"cmd": "corrupt", "count": n}`` (the next n scan telegrams carry a wrong checksum),
+``{"cmd": "garbage", "bytes": n}`` (n random bytes before the next frame), ``{"cmd": "pose",
+"T_base_tool": [[...4x4...]]}``, ``{"cmd": "status"}``.
+
+Run it as a process: ``python -m drivers.sim.scanner --host 127.0.0.1 --port 2112`` prints
+``scanner HOST:PORT control HOST:PORT`` and then ``ready`` once it listens, and stops cleanly on
+SIGTERM or SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import operator
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+
+import numpy as np
+
+from drivers.errors import ProtocolError
+from drivers.sick.codec import (
+    PASSWORD_HASH,
+    STX,
+    Channel,
+    DeviceTime,
+    OutputRange,
+    ScanData,
+    ScanDataConfig,
+    Telegram,
+    checksum,
+    decode_output_range,
+    decode_telegram,
+    encode_flexstring,
+    encode_frame,
+    encode_output_range,
+    encode_scandata,
+)
+
+__all__ = ["FakeLMS4121R", "main"]
+
+U32 = 1 << 32
+U16 = 1 << 16
+STEP = 833  # 1/12 deg rounded to 1/10000 deg, as the device reports it
+FIRST_ANGLE = 550000  # 55 deg in 1/10000 deg (SOPAS angles)
+N_BEAMS = 841
+BEAM_PITCH = 10000.0 / 12.0  # the true step in 1/10000 deg
+
+# Frame offsets of the per-telegram fields (sick.md section 6).
+_OFF_COUNTERS = 34  # telegram counter u16, scan counter u16, time since start-up u32, transmission u32
+_PATCH = struct.Struct(">HHII")
+_PATCH_END = _OFF_COUNTERS + _PATCH.size
+
+# Variables a client may write and read back without the fake doing anything with them
+# (the filters and NTP settings of the startup sequences in sick.md 5.1 and 5.2).
+_PLAIN_VARIABLES = {
+    "EIHstCola": b"\x01", "LFPmeanfilter": b"\x00\x00\x02\x00", "LFPmedianfilter": b"\x00\x00\x03",
+    "LFPfrontendEdgefilter": b"\x00\x01", "LFPedgefilter": b"\x00", "LFPcubicareafilter": b"\x00",
+    "LFPglossfilter": b"\x00", "TSCTCtimezone": b"\x16", "TSCRole": b"\x00", "TSCTCInterface": b"\x00",
+    "TSCTCSrvAddr": b"\x00\x00\x00\x00", "TSCTCupdatetime": b"\x00\x00\x02\x58", "LICencset": b"\x00",
+}
+_LOGIN_METHODS = {"LMCstartmeas": b"\x00", "LMCstopmeas": b"\x00", "LMCstandby": b"\x00", "Run": b"\x01",
+                  "mEEwriteall": b"\x01", "mSCloadappdef": b""}
+
+
+def _xor(b: bytes) -> int:
+    return functools.reduce(operator.xor, b, 0)
+
+
+class _Telegrams:
+    """The encoded scan telegrams of one pose and configuration, ``variants`` noise draws."""
+
+    def __init__(self, frames: list[bytes]):
+        self.frames = []
+        for f in frames:
+            base = bytearray(f)
+            base[_OFF_COUNTERS:_PATCH_END] = bytes(_PATCH.size)
+            self.frames.append((base, checksum(bytes(base[8:-1]))))
+
+    def frame(self, k: int, fields: tuple[int, int, int, int], kind: bytes = b"sSN", corrupt: bool = False) -> bytes:
+        base, x = self.frames[k % len(self.frames)]
+        f = bytearray(base)
+        _PATCH.pack_into(f, _OFF_COUNTERS, *fields)
+        x ^= _xor(f[_OFF_COUNTERS:_PATCH_END])
+        if kind != b"sSN":
+            f[8:11] = kind
+            x ^= _xor(b"sSN") ^ _xor(kind)
+        f[-1] = x ^ (0xFF if corrupt else 0)
+        return bytes(f)
+
+
+class FakeLMS4121R:
+    """The fake scanner. ``port`` 0 picks a free port (see :attr:`address`); ``control_port``
+    None opens no control channel, 0 any free port. ``rate_hz``: scan rate (600 native).
+    ``clock_start_us`` / ``counter_start``: device clock and counters at scan 0 (defaults wrap
+    the u32 clock after 30 s and the u16 counters after ~5 s at 600 Hz). ``cell``: a
+    cellcal.sim.SimCell (default paper_cell()). ``noise_mm``: uniform range noise, drawn for ``variants`` cached telegrams per pose from ``seed``."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 2112, *, control_port: int | None = None,
+                 rate_hz: float = 600.0, cell=None, T_base_tool=None,
+                 serial: str = "23450001", firmware: str = "1.5.0.0R", device_type: str = "LMS4121R-13000",
+                 clock_start_us: int = U32 - 30_000_000, counter_start: int = U16 - 3000,
+                 noise_mm: float = 0.0, variants: int = 4, seed: int = 0, dialect: str = "B"):
+        if not (math.isfinite(rate_hz) and 0 < rate_hz <= 2000):
+            raise ValueError(f"fake scanner: rate_hz {rate_hz} must be in (0, 2000]")
+        if dialect not in ("A", "B"):
+            raise ValueError(f"fake scanner: dialect {dialect!r} must be 'A' or 'B'")
+        self.host = host
+        self._port = int(port)
+        self._control_port = control_port
+        # Imported here so that the CLI can build its parser without loading the simulator.
+        from cellcal.sim import paper_cell, sample_tool_poses
+
+        self.rate_hz = float(rate_hz)
+        self.cell = cell if cell is not None else paper_cell()
+        self.serial = serial
+        self.firmware = firmware
+        self.device_type = device_type
+        self.clock_start_us = int(clock_start_us) % U32
+        self.counter_start = int(counter_start) % U16
+        self.noise_mm = float(noise_mm)
+        self.variants = max(1, int(variants))
+        self.seed = int(seed)
+        self.binary_enabled = dialect == "B"
+        if T_base_tool is None:
+            T_base_tool = sample_tool_poses(self.cell, 1, np.random.default_rng(7))[0]
+        self._pose = np.array(T_base_tool, dtype=float)
+        self.output_range = OutputRange(STEP, FIRST_ANGLE, 1250000)
+        self.scan_config = ScanDataConfig()
+        self.variables = dict(_PLAIN_VARIABLES)
+        self.measuring = True
+        self._lock = threading.RLock()
+        self._telegrams: _Telegrams | None = None
+        self._stop = threading.Event()
+        self._sessions: set[_Session] = set()
+        self._threads: list[threading.Thread] = []
+        self._listener: socket.socket | None = None
+        self._control: socket.socket | None = None
+        self.t0 = time.monotonic()
+        # faults
+        self._stall_until = 0.0
+        self.fragment = False
+        self._corrupt = 0
+        self._garbage = 0
+        self._fault_rng = np.random.default_rng(self.seed + 1)
+        self.telegrams_sent = 0
+        self.connections = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> FakeLMS4121R:
+        self._listener = self._listen(self._port)
+        self._threads.append(_spawn(self._accept_loop, "fake-lms-accept"))
+        if self._control_port is not None:
+            self._control = self._listen(int(self._control_port))
+            self._threads.append(_spawn(self._control_loop, "fake-lms-control"))
+        self.telegrams()  # encode before the first client needs it
+        return self
+
+    def _listen(self, port: int) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, port))
+        s.listen(8)
+        s.settimeout(0.2)
+        return s
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.host, self._listener.getsockname()[1]
+
+    @property
+    def control_address(self) -> tuple[str, int] | None:
+        return None if self._control is None else (self.host, self._control.getsockname()[1])
+
+    def stop(self) -> None:
+        """Close every connection and the listeners; joins the server threads."""
+        self._stop.set()
+        for s in list(self._sessions):
+            s.close()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        for sock in (self._listener, self._control):
+            if sock is not None:
+                sock.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # ------------------------------------------------------------------ device clock and scans
+
+    def scan_index(self, now: float | None = None) -> int:
+        """Index of the latest scan taken by ``now`` (host monotonic s)."""
+        now = time.monotonic() if now is None else now
+        return math.floor((now - self.t0) * self.rate_hz)
+
+    def scan_fields(self, k: int) -> tuple[int, int, int, int]:
+        """(telegram counter, scan counter, time since start-up us, time of transmission us) of scan k."""
+        counter = (self.counter_start + k) % U16
+        t_us = self.clock_start_us + round(k * 1e6 / self.rate_hz)
+        return counter, counter, t_us % U32, (t_us + 1500) % U32  # transmission 1.5 ms after the first shot
+
+    def set_pose(self, T_base_tool) -> None:
+        """Move the simulated flange: later scans see the cell from T_base_tool (4, 4, base frame, mm)."""
+        with self._lock:
+            self._pose = np.array(T_base_tool, dtype=float)
+            self._telegrams = None
+
+    def telegrams(self) -> _Telegrams:
+        with self._lock:
+            if self._telegrams is None:
+                self._telegrams = self._encode_telegrams()
+            return self._telegrams
+
+    def _beam_slice(self) -> slice:
+        r = self.output_range
+        i0 = max(0, math.ceil((r.start_angle - FIRST_ANGLE) / BEAM_PITCH - 1e-6))
+        i1 = min(N_BEAMS - 1, math.floor((r.stop_angle - FIRST_ANGLE) / BEAM_PITCH + 1e-6))
+        return slice(i0, i1 + 1)
+
+    def _encode_telegrams(self) -> _Telegrams:
+        from cellcal.sim import simulate_scan
+
+        rng = np.random.default_rng(self.seed)
+        sl = self._beam_slice()
+        start = round(FIRST_ANGLE + sl.start * BEAM_PITCH)
+        cfg = self.scan_config
+        frames = []
+        for _ in range(self.variants if self.noise_mm > 0 else 1):
+            sim = simulate_scan(self.cell, self._pose, rng if self.noise_mm > 0 else None, noise_mm=self.noise_mm)
+            ranges = sim.scan.ranges_mm[sl]
+            dist = Channel("DIST1", 0.1, 0.0, start, STEP, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
+            channels = [dist]
+            if cfg.remission:
+                cos = np.nan_to_num(sim.cos_incidence[sl], nan=0.0)
+                rssi = np.where(ranges > 0, 300.0 + 700.0 * np.abs(cos), 0.0)
+                channels.append(Channel("RSSI1", 1.0, 0.0, start, STEP, np.rint(rssi).astype(np.uint16)))
+            sd = ScanData(
+                version=1, device_number=1, serial_number=int(self.serial) if self.serial.isdigit() else 0,
+                scan_frequency=round(self.rate_hz * 100), measurement_frequency=8640, channels16=tuple(channels),
+                time=DeviceTime(1970, 1, 1, 0, 0, 0, 0) if cfg.time else None,
+            )
+            frames.append(encode_frame(b"sSN LMDscandata " + encode_scandata(sd)))
+        return _Telegrams(frames)
+
+    # ------------------------------------------------------------------ faults
+
+    def drop(self) -> None:
+        """Reset every client connection (the clients see the link drop)."""
+        for s in list(self._sessions):
+            s.close(reset=True)
+
+    def stall(self, seconds: float) -> None:
+        """Answer nothing and stream nothing for ``seconds``."""
+        self._stall_until = time.monotonic() + float(seconds)
+
+    @property
+    def stalled(self) -> bool:
+        return time.monotonic() < self._stall_until
+
+    def corrupt_checksum(self, count: int = 1) -> None:
+        """The next ``count`` scan telegrams go out with a wrong checksum."""
+        with self._lock:
+            self._corrupt += int(count)
+
+    def send_garbage(self, n_bytes: int = 64) -> None:
+        """``n_bytes`` random bytes go out before the next frame."""
+        with self._lock:
+            self._garbage += int(n_bytes)
+
+    def set_fragment(self, on: bool = True) -> None:
+        """Write every frame in random pieces (each its own send)."""
+        self.fragment = bool(on)
+
+    def _take_corrupt(self) -> bool:
+        with self._lock:
+            if self._corrupt > 0:
+                self._corrupt -= 1
+                return True
+            return False
+
+    def _take_garbage(self) -> bytes:
+        with self._lock:
+            n, self._garbage = self._garbage, 0
+            if not n:
+                return b""
+            g = self._fault_rng.integers(0, 256, n, dtype=np.uint8)
+            g[g == 2] = 0x55  # no accidental STX bytes: the garbage must not look like a frame start
+            return g.tobytes()
+
+    def _pieces(self, data: bytes) -> list[bytes]:
+        if not self.fragment or len(data) < 2:
+            return [data]
+        with self._lock:
+            cuts = np.sort(self._fault_rng.choice(np.arange(1, len(data)), size=min(len(data) - 1, 1 + len(data) // 512),
+                                                  replace=False))
+        return [data[a:b] for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(data)])]
+
+    # ------------------------------------------------------------------ servers
+
+    def _accept_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.connections += 1
+            s = _Session(self, conn)
+            self._sessions.add(s)
+            s.start()
+
+    def _control_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._control.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            _spawn(functools.partial(self._serve_control, conn), "fake-lms-control-conn")
+
+    def _serve_control(self, conn: socket.socket) -> None:
+        conn.settimeout(0.5)
+        buf = b""
+        with conn:
+            while not self._stop.is_set():
+                try:
+                    data = conn.recv(4096)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+                if not data:
+                    return
+                buf += data
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    conn.sendall((json.dumps(self.control(line)) + "\n").encode())
+
+    def control(self, line: bytes | str | dict) -> dict:
+        """Run one control command (a JSON object, see the module docstring); returns the reply."""
+        try:
+            msg = line if isinstance(line, dict) else json.loads(line)
+            cmd = msg["cmd"]
+            if cmd == "drop":
+                self.drop()
+            elif cmd == "stall":
+                self.stall(float(msg["seconds"]))
+            elif cmd == "fragment":
+                self.set_fragment(bool(msg.get("on", True)))
+            elif cmd == "corrupt":
+                self.corrupt_checksum(int(msg.get("count", 1)))
+            elif cmd == "garbage":
+                self.send_garbage(int(msg.get("bytes", 64)))
+            elif cmd == "pose":
+                self.set_pose(np.array(msg["T_base_tool"], dtype=float).reshape(4, 4))
+            elif cmd != "status":
+                return {"ok": False, "error": f"unknown command {cmd!r}"}
+            return {"ok": True, "scan_index": self.scan_index(), "telegrams_sent": self.telegrams_sent,
+                    "connections": self.connections, "clients": len(self._sessions)}
+        except (ValueError, KeyError, TypeError) as e:
+            return {"ok": False, "error": f"{type(e).__name__}: {e}"}
+
+
+def _spawn(fn, name: str) -> threading.Thread:
+    t = threading.Thread(target=fn, name=name, daemon=True)
+    t.start()
+    return t
+
+
+class _Session:
+    """One client connection: a reader thread that answers requests and, while subscribed,
+    a streaming thread."""
+
+    def __init__(self, dev: FakeLMS4121R, conn: socket.socket):
+        self.dev = dev
+        self.conn = conn
+        self.level = 0
+        self.subscribed = threading.Event()
+        self.closed = threading.Event()
+        self._send_lock = threading.Lock()
+        self._stream_thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        _spawn(self._read_loop, "fake-lms-session")
+
+    def close(self, reset: bool = False) -> None:
+        if self.closed.is_set():
+            return
+        self.closed.set()
+        self.subscribed.clear()
+        try:
+            if reset:
+                self.conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            else:
+                self.conn.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self.conn.close()
+        self.dev._sessions.discard(self)
+
+    def send(self, frame: bytes) -> None:
+        data = self.dev._take_garbage() + frame
+        with self._send_lock:
+            try:
+                for piece in self.dev._pieces(data):
+                    self.conn.sendall(piece)
+            except OSError:
+                self.close()
+
+    # ------------------------------------------------------------------ requests
+
+    def _read_loop(self) -> None:
+        self.conn.settimeout(0.2)
+        buf = bytearray()
+        while not self.closed.is_set() and not self.dev._stop.is_set():
+            try:
+                data = self.conn.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            if not data:
+                break
+            buf += data
+            for dialect, payload in _split_requests(buf):
+                if self.dev.stalled:
+                    continue  # a stalled device never answers
+                reply = self._answer(dialect, payload)
+                if reply is not None:
+                    self.send(reply)
+        self.close()
+
+    def _answer(self, dialect: str, payload: bytes) -> bytes | None:
+        if dialect == "A":
+            return self._answer_ascii(payload.decode("latin-1").split())
+        if not self.dev.binary_enabled:
+            return None  # a device set to CoLa-A ignores binary frames
+        try:
+            t = decode_telegram(payload)
+        except ProtocolError:
+            return encode_frame(Telegram.sfa(12).payload())
+        reply = self._handle(t)
+        return encode_frame(reply.payload()) if isinstance(reply, Telegram) else reply
+
+    def _answer_ascii(self, words: list[str]) -> bytes:
+        def ascii_frame(text: str) -> bytes:
+            return b"\x02" + text.encode("ascii") + b"\x03"
+
+        if words[:2] == ["sRN", "SCdevicestate"]:
+            return ascii_frame("sRA SCdevicestate 1")
+        if words[:2] == ["sMN", "SetAccessMode"] and len(words) == 4:
+            ok = _ascii_login_ok(words[2], words[3])
+            if ok:
+                self.level = int(words[2])
+            return ascii_frame(f"sAN SetAccessMode {1 if ok else 0}")
+        if words[:2] == ["sWN", "EIHstCola"] and len(words) == 3:
+            if self.level < 3:
+                return ascii_frame("sFA 1")
+            self.dev.binary_enabled = words[2] == "1"
+            return ascii_frame("sWA EIHstCola")
+        return ascii_frame("sFA 2" if words[:1] == ["sMN"] else "sFA C")
+
+    def _handle(self, t: Telegram):
+        if t.kind == "sRN":
+            return self._read(t.name)
+        if t.kind == "sWN":
+            return self._write(t.name, t.args)
+        if t.kind == "sMN":
+            return self._method(t.name, t.args)
+        if t.kind == "sEN":
+            if t.name != "LMDscandata":
+                return Telegram.sfa(15)
+            if t.args not in (b"\x00", b"\x01"):
+                return Telegram.sfa(5)
+            if t.args == b"\x01":
+                self._subscribe()
+            else:
+                self.subscribed.clear()
+            return Telegram("sEA", "LMDscandata", t.args)
+        return Telegram.sfa(12)  # a device never takes replies as requests
+
+    def _read(self, name: str):
+        dev = self.dev
+        if name == "LMDscandata":
+            k = dev.scan_index()
+            return dev.telegrams().frame(k, dev.scan_fields(k), kind=b"sRA")
+        values = {
+            "SCdevicestate": lambda: b"\x01",
+            "FirmwareVersion": lambda: encode_flexstring(dev.firmware),
+            "DeviceIdent": lambda: encode_flexstring(dev.device_type) + encode_flexstring(dev.firmware),
+            "SerialNumber": lambda: encode_flexstring(dev.serial),
+            "LocationName": lambda: encode_flexstring("not defined"),
+            "ODoprh": lambda: struct.pack(">I", 12345),
+            "ODpwrc": lambda: struct.pack(">I", 42),
+            "LMPoutputRange": lambda: encode_output_range([dev.output_range]),
+            "LMDscandatacfg": lambda: dev.scan_config.encode(),
+            "LMPscancfg": lambda: struct.pack(">IHIii", round(dev.rate_hz * 100), 1, STEP, FIRST_ANGLE, 1250000),
+        }
+        if name in values:
+            return Telegram("sRA", name, values[name]())
+        if name in dev.variables:
+            return Telegram("sRA", name, dev.variables[name])
+        return Telegram.sfa(3)
+
+    def _write(self, name: str, args: bytes) -> Telegram:
+        dev = self.dev
+        if name not in ("LMPoutputRange", "LMDscandatacfg") and name not in dev.variables:
+            return Telegram.sfa(3)
+        if self.level < 3:
+            return Telegram.sfa(1)
+        try:
+            if name == "LMPoutputRange":
+                sectors = decode_output_range(args)
+                if len(sectors) != 1:
+                    return Telegram.sfa(4)
+                r = sectors[0]
+                if r.resolution != STEP or not FIRST_ANGLE <= r.start_angle < r.stop_angle <= 1250000:
+                    return Telegram.sfa(4)
+                with dev._lock:
+                    dev.output_range = r
+                    dev._telegrams = None
+            elif name == "LMDscandatacfg":
+                cfg = ScanDataConfig.decode(args)
+                if cfg.output_interval < 1:
+                    return Telegram.sfa(4)
+                with dev._lock:
+                    dev.scan_config = cfg
+                    dev._telegrams = None
+            else:
+                if len(args) == 0:
+                    return Telegram.sfa(5)
+                dev.variables[name] = args
+        except ProtocolError:
+            return Telegram.sfa(5)
+        return Telegram("sWA", name)
+
+    def _method(self, name: str, args: bytes) -> Telegram:
+        dev = self.dev
+        if name == "SetAccessMode":
+            ok = len(args) == 5 and PASSWORD_HASH.get(args[0]) == int.from_bytes(args[1:5], "big")
+            if ok:
+                self.level = args[0]
+            return Telegram("sAN", name, b"\x01" if ok else b"\x00")
+        if name not in _LOGIN_METHODS:
+            return Telegram.sfa(2)
+        if self.level < 3:
+            return Telegram.sfa(1)
+        if name == "LMCstartmeas":
+            dev.measuring = True
+        elif name in ("LMCstopmeas", "LMCstandby"):
+            dev.measuring = False
+        elif name == "Run":
+            self.level = 0  # Run logs off
+        return Telegram("sAN", name, _LOGIN_METHODS[name])
+
+    # ------------------------------------------------------------------ streaming
+
+    def _subscribe(self) -> None:
+        self.subscribed.set()
+        if self._stream_thread is None or not self._stream_thread.is_alive():
+            self._stream_thread = _spawn(self._stream_loop, "fake-lms-stream")
+
+    def _stream_loop(self) -> None:
+        dev = self.dev
+        period = 1.0 / dev.rate_hz
+        next_k = dev.scan_index() + 1
+        max_batch = max(1, int(dev.rate_hz * 0.5))  # further behind than 0.5 s: the device drops scans
+        while self.subscribed.is_set() and not self.closed.is_set():
+            wait = dev.t0 + next_k * period - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            now_k = dev.scan_index()
+            if dev.stalled or not dev.measuring:
+                next_k = now_k + 1
+                continue
+            if now_k - next_k >= max_batch:
+                next_k = now_k - max_batch + 1
+            tel = dev.telegrams()
+            interval = max(1, dev.scan_config.output_interval)
+            parts = []
+            for k in range(next_k, now_k + 1):
+                if k % interval == 0:
+                    parts.append(tel.frame(k, dev.scan_fields(k), corrupt=dev._take_corrupt()))
+            next_k = now_k + 1
+            if parts and self.subscribed.is_set():
+                if dev.fragment or dev._garbage:
+                    for p in parts:
+                        self.send(p)
+                else:
+                    self.send(b"".join(parts))
+                dev.telegrams_sent += len(parts)
+
+
+def _ascii_login_ok(level: str, password: str) -> bool:
+    try:
+        return PASSWORD_HASH.get(int(level)) == int(password, 16)
+    except ValueError:
+        return False
+
+
+def _split_requests(buf: bytearray):
+    """Cut whole requests off the front of ``buf``: yields ("B", payload) for a CoLa-B frame with
+    a good checksum, ("A", text bytes) for a CoLa-A ``02 ... 03`` telegram. Bytes that start
+    neither are dropped; an incomplete request stays in ``buf``."""
+    while buf:
+        if buf[0] != 0x02:
+            i = buf.find(b"\x02")
+            del buf[: len(buf) if i < 0 else i]
+            continue
+        if len(buf) < 4 and STX.startswith(bytes(buf)):
+            return  # perhaps the start of an STX
+        if buf[:4] == STX:
+            if len(buf) < 9:
+                return
+            n = int.from_bytes(buf[4:8], "big")
+            if n == 0 or n > 65536:
+                del buf[:1]
+                continue
+            if len(buf) < n + 9:
+                return
+            payload = bytes(buf[8 : 8 + n])
+            if checksum(payload) != buf[8 + n]:
+                del buf[:1]
+                continue
+            del buf[: n + 9]
+            yield "B", payload
+        if buf[1:2] == b"\x02":
+            del buf[:1]  # a lone 02 before another frame start
+            continue
+        j = buf.find(b"\x03")
+        if j < 0:
+            if len(buf) > 4096:
+                del buf[:1]
+                continue
+            return
+        text = bytes(buf[1:j])
+        del buf[: j + 1]
+        yield "A", text
+
+
+# ---------------------------------------------------------------------- process entry point
+
+
+def build_arg_parser(prog: str = "python -m drivers.sim.scanner") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description="A fake SICK LMS4121R speaking CoLa-B on loopback.")
+    add_arguments(p)
+    return p
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=2112, help="CoLa-B port (default 2112; 0 = any free port)")
+    p.add_argument("--control-port", type=int, default=0,
+                   help="JSON fault-control port (default 0 = any free port; -1 = none)")
+    p.add_argument("--rate-hz", type=float, default=600.0, help="scan rate (default 600, the device's)")
+    p.add_argument("--noise-mm", type=float, default=0.0, help="uniform range noise, mm (default 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clock-start-us", type=int, default=U32 - 30_000_000,
+                   help="device clock (u32 us) at the first scan (default: wraps 30 s after start)")
+    p.add_argument("--counter-start", type=int, default=U16 - 3000,
+                   help="scan and telegram counter (u16) at the first scan (default: wraps 5 s after start)")
+    p.add_argument("--dialect", choices=("A", "B"), default="B", help="B (default) or A: factory CoLa-A")
+
+
+def serve(a, out=sys.stdout) -> int:
+    """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    fake = FakeLMS4121R(a.host, a.port, control_port=None if a.control_port < 0 else a.control_port,
+                        rate_hz=a.rate_hz, noise_mm=a.noise_mm, seed=a.seed, dialect=a.dialect,
+                        clock_start_us=a.clock_start_us, counter_start=a.counter_start)
+    fake.start()
+    host, port = fake.address
+    ctl = fake.control_address
+    print(f"scanner {host}:{port} control " + (f"{ctl[0]}:{ctl[1]}" if ctl else "none"), file=out)
+    print("ready", file=out, flush=True)
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        fake.stop()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return serve(build_arg_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

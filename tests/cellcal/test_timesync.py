@@ -1,0 +1,131 @@
+"""ClockMap against synthetic clocks: drift, positive random delays, bursts, counter wraps."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cellcal.errors import CalibrationError
+from cellcal.timesync import ClockMap, unwrap_counter
+
+WRAP = 1 << 32
+
+
+def synthetic(rng, *, seconds=20.0, rate_hz=600.0, drift_ppm=50.0, start_us=0, offset_s=1000.0,
+              delay_s=0.5e-3, burst_every=0):
+    """(device_us raw u32 (n,), host receive s (n,), true host s at each stamp (n,)).
+
+    The device counts ``1 + drift`` slower than the host: host = offset + device_s * (1 + drift).
+    Delays: 50 us floor + exponential(delay_s); every ``burst_every``-th sample a 30 ms stall.
+    """
+    n = int(seconds * rate_hz)
+    dev_true_us = start_us + np.arange(n) * (1e6 / rate_hz) + rng.normal(0, 200, n)  # +-200 us tick jitter
+    dev_us = np.rint(dev_true_us).astype(np.int64)
+    host_true = offset_s + (dev_us - start_us) * 1e-6 * (1 + drift_ppm * 1e-6)
+    delay = 50e-6 + rng.exponential(delay_s, n)
+    if burst_every:
+        delay[::burst_every] += 30e-3
+    return dev_us % WRAP, host_true + delay, host_true
+
+
+def feed(cm, dev, host):
+    for d, h in zip(dev.tolist(), host.tolist()):
+        cm.update(d, h)
+
+
+def test_unwrap_counter_forward_back_and_wrap():
+    assert unwrap_counter(WRAP - 10, 5) == WRAP + 5  # forward across the wrap
+    assert unwrap_counter(100, 90) == 90  # small step back stays back
+    assert unwrap_counter(WRAP + 5, WRAP - 10) == WRAP - 10  # back across the wrap
+    assert unwrap_counter(65530, 4, bits=16) == 65540
+
+
+@pytest.mark.parametrize("drift_ppm", [50.0, -50.0])
+def test_drift_and_mapping_with_random_delays(drift_ppm):
+    rng = np.random.default_rng(1)
+    dev, host, truth = synthetic(rng, drift_ppm=drift_ppm, burst_every=97)
+    cm = ClockMap()
+    feed(cm, dev, host)
+    assert cm.ready
+    # drift within 3 ppm of the truth (window 20 s, envelope noise ~ tens of us)
+    assert abs(cm.drift_ppm - drift_ppm) < 3.0, cm.drift_ppm
+    err = np.array([cm.to_host(d) for d in dev[-600:].tolist()]) - truth[-600:]
+    # mapped stamps within 0.2 ms of the true host time (mean delay is 0.55 ms, bursts 30 ms)
+    assert np.max(np.abs(err)) < 0.2e-3, np.max(np.abs(err))
+    # the mapping is far better than the raw receive stamps
+    assert np.mean(np.abs(err)) < 0.5 * np.mean(host[-600:] - truth[-600:])
+
+
+def test_offset_is_host_minus_device_at_latest_sample():
+    rng = np.random.default_rng(2)
+    dev, host, truth = synthetic(rng, seconds=6.0, start_us=123_456_789)
+    cm = ClockMap()
+    feed(cm, dev, host)
+    expected = truth[-1] - dev[-1] * 1e-6
+    assert abs(cm.offset_s - expected) < 0.2e-3  # s
+
+
+def test_counter_wrap_inside_the_stream():
+    rng = np.random.default_rng(3)
+    start = WRAP - 5_000_000  # the u32 counter wraps 5 s into the 20 s stream
+    dev, host, truth = synthetic(rng, start_us=start, drift_ppm=50.0)
+    assert np.any(np.diff(dev) < 0), "the synthetic stream must contain a wrap"
+    cm = ClockMap()
+    feed(cm, dev, host)
+    assert cm.resets == 0
+    assert abs(cm.drift_ppm - 50.0) < 3.0  # ppm
+    i = np.arange(len(dev) - 600, len(dev))
+    err = np.array([cm.to_host(d) for d in dev[i].tolist()]) - truth[i]
+    assert np.max(np.abs(err)) < 0.2e-3  # s, after the wrap
+
+
+def test_before_ready_uses_the_smallest_residual():
+    cm = ClockMap(min_span_s=2.0)
+    cm.update(1_000_000, 50.010)  # 10 ms delay
+    cm.update(1_001_000, 50.002)  # 1 ms delay: the envelope
+    assert not cm.ready
+    assert cm.drift_ppm == 0.0
+    # host = device + 49.001 at the best sample, so device 1 002 000 us maps to 50.003 s
+    assert cm.to_host(1_002_000) == pytest.approx(50.003, abs=1e-9)
+
+
+def test_device_clock_jump_restarts_the_estimate():
+    rng = np.random.default_rng(4)
+    dev, host, _ = synthetic(rng, seconds=4.0)
+    cm = ClockMap()
+    feed(cm, dev, host)
+    # device rebooted: its clock restarts near 0 while host time goes on (a 'negative delay')
+    cm.update(1000, host[-1] + 0.01)
+    cm.update(2667, host[-1] + 0.01 + 1667e-6)
+    assert cm.resets == 1
+    assert cm.samples == 2
+    assert cm.to_host(2667) == pytest.approx(host[-1] + 0.01 + 1667e-6, abs=1e-6)
+
+
+def test_bad_input_raises_naming_the_sample():
+    cm = ClockMap()
+    with pytest.raises(CalibrationError, match="sample 0: host_s nan"):
+        cm.update(0, math.nan)
+    with pytest.raises(CalibrationError, match="32-bit"):
+        cm.update(WRAP, 1.0)
+    with pytest.raises(CalibrationError, match="no samples"):
+        cm.to_host(0)
+    with pytest.raises(CalibrationError, match="window_bins"):
+        ClockMap(window_bins=1)
+
+
+def test_forward_clock_jump_restarts_the_estimate():
+    rng = np.random.default_rng(5)
+    dev, host, _ = synthetic(rng, seconds=4.0)
+    cm = ClockMap(reset_s=1.0)
+    feed(cm, dev, host)
+    # the device clock leaps 10 s ahead while host time moves 2 ms: a delay of -10 s is impossible
+    jumped = (int(dev[-1]) + 10_000_000) % WRAP
+    cm.update(jumped, host[-1] + 0.002)
+    assert cm.resets == 1 and cm.samples == 1
+    assert cm.to_host(jumped) == pytest.approx(host[-1] + 0.002, abs=1e-9)
+    # a large but possible delay (a 0.9 s stall) does not reset
+    cm2 = ClockMap(reset_s=1.0)
+    feed(cm2, dev, host)
+    cm2.update(int(dev[-1]) + 1667, host[-1] + 0.9)
+    assert cm2.resets == 0

@@ -1,0 +1,280 @@
+"""The fake LMS4121R at the byte level: a raw client built from the codec speaks to it."""
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cellcal.sim import paper_cell, simulate_scan
+from drivers.errors import SopasError
+from drivers.sick.codec import (
+    FrameDecoder,
+    OutputRange,
+    ScanData,
+    ScanDataConfig,
+    Telegram,
+    access_mode_args,
+    check_reply,
+    decode_scandata,
+    decode_telegram,
+    encode_command,
+    encode_output_range,
+    unwrap_array,
+)
+from drivers.sim.scanner import FakeLMS4121R, _split_requests
+
+STARTUP = Path(__file__).resolve().parents[1] / "data" / "sick" / "sick_scan_xd_lms4xxx_startup.jsonl"
+
+
+class RawClient:
+    """A bare CoLa-B client: frames out, telegrams (and scans) back."""
+
+    def __init__(self, address):
+        self.sock = socket.create_connection(address, timeout=2.0)
+        self.dec = FrameDecoder()
+        self.scans: list[ScanData] = []
+        self.frames: list[bytes] = []
+
+    def close(self):
+        self.sock.close()
+
+    def send_raw(self, data: bytes):
+        self.sock.sendall(data)
+
+    def pump(self, timeout_s: float) -> list[Telegram]:
+        """Telegrams (not scans) received within ``timeout_s``; scans go to self.scans."""
+        self.sock.settimeout(timeout_s)
+        try:
+            data = self.sock.recv(1 << 18)
+        except TimeoutError:
+            return []
+        if not data:
+            raise ConnectionError("closed by the fake")
+        out = []
+        for payload in self.dec.feed(data):
+            self.frames.append(payload)
+            t = decode_telegram(payload)
+            if t.kind == "sSN" and t.name == "LMDscandata":
+                self.scans.append(decode_scandata(t.args))
+            else:
+                out.append(t)
+        return out
+
+    def reply(self, timeout_s: float = 2.0) -> Telegram:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            got = self.pump(max(0.01, end - time.monotonic()))
+            if got:
+                assert len(got) == 1, got
+                return got[0]
+        raise TimeoutError("no reply")
+
+    def ask(self, kind: str, name: str, args: bytes = b"") -> Telegram:
+        self.send_raw(encode_command(kind, name, args))
+        return self.reply()
+
+    def scans_for(self, seconds: float) -> list[ScanData]:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.pump(0.05)
+        return self.scans
+
+
+@pytest.fixture
+def fake():
+    with FakeLMS4121R(port=0, control_port=0) as f:
+        yield f
+
+
+@pytest.fixture
+def client(fake):
+    c = RawClient(fake.address)
+    yield c
+    c.close()
+
+
+def login(c: RawClient):
+    check_reply(Telegram("sMN", "SetAccessMode", access_mode_args(3)), c.ask("sMN", "SetAccessMode", access_mode_args(3)))
+
+
+def test_answers_the_sick_scan_xd_startup_sequence(client):
+    lines = [json.loads(line) for line in STARTUP.read_text().splitlines() if line.strip()]
+    assert len(lines) == 16
+    replies = []
+    for rec in lines:
+        frame = bytes.fromhex(rec["hex"])
+        req = decode_telegram(frame[8:-1])
+        client.send_raw(frame)
+        r = client.reply()
+        check_reply(req, r)  # right kind and name, success status (SetAccessMode 1, LMCstartmeas 0, Run 1)
+        replies.append((req, r))
+    by_name = {req.name: r for req, r in replies}
+    assert by_name["SCdevicestate"].args == b"\x01"  # ready
+    sent_cfg = next(req for req, _ in replies if req.kind == "sWN" and req.name == "LMDscandatacfg")
+    assert by_name["LMDscandatacfg"].args == sent_cfg.args  # read back what was written
+    sent_range = next(req for req, _ in replies if req.kind == "sWN" and req.name == "LMPoutputRange")
+    assert by_name["LMPoutputRange"].args == sent_range.args
+    assert replies[-1][1] == Telegram("sEA", "LMDscandata", b"\x01")
+    scans = client.scans_for(0.3)
+    assert len(scans) > 100  # 0.3 s at 600 Hz = 180
+
+
+def test_scan_telegram_layout(client):
+    client.ask("sEN", "LMDscandata", b"\x01")
+    client.scans_for(0.1)
+    payload = next(p for p in client.frames if p.startswith(b"sSN LMDscandata "))
+    assert len(payload) == 0x0D9D  # 3485 bytes: DIST1 + RSSI1, 841 points, time block (sick.md 6)
+    sd = client.scans[0]
+    dist = sd.dist()
+    assert (dist.name, dist.start_angle, dist.step, dist.data.size) == ("DIST1", 550000, 833, 841)
+    assert payload[16 + 38 + 2 + 5 : 16 + 38 + 2 + 9] == bytes.fromhex("3DCCCCCD")  # scale 0.1 as float32
+    assert sd.channel("RSSI1") is not None and sd.channel("RSSI1").data.size == 841
+    assert sd.scan_frequency == 60000 and sd.time is not None
+    # ranges are the ray-cast cell, in tenths of a millimetre
+    fake_pose_scan = simulate_scan(paper_cell(), _default_pose(), None).scan.ranges_mm
+    assert np.max(np.abs(sd.ranges_mm() - fake_pose_scan)) <= 0.05 + 1e-9
+
+
+def _default_pose():
+    from cellcal.sim import sample_tool_poses
+
+    return sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]
+
+
+def test_counters_and_clock_advance_and_wrap():
+    with FakeLMS4121R(port=0, clock_start_us=(1 << 32) - 200_000, counter_start=65536 - 100) as fake:
+        c = RawClient(fake.address)
+        c.ask("sEN", "LMDscandata", b"\x01")
+        scans = c.scans_for(0.6)
+        c.close()
+    raw_counter = np.array([s.scan_counter for s in scans])
+    raw_t = np.array([s.time_since_startup_us for s in scans])
+    assert np.any(np.diff(raw_counter) < 0) and np.any(np.diff(raw_t) < 0)  # both wrapped
+    assert np.all(np.diff(unwrap_array(raw_counter, 16)) == 1)
+    assert np.all(np.array([s.telegram_counter for s in scans]) == raw_counter)
+    dt = np.diff(unwrap_array(raw_t, 32))
+    assert set(dt.tolist()) <= {1666, 1667}  # us: the 600 Hz period
+    tx = unwrap_array([s.time_of_transmission_us for s in scans], 32) - unwrap_array(raw_t, 32)
+    assert np.all(tx == 1500)  # us between first shot and transmission
+
+
+def test_login_and_access_levels(client):
+    assert client.ask("sWN", "LMPoutputRange", encode_output_range([OutputRange(833, 550000, 1250000)])).error_code == 1
+    assert client.ask("sMN", "LMCstartmeas").error_code == 1
+    wrong = client.ask("sMN", "SetAccessMode", access_mode_args(3, 0xDEADBEEF))
+    assert wrong == Telegram("sAN", "SetAccessMode", b"\x00")
+    login(client)
+    assert client.ask("sWN", "LMPoutputRange", encode_output_range([OutputRange(833, 550000, 1250000)])).kind == "sWA"
+    assert client.ask("sMN", "Run") == Telegram("sAN", "Run", b"\x01")
+    # Run logged off: writes are refused again
+    assert client.ask("sWN", "LMDscandatacfg", ScanDataConfig().encode()).error_code == 1
+
+
+def test_unknown_commands_get_sfa(client):
+    assert client.ask("sRN", "NoSuchVariable").error_code == 3
+    assert client.ask("sWN", "NoSuchVariable", b"\x01").error_code == 3
+    assert client.ask("sMN", "NoSuchMethod").error_code == 2
+    assert client.ask("sEN", "NoSuchEvent", b"\x01").error_code == 15
+    with pytest.raises(SopasError):
+        check_reply("NoSuchMethod", client.ask("sMN", "NoSuchMethod"))
+
+
+def test_identity_and_poll(fake, client):
+    from drivers.sick.codec import decode_flexstring
+
+    assert decode_flexstring(client.ask("sRN", "SerialNumber").args)[0] == "23450001"
+    name, _ = decode_flexstring(client.ask("sRN", "DeviceIdent").args)
+    assert name == "LMS4121R-13000"
+    assert decode_flexstring(client.ask("sRN", "FirmwareVersion").args)[0] == fake.firmware
+    k_before = fake.scan_index()
+    r = client.ask("sRN", "LMDscandata")
+    assert r.kind == "sRA"
+    sd = decode_scandata(r.args)
+    k_after = fake.scan_index()
+    # the polled scan is the latest one taken
+    assert any(sd.scan_counter == (fake.counter_start + k) % 65536 for k in range(k_before, k_after + 1))
+
+
+def test_output_range_and_scandatacfg_shape_the_telegram(client):
+    login(client)
+    assert client.ask("sWN", "LMPoutputRange", encode_output_range([OutputRange(833, 600000, 1200000)])).kind == "sWA"
+    cfg = ScanDataConfig(remission=0, time=0)
+    assert client.ask("sWN", "LMDscandatacfg", cfg.encode()).kind == "sWA"
+    assert client.ask("sWN", "LMPoutputRange", encode_output_range([OutputRange(833, 500000, 1200000)])).error_code == 4
+    sd = decode_scandata(client.ask("sRN", "LMDscandata").args)
+    d = sd.dist()
+    # beams 60..780 of 841 lie in [60, 120] deg: 55 + 60/12 = 60, 55 + 780/12 = 120
+    assert (d.start_angle, d.data.size) == (600000, 721)
+    assert sd.channel("RSSI1") is None and sd.time is None
+
+
+def test_faults_garbage_corrupt_fragment(fake, client):
+    client.ask("sEN", "LMDscandata", b"\x01")
+    client.scans_for(0.1)
+    fake.send_garbage(300)
+    fake.corrupt_checksum(2)
+    fake.set_fragment(True)
+    n0 = len(client.scans)
+    scans = client.scans_for(0.4)
+    assert client.dec.bad_checksum == 2
+    assert client.dec.garbage_bytes >= 300
+    c = unwrap_array([s.scan_counter for s in scans], 16)
+    assert len(scans) - n0 > 150  # the stream goes on (0.4 s at 600 Hz = 240)
+    assert int(c[-1] - c[0] + 1 - len(c)) == 2  # only the two corrupted telegrams are missing
+
+
+def test_fault_stall_and_drop(fake, client):
+    fake.stall(0.6)
+    client.send_raw(encode_command("sRN", "SerialNumber"))
+    assert client.pump(0.4) == []  # a stalled device answers nothing
+    time.sleep(0.3)
+    assert client.ask("sRN", "SerialNumber").kind == "sRA"  # alive again after the stall
+    fake.drop()
+    with pytest.raises((ConnectionError, OSError)):
+        for _ in range(10):
+            client.pump(0.2)
+
+
+def test_control_channel(fake):
+    with socket.create_connection(fake.control_address, timeout=2.0) as s:
+        f = s.makefile("rw")
+        for cmd, ok in (({"cmd": "status"}, True), ({"cmd": "fragment", "on": False}, True),
+                        ({"cmd": "pose", "T_base_tool": np.eye(4).tolist()}, True), ({"cmd": "explode"}, False)):
+            f.write(json.dumps(cmd) + "\n")
+            f.flush()
+            assert json.loads(f.readline())["ok"] is ok
+    assert np.array_equal(fake._pose, np.eye(4))
+
+
+def test_cola_a_dialect_switch():
+    with FakeLMS4121R(port=0, dialect="A") as fake:
+        c = RawClient(fake.address)
+        c.send_raw(encode_command("sRN", "SCdevicestate"))
+        c.sock.settimeout(0.3)
+        with pytest.raises(socket.timeout):
+            c.sock.recv(100)  # binary is ignored in CoLa-A mode
+        c.send_raw(b"\x02sRN SCdevicestate\x03")
+        assert c.sock.recv(100) == b"\x02sRA SCdevicestate 1\x03"
+        c.send_raw(b"\x02sWN EIHstCola 1\x03")
+        assert c.sock.recv(100) == b"\x02sFA 1\x03"  # needs a login
+        c.send_raw(b"\x02sMN SetAccessMode 3 F4724744\x03")
+        assert c.sock.recv(100) == b"\x02sAN SetAccessMode 1\x03"
+        c.send_raw(b"\x02sWN EIHstCola 1\x03")
+        assert c.sock.recv(100) == b"\x02sWA EIHstCola\x03"
+        assert c.ask("sRN", "SCdevicestate").args == b"\x01"  # now CoLa-B
+        c.close()
+
+
+def test_request_splitter_handles_fragments_and_junk():
+    frame = encode_command("sRN", "SCdevicestate")
+    stream = b"junk" + frame + b"\x02sRN X\x03" + frame[:5]
+    buf = bytearray()
+    got = []
+    for i in range(len(stream)):  # one byte at a time
+        buf += stream[i : i + 1]
+        got += list(_split_requests(buf))
+    assert got == [("B", frame[8:-1]), ("A", b"sRN X")]
+    assert bytes(buf) == frame[:5]  # the incomplete frame waits for its rest

@@ -1,0 +1,334 @@
+"""SickLMS4000 against the fake LMS4121R (drivers/sim/scanner.py).
+
+The acceptance tests (10 s of 600 Hz streaming, a link drop) run the fake as its own process,
+as the cell would; the fault tests that need a private fake (stall, CoLa-A, wrong password)
+run one in a thread of this process.
+"""
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cellcal.sim import paper_cell, simulate_scan
+from drivers.base import ScannerState
+from drivers.errors import (
+    DeviceFault,
+    DeviceStateError,
+    DriverConnectionError,
+    DriverTimeout,
+    ProtocolError,
+    SopasError,
+)
+from drivers.sick.codec import unwrap_array
+from drivers.sick.device import SickLMS4000
+from drivers.sim.scanner import FakeLMS4121R
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class FakeProcess:
+    """`python -m drivers.sim.scanner` on a free loopback port, with its control channel."""
+
+    def __init__(self):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "drivers.sim.scanner", "--host", "127.0.0.1", "--port", "0", "--control-port", "0",
+             # the u32 microsecond clock wraps 8 s and the u16 counters 3.3 s after start: inside the stream
+             "--clock-start-us", str((1 << 32) - 8_000_000), "--counter-start", str(65536 - 2000)],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        first = self.proc.stdout.readline().split()  # scanner H:P control H:P
+        assert self.proc.stdout.readline().strip() == "ready"
+        self.port = int(first[1].rsplit(":", 1)[1])
+        self.control_port = int(first[3].rsplit(":", 1)[1])
+
+    def control(self, **cmd) -> dict:
+        with socket.create_connection(("127.0.0.1", self.control_port), timeout=2.0) as s:
+            s.sendall((json.dumps(cmd) + "\n").encode())
+            return json.loads(s.makefile().readline())
+
+    def stop(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=5.0)
+
+
+@pytest.fixture(scope="module")
+def fake_proc():
+    fp = FakeProcess()
+    yield fp
+    if fp.proc.poll() is None:
+        fp.stop()
+
+
+@pytest.fixture
+def fake():
+    with FakeLMS4121R(port=0, control_port=None) as f:
+        yield f
+
+
+def counters(scans) -> np.ndarray:
+    return unwrap_array([s.scan_counter for s in scans], 16)
+
+
+def collect(dev, seconds, poll_s=0.05):
+    """Everything streamed for ``seconds``, taken every ``poll_s``; (scans, dropped)."""
+    scans, dropped = [], 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        time.sleep(poll_s)
+        b = dev.latest()
+        scans += b.scans
+        dropped += b.dropped
+    return scans, dropped
+
+
+def segments(c: np.ndarray) -> list[np.ndarray]:
+    """Split unwrapped counters at every step that is not +1."""
+    cut = np.flatnonzero(np.diff(c) != 1) + 1
+    return np.split(c, cut)
+
+
+def test_process_prints_ready_and_stops_on_sigterm(fake_proc):
+    assert fake_proc.control(cmd="status")["ok"] is True
+    # the module fixture stops it at the end; here a second, short-lived one
+    fp = FakeProcess()
+    assert fp.stop() == 0
+
+
+def test_login_info_and_poll(fake_proc):
+    with SickLMS4000("127.0.0.1", fake_proc.port, timeout_s=2.0) as dev:
+        assert dev.state is ScannerState.CONNECTED
+        info = dev.info()
+        assert info.identity.startswith("LMS4121R")
+        assert info.serial == "23450001"
+        assert info.firmware
+        s = dev.poll(timeout_s=2.0)
+        assert s.scan.n_beams == 841
+        assert np.degrees(s.scan.start_angle_rad) == pytest.approx(55.0, abs=1e-9)
+        assert np.degrees(s.scan.step_rad) == pytest.approx(1 / 12, abs=1e-12)
+        # ranges are the ray-cast cell seen from the fake's default pose, in tenths of mm
+        assert 100 < int((s.scan.ranges_mm > 0).sum()) < 841
+        assert s.scan.rssi is not None and np.all(s.scan.rssi[s.scan.ranges_mm == 0] == 0)
+        assert abs(s.scan_stamp_s - time.time()) < 0.5  # s: mapped to host wall time
+    assert dev.state is ScannerState.DISCONNECTED
+    dev.close()  # a second close is harmless
+
+
+def test_unknown_command_is_a_sopas_error(fake_proc):
+    with SickLMS4000("127.0.0.1", fake_proc.port, timeout_s=2.0) as dev:
+        with pytest.raises(SopasError) as e:
+            dev.request("sRN", "NoSuchVariable")
+        assert e.value.code == 3 and "NoSuchVariable" in str(e.value)
+        with pytest.raises(SopasError) as e:
+            dev.request("sMN", "NoSuchMethod")
+        assert e.value.code == 2
+        # the session survives an sFA
+        assert dev.request("sRN", "LocationName").kind == "sRA"
+
+
+def test_stream_10s_at_600hz_no_scan_lost_or_duplicated(fake_proc):
+    dev = SickLMS4000("127.0.0.1", fake_proc.port, timeout_s=2.0)
+    with dev:
+        dev.start()
+        assert dev.state is ScannerState.STREAMING
+        t0 = time.monotonic()
+        scans, dropped = collect(dev, 10.0)
+        elapsed = time.monotonic() - t0
+        dev.stop()
+    c = counters(scans)
+    rate = len(scans) / elapsed
+    print(f"\nstream: {len(scans)} scans in {elapsed:.2f} s = {rate:.1f} Hz, dropped {dropped}, "
+          f"bad frames {dev.bad_frames}, link drops {dev.link_drops}, drift {dev.clock.drift_ppm:.2f} ppm")
+    assert dropped == 0 and dev.dropped_total == 0
+    assert dev.link_drops == 0 and dev.bad_frames == 0
+    assert np.all(np.diff(c) == 1), "scan counters must be contiguous (no loss, no duplicate)"
+    assert np.any(np.diff([s.scan_counter for s in scans]) < 0), "the u16 counters wrap inside the stream"
+    assert np.any(np.diff([s.time_since_startup_us for s in scans]) < 0), "the u32 clock wraps inside the stream"
+    assert 0.9 * 600 < rate < 1.1 * 600  # Hz: the fake keeps the device's 600 Hz schedule (loose: CI is shared)
+    stamps = np.array([s.scan_stamp_s for s in scans])
+    recv = np.array([s.receive_stamp_s for s in scans])
+    # once the clock map has a few seconds of envelope (the second half of the stream), the
+    # scan stamps advance by the scan period (1/600 s) to within 0.2 ms
+    half = len(stamps) // 2
+    assert np.max(np.abs(np.diff(stamps[half:]) - 1 / 600)) < 0.2e-3
+    # a scan is received after it was taken, by its 1.5 ms transmission delay plus transport
+    lag = recv - stamps
+    assert np.all(lag > 0) and np.median(lag) < 20e-3
+
+
+def test_link_drop_in_the_middle_is_recovered(fake_proc):
+    dev = SickLMS4000("127.0.0.1", fake_proc.port, timeout_s=2.0)
+    with dev:
+        dev.start()
+        before, d1 = collect(dev, 2.0)
+        assert fake_proc.control(cmd="drop")["ok"]
+        after, d2 = collect(dev, 2.0)
+        assert dev.state is ScannerState.STREAMING
+    assert d1 == d2 == 0
+    assert dev.link_drops == 1 and dev.reconnects == 1
+    c = counters(before + after)
+    segs = segments(c)
+    assert 1 <= len(segs) <= 2  # contiguous before the drop and after it
+    assert np.all(np.diff(c) >= 1)  # never a duplicate or a step back
+    # the stream resumed: most of the 2 s after the drop arrived (>= 1.5 s at 600 Hz)
+    assert len(after) > 900
+    # at most 0.5 s of scans lost while reconnecting
+    assert c[-1] - c[0] + 1 - len(c) < 300
+
+
+def test_slow_consumer_gets_latest_scans_and_a_drop_count(fake):
+    dev = SickLMS4000(*fake.address, timeout_s=2.0, buffer_size=50)
+    with dev:
+        dev.start()
+        time.sleep(0.6)
+        b = dev.latest()
+        newest_index = fake.scan_index()
+    assert len(b.scans) == 50
+    assert b.dropped >= 250  # 0.6 s at 600 Hz = 360 scans, 50 kept
+    assert np.all(np.diff(counters(b.scans)) == 1)
+    # the kept ones are the newest: the last is within 50 scans (83 ms) of the fake's latest
+    newest = (fake.counter_start + newest_index) % 65536
+    assert (newest - b.scans[-1].scan_counter) % 65536 < 50
+
+
+def test_stalled_device_times_out_within_the_timeout(fake):
+    with SickLMS4000(*fake.address, timeout_s=2.0) as dev:
+        fake.stall(3.0)
+        t0 = time.monotonic()
+        with pytest.raises(DriverTimeout, match="LMDscandata"):
+            dev.poll(timeout_s=0.5)
+        took = time.monotonic() - t0
+    assert 0.5 <= took < 1.5  # s: the timeout is honoured, not waited out to the 3 s stall
+
+
+def test_corrupt_and_garbage_frames_are_skipped(fake):
+    with SickLMS4000(*fake.address, timeout_s=2.0) as dev:
+        dev.start()
+        first, d1 = collect(dev, 0.3)
+        fake.corrupt_checksum(3)
+        fake.send_garbage(500)
+        fake.set_fragment(True)
+        later, d2 = collect(dev, 1.0)
+        fake.set_fragment(False)
+    scans, dropped = first + later, d1 + d2
+    c = counters(scans)
+    assert dev.bad_frames >= 3
+    missing = int(c[-1] - c[0] + 1 - len(c))
+    assert missing == 3, "exactly the three corrupted telegrams are lost"
+    assert dev.link_drops == 0 and dropped == 0
+
+
+def test_cola_a_device_is_switched_to_cola_b():
+    with FakeLMS4121R(port=0, dialect="A") as fake:
+        with pytest.raises(ProtocolError, match="CoLa-A"):
+            SickLMS4000(*fake.address, timeout_s=1.0, probe_timeout_s=0.3, switch_dialect=False).connect()
+        with SickLMS4000(*fake.address, timeout_s=1.0, probe_timeout_s=0.3) as dev:
+            assert dev.info().serial == "23450001"
+            assert dev.poll(timeout_s=1.0).scan.n_beams == 841
+        assert fake.binary_enabled
+
+
+def test_wrong_password_is_refused(fake):
+    dev = SickLMS4000(*fake.address, timeout_s=1.0, password_hash=0x12345678)
+    with pytest.raises(DeviceFault, match="SetAccessMode"):
+        dev.connect()
+    assert dev.state is ScannerState.DISCONNECTED
+
+
+def test_connect_errors():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nobody listens here now
+    with pytest.raises(DriverConnectionError, match=str(port)) as e:
+        SickLMS4000("127.0.0.1", port, connect_timeout_s=1.0).connect()
+    assert isinstance(e.value.__cause__, OSError)
+    mute = socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen(1)  # accepts, never answers
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(DriverTimeout, match="dialect probe"):
+            SickLMS4000("127.0.0.1", mute.getsockname()[1], probe_timeout_s=0.2).connect()
+        assert time.monotonic() - t0 < 2.0  # s: two probes of 0.2 s, not a hang
+    finally:
+        mute.close()
+    dev = SickLMS4000("127.0.0.1", port)
+    with pytest.raises(DeviceStateError, match="not connected"):
+        dev.poll()
+
+
+def test_scans_follow_the_pose(fake):
+    cell = paper_cell()
+    T = fake._pose.copy()
+    T[:3, 3] += [0.0, 0.0, 40.0]  # 40 mm up
+    with SickLMS4000(*fake.address, timeout_s=2.0) as dev:
+        fake.set_pose(T)
+        s = dev.poll(timeout_s=2.0)
+    expected = simulate_scan(cell, T, None).scan.ranges_mm
+    # DIST1 is sent in tenths of a millimetre: equal to within the 0.05 mm rounding
+    assert np.max(np.abs(s.scan.ranges_mm - expected)) <= 0.05 + 1e-9
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def test_cli_scanner_info(fake_proc, capsys):
+    from api.cli import main
+
+    assert main(["scanner", "info", "--host", "127.0.0.1", "--port", str(fake_proc.port), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["serial"] == "23450001" and info["identity"].startswith("LMS4121R")
+
+
+def test_cli_scanner_info_unreachable_exits_4(capsys):
+    from api.cli import EXIT_DEVICE, main
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    assert main(["scanner", "info", "--host", "127.0.0.1", "--port", str(port)]) == EXIT_DEVICE
+    err = capsys.readouterr().err
+    assert "cellcal scanner info:" in err and str(port) in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_scanner_capture(fake_proc, tmp_path, capsys):
+    from api.cli import main
+
+    out = tmp_path / "scans.jsonl"
+    rc = main(["scanner", "capture", "--host", "127.0.0.1", "--port", str(fake_proc.port), "--count", "300",
+               "--jsonl", str(out)])
+    assert rc == 0
+    recs = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(recs) == 300
+    r = recs[0]
+    assert set(r) == {"scan", "scan_stamp_s", "device"}
+    assert set(r["scan"]) == {"start_angle_deg", "step_deg", "ranges_mm", "rssi"}
+    assert set(r["device"]) == {"scan_counter", "telegram_counter", "time_since_startup_us",
+                                "time_of_transmission_us", "serial"}
+    assert r["scan"]["start_angle_deg"] == pytest.approx(55.0) and len(r["scan"]["ranges_mm"]) == 841
+    assert np.all(np.diff(unwrap_array([x["device"]["scan_counter"] for x in recs], 16)) == 1)
+    assert "300 scans, 0 dropped" in capsys.readouterr().err
+
+
+def test_cli_sim_scanner_process():
+    p = subprocess.Popen([sys.executable, "-m", "api.cli", "sim", "scanner", "--port", "0", "--control-port", "-1"],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        head = p.stdout.readline().split()
+        assert p.stdout.readline().strip() == "ready"
+        port = int(head[1].rsplit(":", 1)[1])
+        with SickLMS4000("127.0.0.1", port, timeout_s=2.0) as dev:
+            assert dev.info().serial == "23450001"
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=5.0) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
