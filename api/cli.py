@@ -67,6 +67,7 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     _add_scanner_parser(sub)
     _add_sim_parser(sub)
+    _add_serve_parser(sub)
     return p
 
 
@@ -345,6 +346,34 @@ def _cmd_sim_scanner(a) -> int:
     from drivers.sim.scanner import serve
 
     return serve(a)
+
+
+# --- serve: the calibration service (api/app.py), FastAPI on uvicorn -------------------------
+# A bad config file (api.settings.ConfigError, a ValueError) exits with status 2 via main().
+
+
+def _add_serve_parser(sub) -> None:
+    sv = sub.add_parser("serve", help="run the calibration service (REST API, OpenAPI docs at /docs)")
+    sv.add_argument("--config", metavar="CELL_TOML", help="TOML config (deploy/cell.example.toml); default: embedded defaults")
+    sv.add_argument("--data-dir", metavar="DIR", help="data directory (store, campaigns, generated key); overrides service.data_dir of the config")
+    sv.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
+    sv.add_argument("--port", type=int, default=8080, help="listen port (default 8080)")
+    sv.set_defaults(handler=_cmd_serve)
+
+
+def _cmd_serve(a) -> int:
+    import uvicorn
+
+    from api.app import create_app
+    from api.settings import load_settings
+
+    if not 0 < a.port < 65536:
+        raise UsageError(f"--port {a.port}: must be 1..65535")
+    settings = load_settings(a.config)
+    if a.data_dir:
+        settings = settings.with_data_dir(Path(a.data_dir))
+    uvicorn.run(create_app(settings), host=a.host, port=a.port)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,76 @@
+"""The calibration service's FastAPI application: create_app(settings).
+
+    from api.app import create_app
+    from api.settings import load_settings
+    app = create_app(load_settings("cell.toml"))      # then: uvicorn.run(app, ...)
+
+OpenAPI docs at /docs (schema at /openapi.json); every route under /v1.
+"""
+
+from __future__ import annotations
+
+import sys
+from contextlib import asynccontextmanager
+from typing import Callable
+
+from fastapi import FastAPI
+
+from .errors import install_error_handlers
+from .routes import include_routes
+from .security import API_KEY_HEADER, KeyRing, prepare_keys
+from .settings import Settings
+from .store import Store
+
+__all__ = ["create_app", "announce_key"]
+
+VERSION = "0.1.0"
+
+
+def announce_key(key: str, settings: Settings) -> None:
+    """Print a newly generated admin key, once, to stderr (it is stored only as a hash)."""
+    print(
+        f"cellcal serve: generated an admin API key (shown once; its hash is in {settings.service.generated_key_path}):\n"
+        f"    {API_KEY_HEADER}: {key}",
+        file=sys.stderr, flush=True,
+    )
+
+
+def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Store | None = None,
+               on_new_key: Callable[[str, Settings], None] = announce_key) -> FastAPI:
+    """The service for ``settings``.
+
+    keyring: the API keys (default: from settings, see api.security.prepare_keys; a key
+    generated there is passed to on_new_key). store: an open Store (default: opened at
+    settings.service.database_path); the app closes a store it opened when it shuts down.
+    """
+    if keyring is None:
+        keyring, new_key = prepare_keys(settings)
+        if new_key is not None:
+            on_new_key(new_key, settings)
+    own_store = store is None
+    if own_store:
+        store = Store(settings.service.database_path)
+    settings.service.campaigns_path.mkdir(parents=True, exist_ok=True)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        if own_store:
+            store.close()
+
+    app = FastAPI(
+        title="cellcal",
+        version=VERSION,
+        summary="Hand-eye calibration of a 2D LiDAR on a robot flange, as a service for the cell",
+        description="Campaigns, calibrations and the active calibration of one robot cell. "
+        f"Send an API key in the `{API_KEY_HEADER}` header (roles: read < operate < admin); "
+        "/v1/health and /v1/ready need none. Every error body is "
+        '`{"detail": "what was wrong", "error": "kind", ...}`.',
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.store = store
+    app.state.keyring = keyring
+    install_error_handlers(app)
+    include_routes(app)
+    return app

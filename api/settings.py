@@ -1,0 +1,212 @@
+"""The service's settings: embedded defaults, overridden by a TOML file (deploy/cell.example.toml).
+
+Everything has a default, so `cellcal serve` runs with no file at all: a data directory
+./cellcal-data holding the SQLite metadata store (cellcal.sqlite3), the campaign directories
+(campaigns/) and, when no API key file is configured, a generated one (api-keys.json).
+The file names the cell's devices (robot, scanner), the nominal fixture pose and the key file.
+Relative paths in a file are taken relative to the file's own directory, so a config can sit
+beside its data; relative paths given in code or on the command line are relative to the
+working directory.
+
+A bad file raises ConfigError naming the file, the key (dotted, e.g. ``robot.kind``) and why.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+__all__ = [
+    "ConfigError",
+    "ServiceSettings",
+    "WorkspaceBox",
+    "RobotSettings",
+    "ScannerSettings",
+    "FixtureSettings",
+    "Settings",
+    "settings_from_dict",
+    "load_settings",
+]
+
+DEFAULT_DATA_DIR = Path("cellcal-data")
+DATABASE_FILE = "cellcal.sqlite3"
+CAMPAIGNS_DIR = "campaigns"
+GENERATED_KEY_FILE = "api-keys.json"
+# A configured quaternion comes from someone typing a unit one; further from 1 than this it is
+# not a rotation (wrong order, degrees typed as numbers), not rounding.
+_QUAT_NORM_TOL = 1e-3
+
+
+class ConfigError(ValueError):
+    """The service configuration is unusable; the message names the file, key and reason."""
+
+
+class _Strict(BaseModel):
+    # An unknown key is almost always a typo of a known one: refuse it rather than ignore it.
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ServiceSettings(_Strict):
+    """Where the service keeps its data, and which cell it is.
+
+    data_dir: holds the store and the campaigns unless those are set on their own.
+    database: the SQLite file (default data_dir/cellcal.sqlite3).
+    campaigns_dir: where simulated and acquired campaigns are written (default data_dir/campaigns).
+    api_key_file: JSON or TOML key file (see api.security); None: a generated admin key in data_dir.
+    cell: this cell's name; one calibration is active per cell.
+    """
+
+    data_dir: Path = DEFAULT_DATA_DIR
+    database: Path | None = None
+    campaigns_dir: Path | None = None
+    api_key_file: Path | None = None
+    cell: str = Field("default", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+
+    @property
+    def database_path(self) -> Path:
+        return self.database if self.database is not None else self.data_dir / DATABASE_FILE
+
+    @property
+    def campaigns_path(self) -> Path:
+        return self.campaigns_dir if self.campaigns_dir is not None else self.data_dir / CAMPAIGNS_DIR
+
+    @property
+    def generated_key_path(self) -> Path:
+        return self.data_dir / GENERATED_KEY_FILE
+
+
+def _finite3(v: list[float], what: str) -> list[float]:
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{what} must be finite numbers")
+    return v
+
+
+class WorkspaceBox(_Strict):
+    """Axis-aligned box in the robot base frame (mm) that every tool target must lie in."""
+
+    min_mm: list[float] = Field(min_length=3, max_length=3)
+    max_mm: list[float] = Field(min_length=3, max_length=3)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        _finite3(self.min_mm, "min_mm")
+        _finite3(self.max_mm, "max_mm")
+        if not all(lo < hi for lo, hi in zip(self.min_mm, self.max_mm)):
+            raise ValueError(f"min_mm {self.min_mm} must be below max_mm {self.max_mm} on every axis")
+        return self
+
+
+class RobotSettings(_Strict):
+    """The robot controller. tool / work_object: the controller's names for the flange (or TCP)
+    frame and the base frame the poses are read in (ABB tooldata / wobjdata; UR: informational)."""
+
+    kind: Literal["abb", "ur"]
+    address: str = Field(min_length=1)
+    tool: str = "tool0"
+    work_object: str = "wobj0"
+    workspace_box_mm: WorkspaceBox
+    speed_cap_mm_s: float = Field(gt=0, le=2000)
+
+
+class ScannerSettings(_Strict):
+    """The SICK LMS4121R, reached over CoLa-B TCP."""
+
+    address: str = Field(min_length=1)
+    port: int = Field(2112, ge=1, le=65535)
+
+
+class FixtureSettings(_Strict):
+    """The nominal fixture pose T_base_corner (base frame, mm) that pose plans start from."""
+
+    kind: Literal["inner-corner", "outer-corner"] = "inner-corner"
+    xyz_mm: list[float] = Field(min_length=3, max_length=3)
+    quat_wxyz: list[float] = Field(min_length=4, max_length=4)
+
+    @field_validator("xyz_mm")
+    @classmethod
+    def _finite_xyz(cls, v):
+        return _finite3(v, "xyz_mm")
+
+    @field_validator("quat_wxyz")
+    @classmethod
+    def _unit_quat(cls, v):
+        n = float(np.linalg.norm(v))
+        if not np.isfinite(n) or abs(n - 1.0) > _QUAT_NORM_TOL:
+            raise ValueError(f"must be a unit quaternion (w, x, y, z); its norm is {n:.6g}")
+        return v
+
+
+class Settings(_Strict):
+    """All settings. robot, scanner, fixture: None until configured (the service then serves
+    stored campaigns and calibrations only, and says so in /v1/ready)."""
+
+    service: ServiceSettings = ServiceSettings()
+    robot: RobotSettings | None = None
+    scanner: ScannerSettings | None = None
+    fixture: FixtureSettings | None = None
+
+    def with_data_dir(self, data_dir: Path) -> "Settings":
+        """The same settings with another data directory (the --data-dir option)."""
+        return self.model_copy(update={"service": self.service.model_copy(update={"data_dir": Path(data_dir)})})
+
+
+def _where(loc: tuple) -> str:
+    return ".".join(str(p) for p in loc) or "(top level)"
+
+
+def _describe(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    msg = first["msg"].removeprefix("Value error, ")
+    return f"{source}: key {_where(first['loc'])}: {msg}{more}"
+
+
+def _resolve_paths(raw: dict, base: Path) -> dict:
+    service = raw.get("service")
+    if not isinstance(service, dict):
+        return raw
+    service = dict(service)
+    for key in ("data_dir", "database", "campaigns_dir", "api_key_file"):
+        value = service.get(key)
+        if isinstance(value, str) and not Path(value).is_absolute():
+            service[key] = str(base / value)
+    return {**raw, "service": service}
+
+
+def settings_from_dict(raw: dict, source: str = "<settings>", base: Path | None = None) -> Settings:
+    """Validate a settings mapping (the TOML file's contents); relative paths against ``base``."""
+    if base is not None:
+        raw = _resolve_paths(raw, base)
+    try:
+        return Settings.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(_describe(e, source)) from None
+
+
+def load_settings(path: str | Path | None = None) -> Settings:
+    """The embedded defaults, overridden by the TOML file at ``path`` (None: defaults only)."""
+    if path is None:
+        return Settings()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read the config file: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    return settings_from_dict(raw, str(path), path.parent.resolve())
