@@ -3,7 +3,7 @@
     python benchmarks/bench_solve.py [--repeats 15]
 
 Rows: the whole solve (extraction + corner poses + reading + hand-eye start + refinement) per
-method; one refinement iteration per method; and the joint objective solved by
+method, and the extraction's share of it; one refinement iteration per method; and the joint objective solved by
 scipy.optimize.least_squares (finite-difference Jacobian, the generic baseline) against
 cellcal.joint.solve_joint on the same data and start, as a ratio. Medians over repeats, on
 whatever machine runs it (the targets are for 2 cores: whole solve <= 30 ms, one joint
@@ -20,6 +20,7 @@ from scipy.optimize import least_squares
 
 from cellcal.calibrate import extract, solve, start_estimate
 from cellcal.carlson import refine_carlson
+from cellcal.features import extract_corner
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.joint import _retract, fit_planes_tls, range_residuals, solve_joint
 from cellcal.refine import refine_paper
@@ -56,6 +57,9 @@ def main() -> None:
         med, p90 = timed(lambda: solve(campaign, method, its, trust=None), a.repeats)
         rows.append((f"whole 50-scan solve, {method}" + (f" ({its} it)" if its else ""), med, p90))
     rows.append(("  of which extraction + reading + start", *timed(lambda: start_estimate(extract(campaign)), a.repeats)))
+    rows.append(("  of which extract (features, corner, reading, check)", *timed(lambda: extract(campaign), a.repeats)))
+    kind = "outer" if campaign.fixture_kind == "outer-corner" else "inner"
+    rows.append(("  of which feature extraction", *timed(lambda: [extract_corner(s.scan, kind) for s in campaign.samples], a.repeats)))
 
     def per_iteration(fn, n=20):
         one = timed(lambda: fn(1), a.repeats)[0]

@@ -13,13 +13,13 @@ from typing import Callable
 
 import numpy as np
 
-from .corner import FLOOR, WALL_XZ, WALL_YZ, CornerLines, corner_candidates_many, corner_poses_planes
+from .corner import FLOOR, WALL_XZ, WALL_YZ, corner_poses_planes, corner_readings, reading_parity
 from .dataset import Campaign, read_campaign
 from .errors import CalibrationError, FeatureError, UntrustedResultError
 from .features import CornerFeature, FeatureParams, extract_corner
-from .geometry import T_to_xyz_quat, rotation_angle_deg
+from .geometry import T_to_xyz_quat
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
-from .labelling import resolve_labelling
+from .labelling import resolve_labelling_arrays
 from .observations import PlaneObservations
 from .carlson import refine_carlson
 from .joint import fit_planes_tls, range_residuals, solve_joint
@@ -135,14 +135,6 @@ def _feature_kind(campaign: Campaign) -> str:
     return "outer" if campaign.fixture_kind == "outer-corner" else "inner"
 
 
-def _corner_lines(feature: CornerFeature, scan) -> CornerLines:
-    return CornerLines(
-        points=np.array([l.point_mm for l in feature.lines]),
-        directions=np.array([l.direction for l in feature.lines]),
-        face_points=tuple(feature.points(scan, k) for k in range(3)),
-    )
-
-
 @dataclass(frozen=True, eq=False)
 class Extraction:
     """Everything the scans of a campaign give before any fitting of T_tool_lidar.
@@ -177,7 +169,6 @@ def extract(
     kept: list[int] = []
     feats: list[CornerFeature] = []
     samples = campaign.samples
-    lines = []
     for n, s in enumerate(samples):
         try:
             f = extract_corner(s.scan, kind=kind, scan_id=s.index, params=feature_params)
@@ -186,24 +177,24 @@ def extract(
             continue
         kept.append(n)
         feats.append(f)
-        lines.append(_corner_lines(f, s.scan))
         if progress:
             progress("features", n + 1, len(samples))
-    poses = corner_candidates_many(lines, kind, [samples[n].index for n in kept])
-    bad = {k for k, c in enumerate(poses) if isinstance(c, FeatureError)}
-    rejected += [RejectedScan(samples[kept[k]].index, poses[k].reason) for k in sorted(bad)]
-    kept = [n for k, n in enumerate(kept) if k not in bad]
-    feats = [f for k, f in enumerate(feats) if k not in bad]
-    cands = [c for k, c in enumerate(poses) if k not in bad]
+    beams = _Beams.of(feats, [samples[n].scan for n in kept])
+    sums, counts = beams.line_sums()
+    line_pd = np.array([[(l.point_mm, l.direction) for l in f.lines] for f in feats]).reshape(-1, 3, 2, 2)
+    readings, T_cand, reasons = corner_readings(line_pd[:, :, 0], line_pd[:, :, 1], sums, counts, kind)
+    rejected += [RejectedScan(samples[kept[k]].index, why) for k, why in enumerate(reasons) if why]
+    ok = [k for k, why in enumerate(reasons) if not why]
+    kept = [kept[k] for k in ok]
     if len(kept) < MIN_SCANS:
         raise CalibrationError(
             f"only {len(kept)} of {len(samples)} scans show the corner (need {MIN_SCANS}): "
             + "; ".join(f"scan {r.index}: {r.reason}" for r in sorted(rejected, key=lambda r: r.index)[:5])
         )
     T_base_tool = np.array([samples[n].T_base_tool for n in kept])
-    labels = resolve_labelling(T_base_tool, cands)
-    chosen = [cands[k][labels.choice[k]] for k in range(len(kept))]
-    T_lidar_corner = np.array([c.T_lidar_corner for c in chosen])
+    labels = resolve_labelling_arrays(T_base_tool, T_cand[ok], [reading_parity(f) for f in readings])
+    chosen_faces = np.array(readings, dtype=np.int64)[labels.choice]  # (K, 3): face of each line
+    T_lidar_corner = T_cand[ok, labels.choice]
 
     good = _consistent_scans(T_base_tool, T_lidar_corner, handeye_method)
     for k in np.flatnonzero(~good.mask):
@@ -215,21 +206,10 @@ def extract(
         )
     use = np.flatnonzero(good.mask)
 
-    scan_ids, faces, xy, rays = [], [], [], []
+    face_of_line = chosen_faces[use]
+    obs = beams.observations(T_base_tool[use], [ok[k] for k in use], face_of_line)
     lines_by_face = np.zeros((use.size, 3, 2, 2))
-    for new_k, k in enumerate(use):
-        f, s = feats[k], samples[kept[k]].scan
-        face_of_line = np.array(chosen[k].faces)
-        beams = np.flatnonzero(f.labels >= 0)
-        scan_ids.append(np.full(beams.size, new_k))
-        faces.append(face_of_line[f.labels[beams]])
-        xy.append(s.points_xy()[beams])
-        rays.append(s.directions()[beams])
-        for line, face in enumerate(chosen[k].faces):
-            lines_by_face[new_k, face] = (f.lines[line].point_mm, f.lines[line].direction)
-    obs = PlaneObservations(
-        T_base_tool[use], np.concatenate(scan_ids), np.concatenate(faces), np.concatenate(xy), np.concatenate(rays)
-    )
+    lines_by_face[np.arange(use.size)[:, None], face_of_line] = line_pd[[ok[k] for k in use]]
     return Extraction(
         obs=obs,
         sample_index=np.array([samples[kept[k]].index for k in use]),
@@ -238,6 +218,57 @@ def extract(
         rejected=tuple(sorted(rejected, key=lambda r: r.index)),
         T_tool_lidar_handeye=good.X,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class _Beams:
+    """The labelled beams of many scans, concatenated so that per-line sums and the
+    observations are a few array operations instead of several per scan.
+
+    scan: (B,) position of each beam's scan in the feature list; line: (B,) its line (0..2);
+    xy: (B, 2) its point and ray: (B, 2) its unit direction, lidar frame (mm)."""
+
+    n_scans: int
+    scan: np.ndarray
+    line: np.ndarray
+    xy: np.ndarray
+    ray: np.ndarray
+
+    @classmethod
+    def of(cls, feats: list[CornerFeature], scans: list) -> _Beams:
+        if not feats:
+            return cls(0, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 2)))
+        labels = np.concatenate([f.labels for f in feats])
+        on = np.flatnonzero(labels >= 0)  # take() with indices is several times faster than a mask
+        scan = np.repeat(np.arange(len(feats)), [f.labels.size for f in feats])
+        return cls(
+            len(feats),
+            scan.take(on),
+            labels.take(on),
+            np.concatenate([s.points_xy() for s in scans]).take(on, axis=0),
+            np.concatenate([s.directions() for s in scans]).take(on, axis=0),
+        )
+
+    def line_sums(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n_scans, 3, 2) sum (mm) and (n_scans, 3) number of the points on each scan's lines."""
+        bins = 3 * self.scan + self.line
+        size = 3 * self.n_scans
+        sums = np.stack([np.bincount(bins, self.xy[:, j], size) for j in range(2)], axis=1)
+        return sums.reshape(-1, 3, 2), np.bincount(bins, minlength=size).astype(float).reshape(-1, 3)
+
+    def observations(self, T_base_tool: np.ndarray, scans: list[int], face_of_line: np.ndarray) -> PlaneObservations:
+        """The PlaneObservations of the given scans (positions into the feature list, in order),
+        renumbered 0..len(scans)-1, each line labelled with its face (face_of_line (len, 3))."""
+        new = np.full(self.n_scans, -1, dtype=np.int64)
+        new[np.asarray(scans, dtype=np.int64)] = np.arange(len(scans))
+        k = new[self.scan]
+        if np.all(k >= 0):
+            return PlaneObservations(T_base_tool, k, face_of_line[k, self.line], self.xy, self.ray)
+        keep = np.flatnonzero(k >= 0)
+        k = k.take(keep)
+        return PlaneObservations(
+            T_base_tool, k, face_of_line[k, self.line.take(keep)], self.xy.take(keep, axis=0), self.ray.take(keep, axis=0)
+        )
 
 
 @dataclass(frozen=True)
@@ -256,7 +287,7 @@ def _consistent_scans(T_base_tool, T_lidar_corner, handeye_method) -> _Consisten
         X = initial_estimate(T_base_tool[good], T_lidar_corner[good], handeye_method)
         T_base_corner = T_base_tool @ X @ T_lidar_corner
         ref = _consensus(T_base_corner[good])
-        d_rot = np.array([rotation_angle_deg(ref[:3, :3].T @ T[:3, :3]) for T in T_base_corner])
+        d_rot = _rotation_angles_deg(ref[:3, :3].T @ T_base_corner[:, :3, :3])
         d_t = np.linalg.norm(T_base_corner[:, :3, 3] - ref[:3, 3], axis=1)
         new_good = (d_rot < OUTLIER_ROT_DEG) & (d_t < OUTLIER_TRANS_MM)
         if new_good.sum() < MIN_SCANS:
@@ -273,12 +304,18 @@ def _consistent_scans(T_base_tool, T_lidar_corner, handeye_method) -> _Consisten
     return _Consistency(good, d_rot, d_t, X)
 
 
+def _rotation_angles_deg(R: np.ndarray) -> np.ndarray:
+    """(M,) geometry.rotation_angle_deg of each of a (M, 3, 3) stack of rotations."""
+    c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
 def start_estimate(ex: Extraction, scans=None, handeye_method: str = "shah", fixture_aware: bool = True) -> np.ndarray:
     """The refinement's start T_tool_lidar (4, 4, mm) from the given scans (positions into ex;
     all by default): the hand-eye solve of their corner poses, then (fixture_aware) the same
     redone with corner poses re-solved against the fitted face normals."""
     scans = np.arange(ex.obs.n_scans) if scans is None else np.asarray(scans)
-    obs = ex.obs.subset(scans)
+    obs = _subset(ex.obs, scans)
     if ex.T_tool_lidar_handeye is not None and scans.size == ex.obs.n_scans:
         X = ex.T_tool_lidar_handeye  # the consistency check solved exactly this already
     else:
@@ -289,6 +326,13 @@ def start_estimate(ex: Extraction, scans=None, handeye_method: str = "shah", fix
             scan_ids=[int(i) for i in ex.sample_index[scans]],
         )
     return X
+
+
+def _subset(obs: PlaneObservations, scans: np.ndarray) -> PlaneObservations:
+    """obs.subset(scans), without the copy when scans are all of obs's scans in order."""
+    if np.array_equal(scans, np.arange(obs.n_scans)):
+        return obs
+    return obs.subset(scans)
 
 
 def fixture_normals_corner(obs: PlaneObservations, T_tool_lidar: np.ndarray, T_base_corner: np.ndarray) -> np.ndarray:
@@ -429,7 +473,7 @@ def solve(
         method=method, scans_used=used, scans_rejected=ex.rejected, T_tool_lidar_initial=X0,
         handeye_method=handeye_method,
     )
-    obs = ex.obs.subset(train)
+    obs = _subset(ex.obs, train)
     cb = (lambda k, T: progress("refine", k, iterations)) if progress else None
     if method == "joint":
         j = solve_joint(obs, X0, loss=loss, max_iterations=iterations, callback=cb)

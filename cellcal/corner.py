@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from itertools import permutations
 
 import numpy as np
-
 from scipy.spatial.transform import Rotation
 
 from .errors import DegenerateScanError
@@ -41,6 +40,9 @@ __all__ = [
     "corner_poses_planes",
     "corner_candidates",
     "corner_candidates_many",
+    "corner_candidates_arrays",
+    "corner_readings",
+    "reading_parity",
     "labellings",
     "orthocentre",
 ]
@@ -76,9 +78,21 @@ class CornerCandidate:
     @property
     def parity(self) -> int:
         """+1 for an even permutation of (0, 1, 2) (a cyclic relabelling), -1 for an odd one."""
-        f = self.faces
-        inversions = sum(1 for i in range(3) for j in range(i + 1, 3) if f[i] > f[j])
-        return 1 if inversions % 2 == 0 else -1
+        return reading_parity(self.faces)
+
+
+def reading_parity(faces) -> int:
+    """+1 for an even permutation ``faces`` of (0, 1, 2) (a cyclic relabelling), -1 for an odd one."""
+    p = _PARITY.get(faces) if isinstance(faces, tuple) else None
+    return _parity(faces) if p is None else p
+
+
+def _parity(f) -> int:
+    inversions = sum(1 for i in range(3) for j in range(i + 1, 3) if f[i] > f[j])
+    return 1 if inversions % 2 == 0 else -1
+
+
+_PARITY = {f: _parity(f) for f in permutations(range(3))}
 
 
 def orthocentre(P1: np.ndarray, P2: np.ndarray, P3: np.ndarray) -> np.ndarray:
@@ -134,7 +148,10 @@ def corner_poses(points: np.ndarray, directions: np.ndarray, wall_sums: np.ndarr
         angles = np.stack([ang(P1, P2, P3), ang(P2, P1, P3), ang(P3, P1, P2)], axis=1)
         H = orthocentre(P1, P2, P3)
     h2 = np.sum((H - P1) * (P2 - H), axis=-1)
-    for k in range(N):
+    with np.errstate(invalid="ignore"):
+        suspect = np.any(angles >= 90.0, axis=1) | np.any(angles < MIN_TRIANGLE_ANGLE_DEG, axis=1)
+    suspect |= ~np.all(np.isfinite(angles), axis=1) | ~(h2 > 0.0)
+    for k in np.flatnonzero(suspect).tolist():
         if reasons[k]:
             continue
         a = angles[k]
@@ -167,10 +184,10 @@ def corner_poses(points: np.ndarray, directions: np.ndarray, wall_sums: np.ndarr
             T[pick, :3, :3] = R[pick]
             T[pick, :3, 3] = O[pick]
             T[pick, 3] = (0.0, 0.0, 0.0, 1.0)
-    for k in range(N):
-        if reasons[k] is None and np.isnan(T[k, 0, 0]):
+    for k in np.flatnonzero(np.isnan(T[:, 0, 0])).tolist():
+        if reasons[k] is None:
             reasons[k] = "the face points do not fix the axis signs (no right-handed corner frame)"
-    good = np.array([r is None for r in reasons])
+    good = np.array([r is None for r in reasons], dtype=bool)
     if np.any(good):
         U, _, Vt = np.linalg.svd(T[good, :3, :3])
         D = np.ones((U.shape[0], 3))
@@ -240,48 +257,80 @@ def corner_candidates_many(lines: list[CornerLines], kind: str, scans=None) -> l
     identity reading (even permutations) or one wall swap (odd ones) by permuting columns.
     Returns, per scan, its list of CornerCandidate or the DegenerateScanError that rejects it.
     """
-    labs = labellings(kind)
-    names = list(range(len(lines))) if scans is None else list(scans)
-    base = ((FLOOR, WALL_XZ, WALL_YZ), (FLOOR, WALL_YZ, WALL_XZ))  # parity +1, -1
     n = len(lines)
-    pts = np.empty((n, 2, 3, 2))
-    dirs = np.empty((n, 2, 3, 2))
-    sums = np.empty((n, 2, 2, 2))
-    counts = np.empty((n, 2, 2))
+    sums = np.empty((n, 3, 2))
+    counts = np.empty((n, 3))
     for k, L in enumerate(lines):
-        line_sums = [np.asarray(fp, dtype=float).reshape(-1, 2).sum(axis=0) for fp in L.face_points]
-        line_counts = [len(fp) for fp in L.face_points]
-        for b, faces in enumerate(base):
-            line_of = {face: line for line, face in enumerate(faces)}
-            for face in range(3):
-                pts[k, b, face] = L.points[line_of[face]]
-                dirs[k, b, face] = L.directions[line_of[face]]
-            for w, face in enumerate((WALL_XZ, WALL_YZ)):
-                sums[k, b, w] = line_sums[line_of[face]]
-                counts[k, b, w] = line_counts[line_of[face]]
-    T, reasons = corner_poses(pts.reshape(-1, 3, 2), dirs.reshape(-1, 3, 2), sums.reshape(-1, 2, 2), counts.reshape(-1, 2))
+        for line, fp in enumerate(L.face_points):
+            fp = np.asarray(fp, dtype=float).reshape(-1, 2)
+            sums[k, line] = fp.sum(axis=0)
+            counts[k, line] = len(fp)
+    points = np.array([L.points for L in lines], dtype=float).reshape(n, 3, 2)
+    directions = np.array([L.directions for L in lines], dtype=float).reshape(n, 3, 2)
+    return corner_candidates_arrays(points, directions, sums, counts, kind, scans)
+
+
+# The two closed-form readings (parity +1, -1): face of each line, and the line of each face
+# (the wall swap is its own inverse).
+_BASE_READINGS = ((FLOOR, WALL_XZ, WALL_YZ), (FLOOR, WALL_YZ, WALL_XZ))
+
+
+def _reading_columns(faces: tuple[int, int, int]) -> tuple[int, np.ndarray]:
+    """(base reading b, column order (4,)) such that the pose under reading ``faces`` is the
+    base reading's pose with its columns taken in that order: face base[b][line] of the base
+    reading is face faces[line] here, so its normal axis (column 2 - face) moves."""
+    b = 0 if _PARITY[faces] == 1 else 1
+    src = np.arange(4)
+    for line in range(3):
+        src[2 - faces[line]] = 2 - _BASE_READINGS[b][line]
+    return b, src
+
+
+def corner_readings(
+    points: np.ndarray, directions: np.ndarray, line_sums: np.ndarray, line_counts: np.ndarray, kind: str
+) -> tuple[list[tuple[int, int, int]], np.ndarray, list[str | None]]:
+    """Every admissible reading of n scans as arrays: corner_candidates_arrays without the
+    CornerCandidate objects.
+
+    Inputs as corner_candidates_arrays. Returns (readings, T, reasons): readings, the C face
+    assignments (line k is face readings[c][k]), the same for every scan; T (n, C, 4, 4) the
+    corner pose of each scan under each reading, lidar frame, mm (NaN for a rejected scan);
+    reasons[k] None for a good scan, else why scan k gives no pose.
+    """
+    n = points.shape[0]
+    line_of = np.array(_BASE_READINGS)  # (2, 3): the wall swap is its own inverse
+    pts = points[:, line_of]  # (n, 2, 3 faces, 2)
+    dirs = directions[:, line_of]
+    sums = line_sums[:, line_of[:, 1:]]  # (n, 2, 2 walls, 2)
+    counts = line_counts[:, line_of[:, 1:]]
+    T, why = corner_poses(pts.reshape(-1, 3, 2), dirs.reshape(-1, 3, 2), sums.reshape(-1, 2, 2), counts.reshape(-1, 2))
     T = T.reshape(n, 2, 4, 4)
-    out: list = []
-    for k in range(n):
-        why = reasons[2 * k] or reasons[2 * k + 1]
-        if why:
-            out.append(DegenerateScanError(names[k], why))
-            continue
-        if kind in ("outer", "outer-corner"):
-            out.append([CornerCandidate(base[b], T[k, b]) for b in range(2)])
-            continue
-        cands = []
-        for faces in labs:
-            c = CornerCandidate(tuple(int(f) for f in faces), np.eye(4))
-            b = 0 if c.parity == 1 else 1
-            # Face base[b][line] of the base reading is face faces[line] here: its normal axis moves.
-            Tc = np.eye(4)
-            Tc[:3, 3] = T[k, b, :3, 3]
-            for line in range(3):
-                Tc[:3, 2 - faces[line]] = T[k, b, :3, 2 - base[b][line]]
-            cands.append(CornerCandidate(c.faces, Tc))
-        out.append(cands)
-    return out
+    reasons = [why[2 * k] or why[2 * k + 1] for k in range(n)]
+    if kind in ("outer", "outer-corner"):
+        return list(_BASE_READINGS), T, reasons
+    readings = [tuple(int(f) for f in faces) for faces in labellings(kind)]
+    out = np.empty((n, len(readings), 4, 4))
+    for c, faces in enumerate(readings):
+        b, src = _reading_columns(faces)
+        out[:, c] = T[:, b][:, :, src]
+    return readings, out, reasons
+
+
+def corner_candidates_arrays(
+    points: np.ndarray, directions: np.ndarray, line_sums: np.ndarray, line_counts: np.ndarray, kind: str, scans=None
+) -> list:
+    """corner_candidates_many from arrays: per scan and extractor line (not yet a face),
+    points (n, 3, 2) a point on the line and directions (n, 3, 2) its unit direction, lidar
+    frame, mm; line_sums (n, 3, 2) the sum (mm) and line_counts (n, 3) the number of the
+    measured points on the line. Returns, per scan, its list of CornerCandidate or the
+    DegenerateScanError that rejects it.
+    """
+    readings, T, reasons = corner_readings(points, directions, line_sums, line_counts, kind)
+    names = list(range(points.shape[0])) if scans is None else list(scans)
+    return [
+        DegenerateScanError(names[k], why) if why else [CornerCandidate(f, T[k, c]) for c, f in enumerate(readings)]
+        for k, why in enumerate(reasons)
+    ]
 
 
 def corner_pose_planes(

@@ -188,6 +188,9 @@ class FeatureParams:
             )
 
 
+_DEFAULT_PARAMS = FeatureParams()  # frozen: one instance serves every call without params
+
+
 # --------------------------------------------------------------------------------------------
 # line fitting
 
@@ -754,7 +757,6 @@ class _Pts:
     r: np.ndarray  # (m,) range, mm
     A: np.ndarray  # (7, m) see above
     z: np.ndarray  # (m,) complex x + iy, mm
-    index: np.ndarray  # (m,) 0 .. m-1
     band: float  # inlier half width, mm
 
 
@@ -809,7 +811,7 @@ def _fast_points(scan: Scan, p: FeatureParams) -> _Pts | None:
     """The valid returns and the inlier band; None when too few to hold three faces."""
     r_all = scan.ranges_mm
     # NaN and inf fail the comparison: this is scan.valid() & (r <= max_range_mm).
-    beams = np.flatnonzero((r_all > 0) & (r_all <= min(p.max_range_mm, _FLOAT_MAX)))
+    beams = ((r_all > 0) & (r_all <= min(p.max_range_mm, _FLOAT_MAX))).nonzero()[0]
     m = beams.size
     if m < 3 * p.min_points_per_face:
         return None
@@ -825,7 +827,7 @@ def _fast_points(scan: Scan, p: FeatureParams) -> _Pts | None:
     np.multiply(y, y, out=A[5])
     A[_B] = beams
     band = max(p.inlier_mm, p.inlier_k * _noise_sigma_mm(r, beams))
-    return _Pts(beams, r, A, x + 1j * y, np.arange(m), band)
+    return _Pts(beams, r, A, x + 1j * y, band)
 
 
 def _fast_tiles(pts: _Pts, step: float, p: FeatureParams) -> list:
@@ -837,7 +839,7 @@ def _fast_tiles(pts: _Pts, step: float, p: FeatureParams) -> list:
     gap = beams[1:] - beams[:-1]
     per_beam = abs(step) / math.sin(math.radians(p.min_grazing_deg))
     lim = pts.band + gap * per_beam * np.maximum(r[:-1], r[1:])  # _jump_limit_mm
-    cut = np.flatnonzero((gap > p.max_gap_beams + 1) | (dx * dx + dy * dy > lim * lim)).tolist()
+    cut = ((gap > p.max_gap_beams + 1) | (dx * dx + dy * dy > lim * lim)).nonzero()[0].tolist()
     z, band = pts.z, pts.band
     tiles = []
     for s0, e0 in zip([0] + [c + 1 for c in cut], cut + [beams.size - 1]):
@@ -1006,17 +1008,21 @@ class _Chain:
 
 def _distances(pts: _Pts, lines: list) -> np.ndarray:
     """(3, m) signed distances (mm) of all points from the lines, positive on the lidar's side."""
-    N, H = [], []
+    NH = []
     for cx, cy, dx, dy in lines:
         nx, ny = _facing(cx, cy, dx, dy)
-        N.append((nx, ny))
-        H.append((nx * cx + ny * cy,))
-    return np.array(N) @ pts.A[:2] - np.array(H)
+        NH.append((nx, ny, -(nx * cx + ny * cy)))
+    # Rows x, y, 1 of A: n . p - h in one product.
+    return np.array(NH) @ pts.A[:3]
 
 
 def _grow_down(ok: np.ndarray, beams: np.ndarray, i0: int, max_gap: int) -> int:
     """_grow(ok, beams, i0, -1, max_gap): the first point index reached going down from i0."""
-    cand = np.flatnonzero(ok[:i0])
+    # Beams rise by at least one per point: a point farther than max_gap + 1 points away is
+    # farther than max_gap + 1 beams, so nothing in reach means no growth.
+    if not ok[max(i0 - max_gap - 1, 0) : i0].any():
+        return i0
+    cand = ok[:i0].nonzero()[0]
     if cand.size == 0 or beams[i0] - beams[cand[-1]] > max_gap + 1:
         return i0
     breaks = np.flatnonzero(np.diff(beams[cand]) > max_gap + 1)
@@ -1025,7 +1031,9 @@ def _grow_down(ok: np.ndarray, beams: np.ndarray, i0: int, max_gap: int) -> int:
 
 def _grow_up(ok: np.ndarray, beams: np.ndarray, i0: int, max_gap: int) -> int:
     """_grow(ok, beams, i0, +1, max_gap): the last point index reached going up from i0."""
-    cand = np.flatnonzero(ok[i0 + 1 :])
+    if not ok[i0 + 1 : i0 + max_gap + 2].any():  # nothing in reach (see _grow_down)
+        return i0
+    cand = ok[i0 + 1 :].nonzero()[0]
     if cand.size == 0:
         return i0
     cand += i0 + 1
@@ -1080,7 +1088,7 @@ def _fast_fit(pts: _Pts, lab: np.ndarray, kind: str, p: FeatureParams) -> _Chain
         return None
     if q == 4 and min(counts[0], counts[3]) < min(2, p.min_segment_points):
         return None
-    on = np.flatnonzero(lab >= 0)
+    on = (lab >= 0).nonzero()[0]
     heads = [0]
     for c in counts[:-1]:
         heads.append(heads[-1] + c)
@@ -1152,10 +1160,13 @@ def _fast_feature(pts: _Pts, ch: _Chain, kind: str, n_beams: int) -> CornerFeatu
     # The distances are from the lines fitted to these labels: fit_line_tls's residuals.
     own = ch.D.ravel()[line_of * pts.beams.size + ch.on]
     sq = np.bincount(line_of, weights=own * own, minlength=3).tolist()
-    lines = []
-    for k, (cx, cy, dx, dy) in enumerate(ch.lines):
-        n = sum(c for c, lk in zip(counts, lop) if lk == k)
-        lines.append(Line2D(np.array([cx, cy]), np.array([dx, dy]), n, math.sqrt(sq[k] / n)))
+    per_line = [0, 0, 0]
+    for c, lk in zip(counts, lop):
+        per_line[lk] += c
+    lines = [
+        Line2D(np.array([cx, cy]), np.array([dx, dy]), n, math.sqrt(sq_k / n))
+        for (cx, cy, dx, dy), n, sq_k in zip(ch.lines, per_line, sq)
+    ]
     segments = tuple((pc.fb, pc.lb, lk) for pc, lk in zip(ch.pieces, lop))
     return CornerFeature(kind, tuple(lines), labels, segments)
 
@@ -1193,7 +1204,7 @@ def extract_corner(
     fails, the careful pass below decides, and it alone raises.
     """
     sid = "?" if scan_id is None else scan_id
-    p = FeatureParams() if params is None else params
+    p = _DEFAULT_PARAMS if params is None else params
     if kind not in KINDS:
         raise ValueError(f"scan {sid}: kind must be one of {KINDS}, got {kind!r}")
     feature = _fast_extract(scan, kind, p)

@@ -22,10 +22,9 @@ import numpy as np
 
 from .corner import CornerCandidate
 from .errors import HandEyeError
-from .geometry import inv_T
-from .handeye import screw_invariants
+from .geometry import inv_T, rotvecs
 
-__all__ = ["LabellingResult", "resolve_labelling"]
+__all__ = ["LabellingResult", "resolve_labelling", "resolve_labelling_arrays"]
 
 # The pitch is compared in mm, the angle in rad; 1 deg of angle mismatch weighs like 5 mm of
 # pitch, roughly the ratio of their single-scan noise levels.
@@ -37,6 +36,55 @@ def _pair_cost(angle_A, pitch_A, angle_B, pitch_B) -> np.ndarray:
     """Mismatch of screw invariants, in rad-equivalent units (broadcasts)."""
     use_pitch = np.minimum(angle_A, angle_B) > MIN_ANGLE_FOR_PITCH_RAD
     return np.abs(angle_A - angle_B) + np.where(use_pitch, np.abs(pitch_A - pitch_B) / PITCH_MM_PER_RAD, 0.0)
+
+
+def _median_last(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=-1) for finite or +inf values, without its generic overhead."""
+    m = a.shape[-1]
+    srt = np.sort(a, axis=-1)
+    h = m // 2
+    if m % 2:
+        return srt[..., h]
+    # np.median averages the two middle values as their mean: (a + b) / 2.
+    return (srt[..., h - 1] + srt[..., h]) / 2.0
+
+
+def _motion_invariants(R: np.ndarray, t: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """handeye.screw_invariants of B_kr(c, d) = T_r[d] inv(T_k[c]) for every scan k, reading c,
+    reference r, reading d: (angle_rad, pitch_mm), each (N, C, M, C).
+
+    R: (N, C, 3, 3), t: (N, C, 3) candidate corner poses (lidar frame, mm); refs: (M,) scans.
+    The rotations R_r[d] R_k[c]^T of all pairs are one matrix product of the stacked 3 x 3
+    blocks, and the translations t_r[d] - R_r[d] (R_k[c]^T t_k[c]) another; the invariants
+    follow as geometry.rotvecs computes them, from the antisymmetric part and the trace.
+    """
+    N, C = R.shape[:2]
+    M = refs.size
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise HandEyeError("screw_invariants: input holds non-finite values")
+    Rr = R[refs].transpose(2, 0, 1, 3).reshape(3 * M * C, 3)  # rows (a, r, d): row a of R_r[d]
+    Rk = R.transpose(2, 0, 1, 3).reshape(3 * N * C, 3)  # rows (b, k, c)
+    # X[b, (k, c), a, (r, d)] = (R_r[d] R_k[c]^T)[a, b]: every block (N C, M C) is in cost order.
+    X = (Rk @ Rr.T).reshape(3, N * C, 3, M * C)
+    u = np.einsum("kcba,kcb->kca", R, t).reshape(N * C, 3)  # R_k[c]^T t_k[c]
+    tB = t[refs].reshape(M * C, 3).T[:, None, :] - (u @ Rr.T).reshape(N * C, 3, M * C).transpose(1, 0, 2)
+    vx = X[1, :, 2] - X[2, :, 1]
+    vy = X[2, :, 0] - X[0, :, 2]
+    vz = X[0, :, 1] - X[1, :, 0]
+    s2 = np.sqrt(vx * vx + vy * vy + vz * vz)  # 2 sin(angle)
+    c = (X[0, :, 0] + X[1, :, 1] + X[2, :, 2] - 1.0) / 2.0
+    angle = np.arctan2(s2 / 2.0, c)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pitch = np.where(s2 > 1e-300, (tB[0] * vx + tB[1] * vy + tB[2] * vz) / s2, 0.0)
+    near_pi = np.nonzero(angle > np.pi - 1e-3)
+    if near_pi[0].size:
+        # There the antisymmetric part vanishes: rotvecs takes the axis from the symmetric part.
+        i, j = near_pi
+        rotvec = rotvecs(np.swapaxes(X[:, i, :, j], 1, 2))
+        a = np.linalg.norm(rotvec, axis=1)
+        angle[near_pi] = a
+        pitch[near_pi] = np.einsum("mi,mi->m", tB[:, i, j].T, rotvec) / a
+    return angle.reshape(N, C, M, C), pitch.reshape(N, C, M, C)
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,32 +121,59 @@ def resolve_labelling(
     present = np.zeros((N, C), dtype=bool)
     parity = np.zeros((N, C), dtype=int)
     for k, cands in enumerate(candidates):
-        for c, cand in enumerate(cands):
-            T[k, c] = cand.T_lidar_corner
-            present[k, c] = True
-            parity[k, c] = cand.parity
+        if cands:
+            T[k, : len(cands)] = [cand.T_lidar_corner for cand in cands]
+            present[k, : len(cands)] = True
+            parity[k, : len(cands)] = [cand.parity for cand in cands]
+    return resolve_labelling_arrays(T_base_tool, T, parity, present, polish_rounds, max_references)
+
+
+def resolve_labelling_arrays(
+    T_base_tool: np.ndarray,
+    T_candidates: np.ndarray,
+    parity: np.ndarray,
+    present: np.ndarray | None = None,
+    polish_rounds: int = 3,
+    max_references: int = 8,
+) -> LabellingResult:
+    """resolve_labelling on arrays: T_candidates (N, C, 4, 4) every scan's candidate corner
+    poses (lidar frame, mm), parity (N, C) or (C,) their parities (+1, -1), present (N, C)
+    which of them exist (all by default; the others may hold anything finite).
+    """
+    T_base_tool = np.asarray(T_base_tool, dtype=float)
+    T_candidates = np.asarray(T_candidates, dtype=float)
+    N, C = T_candidates.shape[:2]
+    if N != T_base_tool.shape[0]:
+        raise ValueError(f"{N} candidate lists for {T_base_tool.shape[0]} poses")
+    if N < 3:
+        raise HandEyeError(f"{N} usable scans: hand-eye calibration needs at least 3")
+    parity = np.broadcast_to(np.asarray(parity, dtype=int), (N, C))
+    present = np.ones((N, C), dtype=bool) if present is None else np.asarray(present, dtype=bool)
+    R, t = T_candidates[:, :, :3, :3], T_candidates[:, :, :3, 3]
     refs = np.unique(np.linspace(0, N - 1, min(N, max_references)).round().astype(int))
     M = refs.size
 
-    # A_kr = inv(T_base_tool_r) T_base_tool_k: invariants (N, M).
-    A = np.einsum("rab,kbc->krac", inv_T(T_base_tool[refs]), T_base_tool)
-    angle_A, pitch_A = screw_invariants(A)
+    # A_kr = inv(T_base_tool_r) T_base_tool_k = H_r inv(H_k) with H = inv(T_base_tool): the
+    # form of B below with one candidate per scan. Invariants (N, M).
+    H = inv_T(T_base_tool)
+    angle_A, pitch_A = (a[:, 0, :, 0] for a in _motion_invariants(H[:, None, :3, :3], H[:, None, :3, 3], refs))
     # B_kr(c, d) = T_r[d] inv(T_k[c]): invariants (N, C, M, C).
-    B = np.einsum("rdab,kcbe->kcrdae", T[refs], inv_T(T))
-    angle_B, pitch_B = screw_invariants(B)
+    angle_B, pitch_B = _motion_invariants(R, t, refs)
     cost = _pair_cost(angle_A[:, None, :, None], pitch_A[:, None, :, None], angle_B, pitch_B)
     cost = np.where(present[:, :, None, None] & present[refs][None, None, :, :], cost, np.inf)
     not_self = refs[None, :] != np.arange(N)[:, None]  # (N, M)
 
     ref_rows = np.flatnonzero(~not_self.all(axis=1))  # scans that are references themselves
+    ref_keep = not_self[ref_rows]  # (len(ref_rows), M): each drops exactly its own column
 
     def medians(choice):
         """(N, C): median cost of each reading of each scan against the references as chosen
         (a reference is not compared with itself)."""
         chosen = cost[:, :, np.arange(M), choice[refs]]  # (N, C, M)
-        med = np.median(chosen, axis=2)
-        for k in ref_rows:
-            med[k] = np.median(chosen[k][:, not_self[k]], axis=1)
+        med = _median_last(chosen)
+        if ref_rows.size:
+            own = np.swapaxes(chosen[ref_rows], 1, 2)[ref_keep].reshape(ref_rows.size, M - 1, C)
+            med[ref_rows] = _median_last(np.swapaxes(own, 1, 2))
         return med
 
     best: LabellingResult | None = None

@@ -78,8 +78,18 @@ def holdout_indices(n: int, k: int) -> np.ndarray:
 
 
 def _distances(obs: PlaneObservations, T_tool_lidar: np.ndarray, planes: np.ndarray) -> np.ndarray:
-    P = obs.points_base(T_tool_lidar)
-    return np.einsum("pi,pi->p", P, planes[obs.face, :3]) - planes[obs.face, 3]
+    """(P,) signed distances (mm) of the points of obs from planes (F, 4), base frame.
+
+    Each plane is first turned into every scan's lidar frame (n_l = R^T n, d_l = d - n . t
+    with T_base_lidar = [R | t]); the points then need one 2D dot product each, not a 3D map.
+    """
+    T_base_lidar = obs.T_base_tool @ T_tool_lidar
+    n = planes[:, :3]
+    n_l = np.einsum("sij,fi->sfj", T_base_lidar[:, :3, :2], n)  # (N, F, 2): z = 0 in the scan plane
+    d_l = planes[:, 3][None, :] - T_base_lidar[:, :3, 3] @ n.T  # (N, F)
+    k = obs.scan * planes.shape[0] + obs.face
+    a = n_l.reshape(-1, 2)[k]
+    return a[:, 0] * obs.xy_mm[:, 0] + a[:, 1] * obs.xy_mm[:, 1] - d_l.reshape(-1)[k]
 
 
 def face_stats(obs: PlaneObservations, T_tool_lidar: np.ndarray, planes: np.ndarray) -> tuple[FaceStats, ...]:
