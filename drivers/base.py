@@ -1,4 +1,5 @@
-"""The device interfaces the service uses (shared/DESIGN.md, "Devices"): :class:`Scanner`.
+"""The device interfaces the service uses (shared/DESIGN.md, "Devices"): :class:`Scanner` and
+:class:`Robot` (with :class:`RobotState`, :class:`StampedPose`).
 
 A scanner driver delivers :class:`StampedScan` objects: a cellcal Scan plus its host time stamp
 (mapped from the device clock by cellcal.timesync) and the device's raw stamps and counters.
@@ -196,4 +197,93 @@ class Scanner(abc.ABC):
         return self
 
     def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --- robots ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """What a robot controller reports: connected, armed (motion allowed), moving, fault (a
+    message, or None), and the controller's own mode word (e.g. ABB "AUTO", UR "RUNNING")."""
+
+    connected: bool
+    armed: bool
+    moving: bool
+    fault: str | None = None
+    mode: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class StampedPose:
+    """T_base_tool: (4, 4) flange (or configured TCP) pose in the base frame, mm; host_stamp_s:
+    host wall clock when it was read; controller_stamp_s: the controller's own time, where it has
+    one (raw, mapped to host time by cellcal.timesync where needed)."""
+
+    T_base_tool: object
+    host_stamp_s: float
+    controller_stamp_s: float | None = None
+
+
+class Robot(abc.ABC):
+    """A robot as the service uses it, whatever the brand.
+
+    ``move_to`` is the only way to move: it refuses, before anything moves, a robot that is not
+    armed and a target outside the configured limits (drivers.limits.MotionLimits), then hands
+    the move to the brand's ``_move_to``. ``close`` is safe to call twice; the robot is a
+    context manager.
+    """
+
+    def __init__(self, limits):
+        self.limits = limits
+
+    @abc.abstractmethod
+    def connect(self, timeout_s: float | None = None) -> None:
+        """Open the links to the controller (state -> connected, not armed)."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop any motion and close the links. Idempotent."""
+
+    @abc.abstractmethod
+    def state(self) -> RobotState:
+        """The controller's state now."""
+
+    @abc.abstractmethod
+    def pose(self, timeout_s: float | None = None) -> StampedPose:
+        """The current flange pose; raises rather than return a stale one."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Stop motion now."""
+
+    @abc.abstractmethod
+    def _move_to(self, T_base_tool, speed_mm_s: float, timeout_s: float) -> StampedPose:
+        """Brand-specific stop-and-go move; returns the settled pose."""
+
+    def move_to(self, T_base_tool, speed_mm_s: float, timeout_s: float) -> StampedPose:
+        """Move to T_base_tool (4, 4, mm) at speed_mm_s and return the settled pose.
+
+        Raises drivers.errors.MotionRefused (nothing moved) if the robot is not armed or the
+        target breaks a limit, DriverTimeout if it does not settle within timeout_s."""
+        from drivers.errors import MotionRefused
+
+        if not (timeout_s and timeout_s > 0):
+            raise MotionRefused(f"move refused: timeout {timeout_s!r} s must be a positive number")
+        st = self.state()
+        if not st.connected or not st.armed:
+            raise MotionRefused(
+                "move refused: the robot is not " + ("connected" if not st.connected else "armed (motion not enabled)")
+            )
+        if st.fault:
+            raise MotionRefused(f"move refused: the controller reports a fault: {st.fault}")
+        self.limits.check(T_base_tool, speed_mm_s)
+        return self._move_to(T_base_tool, speed_mm_s, timeout_s)
+
+    def __enter__(self):
+        self.connect()
+        return self
+
+    def __exit__(self, *exc):
         self.close()

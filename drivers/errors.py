@@ -102,3 +102,9 @@ class SopasError(DeviceFault):
         self.request = request
         what = f"{request}: " if request else ""
         super().__init__(f"{what}device answered sFA, SOPAS error {int(code)} ({self.name})", code=int(code))
+
+
+class MotionRefused(DriverError):
+    """A move was refused before anything moved: outside the workspace box, beyond the
+    orientation limit, above the speed cap, or the robot is not armed. The message says which
+    limit and by how much."""
