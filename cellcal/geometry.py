@@ -80,8 +80,17 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a (3,) rotation vector (axis * angle, rad)."""
-    return Rotation.from_rotvec(np.asarray(w, dtype=float).reshape(3)).as_matrix()
+    """Rotation matrix of a (3,) rotation vector (axis * angle, rad), by Rodrigues' formula.
+
+    Written out rather than through scipy's Rotation (~30 us a call), because the joint
+    estimator retracts with it every iteration."""
+    w = np.asarray(w, dtype=float).reshape(3)
+    theta2 = float(w @ w)
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta2 < 1e-16:
+        return np.eye(3) + K + 0.5 * K @ K
+    theta = np.sqrt(theta2)
+    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta2) * K @ K
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cellcal.errors import RefinementError
-from cellcal.geometry import is_rigid
+from cellcal.geometry import exp_so3, is_rigid
 from cellcal.observations import PlaneObservations
 
 __all__ = ["LOSSES", "N_PARAMS", "JointResult", "fit_planes_tls", "jacobian", "range_residuals", "solve_joint", "tangent_basis"]
@@ -239,17 +239,6 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
     out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return out
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of a rotation vector (rad), Rodrigues' formula (geometry.exp_so3 goes
-    through scipy's Rotation, ~30 us a call, a sizeable part of one iteration)."""
-    theta2 = float(w @ w)
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta2 < 1e-16:
-        return np.eye(3) + K + 0.5 * K @ K
-    theta = np.sqrt(theta2)
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta2) * K @ K
 
 
 @dataclass(frozen=True, eq=False)
@@ -459,7 +448,7 @@ def _scale(r: np.ndarray, sigma_mm: float | None, loss: str) -> float:
 
 def _retract(X: np.ndarray, planes: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Xn = X.copy()
-    Xn[:3, :3] = _exp_so3(delta[0:3]) @ X[:3, :3]
+    Xn[:3, :3] = exp_so3(delta[0:3]) @ X[:3, :3]
     Xn[:3, 3] = X[:3, 3] + delta[3:6]
     pn = planes.copy()
     for j in range(N_FACES):

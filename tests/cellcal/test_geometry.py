@@ -142,3 +142,9 @@ def test_fast_rotvecs_match_scipy_everywhere():
     # exactly 180 deg: the axis sign is a convention, the rotation must be the same
     half = exp_so3([0, 0, np.pi])[None]
     np.testing.assert_allclose(Rotation.from_rotvec(rotvecs(half)).as_matrix(), half, atol=1e-12)
+
+
+def test_exp_so3_matches_scipy_including_tiny_angles():
+    rng = np.random.default_rng(11)
+    for w in [*rng.normal(size=(200, 3)) * 2.0, *rng.normal(size=(20, 3)) * 1e-9, np.zeros(3), [np.pi, 0, 0]]:
+        np.testing.assert_allclose(exp_so3(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-14)
