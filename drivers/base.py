@@ -235,8 +235,10 @@ class Robot(abc.ABC):
     context manager.
     """
 
-    def __init__(self, limits):
+    def __init__(self, limits, stream_capacity: int = 4096):
         self.limits = limits
+        #: The pose stream: StampedPose objects, oldest first (see start_stream).
+        self.poses = ScanBuffer(stream_capacity)
 
     @abc.abstractmethod
     def connect(self, timeout_s: float | None = None) -> None:
@@ -257,6 +259,15 @@ class Robot(abc.ABC):
     @abc.abstractmethod
     def stop(self) -> None:
         """Stop motion now."""
+
+    @abc.abstractmethod
+    def start_stream(self, timeout_s: float | None = None) -> None:
+        """Start the pose stream at the controller's rate (ABB: EGM, UR: RTDE): every new pose
+        goes into :attr:`poses` (a ScanBuffer of StampedPose) until :meth:`stop_stream`."""
+
+    @abc.abstractmethod
+    def stop_stream(self) -> None:
+        """Stop the pose stream. Idempotent; buffered poses stay readable."""
 
     @abc.abstractmethod
     def _move_to(self, T_base_tool, speed_mm_s: float, timeout_s: float) -> StampedPose:

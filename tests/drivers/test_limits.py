@@ -70,6 +70,12 @@ def _robot(armed=True, connected=True, fault=None):
         def stop(self):
             pass
 
+        def start_stream(self, timeout_s=None):
+            pass
+
+        def stop_stream(self):
+            pass
+
         def _move_to(self, T, speed, timeout_s):
             self.moved.append(T)
             return StampedPose(T, 0.0)
