@@ -759,3 +759,109 @@ def simulate_campaign(
         cell=cell,
         sim_scans=sims,
     )
+
+
+# ----------------------------------------------------------------------------- view report
+#
+# The same rules as ``_pose_ok`` (and so ``sample_tool_poses``), with the reasons kept: a
+# planner that previews a pose list needs to say why a pose fails, not only that it does.
+
+__all__ += ["ViewReport", "view_report"]
+
+
+@dataclass(frozen=True, eq=False)
+class ViewReport:
+    """What a noise-free scan from one lidar pose shows of the fixture, and every rule it breaks.
+
+    points_per_face: (3,) beams hitting each face (within the working range or not).
+    segments:        (face, beam count) of each run of one face in beam order.
+    min_cos_incidence: smallest |cos incidence| over the plate beams (nan: no plate hit).
+    range_mm:        (min, max) plate range over the plate beams, mm (nan: no plate hit).
+    corner_angles_rad: (3,) angles of the triangle the scan plane cuts from the edge lines.
+    face, range_mm_per_beam: (n,) the face each beam measures (-1 = none or outside the
+                     working range) and its noise-free range, mm (0 where face is -1).
+    problems:        plain-words reasons the pose fails; empty when it passes.
+    """
+
+    points_per_face: np.ndarray
+    segments: tuple
+    min_cos_incidence: float
+    range_mm: tuple[float, float]
+    corner_angles_rad: np.ndarray
+    face: np.ndarray
+    range_mm_per_beam: np.ndarray
+    problems: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def view_report(
+    cell: SimCell,
+    T_corner_lidar: np.ndarray,
+    min_points_per_face: int = 40,
+    min_cos_incidence: float = 0.25,
+    min_corner_angle_rad: float = radians(10.0),
+) -> ViewReport:
+    """The rules of ``sample_tool_poses`` (see there) applied to the lidar pose T_corner_lidar
+    (4, 4, corner frame, mm), with the reasons: ``report.ok`` equals what sample_tool_poses
+    decides for that pose."""
+    T = np.asarray(T_corner_lidar, dtype=float)
+    cast = _cast(cell, T, with_background=cell.clutter)
+    lo, hi = cell.beam.min_range_mm, cell.beam.max_range_mm
+    on_plate = np.isfinite(cast.plate_range_mm)
+    r = cast.plate_range_mm[on_plate]
+    counts = np.bincount(cast.face[cast.face >= 0], minlength=3)[:3]
+    segs = tuple(_segments(cast.face))
+    problems: list[str] = []
+    if r.size == 0:
+        problems.append("the scan misses the fixture")
+        r_lo = r_hi = cos_min = float("nan")
+    else:
+        r_lo, r_hi = float(r.min()), float(r.max())
+        cos_min = float(np.nanmin(cast.cos_incidence)) if np.any(np.isfinite(cast.cos_incidence)) else float("nan")
+        if r_lo < lo:
+            problems.append(f"the nearest plate point is {r_lo:.0f} mm away, inside the scanner's minimum range {lo:.0f} mm")
+        if r_hi > hi:
+            problems.append(f"the farthest plate point is {r_hi:.0f} mm away, beyond the scanner's maximum range {hi:.0f} mm")
+        if np.any(cast.face[on_plate] < 0):
+            problems.append("clutter hides part of a plate")
+        if not cos_min > min_cos_incidence:
+            problems.append(
+                f"a beam meets a plate at {np.degrees(np.arccos(min(cos_min, 1.0))):.1f} deg incidence "
+                f"(|cos| {cos_min:.2f}, need > {min_cos_incidence:g})"
+            )
+    missing = [j for j in range(3) if counts[j] == 0]
+    if missing:
+        seen = [j for j in range(3) if counts[j] > 0]
+        problems.append(
+            f"the scan sees only faces {', '.join(map(str, seen)) or 'none'} ("
+            + ", ".join(f"face {j}: 0 beams" for j in missing)
+            + ")"
+        )
+    elif not _expected_pattern(cell.fixture.kind, tuple(f for f, _ in segs)):
+        want = "one run per face" if cell.fixture.kind == "inner" else "floor, wall, wall, floor"
+        problems.append(f"the faces appear in the order {[f for f, _ in segs]} in beam order, need {want}")
+    for f, c in segs:
+        if c < min_points_per_face:
+            problems.append(f"{c} beams on face {f}, need {min_points_per_face}")
+    angles = _corner_triangle_angles(cell.fixture, T)
+    if not np.all(angles >= min_corner_angle_rad):
+        problems.append(
+            f"the scan plane cuts the corner at a sliver: smallest corner-triangle angle "
+            f"{np.degrees(np.nanmin(angles)) if np.any(np.isfinite(angles)) else float('nan'):.1f} deg, "
+            f"need {np.degrees(min_corner_angle_rad):.1f}"
+        )
+    in_window = np.isfinite(cast.range_mm) & (cast.range_mm >= lo) & (cast.range_mm <= hi)
+    face = np.where(in_window, cast.face, -1)
+    return ViewReport(
+        points_per_face=counts,
+        segments=segs,
+        min_cos_incidence=cos_min,
+        range_mm=(r_lo, r_hi),
+        corner_angles_rad=angles,
+        face=face,
+        range_mm_per_beam=np.where(face >= 0, cast.range_mm, 0.0),
+        problems=tuple(problems),
+    )

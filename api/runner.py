@@ -1,0 +1,408 @@
+"""The stop-and-scan campaign runner: move, settle, scan, read the pose, check, persist, go on.
+
+One runner per service (one cell, one arm): at most one campaign runs at a time, on a worker
+thread. For each target of the campaign's plan:
+
+1. ``robot.move_to(target, speed, timeout)``; the driver checks the workspace, orientation and
+   speed limits and that the robot is armed before anything moves, and returns the settled pose;
+2. wait ``settle_s`` more, then take ``scans_per_pose`` scans stamped (host clock, the scanner's
+   clock mapped by cellcal.timesync) after the settle time, so no scan from the motion slips in;
+3. read the pose again: if it moved by more than ``still_mm`` / ``still_deg`` while scanning, the
+   pose is scanned again (up to ``retries`` times);
+4. combine the scans beam by beam (median of the valid returns) and check that the corner is in
+   it (cellcal.features); a scan without it is kept in ``rejected.jsonl`` with the reason, not
+   in the samples;
+5. append the sample (cellcal.dataset, fsynced) and update the campaign's status in the store.
+
+Pause takes effect between poses; abort stops the arm at once. Every step is published as an
+event (:class:`EventLog`) for the SSE endpoint and the Modbus status. A campaign whose service
+died is marked ``interrupted`` at the next start and resumes at the first target without a
+stored (or rejected) sample: nothing persisted is taken again or lost.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cellcal.dataset import CampaignWriter, Sample, read_campaign
+from cellcal.errors import CalibrationError
+from cellcal.features import extract_corner
+from cellcal.geometry import rotation_error_deg
+from cellcal.scan import Scan
+from drivers.errors import DriverError, MotionRefused
+
+__all__ = ["CampaignState", "EventLog", "RunOptions", "CampaignRunner", "RunnerBusy", "median_scan",
+           "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
+
+log = logging.getLogger("cellcal.runner")
+
+PLAN_FILE = "plan.json"
+REJECTED_FILE = "rejected.jsonl"
+
+
+class CampaignState:
+    """The states a campaign goes through (stored as its status)."""
+
+    PLANNED = "planned"
+    RUNNING = "running"
+    PAUSED = "paused"
+    DONE = "done"
+    FAILED = "failed"
+    ABORTED = "aborted"
+    INTERRUPTED = "interrupted"
+    ACTIVE = (RUNNING, PAUSED)
+    RESUMABLE = (PLANNED, PAUSED, INTERRUPTED, FAILED, ABORTED)
+
+
+class RunnerBusy(RuntimeError):
+    """Another campaign is running (one cell, one arm)."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """speed_mm_s: TCP speed of every move; move_timeout_s: per move; settle_s: extra wait after
+    the robot reports settled; scans_per_pose: scans combined per sample; scan_timeout_s: for
+    each scan; still_mm / still_deg: how far the pose may move while scanning; retries: re-scans
+    of one pose before it counts as failed; min_samples: fewer accepted samples fail the run."""
+
+    speed_mm_s: float = 250.0
+    move_timeout_s: float = 60.0
+    settle_s: float = 0.05
+    scans_per_pose: int = 5
+    scan_timeout_s: float = 2.0
+    still_mm: float = 0.05
+    still_deg: float = 0.005
+    retries: int = 2
+    min_samples: int = 6
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+class EventLog:
+    """Events of every campaign, in order, each ``{"id": n, "campaign": id, "type": ..., ...}``
+    with ``id`` increasing across the service's life (the SSE ``Last-Event-ID``). Keeps the last
+    ``capacity`` events; :meth:`since` returns those after an id, :meth:`wait` blocks for new ones."""
+
+    def __init__(self, capacity: int = 10000):
+        self._events: list[dict] = []
+        self._next = 1
+        self._cond = threading.Condition()
+        self.capacity = capacity
+
+    def publish(self, campaign_id: str, kind: str, **data) -> dict:
+        with self._cond:
+            ev = {"id": self._next, "campaign": campaign_id, "type": kind, "time_s": time.time(), **data}
+            self._next += 1
+            self._events.append(ev)
+            if len(self._events) > self.capacity:
+                del self._events[: len(self._events) - self.capacity]
+            self._cond.notify_all()
+            return ev
+
+    def since(self, last_id: int = 0, campaign_id: str | None = None) -> list[dict]:
+        with self._cond:
+            return [e for e in self._events if e["id"] > last_id and (campaign_id is None or e["campaign"] == campaign_id)]
+
+    def wait(self, last_id: int, timeout_s: float) -> bool:
+        """True once an event newer than last_id exists, False after timeout_s."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._next - 1 > last_id, timeout=timeout_s)
+
+    @property
+    def last_id(self) -> int:
+        with self._cond:
+            return self._next - 1
+
+
+def median_scan(scans: list[Scan]) -> Scan:
+    """Beam-by-beam median of the valid returns of K scans of one pose (same fan); a beam with
+    returns in fewer than half the scans has none (range 0)."""
+    first = scans[0]
+    R = np.stack([s.ranges_mm for s in scans]).astype(float)
+    for k, s in enumerate(scans):
+        if s.ranges_mm.shape != first.ranges_mm.shape or s.start_angle_rad != first.start_angle_rad or s.step_rad != first.step_rad:
+            raise ValueError(f"scan {k} of the pose has another fan (beams, start or step) than scan 0")
+    valid = R > 0
+    Rn = np.where(valid, R, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # beams with no return at all: NaN, dropped below
+        med = np.nanmedian(Rn, axis=0) if R.shape[0] > 1 else R[0]
+    keep = valid.sum(axis=0) * 2 >= R.shape[0]
+    out = np.where(keep & np.isfinite(med), med, 0.0)
+    rssi = None
+    if first.rssi is not None:
+        rssi = np.median(np.stack([s.rssi for s in scans]).astype(float), axis=0)
+    return Scan(out, first.start_angle_rad, first.step_rad, rssi=rssi)
+
+
+@dataclass
+class _Job:
+    campaign_id: str
+    directory: Path
+    targets: np.ndarray
+    options: RunOptions
+    fixture_kind: str
+    pause: threading.Event = field(default_factory=threading.Event)
+    abort: threading.Event = field(default_factory=threading.Event)
+    resume: threading.Event = field(default_factory=threading.Event)
+    thread: threading.Thread | None = None
+    state: str = CampaignState.RUNNING
+    current: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    error: str | None = None
+    overhead_s: list = field(default_factory=list)
+
+
+def create_campaign(store, directory: Path, targets: np.ndarray, options: RunOptions, meta: dict,
+                    plan_id: str | None = None) -> str:
+    """A new campaign in ``directory`` for ``targets`` (N, 4, 4 flange poses, base frame, mm):
+    campaign.json from meta (fixture kind, robot, scanner), plan.json with the targets and the
+    run options, registered in the store as planned. Returns its id."""
+    from api.store import new_id
+
+    targets = np.asarray(targets, dtype=float).reshape(-1, 4, 4)
+    campaign_id = new_id("cmp")
+    directory = Path(directory) / campaign_id
+    meta = {**meta, "campaign_id": campaign_id, "plan_id": plan_id, "acquired": "stop-and-scan"}
+    CampaignWriter.create(directory, meta).close()
+    plan = {"plan_id": plan_id, "targets": targets.tolist(), "options": options.to_json()}
+    tmp = directory / (PLAN_FILE + ".tmp")
+    tmp.write_text(json.dumps(plan))
+    os.replace(tmp, directory / PLAN_FILE)
+    store.add_campaign(directory, CampaignState.PLANNED, 0, meta, campaign_id=campaign_id)
+    return campaign_id
+
+
+def _done_targets(directory: Path) -> tuple[set[int], int, int]:
+    """Target indices already handled (stored or rejected), and how many of each."""
+    done: set[int] = set()
+    campaign = read_campaign(directory)
+    for s in campaign.samples:
+        done.add(int(s.extra.get("target_index", s.index)))
+    rejected = 0
+    path = directory / REJECTED_FILE
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                done.add(int(json.loads(line)["target_index"]))
+                rejected += 1
+            except (ValueError, KeyError, TypeError):
+                continue  # a line cut by a crash: that target is simply taken again
+    return done, len(campaign.samples), rejected
+
+
+class CampaignRunner:
+    """Runs campaigns on the cell's devices.
+
+    ``devices``: an object with ``robot()`` and ``scanner()`` returning connected drivers
+    (drivers.base.Robot / Scanner) or raising DriverError. ``store``: api.store.Store.
+    ``events``: the EventLog the API streams.
+    """
+
+    def __init__(self, store, devices, events: EventLog | None = None):
+        self.store = store
+        self.devices = devices
+        self.events = events or EventLog()
+        self._lock = threading.Lock()
+        self._job: _Job | None = None
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def recover(self) -> list[str]:
+        """At service start: campaigns left running or paused by a dead service are marked
+        interrupted (their samples are on disk); returns their ids."""
+        out = []
+        for rec in self.store.campaigns():
+            if rec.status in CampaignState.ACTIVE:
+                n = len(read_campaign(rec.directory).samples)
+                self.store.update_campaign(rec.id, status=CampaignState.INTERRUPTED, sample_count=n)
+                self.events.publish(rec.id, "interrupted", samples=n)
+                out.append(rec.id)
+        return out
+
+    @property
+    def job(self) -> _Job | None:
+        return self._job
+
+    def busy(self) -> bool:
+        j = self._job
+        return j is not None and j.thread is not None and j.thread.is_alive()
+
+    def start(self, campaign_id: str) -> None:
+        """Run (or resume) the stored campaign ``campaign_id`` from its first unhandled target."""
+        rec = self.store.campaign(campaign_id)
+        directory = Path(rec.directory)
+        plan = json.loads((directory / PLAN_FILE).read_text())
+        targets = np.asarray(plan["targets"], dtype=float).reshape(-1, 4, 4)
+        options = RunOptions(**plan.get("options", {}))
+        with self._lock:
+            if self.busy():
+                raise RunnerBusy(f"campaign {self._job.campaign_id} is {self._job.state}; one campaign runs at a time")
+            if rec.status not in CampaignState.RESUMABLE:
+                raise RunnerBusy(f"campaign {campaign_id} is {rec.status}; only a campaign that is "
+                                 f"{', '.join(CampaignState.RESUMABLE)} can be started")
+            meta = json.loads((directory / "campaign.json").read_text())
+            job = _Job(campaign_id, directory, targets, options, meta["fixture"]["kind"].split("-")[0])
+            self._job = job
+            self.store.update_campaign(campaign_id, status=CampaignState.RUNNING)
+            job.thread = threading.Thread(target=self._run, args=(job,), name=f"campaign-{campaign_id}", daemon=True)
+            job.thread.start()
+
+    def pause(self) -> None:
+        j = self._require_active("pause")
+        j.pause.set()
+
+    def resume(self) -> None:
+        j = self._require_active("resume")
+        j.pause.clear()
+        j.resume.set()
+
+    def abort(self) -> None:
+        j = self._require_active("abort")
+        j.abort.set()
+        j.resume.set()
+        try:
+            self.devices.robot().stop()
+        except DriverError as e:
+            log.warning("abort: stopping the robot failed: %s", e)
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until the current campaign's thread ends (True) or timeout_s passes."""
+        j = self._job
+        if j is None or j.thread is None:
+            return True
+        j.thread.join(timeout_s)
+        return not j.thread.is_alive()
+
+    def _require_active(self, what: str) -> _Job:
+        j = self._job
+        if j is None or not self.busy():
+            raise RunnerBusy(f"cannot {what}: no campaign is running")
+        return j
+
+    # --- the run ---------------------------------------------------------------------------
+
+    def _set_state(self, job: _Job, state: str, **data) -> None:
+        job.state = state
+        self.store.update_campaign(job.campaign_id, status=state, sample_count=job.accepted)
+        self.events.publish(job.campaign_id, "state", state=state, samples=job.accepted, **data)
+
+    def _run(self, job: _Job) -> None:
+        try:
+            self._run_targets(job)
+        except Exception as e:  # the thread must leave a state behind, whatever happened
+            log.exception("campaign %s failed", job.campaign_id)
+            job.error = f"{type(e).__name__}: {e}"
+            self._set_state(job, CampaignState.FAILED, error=job.error)
+
+    def _run_targets(self, job: _Job) -> None:
+        done, job.accepted, job.rejected = _done_targets(job.directory)
+        n = len(job.targets)
+        self.events.publish(job.campaign_id, "started", targets=n, already=len(done), samples=job.accepted)
+        robot = self.devices.robot()
+        scanner = self.devices.scanner()
+        with CampaignWriter.open(job.directory) as writer:
+            for i in range(n):
+                if i in done:
+                    continue
+                job.current = i
+                if job.pause.is_set():
+                    self._set_state(job, CampaignState.PAUSED, target=i)
+                    while job.pause.is_set() and not job.abort.is_set():
+                        job.resume.wait(0.2)
+                        job.resume.clear()
+                    if not job.abort.is_set():
+                        self._set_state(job, CampaignState.RUNNING, target=i)
+                if job.abort.is_set():
+                    self._set_state(job, CampaignState.ABORTED, target=i)
+                    return
+                try:
+                    self._take(job, writer, robot, scanner, i)
+                except MotionRefused as e:
+                    self._reject(job, i, None, f"move refused: {e}")
+                except DriverError as e:
+                    if job.abort.is_set():
+                        self._set_state(job, CampaignState.ABORTED, target=i)
+                        return
+                    job.error = f"target {i}: {type(e).__name__}: {e}"
+                    self._set_state(job, CampaignState.FAILED, error=job.error, target=i)
+                    return
+        if job.accepted < job.options.min_samples:
+            job.error = f"only {job.accepted} of {n} targets gave a usable sample (need {job.options.min_samples})"
+            self._set_state(job, CampaignState.FAILED, error=job.error)
+            return
+        self._set_state(job, CampaignState.DONE)
+
+    def _take(self, job: _Job, writer: CampaignWriter, robot, scanner, i: int) -> None:
+        o = job.options
+        n = len(job.targets)
+        self.events.publish(job.campaign_id, "moving", target=i, of=n)
+        settled = robot.move_to(job.targets[i], o.speed_mm_s, o.move_timeout_s)
+        for attempt in range(o.retries + 1):
+            if job.abort.is_set():
+                raise DriverError("aborted")
+            time.sleep(o.settle_s)
+            t_settle = time.time()
+            scanner.latest()  # drop what was buffered during the move
+            stamped = []
+            while len(stamped) < o.scans_per_pose:
+                s = scanner.next_scan(o.scan_timeout_s)
+                if s.scan_stamp_s >= t_settle:
+                    stamped.append(s)
+            t0 = time.perf_counter()
+            after = robot.pose()
+            moved_mm = float(np.linalg.norm(after.T_base_tool[:3, 3] - settled.T_base_tool[:3, 3]))
+            moved_deg = rotation_error_deg(after.T_base_tool[:3, :3], settled.T_base_tool[:3, :3])
+            if moved_mm <= o.still_mm and moved_deg <= o.still_deg:
+                break
+            self.events.publish(job.campaign_id, "moved_while_scanning", target=i, moved_mm=moved_mm,
+                                moved_deg=moved_deg, attempt=attempt)
+            settled = after
+        else:
+            self._reject(job, i, None, f"the robot kept moving while scanning ({moved_mm:.3f} mm, {moved_deg:.4f} deg)")
+            return
+        scan = median_scan([s.scan for s in stamped])
+        try:
+            extract_corner(scan, job.fixture_kind, scan_id=f"target {i}")
+        except CalibrationError as e:
+            self._reject(job, i, scan, str(e))
+            job.overhead_s.append(time.perf_counter() - t0)
+            return
+        sample = Sample(
+            index=writer.next_index, T_base_tool=settled.T_base_tool, scan=scan,
+            robot_stamp_s=settled.host_stamp_s,
+            scan_stamp_s=float(np.median([s.scan_stamp_s for s in stamped])),
+            extra={"target_index": i, "scans_combined": len(stamped),
+                   "controller_stamp_s": settled.controller_stamp_s,
+                   "scan_counters": [s.scan_counter for s in stamped]},
+        )
+        writer.append(sample)
+        job.accepted += 1
+        self.store.update_campaign(job.campaign_id, sample_count=job.accepted)
+        job.overhead_s.append(time.perf_counter() - t0)
+        self.events.publish(job.campaign_id, "sample", target=i, of=n, samples=job.accepted,
+                            progress=round(100.0 * (i + 1) / n, 1))
+
+    def _reject(self, job: _Job, i: int, scan: Scan | None, reason: str) -> None:
+        rec = {"target_index": i, "reason": reason, "time_s": time.time()}
+        if scan is not None:
+            rec["scan"] = {"start_angle_deg": math.degrees(scan.start_angle_rad), "step_deg": math.degrees(scan.step_rad),
+                           "ranges_mm": scan.ranges_mm.tolist()}
+        with open(job.directory / REJECTED_FILE, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        job.rejected += 1
+        self.events.publish(job.campaign_id, "rejected", target=i, of=len(job.targets), reason=reason)

@@ -1,0 +1,211 @@
+"""The stop-and-scan campaign runner (api/runner.py) on the fake SICK scanner (real CoLa-B, the
+project's SICK driver) and an in-process robot double on the simulated arm. The protocol-level
+runs against the ABB and UR fakes are in tests/e2e."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from api.runner import (REJECTED_FILE, CampaignRunner, CampaignState, EventLog, RunnerBusy, RunOptions,
+                        create_campaign, median_scan)
+from api.store import Store
+from cellcal.calibrate import solve
+from cellcal.dataset import read_campaign
+from cellcal.geometry import make_T, rotation_error_deg, translation_error_mm
+from cellcal.scan import Scan
+from cellcal.sim import paper_cell, sample_tool_poses
+from drivers.base import Robot, RobotState, StampedPose
+from drivers.errors import DriverConnectionError
+from drivers.limits import MotionLimits
+from drivers.sick.device import SickLMS4000
+from drivers.sim.motion import MotionSettings, SimMotion
+from drivers.sim.scanner import FakeLMS4121R
+
+CELL = paper_cell()
+LIMITS = MotionLimits([-3000, -3000, -1000], [3000, 3000, 3000], 1000.0)
+
+
+class ArmDouble(Robot):
+    """A robot double: the simulated arm in-process, its settled pose pushed to the scanner
+    fake. Stands in for a brand driver so the runner's logic is tested without a controller."""
+
+    def __init__(self, fake_scanner, T_home, fail_on_move: int | None = None):
+        super().__init__(LIMITS)
+        self.fake = fake_scanner
+        self.arm = SimMotion(T_home, MotionSettings(max_speed_mm_s=4000, accel_mm_s2=40000,
+                                                    rot_speed_rad_s=20, rot_accel_rad_s2=200),
+                             on_settled=fake_scanner.set_pose)
+        self.moves = 0
+        self.fail_on_move = fail_on_move
+        self.armed = True
+
+    def connect(self, timeout_s=None):
+        pass
+
+    def close(self):
+        pass
+
+    def state(self):
+        return RobotState(True, self.armed, self.arm.moving())
+
+    def pose(self, timeout_s=None):
+        return StampedPose(self.arm.pose(), time.time())
+
+    def stop(self):
+        self.arm.stop()
+
+    def start_stream(self, timeout_s=None):
+        pass
+
+    def stop_stream(self):
+        pass
+
+    def _move_to(self, T, speed, timeout_s):
+        self.moves += 1
+        if self.fail_on_move is not None and self.moves == self.fail_on_move:
+            raise DriverConnectionError("link lost (test double)")
+        self.arm.start_move(T, speed)
+        assert self.arm.wait_settled(timeout_s)
+        return self.pose()
+
+
+class Devices:
+    def __init__(self, robot, scanner):
+        self._robot, self._scanner = robot, scanner
+
+    def robot(self):
+        return self._robot
+
+    def scanner(self):
+        return self._scanner
+
+
+@pytest.fixture()
+def cell(tmp_path):
+    targets = sample_tool_poses(CELL, 14, np.random.default_rng(3))
+    with FakeLMS4121R(port=0, noise_mm=2.0, variants=4, seed=5) as fake:
+        sick = SickLMS4000(*fake.address)
+        sick.connect()
+        sick.start()
+        store = Store(tmp_path / "db.sqlite3")
+        yield fake, sick, store, targets, tmp_path
+        sick.close()
+        store.close()
+
+
+def _campaign(store, tmp_path, targets, **opt):
+    return create_campaign(store, tmp_path / "campaigns", targets, RunOptions(speed_mm_s=900, **opt),
+                           {"fixture": {"kind": "inner-corner"}})
+
+
+def test_runs_a_plan_to_a_campaign_that_calibrates(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0])
+    events = EventLog()
+    runner = CampaignRunner(store, Devices(robot, sick), events)
+    cid = _campaign(store, tmp, targets, scans_per_pose=3)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.DONE and rec.sample_count == len(targets)
+    camp = read_campaign(rec.directory)
+    assert [s.extra["target_index"] for s in camp.samples] == list(range(len(targets)))
+    assert all(s.extra["scans_combined"] == 3 for s in camp.samples)
+    assert all(s.scan_stamp_s >= s.robot_stamp_s for s in camp.samples)  # scanned after settling
+    kinds = [e["type"] for e in events.since(0, cid)]
+    assert kinds.count("sample") == len(targets) and kinds[-1] == "state"
+    res = solve(camp, method="joint")
+    assert rotation_error_deg(res.T_tool_lidar[:3, :3], CELL.T_tool_lidar[:3, :3]) < 0.05  # deg
+    assert translation_error_mm(res.T_tool_lidar, CELL.T_tool_lidar) < 0.5  # mm
+
+
+def test_a_target_without_the_corner_is_kept_aside_and_the_run_goes_on(cell):
+    fake, sick, store, targets, tmp = cell
+    away = targets.copy()
+    away[4] = make_T(np.eye(3), [0.0, 0.0, 2500.0])  # looks at nothing
+    runner = CampaignRunner(store, Devices(ArmDouble(fake, targets[0]), sick))
+    cid = _campaign(store, tmp, away[:8], scans_per_pose=2)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.DONE and rec.sample_count == 7
+    rejected = [json.loads(line) for line in (read_campaign(rec.directory).path / REJECTED_FILE).read_text().splitlines()]
+    assert [r["target_index"] for r in rejected] == [4] and "scan" in rejected[0]
+
+
+def test_link_loss_fails_the_run_and_a_restart_resumes_without_retaking(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0], fail_on_move=6)
+    runner = CampaignRunner(store, Devices(robot, sick))
+    cid = _campaign(store, tmp, targets[:10], scans_per_pose=2)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.FAILED and rec.sample_count == 5
+    before = read_campaign(rec.directory).samples
+    # A new service on the same store: nothing is running, the failed campaign resumes.
+    robot.fail_on_move = None
+    runner2 = CampaignRunner(store, Devices(robot, sick))
+    assert runner2.recover() == []
+    runner2.start(cid)
+    assert runner2.wait(120)
+    after = read_campaign(rec.directory).samples
+    assert store.campaign(cid).status == CampaignState.DONE
+    assert [s.extra["target_index"] for s in after] == list(range(10))
+    for a, b in zip(before, after[:5]):  # the samples before the failure are untouched
+        assert np.array_equal(a.scan.ranges_mm, b.scan.ranges_mm)
+
+
+def test_pause_resume_abort_and_one_campaign_at_a_time(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0])
+    events = EventLog()
+    runner = CampaignRunner(store, Devices(robot, sick), events)
+    cid = _campaign(store, tmp, targets, scans_per_pose=2)
+    other = _campaign(store, tmp, targets[:3])
+    runner.start(cid)
+    with pytest.raises(RunnerBusy, match="one campaign runs at a time"):
+        runner.start(other)
+    runner.pause()
+    assert events.wait(0, 10)
+    deadline = 60
+    t_end = time.monotonic() + deadline
+    while store.campaign(cid).status != CampaignState.PAUSED:
+        assert time.monotonic() < t_end, "never paused"
+        time.sleep(0.02)
+    n_paused = store.campaign(cid).sample_count
+    moves = robot.moves
+    time.sleep(0.3)
+    assert robot.moves == moves  # paused: no motion
+    runner.resume()
+    while store.campaign(cid).sample_count < n_paused + 2:
+        assert time.monotonic() < t_end, "did not go on after resume"
+        time.sleep(0.02)
+    runner.abort()
+    assert runner.wait(30)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.ABORTED and rec.sample_count < len(targets)
+    with pytest.raises(RunnerBusy, match="no campaign is running"):
+        runner.pause()
+
+
+def test_recover_marks_a_campaign_left_running_interrupted(cell):
+    _, _, store, targets, tmp = cell
+    cid = _campaign(store, tmp, targets[:3])
+    store.update_campaign(cid, status=CampaignState.RUNNING)
+    runner = CampaignRunner(store, Devices(None, None))
+    assert runner.recover() == [cid]
+    assert store.campaign(cid).status == CampaignState.INTERRUPTED
+
+
+def test_median_scan_combines_valid_returns_and_checks_the_fan():
+    a = Scan(np.array([1000.0, 0.0, 1200.0, 0.0]), 0.1, 0.01)
+    b = Scan(np.array([1002.0, 0.0, 1204.0, 900.0]), 0.1, 0.01)
+    c = Scan(np.array([1001.0, 1500.0, 0.0, 0.0]), 0.1, 0.01)
+    m = median_scan([a, b, c])
+    # beam 0: median of 3; beam 1: 1 return in 3 -> none; beam 2: 2 of 3 -> their median
+    assert m.ranges_mm.tolist() == [1001.0, 0.0, 1202.0, 0.0]
+    with pytest.raises(ValueError, match="another fan"):
+        median_scan([a, Scan(np.zeros(4), 0.2, 0.01)])
