@@ -15,13 +15,15 @@ from typing import Callable
 
 from fastapi import FastAPI
 
+from .devices import Devices
 from .errors import install_error_handlers
+from .runner import CampaignRunner, EventLog
 from .routes import include_routes
 from .security import API_KEY_HEADER, KeyRing, prepare_keys
 from .settings import Settings
 from .store import Store
 
-__all__ = ["create_app", "announce_key"]
+__all__ = ["create_app", "announce_key", "start_modbus"]
 
 VERSION = "0.1.0"
 
@@ -35,8 +37,22 @@ def announce_key(key: str, settings: Settings) -> None:
     )
 
 
+def start_modbus(app: FastAPI):
+    """The Modbus TCP server of [modbus] (api.modbus), started if enabled; None otherwise."""
+    cfg = app.state.settings.modbus
+    if not cfg.enabled:
+        return None
+    from .modbus import ModbusServer
+    from .plc import ServiceControl
+
+    server = ModbusServer(ServiceControl(app), host=cfg.host, port=cfg.port, unit_id=cfg.unit_id,
+                          allow_activate=cfg.allow_activate, activate_key=cfg.activate_key)
+    server.start()
+    return server
+
+
 def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Store | None = None,
-               on_new_key: Callable[[str, Settings], None] = announce_key) -> FastAPI:
+               on_new_key: Callable[[str, Settings], None] = announce_key, devices=None) -> FastAPI:
     """The service for ``settings``.
 
     keyring: the API keys (default: from settings, see api.security.prepare_keys; a key
@@ -51,10 +67,19 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
     if own_store:
         store = Store(settings.service.database_path)
     settings.service.campaigns_path.mkdir(parents=True, exist_ok=True)
+    devices = Devices(settings) if devices is None else devices
+    events = EventLog()
+    runner = CampaignRunner(store, devices, events)
+    runner.recover()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        modbus = start_modbus(app)
         yield
+        if modbus is not None:
+            modbus.stop()
+        runner.shutdown()
+        devices.close()
         if own_store:
             store.close()
 
@@ -71,6 +96,9 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
     app.state.settings = settings
     app.state.store = store
     app.state.keyring = keyring
+    app.state.devices = devices
+    app.state.events = events
+    app.state.runner = runner
     install_error_handlers(app)
     include_routes(app)
     return app

@@ -7,6 +7,9 @@ validation error's field locations; a stored-but-untrusted calibration's id).
     ApiError subclasses           their status (401, 403, 404, 409, 422; an untrusted result 422)
     store.NotFoundError           404
     store.ConflictError           409
+    runner.RunnerBusy             409
+    drivers MotionRefused         409 (nothing moved; the message names the broken limit)
+    other drivers DriverError     503 (a device cannot be reached or reports a fault)
     cellcal DatasetError          422, with file, line, field
     other cellcal CalibrationError 422
     request validation (pydantic) 422, with the fields and why
@@ -111,6 +114,18 @@ async def _dataset_error(request: Request, exc: DatasetError) -> JSONResponse:
     return _body(422, "dataset_error", str(exc), file=exc.file, line=exc.line, field=exc.field, reason=exc.reason)
 
 
+async def _runner_busy(request: Request, exc: Exception) -> JSONResponse:
+    return _body(409, "conflict", str(exc))
+
+
+async def _motion_refused(request: Request, exc: Exception) -> JSONResponse:
+    return _body(409, "motion_refused", str(exc))
+
+
+async def _driver_error(request: Request, exc: Exception) -> JSONResponse:
+    return _body(503, "device_error", f"{type(exc).__name__}: {exc}", headers={"Retry-After": "5"})
+
+
 async def _calibration_error(request: Request, exc: CalibrationError) -> JSONResponse:
     return _body(422, "calibration_error", str(exc))
 
@@ -156,6 +171,13 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(NotFoundError, _not_found)
     app.add_exception_handler(ConflictError, _conflict)
+    from drivers.errors import DriverError, MotionRefused
+
+    from .runner import RunnerBusy
+
+    app.add_exception_handler(RunnerBusy, _runner_busy)
+    app.add_exception_handler(MotionRefused, _motion_refused)
+    app.add_exception_handler(DriverError, _driver_error)
     app.add_exception_handler(DatasetError, _dataset_error)
     app.add_exception_handler(CalibrationError, _calibration_error)
     app.add_exception_handler(RequestValidationError, _validation_error)

@@ -6,7 +6,7 @@ calibration commands through a command word and a sequence number in holding reg
     ...
     server.stop()         # idempotent; frees the port
 
-The register map is in docs/modbus.md (this module's IR / HR / DI constants are its source).
+The register map is in docs/modbus.md (this module's IR, HR and Flag constants are its source).
 Modbus has no authentication: anyone who reaches the port can read and command. The server
 binds 127.0.0.1 unless told otherwise, and the privileged command (activate) is refused unless
 the service enables it and the PLC writes the configured key with the command.
@@ -24,13 +24,14 @@ control must therefore be thread-safe: status() may run concurrently with a comm
 from __future__ import annotations
 
 import asyncio
+import functools
 import hmac
 import logging
 import math
 import queue
 import struct
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Protocol, runtime_checkable
 
@@ -236,7 +237,7 @@ class CellControl(Protocol):
 
 
 class CellCommandError(Exception):
-    """A command the control refuses: code goes to IR 11, the message to IR 46.."""
+    """A command the control refuses: its code goes to IR 11, its message to IR 46-77."""
 
     def __init__(self, code: ResultCode, message: str):
         super().__init__(message)
@@ -346,6 +347,20 @@ class _Request:
         return self.seq == (self.previous_seq + 1) & _U16_MAX
 
 
+@dataclass(eq=False)
+class _Run:
+    """One start()..stop() of the server: its threads, loop, listener and command queue."""
+
+    stop: threading.Event = field(default_factory=threading.Event)
+    ready: threading.Event = field(default_factory=threading.Event)
+    queue: queue.Queue[_Request | None] = field(default_factory=queue.Queue)
+    failure: Exception | None = None
+    loop: asyncio.AbstractEventLoop | None = None
+    server: ModbusTcpServer | None = None
+    loop_thread: threading.Thread | None = None
+    workers: list = field(default_factory=list)
+
+
 # -- the server ---------------------------------------------------------------------------------
 class ModbusServer:
     """Modbus TCP server for ``control`` (see module docstring and docs/modbus.md).
@@ -391,12 +406,7 @@ class ModbusServer:
         # Touched only on the loop thread (the Modbus action).
         self._key_regs = [0, 0]
 
-        self._thread: threading.Thread | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._server: ModbusTcpServer | None = None
-        self._stop = threading.Event()
-        self._queue: queue.Queue[_Request | None] = queue.Queue()
-        self._workers: list[threading.Thread] = []
+        self._run: _Run | None = None
         self._state_lock = threading.Lock()  # start/stop
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -407,87 +417,88 @@ class ModbusServer:
 
     @property
     def running(self) -> bool:
-        return self._thread is not None
+        return self._run is not None
 
     def start(self, timeout: float = 5.0) -> None:
-        """Refresh the status once, listen, and serve in a background thread.
+        """Refresh the status once, listen, and serve in background threads.
 
         Raises ModbusServerError if already running or if it cannot listen within ``timeout`` s."""
         with self._state_lock:
-            if self._thread is not None:
+            if self._run is not None:
                 raise ModbusServerError("the Modbus server is already running")
-            self._stop.clear()
-            self._queue = queue.Queue()
+            run = _Run()
+            with self._lock:
+                self._pending = 0  # commands queued by a previous run were dropped with it
             self._refresh()
-            ready = threading.Event()
-            failure: list[BaseException] = []
-            thread = threading.Thread(target=self._serve, args=(ready, failure), name="modbus-loop", daemon=True)
-            thread.start()
-            if not ready.wait(timeout):
-                self._stop.set()
+            run.loop_thread = threading.Thread(target=self._serve, args=(run,), name="modbus-loop", daemon=True)
+            run.loop_thread.start()
+            if not run.ready.wait(timeout):
+                run.stop.set()  # _serve closes the listener if it ever gets there
                 raise ModbusServerError(f"Modbus server on {self.host}:{self._port} did not start within {timeout} s")
-            if failure:
-                thread.join(timeout)
-                raise ModbusServerError(f"cannot serve Modbus TCP on {self.host}:{self._port}: {failure[0]}") from failure[0]
-            self._thread = thread
-            self._workers = [
-                threading.Thread(target=self._refresh_forever, name="modbus-refresh", daemon=True),
-                threading.Thread(target=self._work_forever, name="modbus-commands", daemon=True),
+            if run.failure is not None or run.server is None:
+                run.loop_thread.join(timeout)
+                raise ModbusServerError(
+                    f"cannot serve Modbus TCP on {self.host}:{self._port}: {run.failure}"
+                ) from run.failure
+            run.workers = [
+                threading.Thread(target=self._refresh_forever, args=(run,), name="modbus-refresh", daemon=True),
+                threading.Thread(target=self._work_forever, args=(run,), name="modbus-commands", daemon=True),
             ]
-            for w in self._workers:
+            for w in run.workers:
                 w.start()
+            self._run = run
             log.info("Modbus TCP server listening on %s:%d, unit %d", self.host, self._port, self.unit_id)
 
     def stop(self, timeout: float = 5.0) -> None:
-        """Stop serving and close the port. Idempotent. A command still running in the control
-        finishes in the background (its thread is a daemon); its result is not reported."""
+        """Stop serving and close the port. Idempotent. Queued commands are dropped; one still
+        running in the control finishes in the background (daemon thread), unreported."""
         with self._state_lock:
-            thread, loop = self._thread, self._loop
-            if thread is None:
+            run, self._run = self._run, None
+            if run is None:
                 return
-            self._stop.set()
-            self._queue.put(None)
+            run.stop.set()
+            run.queue.put(None)
+            loop = run.loop
             if loop is not None and loop.is_running():
                 try:
-                    asyncio.run_coroutine_threadsafe(self._close_server(), loop).result(timeout)
-                except Exception:  # the loop is going away anyway; stopping it below frees the port
+                    asyncio.run_coroutine_threadsafe(self._close_server(run), loop).result(timeout)
+                except Exception:  # the loop is going away anyway; closing it below frees the port
                     log.exception("Modbus server: error while closing the listener")
                 loop.call_soon_threadsafe(loop.stop)
-            thread.join(timeout)
-            for w in self._workers:
-                w.join(timeout)
-            self._thread = None
-            self._workers = []
+            for t in [run.loop_thread, *run.workers]:
+                if t is not None:
+                    t.join(timeout)
             log.info("Modbus TCP server on %s:%d stopped", self.host, self._port)
 
-    def __enter__(self) -> "ModbusServer":
+    def __enter__(self) -> ModbusServer:
         self.start()
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def _serve(self, ready: threading.Event, failure: list[BaseException]) -> None:
+    def _serve(self, run: _Run) -> None:
         loop = asyncio.new_event_loop()
         asyncio.set_event_loop(loop)
-        self._loop = loop
+        run.loop = loop
         try:
             try:
-                loop.run_until_complete(self._open_server())
-            except BaseException as e:  # reported to start(), which raises it in the caller
-                failure.append(e)
+                loop.run_until_complete(self._open_server(run))
+            except Exception as e:  # noqa: BLE001 -- reported to start(), which raises it in the caller
+                run.failure = e
                 return
             finally:
-                ready.set()
-            loop.run_forever()
+                run.ready.set()
+            if not run.stop.is_set():
+                loop.run_forever()
+            loop.run_until_complete(self._close_server(run))
         finally:
-            self._loop = None
             for task in asyncio.all_tasks(loop):
                 task.cancel()
             loop.run_until_complete(asyncio.sleep(0))
             loop.close()
 
-    async def _open_server(self) -> None:
+    async def _open_server(self, run: _Run) -> None:
         device = SimDevice(
             id=self.unit_id,
             simdata=(
@@ -498,7 +509,7 @@ class ModbusServer:
                 [SimData(0, values=[0, self._ack_seq, 0, 0], datatype=DataType.REGISTERS)],
                 [SimData(0, count=IR.COUNT, values=0, datatype=DataType.REGISTERS)],
             ),
-            action=self._on_access,
+            action=functools.partial(self._on_access, run),
         )
         # Unit 0 catches every other unit id, so a PLC configured with the wrong one gets a clear
         # "gateway target failed to respond" (0x0B) instead of a server-side KeyError.
@@ -509,18 +520,19 @@ class ModbusServer:
         )
         server = ModbusTcpServer([device, other_units], address=(self.host, self._port))
         await server.serve_forever(background=True)
-        self._server = server
+        run.server = server
         sockets = getattr(server.transport, "sockets", None)
         if sockets:
             self._port = sockets[0].getsockname()[1]
 
-    async def _close_server(self) -> None:
-        if self._server is not None:
-            await self._server.shutdown()
-            self._server = None
+    @staticmethod
+    async def _close_server(run: _Run) -> None:
+        server, run.server = run.server, None
+        if server is not None:
+            await server.shutdown()
 
     # -- register access (loop thread) ---------------------------------------------------------
-    async def _on_access(self, func_code: int, start: int, address: int, count: int,
+    async def _on_access(self, run: _Run, func_code: int, start: int, address: int, count: int,
                          registers: list, values: list | None) -> ExcCodes | None:
         """pymodbus' hook for every access: serve the live image on reads, run commands on writes."""
         if func_code in (1, 5, 15):
@@ -530,10 +542,10 @@ class ModbusServer:
         elif func_code == 2:
             registers[0] = self._flags_word()
         elif values is not None:
-            return self._on_holding_write(address - start, registers, values)
+            return self._on_holding_write(run, address - start, registers, values)
         return None
 
-    def _on_holding_write(self, offset: int, registers: list[int], values: list[int]) -> ExcCodes | None:
+    def _on_holding_write(self, run: _Run, offset: int, registers: list[int], values: list[int]) -> ExcCodes | None:
         written = range(offset, offset + len(values))
         new = list(registers[0 : HR.COUNT])
         new[offset : offset + len(values)] = values
@@ -550,7 +562,7 @@ class ModbusServer:
             self._key_regs = [0, 0]
             with self._lock:
                 self._pending += 1
-            self._queue.put(_Request(new[HR.SEQUENCE], Command(new[HR.COMMAND]), key, registers[HR.SEQUENCE]))
+            run.queue.put(_Request(new[HR.SEQUENCE], Command(new[HR.COMMAND]), key, registers[HR.SEQUENCE]))
         return None
 
     def _flags_word(self) -> int:
@@ -598,16 +610,18 @@ class ModbusServer:
         if recovered:
             log.info("Modbus: control.status() answers again")
 
-    def _refresh_forever(self) -> None:
-        while not self._stop.wait(self._refresh_s):
+    def _refresh_forever(self, run: _Run) -> None:
+        while not run.stop.wait(self._refresh_s):
             self._refresh()
 
-    def _work_forever(self) -> None:
+    def _work_forever(self, run: _Run) -> None:
         while True:
-            request = self._queue.get()
-            if request is None or self._stop.is_set():
+            request = run.queue.get()
+            if request is None or run.stop.is_set():
                 return
             result, message = self._execute(request)
+            if run.stop.is_set():
+                return  # stopped meanwhile: a restarted server must not see this run's ack
             self._refresh()  # so the status the PLC reads with the ack already shows the command's effect
             with self._lock:
                 self._ack_seq, self._ack_command = request.seq, int(request.command)

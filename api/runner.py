@@ -162,6 +162,7 @@ class _Job:
     accepted: int = 0
     rejected: int = 0
     error: str | None = None
+    interrupted: bool = False
     overhead_s: list = field(default_factory=list)
 
 
@@ -278,6 +279,16 @@ class CampaignRunner:
         except DriverError as e:
             log.warning("abort: stopping the robot failed: %s", e)
 
+    def shutdown(self, timeout_s: float = 30.0) -> None:
+        """The service is stopping: end a running campaign as interrupted (the arm stopped, the
+        samples kept) so the next start can resume it."""
+        j = self._job
+        if j is None or not self.busy():
+            return
+        j.interrupted = True
+        self.abort()
+        self.wait(timeout_s)
+
     def wait(self, timeout_s: float) -> bool:
         """Block until the current campaign's thread ends (True) or timeout_s passes."""
         j = self._job
@@ -298,6 +309,10 @@ class CampaignRunner:
         job.state = state
         self.store.update_campaign(job.campaign_id, status=state, sample_count=job.accepted)
         self.events.publish(job.campaign_id, "state", state=state, samples=job.accepted, **data)
+
+    @staticmethod
+    def _ended(job: _Job) -> str:
+        return CampaignState.INTERRUPTED if job.interrupted else CampaignState.ABORTED
 
     def _run(self, job: _Job) -> None:
         try:
@@ -326,7 +341,7 @@ class CampaignRunner:
                     if not job.abort.is_set():
                         self._set_state(job, CampaignState.RUNNING, target=i)
                 if job.abort.is_set():
-                    self._set_state(job, CampaignState.ABORTED, target=i)
+                    self._set_state(job, self._ended(job), target=i)
                     return
                 try:
                     self._take(job, writer, robot, scanner, i)
@@ -334,7 +349,7 @@ class CampaignRunner:
                     self._reject(job, i, None, f"move refused: {e}")
                 except DriverError as e:
                     if job.abort.is_set():
-                        self._set_state(job, CampaignState.ABORTED, target=i)
+                        self._set_state(job, self._ended(job), target=i)
                         return
                     job.error = f"target {i}: {type(e).__name__}: {e}"
                     self._set_state(job, CampaignState.FAILED, error=job.error, target=i)

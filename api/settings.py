@@ -33,7 +33,10 @@ __all__ = [
     "WorkspaceBox",
     "RobotSettings",
     "ScannerSettings",
+    "PoseSettings",
     "FixtureSettings",
+    "PlanSettings",
+    "ModbusSettings",
     "Settings",
     "settings_from_dict",
     "load_settings",
@@ -117,6 +120,13 @@ class RobotSettings(_Strict):
     work_object: str = "wobj0"
     workspace_box_mm: WorkspaceBox
     speed_cap_mm_s: float = Field(gt=0, le=2000)
+    max_rotation_deg: float = Field(60.0, gt=0, le=180)
+    port: int | None = Field(None, ge=1, le=65535)
+    rws_version: Literal[1, 2] = 1
+    username: str = "Default User"
+    password: str = "robotics"
+    egm_port: int | None = Field(None, ge=1, le=65535)
+    tcp_offset: PoseSettings | None = None
 
 
 class ScannerSettings(_Strict):
@@ -126,10 +136,9 @@ class ScannerSettings(_Strict):
     port: int = Field(2112, ge=1, le=65535)
 
 
-class FixtureSettings(_Strict):
-    """The nominal fixture pose T_base_corner (base frame, mm) that pose plans start from."""
+class PoseSettings(_Strict):
+    """A pose: position xyz_mm and orientation quat_wxyz (unit quaternion w, x, y, z)."""
 
-    kind: Literal["inner-corner", "outer-corner"] = "inner-corner"
     xyz_mm: list[float] = Field(min_length=3, max_length=3)
     quat_wxyz: list[float] = Field(min_length=4, max_length=4)
 
@@ -146,6 +155,48 @@ class FixtureSettings(_Strict):
             raise ValueError(f"must be a unit quaternion (w, x, y, z); its norm is {n:.6g}")
         return v
 
+    def T(self) -> np.ndarray:
+        """The pose as a (4, 4) matrix, mm."""
+        from cellcal.geometry import T_from_xyz_quat
+
+        return T_from_xyz_quat(self.xyz_mm, np.asarray(self.quat_wxyz) / np.linalg.norm(self.quat_wxyz))
+
+
+class FixtureSettings(PoseSettings):
+    """The nominal fixture pose T_base_corner (base frame, mm) that pose plans start from."""
+
+    kind: Literal["inner-corner", "outer-corner"] = "inner-corner"
+    plate_mm: float = Field(420.0, gt=50, le=5000)
+
+
+class PlanSettings(_Strict):
+    """Defaults for generated pose plans and for the runner.
+
+    reference: the taught reference flange pose (base frame) from which the scanner sees the
+    corner; plans vary around it. mount: the nominal (CAD) T_tool_lidar. n_poses, speed_mm_s
+    (capped by robot.speed_cap_mm_s), scans_per_pose (combined per sample), settle_s, seed."""
+
+    reference: PoseSettings | None = None
+    mount: PoseSettings | None = None
+    n_poses: int = Field(30, ge=3, le=500)
+    speed_mm_s: float = Field(250.0, gt=0, le=2000)
+    scans_per_pose: int = Field(5, ge=1, le=100)
+    settle_s: float = Field(0.05, ge=0, le=10)
+    seed: int = 0
+
+
+class ModbusSettings(_Strict):
+    """The Modbus TCP server for PLCs (api.modbus; register map in docs/modbus.md). Modbus has
+    no authentication: it binds loopback unless told otherwise, and activation over Modbus is
+    off unless allow_activate and an activate_key (a holding-register value) are set."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = Field(5020, ge=1, le=65535)
+    unit_id: int = Field(1, ge=0, le=247)
+    allow_activate: bool = False
+    activate_key: int | None = Field(None, ge=1, le=65535)
+
 
 class Settings(_Strict):
     """All settings. robot, scanner, fixture: None until configured (the service then serves
@@ -155,6 +206,8 @@ class Settings(_Strict):
     robot: RobotSettings | None = None
     scanner: ScannerSettings | None = None
     fixture: FixtureSettings | None = None
+    plan: PlanSettings = PlanSettings()
+    modbus: ModbusSettings = ModbusSettings()
 
     def with_data_dir(self, data_dir: Path) -> "Settings":
         """The same settings with another data directory (the --data-dir option)."""

@@ -88,8 +88,26 @@ _MIGRATIONS: tuple[str, ...] = (
         activated_by   TEXT NOT NULL
     );
     """,
+    """
+    CREATE TABLE plans (
+        id         TEXT PRIMARY KEY,
+        created_s  REAL NOT NULL,
+        source     TEXT NOT NULL,
+        n_targets  INTEGER NOT NULL,
+        plan_json  TEXT NOT NULL
+    );
+    """,
 )
 SCHEMA_VERSION = len(_MIGRATIONS)
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    id: str
+    created_s: float
+    source: str
+    n_targets: int
+    plan: dict | None
 
 
 @dataclass(frozen=True)
@@ -203,6 +221,28 @@ class Store:
                 except BaseException:
                     self._db.execute("ROLLBACK")
                     raise
+
+    # -- plans -----------------------------------------------------------------------------
+    def add_plan(self, plan: dict, source: str, n_targets: int) -> PlanRecord:
+        """Store a pose plan (its JSON, see cellcal.plan.Plan.to_json); source: "generated" or
+        "uploaded"."""
+        rec = PlanRecord(new_id("pln"), self._clock(), source, int(n_targets), plan)
+        with self._lock:
+            self._db.execute("INSERT INTO plans VALUES (?, ?, ?, ?, ?)",
+                             (rec.id, rec.created_s, rec.source, rec.n_targets, _dumps(plan)))
+        return rec
+
+    def plan(self, plan_id: str) -> PlanRecord:
+        with self._lock:
+            row = self._db.execute("SELECT * FROM plans WHERE id = ?", (plan_id,)).fetchone()
+        if row is None:
+            raise NotFoundError(f"no plan {plan_id!r}")
+        return PlanRecord(row["id"], row["created_s"], row["source"], row["n_targets"], json.loads(row["plan_json"]))
+
+    def plans(self) -> list[PlanRecord]:
+        with self._lock:
+            rows = self._db.execute("SELECT id, created_s, source, n_targets FROM plans ORDER BY created_s DESC").fetchall()
+        return [PlanRecord(r["id"], r["created_s"], r["source"], r["n_targets"], None) for r in rows]
 
     # -- campaigns -------------------------------------------------------------------------
     def add_campaign(self, directory: str | Path, status: str, sample_count: int, meta: dict,

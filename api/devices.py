@@ -1,0 +1,164 @@
+"""The cell's devices as the service holds them: one robot driver and one scanner driver, built
+from the settings, connected when first needed and again after a lost link.
+
+``Devices.robot()`` / ``Devices.scanner()`` hand the runner connected drivers (the scanner
+streaming) or raise DriverError saying what failed; ``status()`` reports both without raising,
+for /v1/devices and the readiness check. Drivers are built lazily so the service starts (and
+serves stored data) with the cell switched off.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.errors import DriverError
+from drivers.limits import MotionLimits
+
+__all__ = ["Devices", "DeviceStatus", "limits_from_settings"]
+
+
+@dataclass(frozen=True)
+class DeviceStatus:
+    """What /v1/devices says of one device."""
+
+    configured: bool
+    connected: bool = False
+    kind: str | None = None
+    address: str | None = None
+    armed: bool | None = None
+    moving: bool | None = None
+    fault: str | None = None
+    mode: str | None = None
+    error: str | None = None
+    detail: dict | None = None
+
+
+def limits_from_settings(settings) -> MotionLimits:
+    """The robot's MotionLimits: the workspace box and speed cap of [robot], the orientation
+    limit about [plan].reference when one is configured."""
+    r = settings.robot
+    ref = settings.plan.reference
+    return MotionLimits(np.array(r.workspace_box_mm.min_mm), np.array(r.workspace_box_mm.max_mm), r.speed_cap_mm_s,
+                        reference_R=None if ref is None else ref.T()[:3, :3], max_rotation_deg=r.max_rotation_deg)
+
+
+def _build_robot(settings):
+    r = settings.robot
+    limits = limits_from_settings(settings)
+    if r.kind == "abb":
+        from drivers.abb.robot import AbbRobot
+
+        return AbbRobot(r.address, limits, rws_port=r.port or (443 if r.rws_version == 2 else 80),
+                        rws_version=r.rws_version, username=r.username, password=r.password, tool=r.tool,
+                        wobj=r.work_object, egm_port=r.egm_port)
+    from drivers.ur.robot import UrRobot
+
+    return UrRobot(r.address, limits, tcp_offset_T=None if r.tcp_offset is None else r.tcp_offset.T())
+
+
+def _build_scanner(settings):
+    from drivers.sick.device import SickLMS4000
+
+    s = settings.scanner
+    return SickLMS4000(s.address, s.port)
+
+
+class Devices:
+    """The robot and scanner of the configured cell. ``robot_factory`` / ``scanner_factory``
+    (settings -> driver) replace the built-in ones (tests, other brands)."""
+
+    def __init__(self, settings, *, robot_factory=_build_robot, scanner_factory=_build_scanner):
+        self.settings = settings
+        self._robot_factory = robot_factory
+        self._scanner_factory = scanner_factory
+        self._robot = None
+        self._scanner = None
+        self._lock = threading.RLock()
+        self.last_error: dict[str, str] = {}
+
+    def robot(self):
+        """The connected robot driver; connects (again) if needed. DriverError if it cannot."""
+        if self.settings.robot is None:
+            raise DriverError("no robot is configured ([robot] in the config file)")
+        with self._lock:
+            if self._robot is None:
+                self._robot = self._robot_factory(self.settings)
+            try:
+                if not self._robot.state().connected:
+                    self._robot.connect()
+            except DriverError as e:
+                self.last_error["robot"] = f"{type(e).__name__}: {e}"
+                raise
+            self.last_error.pop("robot", None)
+            return self._robot
+
+    def scanner(self):
+        """The connected, streaming scanner driver. DriverError if it cannot be reached."""
+        if self.settings.scanner is None:
+            raise DriverError("no scanner is configured ([scanner] in the config file)")
+        from drivers.base import ScannerState
+
+        with self._lock:
+            if self._scanner is None:
+                self._scanner = self._scanner_factory(self.settings)
+            try:
+                if self._scanner.state == ScannerState.DISCONNECTED:
+                    self._scanner.connect()
+                if self._scanner.state != ScannerState.STREAMING:
+                    self._scanner.start()
+            except DriverError as e:
+                self.last_error["scanner"] = f"{type(e).__name__}: {e}"
+                raise
+            self.last_error.pop("scanner", None)
+            return self._scanner
+
+    def status(self, connect: bool = False) -> dict[str, DeviceStatus]:
+        """Both devices' status; ``connect`` tries to connect first. Never raises."""
+        return {"robot": self._robot_status(connect), "scanner": self._scanner_status(connect)}
+
+    def _robot_status(self, connect: bool) -> DeviceStatus:
+        r = self.settings.robot
+        if r is None:
+            return DeviceStatus(False)
+        try:
+            robot = self.robot() if connect else self._robot
+            if robot is None:
+                return DeviceStatus(True, False, r.kind, r.address, error=self.last_error.get("robot"))
+            st = robot.state()
+            return DeviceStatus(True, st.connected, r.kind, r.address, st.armed, st.moving, st.fault, st.mode)
+        except DriverError as e:
+            return DeviceStatus(True, False, r.kind, r.address, error=f"{type(e).__name__}: {e}")
+
+    def _scanner_status(self, connect: bool) -> DeviceStatus:
+        s = self.settings.scanner
+        if s is None:
+            return DeviceStatus(False)
+        from drivers.base import ScannerState
+
+        try:
+            sc = self.scanner() if connect else self._scanner
+            if sc is None:
+                return DeviceStatus(True, False, "sick-lms4000", f"{s.address}:{s.port}", error=self.last_error.get("scanner"))
+            info = sc.info() if sc.state != ScannerState.DISCONNECTED else None
+            detail = {"state": sc.state.value}
+            if info is not None:
+                detail.update(firmware=info.firmware, identity=info.identity, serial=info.serial)
+            return DeviceStatus(True, sc.state != ScannerState.DISCONNECTED, "sick-lms4000", f"{s.address}:{s.port}",
+                                detail=detail)
+        except DriverError as e:
+            return DeviceStatus(True, False, "sick-lms4000", f"{s.address}:{s.port}", error=f"{type(e).__name__}: {e}")
+
+    def close(self) -> None:
+        with self._lock:
+            for dev in (self._robot, self._scanner):
+                if dev is not None:
+                    try:
+                        dev.close()
+                    except DriverError:
+                        pass
+            self._robot = None
+            self._scanner = None
+

@@ -1,0 +1,267 @@
+"""Devices, plans and automated campaigns: what makes the robot move.
+
+    GET  /v1/devices                        robot and scanner status (read)
+    POST /v1/plans                          generate a plan from the configured cell (operate)
+    POST /v1/plans/check                    check an uploaded list of targets; stored if it passes (operate)
+    GET  /v1/plans, /v1/plans/{id}          stored plans (read)
+    POST /v1/campaigns/run                  start a campaign on a stored plan (operate, robot armed)
+    POST /v1/campaigns/{id}/pause|resume|abort|start   control it (operate); start resumes a
+                                            campaign that was interrupted, failed or aborted
+    GET  /v1/campaigns/{id}/progress        where it is (read)
+    GET  /v1/campaigns/{id}/events          its events as server-sent events (read; Last-Event-ID)
+
+A plan is data: it is previewed (targets, predicted uncertainty, reasons for rejection) and
+stored before anything moves; a campaign runs only a stored plan that passed the checks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+import numpy as np
+from fastapi import APIRouter, Depends, Header, Query, Request
+from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from cellcal.geometry import T_from_xyz_quat
+
+from ..errors import BadRequest, Conflict
+from ..planning import plan_request, settings_problems
+from ..runner import PLAN_FILE, REJECTED_FILE, CampaignState, RunOptions, create_campaign
+from ..security import Principal, Role, require
+from ..settings import Settings
+from ..store import Store
+from .campaigns import CampaignSummary, _summary
+from .deps import get_settings, get_store
+
+router = APIRouter(tags=["acquisition"])
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class Pose(_Request):
+    xyz_mm: list[float] = Field(min_length=3, max_length=3)
+    quat_wxyz: list[float] = Field(min_length=4, max_length=4)
+
+
+class PlanGenerate(_Request):
+    n_poses: int | None = Field(None, ge=3, le=500, description="targets (default [plan].n_poses)")
+    speed_mm_s: float | None = Field(None, gt=0, le=2000, description="TCP speed (default [plan].speed_mm_s)")
+    seed: int | None = Field(None, ge=0, le=2**31 - 1)
+
+
+class PlanCheck(_Request):
+    targets: list[Pose] = Field(min_length=1, max_length=500, description="flange poses T_base_tool, base frame")
+    speed_mm_s: float | None = Field(None, gt=0, le=2000)
+
+
+class PlanOut(BaseModel):
+    id: str | None
+    source: str
+    accepted: bool
+    problems: list[dict]
+    plan: dict | None
+
+
+class RunRequest(_Request):
+    plan_id: str = Field(min_length=1)
+    scans_per_pose: int | None = Field(None, ge=1, le=100)
+    settle_s: float | None = Field(None, ge=0, le=10)
+
+
+class Progress(BaseModel):
+    campaign_id: str
+    status: str
+    running: bool
+    targets: int
+    current_target: int | None
+    samples: int
+    rejected: int
+    progress_percent: float
+    error: str | None
+    last_event_id: int
+
+
+def _devices(request: Request):
+    return request.app.state.devices
+
+
+def _runner(request: Request):
+    return request.app.state.runner
+
+
+@router.get("/devices", summary="robot and scanner status; ?connect=true tries to connect first")
+def devices(request: Request, connect: bool = False, _: Principal = Depends(require(Role.read))):
+    st = _devices(request).status(connect=connect)
+    return {name: s.__dict__ for name, s in st.items()}
+
+
+def _plan_out(rec_id, source, plan_json, problems) -> PlanOut:
+    return PlanOut(id=rec_id, source=source, accepted=not problems, problems=problems, plan=plan_json)
+
+
+@router.post("/plans", response_model=PlanOut, status_code=201, summary="generate a pose plan for the configured cell")
+def generate(body: PlanGenerate | None = None, store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
+             _: Principal = Depends(require(Role.operate))):
+    from cellcal.plan import generate_plan
+
+    body = body or PlanGenerate()
+    problems = settings_problems(settings)
+    if problems:
+        raise BadRequest("cannot plan: " + "; ".join(problems))
+    req = plan_request(settings, n_poses=body.n_poses, speed_mm_s=body.speed_mm_s, seed=body.seed)
+    plan = generate_plan(req)  # CalibrationError -> 422 with what limited it
+    pj = plan.to_json()
+    rec = store.add_plan(pj, "generated", len(plan.targets))
+    return _plan_out(rec.id, "generated", pj, [])
+
+
+@router.post("/plans/check", response_model=PlanOut, summary="check uploaded targets; stored (with an id) only if they pass")
+def check(body: PlanCheck, store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
+          _: Principal = Depends(require(Role.operate))):
+    from cellcal.plan import check_plan
+
+    problems = settings_problems(settings)
+    if problems:
+        raise BadRequest("cannot check a plan: " + "; ".join(problems))
+    try:
+        T = np.stack([T_from_xyz_quat(p.xyz_mm, np.asarray(p.quat_wxyz) / np.linalg.norm(p.quat_wxyz)) for p in body.targets])
+    except (ValueError, ZeroDivisionError, FloatingPointError) as e:
+        raise BadRequest(f"targets: {e}") from None
+    req = plan_request(settings, n_poses=len(T), speed_mm_s=body.speed_mm_s)
+    found = [p.to_json() for p in check_plan(T, req)]
+    pj = {"targets": [{"matrix": t.tolist()} for t in T], "request": req.to_json(), "source": "uploaded"}
+    if found:
+        return _plan_out(None, "uploaded", pj, found)
+    rec = store.add_plan(pj, "uploaded", len(T))
+    return _plan_out(rec.id, "uploaded", pj, [])
+
+
+@router.get("/plans", summary="stored plans, newest first")
+def list_plans(store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
+    return [{"id": r.id, "created_s": r.created_s, "source": r.source, "n_targets": r.n_targets} for r in store.plans()]
+
+
+@router.get("/plans/{plan_id}", response_model=PlanOut, summary="one stored plan")
+def get_plan(plan_id: str, store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
+    rec = store.plan(plan_id)
+    return _plan_out(rec.id, rec.source, rec.plan, [])
+
+
+def _targets(plan_json: dict) -> np.ndarray:
+    return np.asarray([t["matrix"] for t in plan_json["targets"]], dtype=float)
+
+
+@router.post("/campaigns/run", response_model=CampaignSummary, status_code=201,
+             summary="start an automated stop-and-scan campaign on a stored plan (the robot must be armed)")
+def run(body: RunRequest, request: Request, store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
+        who: Principal = Depends(require(Role.operate))):
+    rec = store.plan(body.plan_id)
+    runner = _runner(request)
+    if runner.busy():
+        raise Conflict(f"campaign {runner.job.campaign_id} is {runner.job.state}; one campaign runs at a time")
+    robot = _devices(request).robot()  # DriverError -> 503
+    st = robot.state()
+    if not st.armed or st.fault:
+        raise Conflict("the robot is not armed" + (f" ({st.fault})" if st.fault else "") +
+                       ": motors on, automatic mode and the program running are needed before a campaign moves it")
+    _devices(request).scanner()
+    p = settings.plan
+    speed = float(rec.plan.get("request", {}).get("speed_mm_s", p.speed_mm_s))
+    options = RunOptions(speed_mm_s=min(speed, settings.robot.speed_cap_mm_s),
+                         scans_per_pose=body.scans_per_pose or p.scans_per_pose,
+                         settle_s=p.settle_s if body.settle_s is None else body.settle_s)
+    meta = {"fixture": {"kind": settings.fixture.kind},
+            "robot": {"kind": settings.robot.kind, "address": settings.robot.address, "tool": settings.robot.tool,
+                      "work_object": settings.robot.work_object},
+            "scanner": {"model": "SICK LMS4121R", "address": settings.scanner.address},
+            "started_by": who.name}
+    cid = create_campaign(store, settings.service.campaigns_path, _targets(rec.plan), options, meta, plan_id=rec.id)
+    runner.start(cid)
+    return _summary(store.campaign(cid))
+
+
+def _control(request: Request, campaign_id: str, action: str, store: Store):
+    runner = _runner(request)
+    store.campaign(campaign_id)  # 404 for an unknown id
+    if action == "start":
+        runner.start(campaign_id)
+    else:
+        job = runner.job
+        if job is None or job.campaign_id != campaign_id or not runner.busy():
+            raise Conflict(f"campaign {campaign_id} is not running; cannot {action} it")
+        getattr(runner, action)()
+    return _summary(store.campaign(campaign_id))
+
+
+for _action, _doc in (("pause", "pause after the current pose"), ("resume", "resume a paused campaign"),
+                      ("abort", "stop the robot and end the campaign (its samples stay)"),
+                      ("start", "resume an interrupted, failed or aborted campaign where it stopped")):
+    def _make(action):
+        def handler(campaign_id: str, request: Request, store: Store = Depends(get_store),
+                    _: Principal = Depends(require(Role.operate))):
+            return _control(request, campaign_id, action, store)
+        handler.__name__ = f"campaign_{action}"
+        return handler
+
+    router.add_api_route(f"/campaigns/{{campaign_id}}/{_action}", _make(_action), methods=["POST"],
+                         response_model=CampaignSummary, summary=_doc)
+
+
+def progress_of(request: Request, campaign_id: str, store: Store) -> Progress:
+    rec = store.campaign(campaign_id)
+    runner = _runner(request)
+    job = runner.job if runner.job is not None and runner.job.campaign_id == campaign_id else None
+    d = Path(rec.directory)
+    n = 0
+    if (d / PLAN_FILE).exists():
+        n = len(json.loads((d / PLAN_FILE).read_text())["targets"])
+    rejected = job.rejected if job else (sum(1 for _ in open(d / REJECTED_FILE)) if (d / REJECTED_FILE).exists() else 0)
+    handled = rec.sample_count + rejected
+    return Progress(campaign_id=campaign_id, status=rec.status, running=job is not None and runner.busy(),
+                    targets=n, current_target=job.current if job else None, samples=rec.sample_count,
+                    rejected=rejected, progress_percent=round(100.0 * handled / n, 1) if n else 0.0,
+                    error=job.error if job else None, last_event_id=runner.events.last_id)
+
+
+@router.get("/campaigns/{campaign_id}/progress", response_model=Progress, summary="where a campaign is")
+def progress(campaign_id: str, request: Request, store: Store = Depends(get_store),
+             _: Principal = Depends(require(Role.read))):
+    return progress_of(request, campaign_id, store)
+
+
+_FINAL = (CampaignState.DONE, CampaignState.FAILED, CampaignState.ABORTED)
+
+
+@router.get("/campaigns/{campaign_id}/events", summary="the campaign's events as server-sent events (text/event-stream)")
+async def events(campaign_id: str, request: Request, last_event_id: int | None = Header(None),
+                 after: int = Query(0, ge=0, description="send events after this id (or the Last-Event-ID header)"),
+                 follow: bool = Query(True, description="keep the stream open until the campaign ends"),
+                 store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
+    await asyncio.to_thread(store.campaign, campaign_id)  # 404 before the stream starts
+    log = _runner(request).events
+    start = last_event_id if last_event_id is not None else after
+
+    async def stream():
+        last = start
+        yield "retry: 2000\n\n"
+        while True:
+            for ev in log.since(last, campaign_id):
+                last = ev["id"]
+                yield f"id: {ev['id']}\nevent: {ev['type']}\ndata: {json.dumps(ev)}\n\n"
+                if ev["type"] == "state" and ev.get("state") in _FINAL:
+                    return
+            if not follow or await request.is_disconnected():
+                return
+            if store.campaign(campaign_id).status in _FINAL and not log.since(last, campaign_id):
+                return
+            if not await asyncio.to_thread(log.wait, log.last_id, 1.0):
+                yield ": keep-alive\n\n"
+
+    return StreamingResponse(stream(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+

@@ -1,0 +1,213 @@
+"""The simulated cell as processes: the fake SICK scanner and a fake ABB or UR controller, each
+its own process on loopback, the robot fake pushing its flange pose to the scanner fake so the
+scans follow the arm. ``cellcal serve --sim`` and ``cellcal demo`` start one and connect the real
+drivers to it; the settings it returns describe it like a real cell (a nominal mount and
+fixture pose a few mm and a fraction of a degree off the hidden truth, as CAD values are).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cellcal.geometry import T_to_xyz_quat
+from cellcal.sim import PAPER_T_BASE_CORNER, PAPER_T_TOOL_LIDAR, paper_cell, sample_tool_poses
+
+__all__ = ["SimCellProcesses", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "free_ur_host"]
+
+#: The hidden truth of the simulated cell (what `cellcal demo` compares against).
+TRUE_T_TOOL_LIDAR = np.array(PAPER_T_TOOL_LIDAR)
+
+# The CAD mount is never the real one: off by a few mm and about a degree.
+_MOUNT_OFFSET_MM = np.array([2.0, -3.0, 1.5])
+_MOUNT_OFFSET_ROT = Rotation.from_euler("xyz", [0.6, -0.4, 0.5], degrees=True).as_matrix()
+
+
+def nominal_mount() -> np.ndarray:
+    """The simulated cell's nominal (CAD) T_tool_lidar, (4, 4) mm: the truth, slightly off."""
+    T = TRUE_T_TOOL_LIDAR.copy()
+    T[:3, :3] = T[:3, :3] @ _MOUNT_OFFSET_ROT
+    T[:3, 3] = T[:3, 3] + _MOUNT_OFFSET_MM
+    return T
+
+
+class SimCellError(RuntimeError):
+    """A fake did not start (its stderr is in the message)."""
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+            return True
+        except OSError:
+            return False
+
+
+def free_ur_host(first: int = 100, last: int = 250) -> str:
+    """A 127.0.0.x address whose UR ports (30004, 29999, 30003) are free: the UR fake's ports
+    are fixed, so parallel cells take distinct loopback addresses."""
+    for x in range(first, last + 1):
+        host = f"127.0.0.{x}"
+        if all(_port_free(host, p) for p in (30004, 29999, 30003)):
+            return host
+    raise SimCellError(f"no free 127.0.0.{first}-{last} address for the UR fake's fixed ports")
+
+
+def _free_udp_port(host: str) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class _Proc:
+    name: str
+    popen: subprocess.Popen
+    lines: list = field(default_factory=list)
+
+
+class SimCellProcesses:
+    """Start with :meth:`start` (or as a context manager), stop with :meth:`stop` (idempotent).
+
+    kind: "abb" or "ur". noise_mm: the scanner's uniform range noise (the paper's 2 mm).
+    Addresses after start: ``scanner`` (host, port), ``scanner_control``, ``robot_host``,
+    ``rws_port`` / ``egm_port`` (ABB), ``robot_control`` (host, port).
+    """
+
+    def __init__(self, kind: str = "abb", *, noise_mm: float = 2.0, seed: int = 0, ur_host: str | None = None,
+                 startup_timeout_s: float = 30.0, python: str = sys.executable):
+        if kind not in ("abb", "ur"):
+            raise ValueError(f"robot kind {kind!r} must be 'abb' or 'ur'")
+        self.kind = kind
+        self.noise_mm = noise_mm
+        self.seed = seed
+        self.ur_host = ur_host
+        self.startup_timeout_s = startup_timeout_s
+        self.python = python
+        self.procs: list[_Proc] = []
+        self.scanner = self.scanner_control = self.robot_control = None
+        self.robot_host = None
+        self.rws_port = self.egm_port = None
+
+    # --- processes ---------------------------------------------------------------------------
+
+    def _spawn(self, name: str, args: list[str]) -> _Proc:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen([self.python, "-m", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, env=env, start_new_session=True)
+        proc = _Proc(name, p)
+        self.procs.append(proc)
+        deadline = time.monotonic() + self.startup_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or p.poll() is not None:
+                err = ""
+                if p.poll() is not None:
+                    err = p.stderr.read()[-2000:]
+                self.stop()
+                raise SimCellError(f"the {name} fake did not get ready within {self.startup_timeout_s:g} s: {err.strip()}")
+            ready, _, _ = select.select([p.stdout], [], [], min(left, 0.5))
+            if ready:
+                line = p.stdout.readline()
+                if not line:
+                    continue
+                line = line.strip()
+                if line == "ready":
+                    return proc
+                proc.lines.append(line)
+
+    def start(self) -> "SimCellProcesses":
+        try:
+            self._start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _start(self) -> None:
+        sc = self._spawn("scanner", ["drivers.sim.scanner", "--host", "127.0.0.1", "--port", "0", "--control-port", "0",
+                                     "--noise-mm", str(self.noise_mm), "--seed", str(self.seed)])
+        m = re.search(r"scanner (\S+):(\d+) control (\S+):(\d+)", " ".join(sc.lines))
+        if not m:
+            raise SimCellError(f"scanner fake printed no addresses: {sc.lines}")
+        self.scanner = (m.group(1), int(m.group(2)))
+        self.scanner_control = (m.group(3), int(m.group(4)))
+        link = f"{self.scanner_control[0]}:{self.scanner_control[1]}"
+        if self.kind == "abb":
+            self.robot_host = "127.0.0.1"
+            self.egm_port = _free_udp_port("127.0.0.1")
+            rb = self._spawn("abb", ["drivers.sim.abb", "--host", "127.0.0.1", "--rws-port", "0", "--egm-host", "127.0.0.1",
+                                     "--egm-port", str(self.egm_port), "--control-port", "0", "--scanner-control", link])
+            text = " ".join(rb.lines)
+            m = re.search(r"rws https?://(\S+):(\d+)", text)
+            c = re.search(r"control (\S+):(\d+)", text)
+            if not m or not c:
+                raise SimCellError(f"ABB fake printed no addresses: {rb.lines}")
+            self.rws_port = int(m.group(2))
+        else:
+            self.robot_host = self.ur_host or free_ur_host()
+            rb = self._spawn("ur", ["drivers.sim.ur", "--host", self.robot_host, "--control-port", "0",
+                                    "--scanner-control", link])
+            c = re.search(r"control (\S+):(\d+)", " ".join(rb.lines))
+            if not c:
+                raise SimCellError(f"UR fake printed no control address: {rb.lines}")
+        self.robot_control = (c.group(1), int(c.group(2)))
+
+    def stop(self) -> None:
+        for proc in reversed(self.procs):
+            p = proc.popen
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(5)
+            for f in (p.stdout, p.stderr):
+                if f is not None:
+                    f.close()
+        self.procs.clear()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # --- the cell as settings --------------------------------------------------------------
+
+    def settings_dict(self) -> dict:
+        """The [robot], [scanner], [fixture] and [plan] tables that describe this cell."""
+        ref = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]  # the fakes' home pose
+        fx, fq = T_to_xyz_quat(PAPER_T_BASE_CORNER)
+        rx, rq = T_to_xyz_quat(ref)
+        mx, mq = T_to_xyz_quat(nominal_mount())
+        centre = PAPER_T_BASE_CORNER[:3, 3]
+        robot = {"kind": self.kind, "address": self.robot_host, "speed_cap_mm_s": 1000.0, "max_rotation_deg": 75.0,
+                 "workspace_box_mm": {"min_mm": (centre - 2600.0).tolist(), "max_mm": (centre + 2600.0).tolist()}}
+        if self.kind == "abb":
+            robot.update(port=self.rws_port, egm_port=self.egm_port)
+        return {
+            "robot": robot,
+            "scanner": {"address": self.scanner[0], "port": self.scanner[1]},
+            "fixture": {"kind": "inner-corner", "xyz_mm": fx.tolist(), "quat_wxyz": fq.tolist()},
+            "plan": {"reference": {"xyz_mm": rx.tolist(), "quat_wxyz": rq.tolist()},
+                     "mount": {"xyz_mm": mx.tolist(), "quat_wxyz": mq.tolist()},
+                     "n_poses": 30, "speed_mm_s": 800.0, "scans_per_pose": 5, "settle_s": 0.02},
+        }
+
