@@ -366,7 +366,7 @@ class ModbusServer:
     """Modbus TCP server for ``control`` (see module docstring and docs/modbus.md).
 
     host, port: where to listen (port 0: any free port, see ``port`` after start()).
-    unit_id: the Modbus unit (device) id answered, 1..255.
+    unit_id: the Modbus unit (device) id answered, 1..255; 0 answers every unit id.
     allow_activate: whether ACTIVATE_LAST may run at all; it then needs activate_key
     (1 .. 2**32-1), which the PLC writes into HR 2-3 with (or before) the command.
     refresh_s: period of the status refresh (s).
@@ -376,8 +376,8 @@ class ModbusServer:
                  allow_activate: bool = False, activate_key: int | None = None, refresh_s: float = 0.1):
         if not 0 <= int(port) <= 65535:
             raise ValueError(f"port {port} is not in 0..65535")
-        if not 1 <= int(unit_id) <= 255:
-            raise ValueError(f"unit_id {unit_id} is not in 1..255")
+        if not 0 <= int(unit_id) <= 255:
+            raise ValueError(f"unit_id {unit_id} is not in 0..255 (0: answer every unit id)")
         if activate_key is not None and not 1 <= int(activate_key) <= _U32_MAX:
             raise ValueError("activate_key must be in 1..4294967295 (it is written as a uint32 in HR 2-3)")
         if allow_activate and activate_key is None:
@@ -511,14 +511,16 @@ class ModbusServer:
             ),
             action=functools.partial(self._on_access, run),
         )
-        # Unit 0 catches every other unit id, so a PLC configured with the wrong one gets a clear
-        # "gateway target failed to respond" (0x0B) instead of a server-side KeyError.
-        other_units = SimDevice(
-            id=0,
-            simdata=[SimData(0, count=_OTHER_UNIT_REGISTERS, values=0, datatype=DataType.REGISTERS)],
-            action=_refuse_other_unit,
-        )
-        server = ModbusTcpServer([device, other_units], address=(self.host, self._port))
+        devices = [device]
+        if self.unit_id != 0:  # pymodbus routes unknown unit ids to device 0
+            # A catch-all, so a PLC configured with the wrong unit id gets a clear "gateway
+            # target failed to respond" (0x0B) instead of a server-side KeyError.
+            devices.append(SimDevice(
+                id=0,
+                simdata=[SimData(0, count=_OTHER_UNIT_REGISTERS, values=0, datatype=DataType.REGISTERS)],
+                action=_refuse_other_unit,
+            ))
+        server = ModbusTcpServer(devices, address=(self.host, self._port))
         await server.serve_forever(background=True)
         run.server = server
         sockets = getattr(server.transport, "sockets", None)

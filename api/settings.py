@@ -195,7 +195,13 @@ class ModbusSettings(_Strict):
     port: int = Field(5020, ge=1, le=65535)
     unit_id: int = Field(1, ge=0, le=247)
     allow_activate: bool = False
-    activate_key: int | None = Field(None, ge=1, le=65535)
+    activate_key: int | None = Field(None, ge=1, le=4294967295)
+
+    @model_validator(mode="after")
+    def _key_for_activate(self):
+        if self.allow_activate and self.activate_key is None:
+            raise ValueError("allow_activate needs an activate_key (the u32 the PLC writes to holding registers 2-3)")
+        return self
 
 
 class Settings(_Strict):

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from cellcal.geometry import T_to_xyz_quat
 from cellcal.sim import PAPER_T_BASE_CORNER, PAPER_T_TOOL_LIDAR, paper_cell, sample_tool_poses
 
-__all__ = ["SimCellProcesses", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "free_ur_host"]
+__all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "free_ur_host"]
 
 #: The hidden truth of the simulated cell (what `cellcal demo` compares against).
 TRUE_T_TOOL_LIDAR = np.array(PAPER_T_TOOL_LIDAR)
@@ -193,21 +193,28 @@ class SimCellProcesses:
 
     def settings_dict(self) -> dict:
         """The [robot], [scanner], [fixture] and [plan] tables that describe this cell."""
-        ref = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]  # the fakes' home pose
-        fx, fq = T_to_xyz_quat(PAPER_T_BASE_CORNER)
-        rx, rq = T_to_xyz_quat(ref)
-        mx, mq = T_to_xyz_quat(nominal_mount())
-        centre = PAPER_T_BASE_CORNER[:3, 3]
-        robot = {"kind": self.kind, "address": self.robot_host, "speed_cap_mm_s": 1000.0, "max_rotation_deg": 75.0,
-                 "workspace_box_mm": {"min_mm": (centre - 2600.0).tolist(), "max_mm": (centre + 2600.0).tolist()}}
-        if self.kind == "abb":
-            robot.update(port=self.rws_port, egm_port=self.egm_port)
-        return {
-            "robot": robot,
-            "scanner": {"address": self.scanner[0], "port": self.scanner[1]},
-            "fixture": {"kind": "inner-corner", "xyz_mm": fx.tolist(), "quat_wxyz": fq.tolist()},
-            "plan": {"reference": {"xyz_mm": rx.tolist(), "quat_wxyz": rq.tolist()},
-                     "mount": {"xyz_mm": mx.tolist(), "quat_wxyz": mq.tolist()},
-                     "n_poses": 30, "speed_mm_s": 800.0, "scans_per_pose": 5, "settle_s": 0.02},
-        }
+        return cell_settings_dict(self.kind, self.robot_host, self.scanner, rws_port=self.rws_port, egm_port=self.egm_port)
 
+
+def cell_settings_dict(kind: str, robot_host: str, scanner: tuple[str, int], *, rws_port: int | None = None,
+                       egm_port: int | None = None) -> dict:
+    """The [robot], [scanner], [fixture] and [plan] tables of the simulated cell: its fixture
+    pose, the fakes' home pose as the taught reference, the slightly-off CAD mount, a workspace
+    box around the fixture and the robot at ``robot_host`` (ABB: RWS and EGM ports)."""
+    ref = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]  # the fakes' home pose
+    fx, fq = T_to_xyz_quat(PAPER_T_BASE_CORNER)
+    rx, rq = T_to_xyz_quat(ref)
+    mx, mq = T_to_xyz_quat(nominal_mount())
+    centre = PAPER_T_BASE_CORNER[:3, 3]
+    robot = {"kind": kind, "address": robot_host, "speed_cap_mm_s": 1000.0, "max_rotation_deg": 75.0,
+             "workspace_box_mm": {"min_mm": (centre - 2600.0).tolist(), "max_mm": (centre + 2600.0).tolist()}}
+    if kind == "abb":
+        robot.update(port=rws_port, egm_port=egm_port)
+    return {
+        "robot": robot,
+        "scanner": {"address": scanner[0], "port": scanner[1]},
+        "fixture": {"kind": "inner-corner", "xyz_mm": fx.tolist(), "quat_wxyz": fq.tolist()},
+        "plan": {"reference": {"xyz_mm": rx.tolist(), "quat_wxyz": rq.tolist()},
+                 "mount": {"xyz_mm": mx.tolist(), "quat_wxyz": mq.tolist()},
+                 "n_poses": 30, "speed_mm_s": 800.0, "scans_per_pose": 5, "settle_s": 0.02},
+    }

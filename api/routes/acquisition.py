@@ -37,6 +37,7 @@ from .campaigns import CampaignSummary, _summary
 from .deps import get_settings, get_store
 
 router = APIRouter(tags=["acquisition"])
+__all__ = ["router", "start_run", "progress_of", "NotArmed"]
 
 
 class _Request(BaseModel):
@@ -160,29 +161,41 @@ def _targets(plan_json: dict) -> np.ndarray:
              summary="start an automated stop-and-scan campaign on a stored plan (the robot must be armed)")
 def run(body: RunRequest, request: Request, store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
         who: Principal = Depends(require(Role.operate))):
-    rec = store.plan(body.plan_id)
-    runner = _runner(request)
+    cid = start_run(request.app, body.plan_id, who.name, scans_per_pose=body.scans_per_pose, settle_s=body.settle_s)
+    return _summary(store.campaign(cid))
+
+
+def start_run(app, plan_id: str, started_by: str, *, scans_per_pose: int | None = None,
+              settle_s: float | None = None) -> str:
+    """Create a campaign for the stored plan ``plan_id`` and start it; returns its id. Refuses
+    (Conflict) when a campaign runs or the robot is not armed; DriverError when a device cannot
+    be reached. Used by the REST route and the PLC."""
+    store, settings, runner, devices = app.state.store, app.state.settings, app.state.runner, app.state.devices
+    rec = store.plan(plan_id)
     if runner.busy():
         raise Conflict(f"campaign {runner.job.campaign_id} is {runner.job.state}; one campaign runs at a time")
-    robot = _devices(request).robot()  # DriverError -> 503
-    st = robot.state()
+    st = devices.robot().state()
     if not st.armed or st.fault:
-        raise Conflict("the robot is not armed" + (f" ({st.fault})" if st.fault else "") +
+        raise NotArmed("the robot is not armed" + (f" ({st.fault})" if st.fault else "") +
                        ": motors on, automatic mode and the program running are needed before a campaign moves it")
-    _devices(request).scanner()
+    devices.scanner()
     p = settings.plan
     speed = float(rec.plan.get("request", {}).get("speed_mm_s", p.speed_mm_s))
     options = RunOptions(speed_mm_s=min(speed, settings.robot.speed_cap_mm_s),
-                         scans_per_pose=body.scans_per_pose or p.scans_per_pose,
-                         settle_s=p.settle_s if body.settle_s is None else body.settle_s)
+                         scans_per_pose=scans_per_pose or p.scans_per_pose,
+                         settle_s=p.settle_s if settle_s is None else settle_s)
     meta = {"fixture": {"kind": settings.fixture.kind},
             "robot": {"kind": settings.robot.kind, "address": settings.robot.address, "tool": settings.robot.tool,
                       "work_object": settings.robot.work_object},
             "scanner": {"model": "SICK LMS4121R", "address": settings.scanner.address},
-            "started_by": who.name}
+            "started_by": started_by}
     cid = create_campaign(store, settings.service.campaigns_path, _targets(rec.plan), options, meta, plan_id=rec.id)
     runner.start(cid)
-    return _summary(store.campaign(cid))
+    return cid
+
+
+class NotArmed(Conflict):
+    kind = "not_armed"
 
 
 def _control(request: Request, campaign_id: str, action: str, store: Store):

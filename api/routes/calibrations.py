@@ -168,6 +168,15 @@ def _solve(campaign, body: CalibrateRequest):
                                              "(then stored: calibration_id and url in the body)"}})
 def calibrate(campaign_id: str, body: CalibrateRequest | None = None, store: Store = Depends(get_store),
               settings: Settings = Depends(get_settings), _: Principal = Depends(require(Role.operate))):
+    cal, active = calibrate_campaign(store, settings, campaign_id, body)
+    if not cal.trusted:
+        raise UntrustedResult(cal.untrusted_reason, calibration_id=cal.id, url=calibration_url(cal.id))
+    return _full(cal, active)
+
+
+def calibrate_campaign(store: Store, settings: Settings, campaign_id: str, body: CalibrateRequest | None = None):
+    """Solve a stored campaign and store the result (trusted or not): (calibration record, the
+    active calibration it was compared with, or None). Used by the REST route and the PLC."""
     body = body or CalibrateRequest()
     rec = store.campaign(campaign_id)
     campaign = read_campaign(rec.directory)
@@ -180,9 +189,7 @@ def calibrate(campaign_id: str, body: CalibrateRequest | None = None, store: Sto
         campaign_id, body.method, body.model_dump(), result.T_tool_lidar, doc, trusted=trusted,
         untrusted_reason=reason, drift=drift(result.T_tool_lidar, active),
     )
-    if not trusted:
-        raise UntrustedResult(reason, calibration_id=cal.id, url=calibration_url(cal.id))
-    return _full(cal, active)
+    return cal, active
 
 
 @router.get("/calibrations", response_model=list[CalibrationSummary], summary="calibration history, newest first")

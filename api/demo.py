@@ -1,0 +1,202 @@
+"""`cellcal demo`: the whole system on the simulated cell, over the real protocols.
+
+1. start the simulated cell as processes: the fake SICK LMS4121R (CoLa-B) and a fake ABB
+   (RWS + EGM) or UR (RTDE) controller, the arm pushing its pose to the scanner;
+2. start the service (FastAPI on uvicorn, loopback, a fresh data directory) with the real
+   drivers pointed at the fakes;
+3. over REST: generate a 30-pose plan, start the automated stop-and-scan campaign, follow its
+   server-sent events with a progress bar, calibrate the campaign (joint method);
+4. print the result against the cell's hidden truth.
+
+``--json`` prints the same object as the core's demo (the result with ``T_tool_lidar``,
+``error_rot_deg``, ``error_trans_mm``) plus ``robot``, ``campaign_id``, ``timing_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from cellcal.geometry import euler_sum_error_deg, rotation_error_deg, translation_error_mm
+
+from .simcell import TRUE_T_TOOL_LIDAR, SimCellProcesses
+
+__all__ = ["run_demo", "ServiceThread", "DemoError"]
+
+
+class DemoError(RuntimeError):
+    """A step of the demo failed; the message says which and why."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServiceThread:
+    """The service on uvicorn in a thread of this process, on a free loopback port."""
+
+    def __init__(self, app):
+        import uvicorn
+
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, name="cellcal-service", daemon=True)
+
+    def start(self, timeout_s: float = 20.0) -> "ServiceThread":
+        self.thread.start()
+        end = time.monotonic() + timeout_s
+        while not self.server.started:
+            if time.monotonic() > end or not self.thread.is_alive():
+                raise DemoError(f"the service did not start on {self.url} within {timeout_s:g} s")
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(30)
+
+
+def _bar(done: int, total: int, width: int = 30) -> str:
+    k = 0 if total <= 0 else int(round(width * done / total))
+    return "[" + "#" * k + "." * (width - k) + f"] {done}/{total}"
+
+
+def _check(r: httpx.Response, what: str) -> dict:
+    if r.status_code >= 400:
+        try:
+            detail = r.json().get("detail", r.text)
+        except ValueError:
+            detail = r.text
+        raise DemoError(f"{what}: HTTP {r.status_code}: {detail}")
+    return r.json()
+
+
+def _follow(client: httpx.Client, campaign_id: str, total: int, progress) -> dict:
+    """Read the campaign's SSE stream until it ends; returns the last state event."""
+    last = {}
+    accepted = rejected = 0
+    with client.stream("GET", f"/v1/campaigns/{campaign_id}/events", timeout=httpx.Timeout(30.0, read=120.0)) as r:
+        if r.status_code >= 400:
+            r.read()
+            _check(r, "events")
+        data = None
+        for line in r.iter_lines():
+            if line.startswith("data: "):
+                data = json.loads(line[6:])
+            elif line == "" and data is not None:
+                ev, data = data, None
+                if ev["type"] == "sample":
+                    accepted = ev["samples"]
+                elif ev["type"] == "rejected":
+                    rejected += 1
+                if ev["type"] in ("sample", "rejected"):
+                    progress(f"\r  {_bar(ev['target'] + 1, total)} targets, {accepted} samples"
+                             + (f", {rejected} rejected" if rejected else ""))
+                if ev["type"] == "state":
+                    last = ev
+                    if ev["state"] in ("done", "failed", "aborted", "interrupted"):
+                        break
+    progress("\n")
+    return last
+
+
+def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: bool = False,
+             data_dir: str | None = None) -> dict:
+    """Run the demo; returns the result object (see the module docstring)."""
+    from .app import create_app
+    from .settings import settings_from_dict
+
+    def say(text: str) -> None:
+        if not quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    def progress(text: str) -> None:
+        if not quiet:
+            sys.stderr.write(text)
+            sys.stderr.flush()
+
+    t0 = time.monotonic()
+    timing = {}
+    with tempfile.TemporaryDirectory(prefix="cellcal-demo-") as tmp:
+        data = Path(data_dir) if data_dir else Path(tmp)
+        say(f"starting the simulated cell: fake SICK LMS4121R (CoLa-B) and a fake {robot.upper()} controller "
+            + ("(RWS + EGM)" if robot == "abb" else "(RTDE, dashboard, script)") + " ...")
+        with SimCellProcesses(robot, seed=seed) as cell:
+            raw = cell.settings_dict()
+            raw["service"] = {"data_dir": str(data)}
+            raw["plan"]["n_poses"] = n_poses
+            raw["plan"]["seed"] = seed
+            settings = settings_from_dict(raw, "<demo>")
+            keys = []
+            app = create_app(settings, on_new_key=lambda key, s: keys.append(key))
+            service = ServiceThread(app).start()
+            timing["start_s"] = time.monotonic() - t0
+            try:
+                result = _drive(service.url, keys[0], n_poses, robot, say, progress, timing, t0)
+            finally:
+                service.stop()
+    err = {"error_rot_deg": rotation_error_deg(result["T"], TRUE_T_TOOL_LIDAR),
+           "error_euler_sum_deg": euler_sum_error_deg(result["T"], TRUE_T_TOOL_LIDAR),
+           "error_trans_mm": translation_error_mm(result["T"], TRUE_T_TOOL_LIDAR)}
+    timing["total_s"] = time.monotonic() - t0
+    out = {**result["doc"], **err, "robot": robot, "campaign_id": result["campaign_id"],
+           "calibration_id": result["calibration_id"], "samples": result["samples"], "timing_s": timing}
+    return out
+
+
+def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: dict, t0: float) -> dict:
+    with httpx.Client(base_url=url, headers={"X-API-Key": key}, timeout=60.0) as c:
+        dev = _check(c.get("/v1/devices", params={"connect": "true"}), "device status")
+        for name in ("robot", "scanner"):
+            if not dev[name]["connected"]:
+                raise DemoError(f"the {name} did not connect: {dev[name].get('error')}")
+        say(f"service up; robot {dev['robot']['kind']} at {dev['robot']['address']} "
+            f"(armed: {dev['robot']['armed']}), scanner at {dev['scanner']['address']}")
+        say(f"planning {n_poses} poses around the taught reference ...")
+        plan = _check(c.post("/v1/plans", json={"n_poses": n_poses}), "plan")
+        p = plan["plan"]
+        say(f"plan {plan['id']}: predicted sd {max(p['sd_rot_deg']):.4f} deg / {max(p['sd_trans_mm']):.3f} mm, "
+            f"condition {p['condition_number']:.1f}, travel {p['travel_mm'] / 1000:.1f} m")
+        timing["plan_s"] = time.monotonic() - t0
+        camp = _check(c.post("/v1/campaigns/run", json={"plan_id": plan["id"]}), "start campaign")
+        cid = camp["id"]
+        say(f"campaign {cid}: move, settle, scan, persist ...")
+        last = _follow(c, cid, n_poses, progress)
+        timing["campaign_s"] = time.monotonic() - t0
+        if last.get("state") != "done":
+            prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
+            raise DemoError(f"campaign {cid} ended {last.get('state', 'without a final state')}: {prog.get('error')}")
+        say("calibrating (joint estimator) ...")
+        cal = _check(c.post(f"/v1/campaigns/{cid}/calibrate", json={}), "calibrate")
+        timing["calibrate_s"] = time.monotonic() - t0
+        T = np.asarray(cal["T_tool_lidar"]["matrix"], dtype=float)
+        return {"T": T, "doc": cal["result"], "campaign_id": cid, "calibration_id": cal["id"],
+                "samples": last.get("samples")}
+
+
+def summary(out: dict) -> str:
+    """The human-readable demo result."""
+    T = np.asarray(out["T_tool_lidar"]["matrix"])
+    u = out.get("uncertainty") or {}
+    lines = [
+        f"robot {out['robot'].upper()}: {out['samples']} samples, calibration {out['calibration_id']}",
+        "T_tool_lidar (mm):",
+        *("  " + " ".join(f"{v:10.4f}" for v in row) for row in T[:3]),
+        f"error vs the hidden truth: {out['error_rot_deg']:.4f} deg (Euler sum {out['error_euler_sum_deg']:.4f} deg), "
+        f"{out['error_trans_mm']:.3f} mm",
+    ]
+    if u:
+        lines.append(f"reported sd: {max(u['sd_rot_deg']):.4f} deg, {max(u['sd_trans_mm']):.3f} mm (largest axis)")
+    lines.append(f"took {out['timing_s']['total_s']:.1f} s")
+    return "\n".join(lines)
