@@ -55,11 +55,15 @@ def _build_parser() -> argparse.ArgumentParser:
     v.add_argument("--handeye", default="shah", help="initial estimate: shah (robot-world AX = ZB, default), or AX = XB by tsai, park, daniilidis")
     v.add_argument("--json", action="store_true", help="print one JSON object")
 
-    d = sub.add_parser("demo", help="simulate a 50-pose campaign on the paper's cell, calibrate, compare with the truth")
+    d = sub.add_parser("demo", help="the simulated cell end to end: fakes, service, a 30-pose automated campaign over "
+                       "CoLa-B and RWS/EGM or RTDE, calibration, the result against the hidden truth")
+    d.add_argument("--robot", choices=("abb", "ur"), default="abb", help="the controller fake (default abb)")
     d.add_argument("--json", action="store_true", help="print one JSON object")
-    d.add_argument("--seed", type=int, default=1)
-    d.add_argument("--poses", type=int, default=50)
-    d.add_argument("--keep", metavar="DIR", help="keep the simulated campaign in DIR")
+    d.add_argument("--seed", type=int, default=None, help="seed (default 0; --offline: 1)")
+    d.add_argument("--poses", type=int, default=None, help="poses (default 30; --offline: 50)")
+    d.add_argument("--offline", action="store_true",
+                   help="no devices, no service: simulate a campaign in memory and calibrate it (about 1 s)")
+    d.add_argument("--keep", metavar="DIR", help="--offline: keep the simulated campaign in DIR")
 
     r = sub.add_parser("reproduce", help="rerun the paper's simulation experiments (Fig. 6, Tables 1-2): report and plots")
     r.add_argument("--quick", action="store_true", help="fewer draws (about a minute) instead of the paper's counts")
@@ -68,6 +72,9 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_scanner_parser(sub)
     _add_sim_parser(sub)
     _add_serve_parser(sub)
+    from api.cli_cell import add_robot_parser
+
+    add_robot_parser(sub)
     return p
 
 
@@ -170,6 +177,18 @@ def _cmd_solve(a) -> int:
 
 
 def _cmd_demo(a) -> int:
+    if not a.offline:
+        from api.cli_cell import cmd_demo
+
+        if a.keep:
+            raise UsageError("--keep works with --offline only")
+        a.poses = 30 if a.poses is None else a.poses
+        a.seed = 0 if a.seed is None else a.seed
+        if a.poses < 6:
+            raise UsageError(f"--poses {a.poses}: at least 6 are needed")
+        return cmd_demo(a)
+    a.poses = 50 if a.poses is None else a.poses
+    a.seed = 1 if a.seed is None else a.seed
     from cellcal.calibrate import solve
     from cellcal.dataset import read_campaign
 
@@ -289,6 +308,9 @@ def _add_sim_parser(sub) -> None:
     fs = sms.add_parser("scanner", help="a fake SICK LMS4121R speaking CoLa-B; prints `ready` once it listens")
     add_arguments(fs)
     fs.set_defaults(handler=_cmd_sim_scanner)
+    from api.cli_cell import add_sim_robot_parser
+
+    add_sim_robot_parser(sms)
 
 
 def _device_errors(fn):
@@ -358,6 +380,9 @@ def _add_serve_parser(sub) -> None:
     sv.add_argument("--data-dir", metavar="DIR", help="data directory (store, campaigns, generated key); overrides service.data_dir of the config")
     sv.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
     sv.add_argument("--port", type=int, default=8080, help="listen port (default 8080)")
+    sv.add_argument("--sim", action="store_true",
+                    help="start the simulated cell's fakes (scanner and robot) and connect the real drivers to them")
+    sv.add_argument("--robot", choices=("abb", "ur"), help="--sim: the controller fake (default: [robot].kind, else abb)")
     sv.set_defaults(handler=_cmd_serve)
 
 
@@ -372,7 +397,22 @@ def _cmd_serve(a) -> int:
     settings = load_settings(a.config)
     if a.data_dir:
         settings = settings.with_data_dir(Path(a.data_dir))
-    uvicorn.run(create_app(settings), host=a.host, port=a.port)
+    if not a.sim:
+        if a.robot:
+            raise UsageError("--robot works with --sim only (a real cell's robot is [robot].kind of the config)")
+        uvicorn.run(create_app(settings), host=a.host, port=a.port)
+        return 0
+    from api.settings import settings_from_dict
+    from api.simcell import SimCellProcesses
+
+    kind = a.robot or (settings.robot.kind if settings.robot else "abb")
+    with SimCellProcesses(kind) as cell:
+        raw = settings.model_dump(mode="json", exclude_none=True)
+        raw.update(cell.settings_dict())
+        settings = settings_from_dict(raw, "<serve --sim>")
+        print(f"cellcal serve --sim: scanner fake {cell.scanner[0]}:{cell.scanner[1]}, {kind} fake at {cell.robot_host}"
+              f" (control {cell.robot_control[0]}:{cell.robot_control[1]})", file=sys.stderr, flush=True)
+        uvicorn.run(create_app(settings), host=a.host, port=a.port)
     return 0
 
 

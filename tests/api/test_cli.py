@@ -107,7 +107,7 @@ def test_simulate_refuses_to_overwrite(sim_dir, capsys):
 
 
 def test_demo_json_meets_the_headline(capsys):
-    code, out, _ = run(capsys, "demo", "--json")
+    code, out, _ = run(capsys, "demo", "--offline", "--json")
     obj = json.loads(out)
     assert code == 0 and REQUIRED_T <= set(obj["T_tool_lidar"])
     assert obj["error_rot_deg"] < 0.01 and obj["error_trans_mm"] < 1.0  # deg, mm
@@ -116,7 +116,7 @@ def test_demo_json_meets_the_headline(capsys):
 def test_console_script_runs_demo():
     exe = shutil.which("cellcal")
     cmd = [exe] if exe else [sys.executable, "-m", "api.cli"]
-    p = subprocess.run(cmd + ["demo"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(cmd + ["demo", "--offline"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "error vs truth" in p.stdout and "T_tool_lidar (mm)" in p.stdout
 
