@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from cellcal.geometry import T_to_xyz_quat
 from cellcal.sim import PAPER_T_BASE_CORNER, PAPER_T_TOOL_LIDAR, paper_cell, sample_tool_poses
 
-__all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "free_ur_host"]
+__all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "reference_pose", "free_ur_host"]
 
 #: The hidden truth of the simulated cell (what `cellcal demo` compares against).
 TRUE_T_TOOL_LIDAR = np.array(PAPER_T_TOOL_LIDAR)
@@ -31,6 +31,12 @@ TRUE_T_TOOL_LIDAR = np.array(PAPER_T_TOOL_LIDAR)
 # The CAD mount is never the real one: off by a few mm and about a degree.
 _MOUNT_OFFSET_MM = np.array([2.0, -3.0, 1.5])
 _MOUNT_OFFSET_ROT = Rotation.from_euler("xyz", [0.6, -0.4, 0.5], degrees=True).as_matrix()
+
+
+def reference_pose() -> np.ndarray:
+    """The simulated cell's taught reference flange pose, (4, 4) base frame, mm: a view that sees
+    the corner with room around it (one of the simulator's sampled views, fixed by its seed)."""
+    return sample_tool_poses(paper_cell(), 3, np.random.default_rng(11))[2]
 
 
 def nominal_mount() -> np.ndarray:
@@ -201,7 +207,7 @@ def cell_settings_dict(kind: str, robot_host: str, scanner: tuple[str, int], *, 
     """The [robot], [scanner], [fixture] and [plan] tables of the simulated cell: its fixture
     pose, the fakes' home pose as the taught reference, the slightly-off CAD mount, a workspace
     box around the fixture and the robot at ``robot_host`` (ABB: RWS and EGM ports)."""
-    ref = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]  # the fakes' home pose
+    ref = reference_pose()
     fx, fq = T_to_xyz_quat(PAPER_T_BASE_CORNER)
     rx, rq = T_to_xyz_quat(ref)
     mx, mq = T_to_xyz_quat(nominal_mount())

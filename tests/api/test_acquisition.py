@@ -1,0 +1,197 @@
+"""Plans, automated campaigns, device status and the PLC's Modbus view, through the service's
+REST API (fastapi TestClient) on the fake SICK scanner (CoLa-B, the real driver) and the
+in-process arm double. The same over the real robot protocols, service and fakes as separate
+processes, is tests/e2e."""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from fastapi.testclient import TestClient
+
+from api.app import create_app
+from api.devices import Devices
+from api.security import KeyRing, Principal, Role, hash_key
+from api.settings import settings_from_dict
+from api.simcell import TRUE_T_TOOL_LIDAR, cell_settings_dict, reference_pose
+from cellcal.geometry import T_to_xyz_quat, rotation_error_deg, translation_error_mm
+from drivers.sick.device import SickLMS4000
+from drivers.sim.scanner import FakeLMS4121R
+
+from doubles import ArmDouble
+
+KEYS = {"read": "k-read", "operate": "k-operate", "admin": "k-admin"}
+H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
+N_POSES = 10
+
+
+def _keyring():
+    return KeyRing({hash_key(k): Principal(f"{role}-client", Role[role]) for role, k in KEYS.items()})
+
+
+@pytest.fixture
+def cell(tmp_path):
+    with FakeLMS4121R(port=0, noise_mm=2.0, variants=4, seed=3) as fake:
+        raw = cell_settings_dict("abb", "127.0.0.1", fake.address, rws_port=1, egm_port=1)
+        raw["service"] = {"data_dir": str(tmp_path / "data")}
+        raw["plan"].update(n_poses=N_POSES, scans_per_pose=3, speed_mm_s=900.0)
+        settings = settings_from_dict(raw)
+        robots = []
+
+        def make_robot(s):
+            r = ArmDouble(fake, reference_pose())
+            from api.devices import limits_from_settings
+
+            r.limits = limits_from_settings(s)  # the configured limits, as the real drivers get them
+            robots.append(r)
+            return r
+
+        devices = Devices(settings, robot_factory=make_robot, scanner_factory=lambda s: SickLMS4000(*fake.address))
+        app = create_app(settings, keyring=_keyring(), devices=devices)
+        with TestClient(app) as client:
+            yield client, app, robots
+
+
+def _plan(client, **body) -> dict:
+    r = client.post("/v1/plans", json=body, headers=H["operate"])
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _events(client, cid) -> list[dict]:
+    out = []
+    with client.stream("GET", f"/v1/campaigns/{cid}/events", headers=H["read"]) as r:
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+        for line in r.iter_lines():
+            if line.startswith("data: "):
+                out.append(json.loads(line[6:]))
+    return out
+
+
+def test_device_status_says_what_is_connected(cell):
+    client, _, _ = cell
+    r = client.get("/v1/devices", headers=H["read"]).json()
+    assert r["robot"]["configured"] and not r["robot"]["connected"]  # not connected until needed
+    r = client.get("/v1/devices", params={"connect": "true"}, headers=H["read"]).json()
+    assert r["robot"]["connected"] and r["robot"]["armed"]
+    assert r["scanner"]["connected"] and r["scanner"]["detail"]["state"] == "streaming"
+
+
+def test_plan_preview_then_run_then_calibrate_over_rest(cell):
+    client, app, robots = cell
+    plan = _plan(client)
+    assert plan["accepted"] and len(plan["plan"]["targets"]) == N_POSES
+    assert max(plan["plan"]["sd_rot_deg"]) < 0.05 and max(plan["plan"]["sd_trans_mm"]) < 0.5  # predicted, deg / mm
+    assert client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["read"]).status_code == 403
+    r = client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["operate"])
+    assert r.status_code == 201, r.text
+    cid = r.json()["id"]
+    events = _events(client, cid)
+    samples = [e for e in events if e["type"] == "sample"]
+    assert [e["samples"] for e in samples] == list(range(1, N_POSES + 1))
+    assert events[-1]["type"] == "state" and events[-1]["state"] == "done"
+    # A late reader resumes after an event id and gets only what followed.
+    later = client.get(f"/v1/campaigns/{cid}/events", params={"after": samples[-2]["id"], "follow": "false"}, headers=H["read"])
+    ids = [json.loads(x[6:])["id"] for x in later.text.splitlines() if x.startswith("data: ")]
+    assert min(ids) == samples[-2]["id"] + 1 and samples[-1]["id"] in ids
+    prog = client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()
+    assert prog["status"] == "done" and prog["samples"] == N_POSES and prog["progress_percent"] == 100.0
+    cal = client.post(f"/v1/campaigns/{cid}/calibrate", json={}, headers=H["operate"])
+    assert cal.status_code == 201, cal.text
+    T = np.array(cal.json()["T_tool_lidar"]["matrix"])
+    assert rotation_error_deg(T, TRUE_T_TOOL_LIDAR) < 0.05 and translation_error_mm(T, TRUE_T_TOOL_LIDAR) < 0.5
+    # Every move the runner made was a planned target, inside the configured limits.
+    assert robots[0].moves == N_POSES
+
+
+def test_uploaded_plan_is_checked_and_refused_with_reasons(cell):
+    client, _, _ = cell
+    plan = _plan(client)
+    targets = [dict(zip(("xyz_mm", "quat_wxyz"), (v.tolist() for v in T_to_xyz_quat(np.array(t["matrix"])))))
+               for t in plan["plan"]["targets"]]
+    ok = client.post("/v1/plans/check", json={"targets": targets}, headers=H["operate"]).json()
+    assert ok["accepted"] and ok["id"]
+    bad = [dict(t) for t in targets]
+    bad[2] = {"xyz_mm": [9000.0, 0.0, 0.0], "quat_wxyz": targets[2]["quat_wxyz"]}
+    r = client.post("/v1/plans/check", json={"targets": bad}, headers=H["operate"]).json()
+    assert not r["accepted"] and r["id"] is None
+    assert any(p["index"] == 2 and "above the workspace box" in p["reason"] for p in r["problems"])
+    assert client.post("/v1/plans/check", json={"targets": []}, headers=H["operate"]).status_code == 422
+    assert client.post("/v1/campaigns/run", json={"plan_id": "pln-nope"}, headers=H["operate"]).status_code == 404
+
+
+def test_no_motion_without_an_armed_robot_and_controls_need_a_running_campaign(cell):
+    client, app, robots = cell
+    plan = _plan(client)
+    robot = app.state.devices.robot()
+    robot.armed = False
+    r = client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["operate"])
+    assert r.status_code == 409 and r.json()["error"] == "not_armed" and robot.moves == 0
+    camp = client.get("/v1/campaigns", headers=H["read"]).json()
+    assert camp == []  # nothing was created either
+    robot.armed = True
+    cid = client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["operate"]).json()["id"]
+    assert client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["operate"]).status_code == 409
+    assert client.post(f"/v1/campaigns/{cid}/abort", headers=H["operate"]).status_code == 200
+    assert app.state.runner.wait(30)
+    assert client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()["status"] == "aborted"
+    r = client.post(f"/v1/campaigns/{cid}/pause", headers=H["operate"])
+    assert r.status_code == 409 and "not running" in r.json()["detail"]
+    # an aborted campaign resumes where it stopped
+    assert client.post(f"/v1/campaigns/{cid}/start", headers=H["operate"]).status_code == 200
+    assert app.state.runner.wait(120)
+    assert client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()["samples"] == N_POSES
+
+
+def test_plc_runs_calibrates_and_activates_over_modbus(cell):
+    from pymodbus.client import ModbusTcpClient
+
+    from api.modbus import HR, IR, ModbusServer
+    from api.plc import ServiceControl
+
+    client, app, _ = cell
+    server = ModbusServer(ServiceControl(app), port=0, allow_activate=True, activate_key=4242)
+    server.start()
+    plc = ModbusTcpClient("127.0.0.1", port=server.port)
+    try:
+        assert plc.connect()
+
+        def ir():
+            return plc.read_input_registers(0, count=IR.COUNT, device_id=1).registers
+
+        def command(code, seq, key=None, done=lambda regs: True, timeout_s=120.0):
+            if key is not None:
+                plc.write_registers(HR.KEY, [key >> 16, key & 0xFFFF], device_id=1)
+            plc.write_registers(HR.COMMAND, [code, seq], device_id=1)
+            end = time.monotonic() + timeout_s
+            while True:
+                regs = ir()
+                if regs[IR.ACK_SEQ] == seq and done(regs):
+                    return regs
+                assert time.monotonic() < end, f"command {code} seq {seq} not done: {regs[:16]}"
+                time.sleep(0.05)
+
+        regs = command(1, 1)  # start a campaign (the plan is generated: none stored yet)
+        assert regs[IR.RESULT] == 0, regs
+        regs = command(0, 2, done=lambda r: r[IR.CAMPAIGN_STATE] == 3)  # wait for DONE
+        assert regs[IR.SAMPLES_TAKEN] == N_POSES
+        assert command(5, 3)[IR.RESULT] == 0  # calibrate the last campaign
+        assert command(6, 4, key=1)[IR.RESULT] == 8  # wrong key: refused
+        assert command(6, 5, key=4242)[IR.RESULT] == 0
+        active = client.get("/v1/calibrations/active", headers=H["read"])
+        assert active.status_code == 200 and active.json()["active"]
+        regs = command(0, 6, done=lambda r: r[IR.ACTIVE_NUMBER + 1] != 0)
+        import struct
+
+        xyz = [struct.unpack(">f", struct.pack(">HH", regs[IR.XYZ_MM + 2 * k], regs[IR.XYZ_MM + 2 * k + 1]))[0] for k in range(3)]
+        assert np.allclose(xyz, active.json()["T_tool_lidar"]["xyz_mm"], atol=1e-3)  # float32, mm
+    finally:
+        plc.close()
+        server.stop()
