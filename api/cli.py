@@ -380,6 +380,7 @@ def _add_serve_parser(sub) -> None:
     sv.add_argument("--data-dir", metavar="DIR", help="data directory (store, campaigns, generated key); overrides service.data_dir of the config")
     sv.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
     sv.add_argument("--port", type=int, default=8080, help="listen port (default 8080)")
+    sv.add_argument("--access-log", action="store_true", help="log every request (off by default: PLCs poll often)")
     sv.add_argument("--sim", action="store_true",
                     help="start the simulated cell's fakes (scanner and robot) and connect the real drivers to them")
     sv.add_argument("--robot", choices=("abb", "ur"), help="--sim: the controller fake (default: [robot].kind, else abb)")
@@ -400,7 +401,7 @@ def _cmd_serve(a) -> int:
     if not a.sim:
         if a.robot:
             raise UsageError("--robot works with --sim only (a real cell's robot is [robot].kind of the config)")
-        uvicorn.run(create_app(settings), host=a.host, port=a.port)
+        uvicorn.run(create_app(settings), host=a.host, port=a.port, access_log=a.access_log)
         return 0
     from api.settings import settings_from_dict
     from api.simcell import SimCellProcesses
@@ -412,7 +413,7 @@ def _cmd_serve(a) -> int:
         settings = settings_from_dict(raw, "<serve --sim>")
         print(f"cellcal serve --sim: scanner fake {cell.scanner[0]}:{cell.scanner[1]}, {kind} fake at {cell.robot_host}"
               f" (control {cell.robot_control[0]}:{cell.robot_control[1]})", file=sys.stderr, flush=True)
-        uvicorn.run(create_app(settings), host=a.host, port=a.port)
+        uvicorn.run(create_app(settings), host=a.host, port=a.port, access_log=a.access_log)
     return 0
 
 

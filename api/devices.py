@@ -10,6 +10,7 @@ serves stored data) with the cell switched off.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,6 +79,9 @@ class Devices:
         self._scanner = None
         self._lock = threading.RLock()
         self.last_error: dict[str, str] = {}
+        self.status_ttl_s = 0.25
+        self._status = None
+        self._status_lock = threading.Lock()
 
     def robot(self):
         """The connected robot driver; connects (again) if needed. DriverError if it cannot."""
@@ -116,8 +120,17 @@ class Devices:
             return self._scanner
 
     def status(self, connect: bool = False) -> dict[str, DeviceStatus]:
-        """Both devices' status; ``connect`` tries to connect first. Never raises."""
-        return {"robot": self._robot_status(connect), "scanner": self._scanner_status(connect)}
+        """Both devices' status; ``connect`` tries to connect first. Never raises. Answers from
+        the last reading when it is younger than ``status_ttl_s``: dashboards poll this, and
+        each reading is a round trip to the controller."""
+        now = time.monotonic()
+        with self._status_lock:
+            if not connect and self._status is not None and now - self._status[0] < self.status_ttl_s:
+                return self._status[1]
+        out = {"robot": self._robot_status(connect), "scanner": self._scanner_status(connect)}
+        with self._status_lock:
+            self._status = (time.monotonic(), out)
+        return out
 
     def _robot_status(self, connect: bool) -> DeviceStatus:
         r = self.settings.robot

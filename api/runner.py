@@ -163,7 +163,9 @@ class _Job:
     rejected: int = 0
     error: str | None = None
     interrupted: bool = False
-    overhead_s: list = field(default_factory=list)
+    #: per handled pose: {"move_s", "scan_s", "pose_s", "overhead_s"}: motion, waiting for the
+    #: scans, reading the pose after them, and the service's own work (combine, check, persist).
+    timings: list = field(default_factory=list)
 
 
 def create_campaign(store, directory: Path, targets: np.ndarray, options: RunOptions, meta: dict,
@@ -363,11 +365,15 @@ class CampaignRunner:
     def _take(self, job: _Job, writer: CampaignWriter, robot, scanner, i: int) -> None:
         o = job.options
         n = len(job.targets)
+        t_start = time.perf_counter()
         self.events.publish(job.campaign_id, "moving", target=i, of=n)
         settled = robot.move_to(job.targets[i], o.speed_mm_s, o.move_timeout_s)
+        t_moved = time.perf_counter()
+        scan_s = pose_s = 0.0
         for attempt in range(o.retries + 1):
             if job.abort.is_set():
                 raise DriverError("aborted")
+            t_wait = time.perf_counter()
             time.sleep(o.settle_s)
             t_settle = time.time()
             scanner.latest()  # drop what was buffered during the move
@@ -376,8 +382,11 @@ class CampaignRunner:
                 s = scanner.next_scan(o.scan_timeout_s)
                 if s.scan_stamp_s >= t_settle:
                     stamped.append(s)
-            t0 = time.perf_counter()
+            t_scanned = time.perf_counter()
             after = robot.pose()
+            t_pose = time.perf_counter()
+            scan_s += t_scanned - t_wait
+            pose_s += t_pose - t_scanned
             moved_mm = float(np.linalg.norm(after.T_base_tool[:3, 3] - settled.T_base_tool[:3, 3]))
             moved_deg = rotation_error_deg(after.T_base_tool[:3, :3], settled.T_base_tool[:3, :3])
             if moved_mm <= o.still_mm and moved_deg <= o.still_deg:
@@ -388,12 +397,13 @@ class CampaignRunner:
         else:
             self._reject(job, i, None, f"the robot kept moving while scanning ({moved_mm:.3f} mm, {moved_deg:.4f} deg)")
             return
+        timing = {"move_s": t_moved - t_start, "scan_s": scan_s, "pose_s": pose_s}
         scan = median_scan([s.scan for s in stamped])
         try:
             extract_corner(scan, job.fixture_kind, scan_id=f"target {i}")
         except CalibrationError as e:
             self._reject(job, i, scan, str(e))
-            job.overhead_s.append(time.perf_counter() - t0)
+            job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
             return
         sample = Sample(
             index=writer.next_index, T_base_tool=settled.T_base_tool, scan=scan,
@@ -406,9 +416,9 @@ class CampaignRunner:
         writer.append(sample)
         job.accepted += 1
         self.store.update_campaign(job.campaign_id, sample_count=job.accepted)
-        job.overhead_s.append(time.perf_counter() - t0)
         self.events.publish(job.campaign_id, "sample", target=i, of=n, samples=job.accepted,
                             progress=round(100.0 * (i + 1) / n, 1))
+        job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
 
     def _reject(self, job: _Job, i: int, scan: Scan | None, reason: str) -> None:
         rec = {"target_index": i, "reason": reason, "time_s": time.time()}

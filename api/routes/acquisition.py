@@ -33,7 +33,7 @@ from ..runner import PLAN_FILE, REJECTED_FILE, CampaignState, RunOptions, create
 from ..security import Principal, Role, require
 from ..settings import Settings
 from ..store import Store
-from .campaigns import CampaignSummary, _summary
+from .campaigns import CACHE, CampaignSummary, _summary
 from .deps import get_settings, get_store
 
 router = APIRouter(tags=["acquisition"])
@@ -230,10 +230,14 @@ def progress_of(request: Request, campaign_id: str, store: Store) -> Progress:
     runner = _runner(request)
     job = runner.job if runner.job is not None and runner.job.campaign_id == campaign_id else None
     d = Path(rec.directory)
-    n = 0
-    if (d / PLAN_FILE).exists():
-        n = len(json.loads((d / PLAN_FILE).read_text())["targets"])
-    rejected = job.rejected if job else (sum(1 for _ in open(d / REJECTED_FILE)) if (d / REJECTED_FILE).exists() else 0)
+
+    def counts():
+        n = len(json.loads((d / PLAN_FILE).read_text())["targets"]) if (d / PLAN_FILE).exists() else 0
+        rej = sum(1 for _ in open(d / REJECTED_FILE)) if (d / REJECTED_FILE).exists() else 0
+        return n, rej
+
+    n, rejected_on_disk = CACHE.get("progress:" + rec.directory, (d / PLAN_FILE, d / REJECTED_FILE), counts)
+    rejected = job.rejected if job else rejected_on_disk
     handled = rec.sample_count + rejected
     return Progress(campaign_id=campaign_id, status=rec.status, running=job is not None and runner.busy(),
                     targets=n, current_target=job.current if job else None, samples=rec.sample_count,

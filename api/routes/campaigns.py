@@ -19,6 +19,7 @@ from cellcal.errors import CalibrationError
 from cellcal.geometry import T_to_xyz_quat
 
 from ..errors import BadRequest
+from ..filecache import StatCache
 from ..security import Principal, Role, require
 from ..settings import Settings
 from ..store import CampaignRecord, Store, new_id
@@ -112,14 +113,25 @@ def list_campaigns(store: Store = Depends(get_store), _: Principal = Depends(req
     return [_summary(r) for r in store.campaigns()]
 
 
+#: campaign files parsed for reads, valid while the files are unchanged
+CACHE = StatCache()
+
+
+def _detail_parts(directory: str) -> dict:
+    d = Path(directory)
+
+    def compute():
+        campaign = read_campaign(d)
+        return {"meta": campaign.meta, "has_truth": campaign.truth_T_tool_lidar is not None,
+                "truncated_tail": campaign.truncated_tail, "samples": _samples(campaign)}
+
+    return CACHE.get("detail:" + directory, (d / "samples.jsonl", d / "campaign.json", d / "truth.json"), compute)
+
+
 @router.get("/campaigns/{campaign_id}", response_model=CampaignDetail, summary="one campaign: status, fixture, samples")
 def get_campaign(campaign_id: str, store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     rec = store.campaign(campaign_id)
-    campaign = read_campaign(rec.directory)
-    return CampaignDetail(
-        **_summary(rec).model_dump(), meta=campaign.meta, has_truth=campaign.truth_T_tool_lidar is not None,
-        truncated_tail=campaign.truncated_tail, samples=_samples(campaign),
-    )
+    return CampaignDetail(**_summary(rec).model_dump(), **_detail_parts(rec.directory))
 
 
 @router.post("/campaigns/import", response_model=CampaignSummary, status_code=201,
