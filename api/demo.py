@@ -163,6 +163,9 @@ def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: 
                 raise DemoError(f"the {name} did not connect: {dev[name].get('error')}")
         say(f"service up; robot {dev['robot']['kind']} at {dev['robot']['address']} "
             f"(armed: {dev['robot']['armed']}), scanner at {dev['scanner']['address']}")
+        if not dev["robot"]["armed"]:
+            st = _check(c.post("/v1/devices/robot/arm"), "arm the robot")
+            say(f"robot armed remotely (mode {st['mode']})")
         say(f"planning {n_poses} poses around the taught reference ...")
         plan = _check(c.post("/v1/plans", json={"n_poses": n_poses}), "plan")
         p = plan["plan"]

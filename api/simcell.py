@@ -8,13 +8,15 @@ fixture pose a few mm and a fraction of a degree off the hidden truth, as CAD va
 from __future__ import annotations
 
 import os
+import queue
 import re
-import select
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,6 +84,30 @@ class _Proc:
     name: str
     popen: subprocess.Popen
     lines: list = field(default_factory=list)
+    stderr_tail: deque = field(default_factory=lambda: deque(maxlen=50))
+
+
+def _pump(pipe, lines: queue.Queue | None, tail: deque | None) -> None:
+    try:
+        for line in pipe:
+            line = line.rstrip("\n")
+            if lines is not None:
+                lines.put(line)
+            if tail is not None:
+                tail.append(line)
+    except (OSError, ValueError):
+        pass
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM when the process that started it dies (Linux prctl
+    PR_SET_PDEATHSIG), so a killed service leaves no fake behind."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
 
 
 class SimCellProcesses:
@@ -112,27 +138,32 @@ class SimCellProcesses:
     def _spawn(self, name: str, args: list[str]) -> _Proc:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         p = subprocess.Popen([self.python, "-m", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, env=env, start_new_session=True)
+                             text=True, env=env, start_new_session=True, preexec_fn=_die_with_parent)
         proc = _Proc(name, p)
         self.procs.append(proc)
+        lines: queue.Queue = queue.Queue()
+        # Both pipes are drained for the fake's whole life: a full pipe would block the fake.
+        threading.Thread(target=_pump, args=(p.stdout, lines, None), daemon=True, name=f"{name}-stdout").start()
+        threading.Thread(target=_pump, args=(p.stderr, None, proc.stderr_tail), daemon=True, name=f"{name}-stderr").start()
         deadline = time.monotonic() + self.startup_timeout_s
         while True:
             left = deadline - time.monotonic()
-            if left <= 0 or p.poll() is not None:
-                err = ""
-                if p.poll() is not None:
-                    err = p.stderr.read()[-2000:]
-                self.stop()
-                raise SimCellError(f"the {name} fake did not get ready within {self.startup_timeout_s:g} s: {err.strip()}")
-            ready, _, _ = select.select([p.stdout], [], [], min(left, 0.5))
-            if ready:
-                line = p.stdout.readline()
-                if not line:
-                    continue
-                line = line.strip()
-                if line == "ready":
-                    return proc
-                proc.lines.append(line)
+            if left <= 0:
+                raise SimCellError(f"the {name} fake did not get ready within {self.startup_timeout_s:g} s: "
+                                   + " | ".join(proc.stderr_tail)[-2000:])
+            try:
+                line = lines.get(timeout=min(left, 0.2))
+            except queue.Empty:
+                if p.poll() is not None and lines.empty():
+                    time.sleep(0.1)  # let the stderr pump finish
+                    raise SimCellError(f"the {name} fake exited with status {p.returncode}: "
+                                       + " | ".join(proc.stderr_tail)[-2000:])
+                continue
+            if line is None:
+                continue
+            if line == "ready":
+                return proc
+            proc.lines.append(line)
 
     def start(self) -> "SimCellProcesses":
         try:
@@ -184,9 +215,6 @@ class SimCellProcesses:
                 except subprocess.TimeoutExpired:
                     os.killpg(p.pid, signal.SIGKILL)
                     p.wait(5)
-            for f in (p.stdout, p.stderr):
-                if f is not None:
-                    f.close()
         self.procs.clear()
 
     def __enter__(self):

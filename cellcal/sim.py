@@ -842,16 +842,20 @@ def view_report(
         )
     elif not _expected_pattern(cell.fixture.kind, tuple(f for f, _ in segs)):
         want = "one run per face" if cell.fixture.kind == "inner" else "floor, wall, wall, floor"
-        problems.append(f"the faces appear in the order {[f for f, _ in segs]} in beam order, need {want}")
-    for f, c in segs:
-        if c < min_points_per_face:
-            problems.append(f"{c} beams on face {f}, need {min_points_per_face}")
-    angles = _corner_triangle_angles(cell.fixture, T)
-    if not np.all(angles >= min_corner_angle_rad):
+        order = [f for f, _ in segs]
+        shown = ", ".join(map(str, order[:8])) + (", ..." if len(order) > 8 else "")
+        problems.append(f"the faces appear in beam order as {len(order)} runs ({shown}), need {want}")
+    else:
+        for f, c in segs:
+            if c < min_points_per_face:
+                problems.append(f"{c} beams on face {f}, need {min_points_per_face}")
+    angles = _triangle_angles(cell.fixture, T)
+    if not np.all(np.isfinite(angles)):
+        problems.append("the scan plane is parallel to an edge of the fixture (no corner triangle)")
+    elif not np.all(angles >= min_corner_angle_rad):
         problems.append(
             f"the scan plane cuts the corner at a sliver: smallest corner-triangle angle "
-            f"{np.degrees(np.nanmin(angles)) if np.any(np.isfinite(angles)) else float('nan'):.1f} deg, "
-            f"need {np.degrees(min_corner_angle_rad):.1f}"
+            f"{np.degrees(angles.min()):.1f} deg, need {np.degrees(min_corner_angle_rad):.1f}"
         )
     in_window = np.isfinite(cast.range_mm) & (cast.range_mm >= lo) & (cast.range_mm <= hi)
     face = np.where(in_window, cast.face, -1)
@@ -865,3 +869,24 @@ def view_report(
         range_mm_per_beam=np.where(face >= 0, cast.range_mm, 0.0),
         problems=tuple(problems),
     )
+
+
+@lru_cache(maxsize=64)
+def _edges_of(fixture: Fixture) -> np.ndarray:
+    return fixture.edges()
+
+
+def _triangle_angles(fixture: Fixture, T_corner_lidar: np.ndarray) -> np.ndarray:
+    """``_corner_triangle_angles`` with the fixture's edges cached and the three angles at once
+    (a planner calls it for thousands of poses)."""
+    m = T_corner_lidar[:3, 2]
+    c = T_corner_lidar[:3, 3]
+    u = _edges_of(fixture)
+    mu = u @ m
+    if np.any(np.abs(mu) < 1e-9):
+        return np.full(3, np.nan)
+    P = (m @ c / mu)[:, None] * u
+    a = P[[1, 2, 0]] - P
+    b = P[[2, 0, 1]] - P
+    cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return np.arccos(np.clip(cos, -1.0, 1.0))

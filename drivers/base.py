@@ -260,6 +260,14 @@ class Robot(abc.ABC):
     def stop(self) -> None:
         """Stop motion now."""
 
+    def arm(self) -> RobotState:
+        """Make the robot ready to move where the controller allows it remotely (ABB: motors on
+        and the CellCal program started, in AUTO; UR: power on, brakes released). Brands that
+        cannot raise DeviceStateError: arm it at the pendant."""
+        from drivers.errors import DeviceStateError
+
+        raise DeviceStateError(f"{type(self).__name__} cannot be armed remotely: arm it at the pendant")
+
     @abc.abstractmethod
     def start_stream(self, timeout_s: float | None = None) -> None:
         """Start the pose stream at the controller's rate (ABB: EGM, UR: RTDE): every new pose

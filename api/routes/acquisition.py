@@ -1,6 +1,7 @@
 """Devices, plans and automated campaigns: what makes the robot move.
 
     GET  /v1/devices                        robot and scanner status (read)
+    POST /v1/devices/robot/arm              arm the robot where the controller allows it remotely (admin)
     POST /v1/plans                          generate a plan from the configured cell (operate)
     POST /v1/plans/check                    check an uploaded list of targets; stored if it passes (operate)
     GET  /v1/plans, /v1/plans/{id}          stored plans (read)
@@ -99,6 +100,13 @@ def _runner(request: Request):
 def devices(request: Request, connect: bool = False, _: Principal = Depends(require(Role.read))):
     st = _devices(request).status(connect=connect)
     return {name: s.__dict__ for name, s in st.items()}
+
+
+@router.post("/devices/robot/arm", summary="arm the robot remotely where its controller allows it (admin): "
+             "ABB motors on and the CellCal program started in AUTO, UR power on and brakes released")
+def arm_robot(request: Request, who: Principal = Depends(require(Role.admin))):
+    st = _devices(request).robot().arm()
+    return {"connected": st.connected, "armed": st.armed, "moving": st.moving, "fault": st.fault, "mode": st.mode}
 
 
 def _plan_out(rec_id, source, plan_json, problems) -> PlanOut:

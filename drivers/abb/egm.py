@@ -105,7 +105,7 @@ class EgmReceiver:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    def start(self) -> "EgmReceiver":
+    def start(self) -> EgmReceiver:
         """Bind the UDP socket and start the reader thread. DriverConnectionError if the port
         cannot be bound."""
         if self.running:
@@ -163,7 +163,7 @@ class EgmReceiver:
         while not self._stopping.is_set():
             try:
                 data, addr = sock.recvfrom(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 if self._stopping.is_set():

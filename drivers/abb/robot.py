@@ -8,12 +8,16 @@ cc_target, v, fine, tool\\WObj; WaitRob \\InPos`` and sets ``cc_done := cc_seq``
 ``cc_target``, ``cc_speed``, then ``cc_seq := cc_done + 1`` and polls ``cc_done`` (with the
 controller state and RAPID execution state) every ``poll_s``.
 
-Frames: the driver reads and commands the FLANGE. Poses are read with ``tool=tool0`` in the
-``Base`` coordinate system, and the module is told ``cc_tool := "tool0"``, ``cc_wobj :=
-"wobj0"`` at connect, so ``cc_target`` is the flange pose and no TCP conversion is needed (the
-TCP offset to the lidar is what the calibration estimates). wobj0 is the world frame; the
-driver assumes world = base (the default of a single-robot cell). Other tool/wobj names are
-refused at construction rather than silently converted.
+Frames: what enters and leaves the driver is always the FLANGE pose T_base_tool. Poses are
+read with ``tool=tool0`` in the ``Base`` coordinate system: the flange, no conversion. Moves
+are commanded with the configured ``tool`` and ``wobj`` (written to cc_tool / cc_wobj at
+connect), so the controller's speed applies to its TCP: the driver reads the tooldata
+(T_flange_tcp, its ``tframe``) and wobjdata (T_world_wobj = uframe @ oframe) over RWS before
+each move and writes ``cc_target = inv(T_world_wobj) @ T_base_tool @ T_flange_tcp``; with
+tool0 / wobj0 both are the identity and nothing is read. The driver assumes world = base (the
+default of a single-robot cell). A stationary tool (robhold TRUE wobj / FALSE tool) is refused.
+After each move the settled flange pose read back must be within ``landing_tolerance_mm/_deg``
+of the target, which also checks the conversion against the controller end to end.
 
 Link loss: every RWS request has ``request_timeout_s`` (0.5 s); during a move any failed request
 or an EGM stream silent for ``link_timeout_s`` ends the move with DriverConnectionError, well
@@ -26,17 +30,21 @@ about 20 Hz (no controller stamp: ``controller_stamp_s`` is None).
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 
 import numpy as np
 
+from cellcal.geometry import inv_T, rotation_error_deg, translation_error_mm
 from drivers.abb.egm import EgmReceiver
 from drivers.abb.rws import (
     RwsClient,
     parse_num,
     parse_robtarget,
     parse_string,
+    parse_tooldata,
+    parse_wobjdata,
     quote_string,
     robtarget_literal,
 )
@@ -49,7 +57,7 @@ from drivers.errors import (
     DriverTimeout,
 )
 
-__all__ = ["AbbRobot", "FAULT_CTRLSTATES"]
+__all__ = ["FAULT_CTRLSTATES", "AbbRobot"]
 
 #: Controller states that are a fault (motion impossible until someone acts).
 FAULT_CTRLSTATES = {
@@ -70,24 +78,27 @@ class AbbRobot(Robot):
 
     ``host``: controller address; ``limits``: drivers.limits.MotionLimits; ``rws_port``,
     ``rws_version`` (1: IRC5 HTTP digest, 2: OmniCore HTTPS basic), ``scheme`` (default http for
-    1, https for 2); ``username``/``password`` (RWS user); ``tool``/``wobj`` must be tool0/wobj0
-    (the driver works on the flange, see the module doc); ``task``/``module`` where CellCal.mod
+    1, https for 2); ``username``/``password`` (RWS user); ``tool``/``wobj``: the tooldata and
+    wobjdata the moves use (poses in and out stay the flange in base, see the module doc); ``task``/``module`` where CellCal.mod
     lives; ``egm_port``: local UDP port of the EGM stream (None: RWS polling); ``poll_s``: move
     handshake polling period, s; ``link_timeout_s``: EGM silence that counts as link loss, s;
-    ``request_timeout_s``: limit of each RWS request, s.
+    ``request_timeout_s``: limit of each RWS request, s; ``landing_tolerance_mm``/``_deg``: how far
+    the settled pose may be from the target before the move counts as failed; ``verify``: TLS
+    certificate check for RWS 2.0 (False: accept the controller's self-signed one, or a CA
+    bundle path); ``transport``: an httpx transport for
+    RWS instead of the network (tests).
     """
 
     def __init__(self, host: str, limits, *, rws_port: int = 80, rws_version: int = 1, scheme: str | None = None,
                  username: str = "Default User", password: str = "robotics", tool: str = "tool0",
                  wobj: str = "wobj0", task: str = "T_ROB1", module: str = "CellCal", egm_port: int | None = None,
                  egm_host: str = "0.0.0.0", poll_s: float = 0.02, link_timeout_s: float = 0.8,
-                 request_timeout_s: float = 0.5):
+                 request_timeout_s: float = 0.5, landing_tolerance_mm: float = 1.0,
+                 landing_tolerance_deg: float = 0.1, verify=False, transport=None):
         super().__init__(limits)
-        if tool != "tool0" or wobj != "wobj0":
-            raise ValueError(
-                f"AbbRobot reads and commands the flange (tool0 in wobj0), got tool={tool!r} wobj={wobj!r}: "
-                "keep TCP offsets out of the controller for calibration (the lidar offset is the unknown)"
-            )
+        for what, name in (("tool", tool), ("wobj", wobj)):
+            if not (isinstance(name, str) and re.fullmatch(r"[A-Za-z]\w{0,31}", name)):
+                raise ValueError(f"ABB {what} name {name!r} is not a RAPID identifier")
         if rws_version not in (1, 2):
             raise ValueError(f"rws_version {rws_version!r} must be 1 or 2")
         self.host = host
@@ -100,6 +111,10 @@ class AbbRobot(Robot):
         self.poll_s = float(poll_s)
         self.link_timeout_s = float(link_timeout_s)
         self.request_timeout_s = float(request_timeout_s)
+        self._transport = transport
+        self._verify = verify
+        self.landing_tolerance_mm = float(landing_tolerance_mm)
+        self.landing_tolerance_deg = float(landing_tolerance_deg)
         self.rws: RwsClient | None = None
         self.egm: EgmReceiver | None = None
         self._connected = False
@@ -129,13 +144,20 @@ class AbbRobot(Robot):
         """Log in over RWS (the first request answers the digest challenge), check that the
         CellCal module with every contract variable is loaded, and make it work on the flange.
         DeviceStateError "CellCal.mod not loaded in T_ROB1" if a variable is missing;
-        DriverConnectionError/DriverTimeout if the controller does not answer."""
-        self._close_links()
+        DriverConnectionError/DriverTimeout if the controller does not answer (each request
+        within request_timeout_s, the whole connect within ``timeout_s``, default 5 s). Calling it
+        again (after a lost link) starts a fresh session."""
+        self._close_links(logout=True)
         self.rws = RwsClient(self.base_url, version=self.rws_version, username=self.username,
-                             password=self.password, timeout_s=timeout_s or self.request_timeout_s)
+                             password=self.password, timeout_s=self.request_timeout_s,
+                             verify=self._verify, transport=self._transport)
         self._connected = True
+        limit = 5.0 if timeout_s is None else float(timeout_s)
+        deadline = time.monotonic() + limit
         try:
             for name in CONTRACT_SYMBOLS:
+                if time.monotonic() > deadline:
+                    raise DriverTimeout(f"ABB {self.base_url}: connect took longer than {limit:g} s")
                 try:
                     self._read(name)
                 except DeviceFault as exc:
@@ -143,6 +165,7 @@ class AbbRobot(Robot):
                         f"{self.module}.mod not loaded in {self.task} on {self.base_url}: "
                         f"RAPID variable {self.module}/{name} not found ({exc})"
                     ) from exc
+            self._frames()  # the configured tool and wobj exist and are robot-held / fixed
             for name, want in (("cc_tool", self.tool), ("cc_wobj", self.wobj)):
                 if parse_string(self._read(name)) != want:
                     self._write(name, quote_string(want))
@@ -150,9 +173,15 @@ class AbbRobot(Robot):
             self._close_links()
             raise
 
-    def _close_links(self) -> None:
+    def _close_links(self, logout: bool = False) -> None:
         self._connected = False
         if self.rws is not None:
+            if logout:
+                # A session that outlived a stall would count against the controller's limit.
+                try:
+                    self.rws.request("GET", "/logout", timeout_s=0.2)
+                except DriverError:
+                    pass
             self.rws.close()
             self.rws = None
 
@@ -173,20 +202,27 @@ class AbbRobot(Robot):
     def state(self) -> RobotState:
         """Connected; armed = motors on, opmode AUTO, RAPID running, no fault (the reasons when
         not armed are in :attr:`not_armed_reasons`); fault = a fault controller state or the
-        last move's cc_status != 0 (cleared by :meth:`clear_fault`); mode = the opmode."""
+        last move's cc_status != 0 (cleared by :meth:`clear_fault`); mode = the opmode. A link
+        that does not answer gives connected=False with fault "link lost: ..." (not raised)."""
         if not self._connected:
             self.not_armed_reasons = ["not connected"]
             return RobotState(False, False, False, None, "")
         rws = self._client()
-        ctrl = rws.controller_state()
-        mode = rws.operation_mode()
-        execstate, _cycle = rws.execution_state()
-        status = int(self._read_num("cc_status"))
+        try:
+            ctrl = rws.controller_state()
+            mode = rws.operation_mode()
+            execstate, _cycle = rws.execution_state()
+            status = int(self._read_num("cc_status"))
+            msg = parse_string(self._read("cc_msg")) if status != 0 else ""
+        except (DriverConnectionError, DriverTimeout) as exc:
+            # Reported, not raised: the caller asked what the robot is doing, and "unreachable" is
+            # the answer. connect() again once it answers.
+            self.not_armed_reasons = [f"link lost: {exc}"]
+            return RobotState(False, False, self._moving, f"link lost: {exc}", "")
         faults = []
         if ctrl in FAULT_CTRLSTATES:
             faults.append(f"controller state {ctrl}: {FAULT_CTRLSTATES[ctrl]}")
         if status != 0:
-            msg = parse_string(self._read("cc_msg"))
             faults.append(f"last move failed with RAPID ERRNO {status}: {msg}")
         reasons = []
         if ctrl != "motoron":
@@ -207,11 +243,15 @@ class AbbRobot(Robot):
         self._write("cc_msg", quote_string(""))
 
     def arm(self) -> RobotState:
-        """Switch the motors on and start RAPID if needed (AUTO mode only), then the state."""
+        """Switch the motors on and, if RAPID is stopped, reset the program pointer to main and
+        start it (AUTO mode only); returns the state."""
         rws = self._client()
         if rws.controller_state() == "motoroff":
             rws.set_motors(True)
         if rws.execution_state()[0] != "running":
+            # From main: its first statement cc_done := cc_seq drops an interrupted command, so a
+            # restart never resumes an old move the caller has given up on.
+            rws.reset_pp()
             rws.start_rapid()
         return self.state()
 
@@ -239,8 +279,15 @@ class AbbRobot(Robot):
             try:
                 config = rws.robtarget("tool0", "wobj0", coordinate="Base").config
                 done = int(self._read_num("cc_done"))
-                self._write("cc_target", robtarget_literal(T_base_tool, config))
-                self._write("cc_speed", f"{float(speed_mm_s):.6g}")
+                pending = int(self._read_num("cc_seq"))
+                if pending != done:
+                    raise DeviceStateError(
+                        f"ABB {self.base_url}: RAPID is still busy with command cc_seq {pending} (cc_done {done}); "
+                        "wait for it, or stop() and arm() (which resets the program pointer)"
+                    )
+                literal = self.target_literal(T_base_tool, config)
+                self._write("cc_target", literal)
+                self._write("cc_speed", f"{float(speed_mm_s):.3f}")  # fixed point: no exponent for RAPID
                 seq = done + 1
                 self._write("cc_seq", str(seq))
             except (DriverConnectionError, DriverTimeout) as exc:
@@ -250,9 +297,50 @@ class AbbRobot(Robot):
             if status != 0:
                 msg = parse_string(self._read("cc_msg"))
                 raise DeviceFault(f"ABB move {seq} failed: RAPID ERRNO {status}: {msg}", status)
-            return self.pose()
+            settled = self.pose()
+            self._check_landed(seq, settled.T_base_tool, np.asarray(T_base_tool, dtype=float))
+            return settled
         finally:
             self._moving = False
+
+    def _frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T_flange_tcp, T_base_wobj), (4, 4) mm, of the configured tool and wobj as the
+        controller holds them now (identity for tool0 / wobj0, without a request)."""
+        rws = self._client()
+        T_flange_tcp = np.eye(4)
+        T_base_wobj = np.eye(4)
+        try:
+            if self.tool != "tool0":
+                robhold, T_flange_tcp = parse_tooldata(rws.read_symbol(self.task, "", self.tool))
+                if not robhold:
+                    raise DeviceStateError(f"ABB tool {self.tool} is a stationary tool (robhold FALSE): not supported")
+            if self.wobj != "wobj0":
+                robhold, T_base_wobj = parse_wobjdata(rws.read_symbol(self.task, "", self.wobj))
+                if robhold:
+                    raise DeviceStateError(f"ABB work object {self.wobj} is held by the robot (robhold TRUE): not supported")
+        except DeviceFault as exc:
+            raise DeviceStateError(f"ABB {self.base_url}: tool {self.tool!r} / work object {self.wobj!r} not readable "
+                                   f"as task-global PERS data in {self.task}: {exc}") from exc
+        return T_flange_tcp, T_base_wobj
+
+    def target_literal(self, T_base_tool, config=(0, 0, 0, 0)) -> str:
+        """The cc_target literal for flange pose T_base_tool ((4, 4) mm): the configured
+        tool's TCP in the configured work object."""
+        T_flange_tcp, T_base_wobj = self._frames()
+        return robtarget_literal(inv_T(T_base_wobj) @ np.asarray(T_base_tool, dtype=float) @ T_flange_tcp, config)
+
+    def _check_landed(self, seq: int, T_got: np.ndarray, T_want: np.ndarray) -> None:
+        """A settled pose far from the target means the controller did something else (e.g. it
+        resumed an older, interrupted move): never report that as success."""
+        d_mm = translation_error_mm(T_got, T_want)
+        d_deg = rotation_error_deg(T_got[:3, :3], T_want[:3, :3])
+        if d_mm > self.landing_tolerance_mm or d_deg > self.landing_tolerance_deg:
+            raise DeviceFault(f"ABB move {seq} settled {d_mm:.3f} mm / {d_deg:.4f} deg from its target "
+                              f"(tolerance {self.landing_tolerance_mm:g} mm / {self.landing_tolerance_deg:g} deg)")
+
+    def pending(self) -> bool:
+        """True while RAPID has a command it has not finished (cc_seq != cc_done)."""
+        return int(self._read_num("cc_seq")) != int(self._read_num("cc_done"))
 
     def _wait_done(self, seq: int, deadline: float, timeout_s: float) -> None:
         rws = self._client()
@@ -321,10 +409,7 @@ class AbbRobot(Robot):
             self._poller.join(timeout=1.0)
             self._poller = None
 
-    def literal_of(self, T_base_tool, config=(0, 0, 0, 0)) -> str:
-        """The cc_target literal the driver would write for T_base_tool (for logs and tests)."""
-        return robtarget_literal(T_base_tool, config)
-
     def target(self) -> np.ndarray:
-        """(4, 4) cc_target as the controller holds it, mm."""
+        """(4, 4) cc_target as the controller holds it (configured tool in the configured work
+        object), mm."""
         return parse_robtarget(self._read("cc_target"))[0]

@@ -30,7 +30,12 @@ import httpx
 import numpy as np
 
 from cellcal.geometry import T_from_abb, T_to_abb
-from drivers.errors import DeviceFault, DriverConnectionError, DriverTimeout, ProtocolError
+from drivers.errors import (
+    DeviceFault,
+    DriverConnectionError,
+    DriverTimeout,
+    ProtocolError,
+)
 
 __all__ = [
     "RobTarget",
@@ -38,6 +43,8 @@ __all__ = [
     "parse_num",
     "parse_robtarget",
     "parse_string",
+    "parse_tooldata",
+    "parse_wobjdata",
     "quote_string",
     "robtarget_literal",
 ]
@@ -64,7 +71,8 @@ class RwsClient:
     """A synchronous RWS client on httpx.
 
     ``base_url``: e.g. ``http://192.168.125.1`` (1.0) or ``https://192.168.125.1`` (2.0);
-    ``version``: 1 or 2; ``timeout_s``: limit of every request (connect, read, write), s.
+    ``version``: 1 or 2; ``timeout_s``: limit of every request (connect, read, write), s;
+    ``transport``: an httpx transport to use instead of the network (tests: httpx.MockTransport).
     The first request logs in (digest challenge for 1.0); :meth:`logout` ends the session and
     :meth:`close` releases the connections (both idempotent).
     """
@@ -77,7 +85,8 @@ class RwsClient:
         username: str = "Default User",
         password: str = "robotics",
         timeout_s: float = 0.5,
-        verify: bool = False,
+        verify: bool | str = False,
+        transport: httpx.BaseTransport | None = None,
     ):
         if version not in (1, 2):
             raise ValueError(f"RWS version {version!r} must be 1 or 2")
@@ -98,6 +107,7 @@ class RwsClient:
             headers=headers,
             timeout=httpx.Timeout(self.timeout_s),
             verify=verify,
+            transport=transport,
         )
         self._closed = False
 
@@ -124,7 +134,7 @@ class RwsClient:
         content = None
         if data is not None:
             # Encoded here so that RWS 2.0 gets its versioned form media type.
-            content = httpx.QueryParams(data).__str__().encode()
+            content = str(httpx.QueryParams(data)).encode()
             headers["Content-Type"] = _V2_FORM if self.version == 2 else "application/x-www-form-urlencoded"
         url = f"{self.base_url}{path}"
         try:
@@ -163,8 +173,8 @@ class RwsClient:
 
     def _get(self, path: str, params: dict | None = None) -> dict:
         body = self.request("GET", path, params=params)
-        if body is None:
-            raise ProtocolError(f"RWS GET {self.base_url}{path}: empty reply, JSON expected")
+        if not isinstance(body, dict):
+            raise ProtocolError(f"RWS GET {self.base_url}{path}: no JSON object in the reply (JSON expected)")
         return body
 
     def _post(self, path: str, data: dict | None = None, params: dict | None = None) -> dict | None:
@@ -416,3 +426,41 @@ def parse_string(literal: str) -> str:
     if len(text) < 2 or text[0] != '"' or text[-1] != '"':
         raise ProtocolError(f"not a RAPID string literal: {literal!r}")
     return text[1:-1].replace('""', '"').replace("\\\\", "\\")
+
+
+_STRING = re.compile(r'"(?:[^"]|"")*"')
+_BOOL = re.compile(r"\b(TRUE|FALSE)\b", re.IGNORECASE)
+
+
+def _bools_and_nums(literal: str, what: str) -> tuple[list[bool], list[float]]:
+    text = str(literal).strip()
+    if not (text.startswith("[") and text.endswith("]")):
+        raise ProtocolError(f"not a RAPID {what} literal: {literal!r}")
+    bare = _STRING.sub("", text)  # strings (e.g. a wobj's ufmec "ROB_1") may hold digits
+    bools = [b.upper() == "TRUE" for b in _BOOL.findall(bare)]
+    return bools, [float(n) for n in _NUM.findall(_BOOL.sub("", bare))]
+
+
+def _pose_of(nums: list[float], literal: str, what: str) -> np.ndarray:
+    try:
+        return T_from_abb(nums[0:3], nums[3:7])
+    except ValueError as exc:
+        raise ProtocolError(f"RAPID {what} literal {literal!r}: {exc}") from exc
+
+
+def parse_tooldata(literal: str) -> tuple[bool, np.ndarray]:
+    """(robhold, T_flange_tcp (4, 4) mm) of a RAPID tooldata literal
+    ``[robhold,[[x,y,z],[q1..q4]],[mass,[cog],[aom],ix,iy,iz]]``."""
+    bools, nums = _bools_and_nums(literal, "tooldata")
+    if len(bools) != 1 or len(nums) != 18:
+        raise ProtocolError(f"not a RAPID tooldata literal (1 bool and 18 numbers expected): {literal!r}")
+    return bools[0], _pose_of(nums, literal, "tooldata")
+
+
+def parse_wobjdata(literal: str) -> tuple[bool, np.ndarray]:
+    """(robhold, T_world_wobj (4, 4) mm = uframe @ oframe) of a RAPID wobjdata literal
+    ``[robhold,ufprog,"ufmec",[[uframe]],[[oframe]]]``."""
+    bools, nums = _bools_and_nums(literal, "wobjdata")
+    if len(bools) != 2 or len(nums) != 14:
+        raise ProtocolError(f"not a RAPID wobjdata literal (2 bools, a string, 14 numbers expected): {literal!r}")
+    return bools[0], _pose_of(nums[0:7], literal, "wobjdata") @ _pose_of(nums[7:14], literal, "wobjdata")

@@ -12,6 +12,7 @@ import socket
 import time
 
 import numpy as np
+from google.protobuf.message import DecodeError
 
 from cellcal.geometry import T_to_abb
 from drivers.abb import egm_pb2
@@ -30,7 +31,7 @@ def _fill_pose(pose, T: np.ndarray) -> None:
 def _fill_clock(clock, unix_s: float) -> None:
     sec = int(unix_s)
     clock.sec = sec
-    clock.usec = int(round((unix_s - sec) * 1e6)) % 1_000_000
+    clock.usec = round((unix_s - sec) * 1e6) % 1_000_000
 
 
 def build_egm_robot(seqno: int, tm_ms: int, T_feedback: np.ndarray, joints_feedback_deg: np.ndarray,
@@ -109,7 +110,7 @@ class EgmSender:
             msg = egm_pb2.EgmSensor()
             try:
                 msg.ParseFromString(data)
-            except Exception:  # protobuf's DecodeError: a reply we cannot parse is only counted
+            except DecodeError:  # a reply we cannot parse is only counted
                 self.bad_replies += 1
                 continue
             self.last_reply = msg

@@ -18,8 +18,8 @@ import re
 import secrets
 
 __all__ = [
-    "RAPID_TYPES", "LiteralError", "RwsError", "parse_literal", "format_literal", "format_num",
-    "DigestChallenger", "render_json_v1", "render_json_v2", "render_xhtml", "render_error",
+    "RAPID_TYPES", "DigestChallenger", "LiteralError", "RwsError", "format_literal", "format_num",
+    "parse_literal", "render_error", "render_json_v1", "render_json_v2", "render_xhtml",
 ]
 
 # Leaf kinds: "num", "bool", "string". A list is an aggregate whose items have those shapes.

@@ -14,17 +14,24 @@ import httpx
 import numpy as np
 import pytest
 
-from cellcal.geometry import make_T, exp_so3, rotation_error_deg
+from cellcal.geometry import exp_so3, make_T, rotation_error_deg
 from drivers.abb import rws as rws_mod
 from drivers.abb.rws import (
     RwsClient,
     parse_num,
     parse_robtarget,
     parse_string,
+    parse_tooldata,
+    parse_wobjdata,
     quote_string,
     robtarget_literal,
 )
-from drivers.errors import DeviceFault, DriverConnectionError, DriverTimeout, ProtocolError
+from drivers.errors import (
+    DeviceFault,
+    DriverConnectionError,
+    DriverTimeout,
+    ProtocolError,
+)
 
 USER, PASSWORD, REALM = "Default User", "robotics", "validusers@robapi.abb"
 
@@ -148,9 +155,8 @@ class FakeRws:
 
 
 def _client(fake: FakeRws, **kw) -> RwsClient:
-    c = RwsClient("http://ctrl.test" if fake.version == 1 else "https://ctrl.test", version=fake.version, **kw)
-    c._http._transport = httpx.MockTransport(fake)  # noqa: SLF001 (test seam: no network)
-    return c
+    url = "http://ctrl.test" if fake.version == 1 else "https://ctrl.test"
+    return RwsClient(url, version=fake.version, transport=httpx.MockTransport(fake), **kw)
 
 
 # --- RWS 1.0 ---------------------------------------------------------------------------------
@@ -226,11 +232,10 @@ def test_timeout_and_refused_map_to_driver_errors_naming_url():
     def refused(req):
         raise httpx.ConnectError("connection refused", request=req)
 
-    c = RwsClient("http://ctrl.test", timeout_s=0.5)
-    c._http._transport = httpx.MockTransport(slow)
+    c = RwsClient("http://ctrl.test", timeout_s=0.5, transport=httpx.MockTransport(slow))
     with pytest.raises(DriverTimeout, match=r"http://ctrl.test/rw/panel/opmode.*0.5 s"):
         c.operation_mode()
-    c._http._transport = httpx.MockTransport(refused)
+    c = RwsClient("http://ctrl.test", transport=httpx.MockTransport(refused))
     with pytest.raises(DriverConnectionError, match="http://ctrl.test/rw/panel/opmode"):
         c.operation_mode()
 
@@ -254,10 +259,9 @@ def test_real_socket_timeout_surfaces_within_a_second():
 
 
 def test_non_json_reply_is_protocol_error():
-    c = RwsClient("http://ctrl.test")
-    c._http._transport = httpx.MockTransport(lambda r: httpx.Response(200, content=b"<html/>",
-                                                                      headers={"Content-Type": "text/html"}))
-    with pytest.raises(ProtocolError, match="empty reply"):
+    html = httpx.MockTransport(lambda r: httpx.Response(200, content=b"<html/>", headers={"Content-Type": "text/html"}))
+    c = RwsClient("http://ctrl.test", transport=html)
+    with pytest.raises(ProtocolError, match="no JSON object"):
         c.operation_mode()
 
 
@@ -304,8 +308,7 @@ def test_v2_resources_list_and_error_shape():
         return httpx.Response(403, content=json.dumps(body).encode(),
                               headers={"Content-Type": "application/hal+json;v=2.0"})
 
-    c = RwsClient("https://ctrl.test", version=2)
-    c._http._transport = httpx.MockTransport(handler)
+    c = RwsClient("https://ctrl.test", version=2, transport=httpx.MockTransport(handler))
     assert c.operation_mode() == "MANR"
     with pytest.raises(DeviceFault, match="Not mastership holder") as ei:
         c.write_symbol("T_ROB1", "CellCal", "cc_seq", "1")
@@ -356,3 +359,19 @@ def test_num_and_string_literals():
     with pytest.raises(ProtocolError):
         parse_string("noquotes")
     assert rws_mod.EXTAX_UNDEFINED == 9e9
+
+
+def test_tooldata_and_wobjdata_literals():
+    robhold, T = parse_tooldata("[TRUE,[[0,0,100],[0.7071068,0,0,0.7071068]],[1,[0,0,1],[1,0,0,0],0,0,0]]")
+    assert robhold is True
+    np.testing.assert_allclose(T[:3, 3], [0, 0, 100])
+    np.testing.assert_allclose(T[:3, 0], [0, 1, 0], atol=1e-6)  # 90 deg about z
+    robhold, T = parse_wobjdata('[FALSE,TRUE,"ROB_1",[[10,0,0],[1,0,0,0]],[[0,5,0],[0,0,0,1]]]')
+    assert robhold is False
+    # uframe @ oframe: oframe is turned 180 deg about z, then offset (0, 5, 0) in uframe.
+    np.testing.assert_allclose(T[:3, 3], [10, 5, 0])
+    np.testing.assert_allclose(T[:3, 0], [-1, 0, 0], atol=1e-9)
+    with pytest.raises(ProtocolError, match="tooldata"):
+        parse_tooldata("[TRUE,[[0,0,100],[1,0,0,0]]]")
+    with pytest.raises(ProtocolError, match="wobjdata"):
+        parse_wobjdata("[[0,0,0],[1,0,0,0]]")

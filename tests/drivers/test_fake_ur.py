@@ -1,0 +1,316 @@
+"""The fake UR controller (drivers/sim/ur.py) against the REAL ur_rtde 1.6.5 client, plus a raw
+RTDE client for the replies ur_rtde hides (IN_USE, NOT_FOUND, S without outputs).
+
+The fake runs as a subprocess (ur_rtde's constructors hold the GIL, robots.md D.3) on its own
+loopback address from 127.0.0.20-34 (its ports are fixed). Every ur_rtde control interface is
+disconnected before its fake stops: its receive thread reconnects by itself on a lost link.
+"""
+
+import math
+import socket
+import struct
+import time
+
+import numpy as np
+import pytest
+
+rtde_receive = pytest.importorskip("rtde_receive")
+rtde_control = pytest.importorskip("rtde_control")
+
+from cellcal.geometry import T_from_ur_pose, rotation_error_deg  # noqa: E402
+from drivers.sim.ur import FakeURProcess  # noqa: E402
+
+# Standard DH of the UR10e as Universal Robots publishes it (d, a in m; alpha in rad), written out
+# again here so the test does not check the fake's kinematics with the fake's own code.
+D = [0.1807, 0, 0, 0.17415, 0.11985, 0.11655]
+A = [0, -0.6127, -0.57155, 0, 0, 0]
+ALPHA = [math.pi / 2, 0, 0, math.pi / 2, -math.pi / 2, 0]
+
+
+def ur10e_flange_m(q):
+    T = np.eye(4)
+    for i in range(6):
+        ct, st, ca, sa = math.cos(q[i]), math.sin(q[i]), math.cos(ALPHA[i]), math.sin(ALPHA[i])
+        T = T @ np.array([[ct, -st * ca, st * sa, A[i] * ct], [st, ct * ca, -ct * sa, A[i] * st],
+                          [0, sa, ca, D[i]], [0, 0, 0, 1]])
+    return T
+
+
+def wait_for(pred, timeout_s, what):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.01)
+    pytest.fail(f"{what}: not within {timeout_s} s")
+
+
+@pytest.fixture(scope="module")
+def fake():
+    f = FakeURProcess("127.0.0.20")
+    yield f
+    f.stop()
+
+
+@pytest.fixture(scope="module")
+def recv(fake):
+    r = rtde_receive.RTDEReceiveInterface(fake.host)
+    yield r
+    r.disconnect()
+
+
+@pytest.fixture(scope="module")
+def ctrl(fake, recv):
+    c = rtde_control.RTDEControlInterface(fake.host)
+    yield c
+    c.disconnect()
+
+
+def test_receive_reads_what_the_fake_reports(fake, recv):
+    st = fake.status()
+    T = T_from_ur_pose(recv.getActualTCPPose())
+    assert np.allclose(T[:3, 3], np.array(st["pose"])[:3, 3], atol=1e-6)  # mm; zero TCP offset
+    assert rotation_error_deg(T, np.array(st["pose"])) < 1e-6
+    assert recv.getRobotMode() == st["robot_mode"] == 7  # RUNNING
+    assert recv.getSafetyMode() == st["safety_mode"] == 1  # NORMAL
+    t1 = recv.getTimestamp()
+    wait_for(lambda: recv.getTimestamp() > t1 + 0.01, 2.0, "timestamp advancing by 10 ms")
+    assert recv.getTimestamp() <= fake.status()["timestamp"] + 1e-3  # s since controller start
+
+
+def test_control_connects_uploads_script_and_moveL_lands(fake, recv, ctrl):
+    assert ctrl.isProgramRunning()
+    assert fake.status()["scripts_received"] >= 1
+    start = recv.getActualTCPPose()
+    target = [start[0] - 0.03, start[1] + 0.02, start[2] - 0.04, *start[3:]]
+    assert ctrl.moveL(target, 0.25, 1.2)
+    # The done signal and the receive stream travel on different connections: allow one cycle.
+    time.sleep(0.02)
+    got = recv.getActualTCPPose()
+    assert np.allclose(got[:3], target[:3], atol=1e-5)  # m
+    assert rotation_error_deg(T_from_ur_pose(got), T_from_ur_pose(target)) < math.degrees(1e-5)
+    assert fake.status()["commands_received"]["movel"] >= 1
+
+
+def test_moveJ_lands_on_the_forward_kinematics(fake, recv, ctrl):
+    q = [0.3, -1.2, 1.4, -1.57, -1.57, 0.2]
+    assert ctrl.moveJ(q, 1.5, 2.0)
+    time.sleep(0.02)
+    T_expect = ur10e_flange_m(q)
+    T_got = T_from_ur_pose(recv.getActualTCPPose())
+    assert np.allclose(T_got[:3, 3] / 1000.0, T_expect[:3, 3], atol=1e-5)  # m
+    assert rotation_error_deg(T_got, T_expect) < 1e-4
+    assert np.allclose(recv.getActualQ(), q, atol=1e-6)  # rad: joints agree with the pose
+    # After a linear move within reach the joints still agree with the pose (numeric IK).
+    p = recv.getActualTCPPose()
+    assert ctrl.moveL([p[0] + 0.03, p[1] - 0.02, p[2] + 0.01, *p[3:]], 0.25, 1.2)
+    time.sleep(0.02)
+    q2 = recv.getActualQ()
+    T_q2 = ur10e_flange_m(q2)
+    T_got = T_from_ur_pose(recv.getActualTCPPose())
+    assert np.allclose(T_got[:3, 3] / 1000.0, T_q2[:3, 3], atol=1e-6)  # m
+    assert rotation_error_deg(T_got, T_q2) < 1e-4
+    assert np.max(np.abs(np.array(q2) - q)) < 0.2  # rad: the same branch, a small step
+
+
+def test_tcp_offset_set_and_read_back(fake, recv, ctrl):
+    flange = np.array(fake.status()["pose"])
+    ctrl.setTcp([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+    try:
+        assert np.allclose(ctrl.getTCPOffset(), [0, 0, 0.1, 0, 0, 0], atol=1e-12)
+        time.sleep(0.02)
+        T_tcp = T_from_ur_pose(recv.getActualTCPPose())
+        # actual_TCP_pose = flange pose composed with the 100 mm offset along flange z.
+        assert np.allclose(T_tcp[:3, 3], flange[:3, 3] + 100.0 * flange[:3, 2], atol=1e-6)
+    finally:
+        ctrl.setTcp([0.0] * 6)
+
+
+def test_stop_script_stops_the_program(fake, recv, ctrl):
+    ctrl.stopScript()
+    wait_for(lambda: not ctrl.isProgramRunning(), 2.0, "program stopped")
+    assert recv.getRuntimeState() == 1  # STOPPED
+    assert fake.status()["commands_received"]["stop_script"] >= 1
+
+
+def test_protective_stop_refuses_moveL_and_shows_in_safety_mode():
+    with FakeURProcess("127.0.0.21") as f:
+        r = rtde_receive.RTDEReceiveInterface(f.host)
+        c = rtde_control.RTDEControlInterface(f.host)
+        try:
+            pose = r.getActualTCPPose()
+            f.control("protective_stop")
+            wait_for(lambda: r.getSafetyMode() == 3, 2.0, "safety mode PROTECTIVE_STOP")
+            assert r.isProtectiveStopped()
+            assert r.getSafetyStatusBits() & (1 << 2)
+            before = f.status()["moves_started"]
+            try:
+                ok = c.moveL([pose[0], pose[1], pose[2] - 0.02, *pose[3:]], 0.1, 1.0)
+            except RuntimeError:
+                ok = False
+            assert ok is False
+            assert f.status()["moves_started"] == before  # nothing moved
+            with socket.create_connection((f.host, 29999), timeout=2.0) as s:
+                fd = s.makefile("rb")
+                fd.readline()
+                s.sendall(b"safetystatus\n")
+                assert fd.readline().strip() == b"Safetystatus: PROTECTIVE_STOP"
+                s.sendall(b"unlock protective stop\n")
+                assert fd.readline().strip() == b"Protective stop releasing"
+            wait_for(lambda: r.getSafetyMode() == 1, 2.0, "safety mode NORMAL again")
+            assert not r.isProtectiveStopped()
+        finally:
+            c.disconnect()
+            r.disconnect()
+
+
+def test_refused_move_stops_the_script_like_an_unreachable_target():
+    with FakeURProcess("127.0.0.22") as f:
+        r = rtde_receive.RTDEReceiveInterface(f.host)
+        c = rtde_control.RTDEControlInterface(f.host)
+        try:
+            f.control("refuse_moves", on=True)
+            pose = r.getActualTCPPose()
+            assert c.moveL([pose[0] + 0.02, *pose[1:]], 0.1, 1.0) is False
+            assert r.getRuntimeState() == 1  # STOPPED
+            assert f.status()["moves_started"] == 0
+        finally:
+            c.disconnect()
+            r.disconnect()
+
+
+def test_stall_leaves_ur_rtde_returning_a_stale_pose():
+    """The behaviour the driver guards against: once the stream stops, isConnected() turns False
+    after ur_rtde's 2.5 s read deadline, and getActualTCPPose() still returns the old value."""
+    with FakeURProcess("127.0.0.23") as f:
+        r = rtde_receive.RTDEReceiveInterface(f.host)
+        try:
+            f.control("stall", seconds=5.0)
+            time.sleep(0.05)
+            stamp, pose = r.getTimestamp(), r.getActualTCPPose()
+            time.sleep(0.2)
+            assert r.getTimestamp() == stamp  # no new data...
+            assert r.isConnected()  # ...and for now ur_rtde does not notice
+            wait_for(lambda: not r.isConnected(), 4.0, "isConnected() False after the stall")
+            assert r.getActualTCPPose() == pose  # stale, returned without an error
+        finally:
+            r.disconnect()
+
+
+def test_noise_fault_perturbs_reported_poses(fake, recv):
+    fake.control("noise", pose_mm=0.5, pose_deg=0.0)
+    try:
+        time.sleep(0.05)
+        xs = []
+        for _ in range(20):
+            xs.append(recv.getActualTCPPose()[0])
+            time.sleep(0.005)
+        assert np.std(xs) * 1000.0 > 0.05  # mm: sd 0.5 mm configured, the arm is still
+    finally:
+        fake.control("noise", pose_mm=0.0, pose_deg=0.0)
+    time.sleep(0.05)
+    a = recv.getActualTCPPose()
+    time.sleep(0.01)
+    assert recv.getActualTCPPose() == a  # noise off: a still arm reports one pose
+
+
+# --- raw RTDE ------------------------------------------------------------------------------
+
+
+class RawRtde:
+    def __init__(self, host):
+        self.sock = socket.create_connection((host, 30004), timeout=2.0)
+        self.buf = b""
+
+    def send(self, typ, payload=b""):
+        self.sock.sendall(struct.pack(">HB", len(payload) + 3, ord(typ)) + payload)
+
+    def recv(self):
+        while True:
+            if len(self.buf) >= 3:
+                size, typ = struct.unpack_from(">HB", self.buf)
+                if len(self.buf) >= size:
+                    msg, self.buf = self.buf[:size], self.buf[size:]
+                    return chr(typ), msg[3:]
+            data = self.sock.recv(65536)
+            if not data:
+                raise ConnectionError("closed")
+            self.buf += data
+
+    def request(self, typ, payload=b""):
+        self.send(typ, payload)
+        while True:
+            t, body = self.recv()
+            if t == typ:
+                return body
+
+    def close(self):
+        self.sock.close()
+
+
+def test_raw_rtde_protocol_replies(fake):
+    a, b = RawRtde(fake.host), RawRtde(fake.host)
+    try:
+        assert a.request("V", struct.pack(">H", 2)) == b"\x01"
+        major, minor, bugfix, build = struct.unpack(">IIII", a.request("v"))
+        assert (major, minor, bugfix) == (5, 11, 0)
+        # S before any output recipe is refused.
+        assert a.request("S") == b"\x00"
+        # Input recipes count 1, 2, ... per connection; a register held elsewhere is IN_USE.
+        r1 = a.request("I", b"input_int_register_30,input_double_register_30")
+        assert r1[0] == 1 and r1[1:] == b"INT32,DOUBLE"
+        assert a.request("I", b"input_int_register_31")[0] == 2
+        r_b = b.request("I", b"input_double_register_40,input_int_register_30")
+        assert r_b[0] == 0 and r_b[1:].split(b",")[1] == b"IN_USE"
+        bad_in = b.request("I", b"no_such_input")
+        assert bad_in[0] == 0 and b"NOT_FOUND" in bad_in[1:]
+        bad_out = a.request("O", struct.pack(">d", 500.0) + b"timestamp,no_such_output")
+        assert bad_out[0] == 0 and bad_out[1:].split(b",") == [b"DOUBLE", b"NOT_FOUND"]
+        # Output recipe ids start at 1, independent of the input ids; types as ur_rtde decodes.
+        ok = a.request("O", struct.pack(">d", 500.0) + b"timestamp,actual_TCP_pose,robot_mode,runtime_state,")
+        assert ok[0] == 1 and ok[1:] == b"DOUBLE,VECTOR6D,INT32,UINT32"
+        assert a.request("S") == b"\x01"
+        stamps = []
+        while len(stamps) < 100:
+            t, body = a.recv()
+            if t == "U":
+                rid, ts, *rest = struct.unpack(">Bd6diI", body)
+                assert rid == 1
+                stamps.append(ts)
+        dt = np.diff(stamps)
+        assert np.all(dt > 0)  # s, strictly advancing
+        # 500 Hz requested: the median spacing of controller stamps is 2 ms (+-0.5 ms).
+        assert abs(float(np.median(dt)) - 0.002) < 5e-4
+        assert a.request("P") == b"\x01"
+        # Closing a's connection frees its registers for b.
+        a.close()
+        time.sleep(0.3)
+        assert b.request("I", b"input_int_register_30")[0] == 1
+    finally:
+        a.close()
+        b.close()
+
+
+def test_dashboard_replies(fake):
+    with socket.create_connection((fake.host, 29999), timeout=2.0) as s:
+        f = s.makefile("rb")
+        assert f.readline().startswith(b"Connected: Universal Robots Dashboard Server")
+
+        def ask(cmd):
+            s.sendall(cmd.encode() + b"\n")
+            return f.readline().decode().strip()
+
+        assert ask("PolyscopeVersion").startswith("URSoftware 5.11.0.")
+        assert ask("get serial number").isdigit()
+        assert ask("is in remote control") == "true"
+        assert ask("robotmode") == "Robotmode: RUNNING"
+        assert ask("safetystatus") == "Safetystatus: NORMAL"
+        assert ask("close safety popup") == "closing safety popup"
+        assert ask("frobnicate") == "could not understand: 'frobnicate'"
+        assert ask("power off") == "Powering off"
+        assert ask("robotmode") == "Robotmode: POWER_OFF"
+        assert ask("power on") == "Powering on"
+        assert ask("brake release") == "Brake releasing"
+        assert ask("robotmode") == "Robotmode: RUNNING"
+        assert ask("programState").startswith("STOPPED")

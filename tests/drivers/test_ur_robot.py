@@ -1,0 +1,328 @@
+"""drivers.ur.robot.UrRobot against the UR fake (drivers/sim/ur.py) running as a subprocess on
+its own loopback address from 127.0.0.35-49 (fixed ports). Fake noise is zero throughout."""
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rtde_control")
+
+from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm  # noqa: E402
+from drivers.errors import DeviceFault, DriverConnectionError, DriverError, DriverTimeout, MotionRefused  # noqa: E402
+from drivers.limits import MotionLimits  # noqa: E402
+from drivers.sim.ur import FakeURProcess  # noqa: E402
+from drivers.ur.robot import UrRobot, read_controller_version  # noqa: E402
+
+# Two shared cores run several test files at once and the fake is Python: a 0.1 s scheduling gap
+# is possible, so tests not about staleness allow 0.3 s (still well inside the 1 s link-loss bound).
+STALE_S = 0.3
+BOX = MotionLimits(np.array([500.0, 300.0, 200.0]), np.array([2000.0, 1500.0, 1200.0]), speed_cap_mm_s=400.0)
+
+
+def wait_for(pred, timeout_s, what):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            v = pred()
+        except DriverError:
+            v = None
+        if v:
+            return v
+        time.sleep(0.02)
+    pytest.fail(f"{what}: not within {timeout_s} s")
+
+
+def fake_pose(f):
+    return np.array(f.status()["pose"])
+
+
+@pytest.fixture(scope="module")
+def fake():
+    f = FakeURProcess("127.0.0.35")
+    yield f
+    f.stop()
+
+
+@pytest.fixture(scope="module")
+def robot(fake):
+    r = UrRobot(fake.host, BOX, accel_mm_s2=2500.0, stale_after_s=STALE_S)
+    r.connect()
+    yield r
+    r.close()
+
+
+def test_version_and_pose_read(fake, robot):
+    assert read_controller_version(fake.host)[:3] == (5, 11, 0)
+    assert robot.controller_version[:3] == (5, 11, 0)
+    p1 = robot.pose()
+    T_fake = fake_pose(fake)
+    assert translation_error_mm(p1.T_base_tool, T_fake) < 1e-6  # mm
+    assert rotation_error_deg(p1.T_base_tool, T_fake) < 1e-6
+    p2 = robot.pose()
+    assert p2.controller_stamp_s > p1.controller_stamp_s  # s, RTDE timestamp advanced
+    st = robot.state()
+    assert st.connected and st.armed and not st.moving and st.fault is None and st.mode == "RUNNING"
+
+
+def _targets(T0, n, rng):
+    out = []
+    for _ in range(n):
+        dp = rng.uniform(-40.0, 40.0, 3)  # mm
+        dR = exp_so3(rng.normal(0.0, math.radians(2.0), 3))
+        out.append(make_T(T0[:3, :3] @ dR, T0[:3, 3] + dp))
+    return out
+
+
+def test_ten_target_stop_and_go_lands_on_each_target(fake, robot):
+    T0 = robot.pose().T_base_tool
+    before = fake.status()["commands_received"]["movel"]
+    for k, T in enumerate(_targets(T0, 10, np.random.default_rng(5))):
+        settled = robot.move_to(T, 300.0, timeout_s=5.0)
+        assert translation_error_mm(settled.T_base_tool, T) < 0.01, f"target {k}"  # mm
+        assert rotation_error_deg(settled.T_base_tool, T) < 0.001, f"target {k}"  # deg
+        T_true = fake_pose(fake)  # the fake's own arm agrees with what the driver reports
+        assert translation_error_mm(T_true, T) < 0.01 and rotation_error_deg(T_true, T) < 0.001
+        assert not robot.state().moving
+    assert fake.status()["commands_received"]["movel"] == before + 10
+
+
+def test_pose_stream_shows_motion_during_a_move(fake, robot):
+    T0 = robot.pose().T_base_tool
+    T1 = T0.copy()
+    T1[:3, 3] += [60.0, -40.0, 30.0]
+    robot.poses.clear()
+    robot.start_stream()
+    try:
+        robot.move_to(T1, 200.0, timeout_s=5.0)
+        time.sleep(0.05)
+    finally:
+        robot.stop_stream()
+    poses = robot.poses.take().scans
+    stamps = np.array([p.controller_stamp_s for p in poses])
+    assert len(poses) > 50 and np.all(np.diff(stamps) > 0)  # s: only advancing samples are kept
+    d_start = np.array([translation_error_mm(p.T_base_tool, T0) for p in poses])
+    d_end = np.array([translation_error_mm(p.T_base_tool, T1) for p in poses])
+    between = (d_start > 1.0) & (d_end > 1.0)  # mm from both ends: the arm was on its way
+    assert between.sum() >= 10
+    L = translation_error_mm(T0, T1)
+    assert np.all(np.abs(d_start[between] + d_end[between] - L) < 1e-3)  # mm: on the straight line
+    assert translation_error_mm(poses[-1].T_base_tool, T1) < 0.01
+
+
+def test_stop_mid_move_stops_the_arm_and_the_move_reports_it(fake, robot):
+    T0 = robot.pose().T_base_tool
+    T1 = T0.copy()
+    T1[0, 3] += 150.0  # mm: ~0.8 s at 200 mm/s
+    before = fake.status()["commands_received"]["stopl"]
+    timer = threading.Timer(0.25, robot.stop)
+    timer.start()
+    with pytest.raises(DeviceFault, match="short of its target"):
+        robot.move_to(T1, 200.0, timeout_s=5.0)
+    timer.join()
+    st = fake.status()
+    assert st["commands_received"]["stopl"] == before + 1 and not st["moving"]
+    T_stop = np.array(st["pose"])
+    assert 1.0 < translation_error_mm(T_stop, T0) < 149.0  # mm: it stopped on the way
+    back = robot.move_to(T0, 300.0, timeout_s=5.0)  # still armed and usable
+    assert translation_error_mm(back.T_base_tool, T0) < 0.01
+
+
+def test_unsafe_moves_are_refused_before_anything_is_sent(fake, robot):
+    T0 = robot.pose().T_base_tool
+    before = fake.status()
+    outside = T0.copy()
+    outside[0, 3] = BOX.workspace_max_mm[0] + 50.0
+    with pytest.raises(MotionRefused, match="above the workspace box"):
+        robot.move_to(outside, 100.0, timeout_s=5.0)
+    with pytest.raises(MotionRefused, match="exceeds the cap"):
+        robot.move_to(T0, 1000.0, timeout_s=5.0)
+    # Not armed: the program stopped from the dashboard (no fault, just no control script).
+    import socket
+
+    with socket.create_connection((fake.host, 29999), timeout=2.0) as s:
+        f = s.makefile("rb")
+        f.readline()
+        s.sendall(b"stop\n")
+        assert f.readline().strip() == b"Stopped"
+    wait_for(lambda: not robot.state().armed, 2.0, "robot not armed")
+    with pytest.raises(MotionRefused, match="not armed"):
+        robot.move_to(T0, 100.0, timeout_s=5.0)
+    after = fake.status()
+    assert after["motion_commands"] == before["motion_commands"]  # no motion command arrived
+    assert after["moves_started"] == before["moves_started"]
+
+
+def test_scanner_link_receives_the_settled_flange_pose():
+    """--scanner-control: the fake pushes poses to a scanner fake's control port; a stand-in
+    JSON server here records them (and acks, as drivers/sim/scanner.py does)."""
+    import json
+    import socket
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(2)
+    got = []
+
+    def serve():
+        conn, _ = srv.accept()
+        with conn:
+            for line in conn.makefile("rb"):
+                got.append(np.array(json.loads(line)["T_base_tool"]))
+                conn.sendall(b'{"ok": true}\n')
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        with FakeURProcess("127.0.0.43", "--scanner-control", f"127.0.0.1:{srv.getsockname()[1]}") as f:
+            r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+            try:
+                r.connect()
+                T1 = r.pose().T_base_tool.copy()
+                T1[:3, 3] += [30.0, 0.0, -20.0]
+                r.move_to(T1, 200.0, timeout_s=5.0)
+                assert len(got) >= 3  # pushes while moving, then the settled pose
+                assert translation_error_mm(got[-1], T1) < 0.01  # mm
+                assert rotation_error_deg(got[-1], T1) < 0.001
+            finally:
+                r.close()
+    finally:
+        srv.close()
+
+
+@pytest.mark.parametrize("fault", ["down", "drop"])
+def test_link_loss_mid_move_raises_and_reconnect_works(fault):
+    host = {"down": "127.0.0.36", "drop": "127.0.0.37"}[fault]
+    with FakeURProcess(host) as f:
+        r = UrRobot(host, BOX, stale_after_s=STALE_S)
+        try:
+            r.connect()
+            T0 = r.pose().T_base_tool
+            T1 = T0.copy()
+            T1[1, 3] += 300.0  # mm: ~3 s at 100 mm/s
+            timer = threading.Timer(0.3, lambda: f.control(fault, seconds=0.5))
+            timer.start()
+            # The move's own deadline is 1.3 s: the link dies at 0.3 s, so a DriverTimeout would
+            # mean the loss went unnoticed for 1 s; it must surface as a lost link instead.
+            with pytest.raises(DriverConnectionError):
+                r.move_to(T1, 100.0, timeout_s=1.3)
+            timer.join()
+            assert not r.state().connected
+            with pytest.raises(DriverConnectionError):
+                r.pose()
+            wait_for(lambda: not f.status()["down"], 5.0, "fake back up")
+            wait_for(lambda: (r.connect() or True), 8.0, "reconnect")
+            assert r.state().armed
+            wait_for(lambda: not f.status()["moving"], 3.0, "arm stopped after the reboot")
+            p = r.pose()
+            assert translation_error_mm(p.T_base_tool, fake_pose(f)) < 1e-6  # mm
+            back = r.move_to(T0, 300.0, timeout_s=5.0)
+            assert translation_error_mm(back.T_base_tool, T0) < 0.01  # mm
+        finally:
+            r.close()
+
+
+def test_stale_pose_is_refused_not_returned():
+    with FakeURProcess("127.0.0.38") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=0.2)
+        try:
+            r.connect()
+            r.pose()
+            f.control("stall", seconds=0.8)
+            # Samples already in flight may still arrive; after stale_after_s none is fresh.
+            time.sleep(0.3)
+            with pytest.raises(DriverTimeout, match="has not advanced"):
+                r.pose()
+            # ur_rtde itself has not noticed yet (its deadline is 2.5 s); once the fake streams
+            # again, poses are fresh again.
+            p = wait_for(lambda: r.pose(), 3.0, "fresh pose after the stall")
+            assert p.controller_stamp_s > 0.8
+        finally:
+            r.close()
+
+
+def test_tcp_offset_read_from_controller_and_flange_returned():
+    # The controller's TCP: 100 mm along flange z, turned 30 deg about z (m, rotation vector).
+    with FakeURProcess("127.0.0.39", "--tcp-offset", f"0.01,0,0.1,0,0,{math.radians(30)}") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+        try:
+            r.connect()
+            assert np.allclose(r.T_flange_tcp[:3, 3], [10.0, 0.0, 100.0], atol=1e-9)  # mm
+            T = r.pose().T_base_tool
+            assert translation_error_mm(T, fake_pose(f)) < 1e-6  # the flange, not the TCP
+            assert rotation_error_deg(T, fake_pose(f)) < 1e-6
+            T1 = T.copy()
+            T1[:3, 3] += [20.0, 10.0, -15.0]
+            settled = r.move_to(T1, 200.0, timeout_s=5.0)
+            assert translation_error_mm(settled.T_base_tool, T1) < 0.01  # mm
+            assert translation_error_mm(fake_pose(f), T1) < 0.01  # the fake's flange went there
+        finally:
+            r.close()
+        # Configured explicitly (the same TCP): identical flange poses.
+        tcp = np.array(r.T_flange_tcp)
+        r2 = UrRobot(f.host, BOX, tcp_offset_T=tcp, stale_after_s=STALE_S)
+        try:
+            r2.connect()
+            assert translation_error_mm(r2.pose().T_base_tool, fake_pose(f)) < 1e-6
+        finally:
+            r2.close()
+
+
+def test_protective_stop_mid_move_is_a_device_fault():
+    with FakeURProcess("127.0.0.40") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+        try:
+            r.connect()
+            T1 = r.pose().T_base_tool.copy()
+            T1[2, 3] -= 200.0
+            timer = threading.Timer(0.3, lambda: f.control("protective_stop"))
+            timer.start()
+            with pytest.raises(DeviceFault, match="protective stop"):
+                r.move_to(T1, 100.0, timeout_s=5.0)
+            timer.join()
+            st = r.state()
+            assert st.connected and not st.armed and st.fault == "protective stop"
+            before = f.status()["motion_commands"]
+            with pytest.raises(MotionRefused, match="not armed"):
+                r.move_to(T1, 100.0, timeout_s=5.0)
+            assert f.status()["motion_commands"] == before
+        finally:
+            r.close()
+
+
+def test_polyscope_x_controller_reconnects_without_crashing():
+    """Major >= 10: ur_rtde's own reconnect() segfaults (robots.md D.3); the driver never calls
+    it and rebuilds its objects in a fresh child process, so this process survives."""
+    with FakeURProcess("127.0.0.41", "--version", "10.11.0") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+        try:
+            r.connect()
+            assert r.controller_version[:2] == (10, 11)
+            r.pose()
+            f.control("down", seconds=0.5)
+            wait_for(lambda: not r.state().connected, 3.0, "link loss noticed")
+            wait_for(lambda: not f.status()["down"], 5.0, "fake back up")
+            wait_for(lambda: (r.connect() or True), 8.0, "reconnect")
+            assert translation_error_mm(r.pose().T_base_tool, fake_pose(f)) < 1e-6  # mm
+            assert r.state().armed
+        finally:
+            r.close()
+
+
+def test_connect_times_out_on_a_server_that_never_answers():
+    import socket
+
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.42", 30004))
+    srv.listen(4)
+    try:
+        r = UrRobot("127.0.0.42", BOX, connect_timeout_s=1.0)
+        with pytest.raises(DriverTimeout):
+            r.connect()
+        r.close()
+        assert not r.state().connected
+    finally:
+        srv.close()
