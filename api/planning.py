@@ -28,13 +28,15 @@ def settings_problems(settings: Settings) -> list[str]:
 
 def plan_request(settings: Settings, *, n_poses: int | None = None, speed_mm_s: float | None = None,
                  seed: int | None = None) -> PlanRequest:
-    """The PlanRequest for the configured cell; None arguments take the [plan] defaults. The
-    speed is capped by robot.speed_cap_mm_s."""
+    """The PlanRequest for the configured cell; None arguments take the [plan] defaults (the
+    default speed capped by robot.speed_cap_mm_s)."""
     r, f, p = settings.robot, settings.fixture, settings.plan
     ref = p.reference.T()
     limits = PlanLimits(np.array(r.workspace_box_mm.min_mm), np.array(r.workspace_box_mm.max_mm), r.speed_cap_mm_s,
                         reference_R=ref[:3, :3], max_rotation_deg=r.max_rotation_deg)
-    speed = min(p.speed_mm_s if speed_mm_s is None else speed_mm_s, r.speed_cap_mm_s)
+    # The configured default is capped quietly; a speed asked for explicitly is checked (and
+    # refused above the cap) by the planner.
+    speed = min(p.speed_mm_s, r.speed_cap_mm_s) if speed_mm_s is None else speed_mm_s
     return PlanRequest(
         T_base_corner=f.T(), fixture_kind=f.kind.split("-")[0], T_tool_lidar_nominal=p.mount.T(),
         T_base_tool_ref=ref, limits=limits, n_poses=p.n_poses if n_poses is None else n_poses,

@@ -1,0 +1,104 @@
+"""The service, its drivers and the fakes as separate processes (issue 6, acceptance): a
+campaign over the real protocols survives a killed service, a lost robot link, and refuses
+unsafe motion before anything moves. Parametrised over both robot kinds (conftest.sim_cell)."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from api.simcell import TRUE_T_TOOL_LIDAR
+from cellcal.geometry import rotation_error_deg, translation_error_mm
+
+from conftest import check, control, wait_for
+
+N = 12
+
+
+def _start(client, plan_id=None) -> tuple[str, str]:
+    st = check(client.post("/v1/devices/robot/arm"))
+    assert st["armed"], st
+    if plan_id is None:
+        plan_id = check(client.post("/v1/plans", json={"n_poses": N}), 201)["id"]
+    cid = check(client.post("/v1/campaigns/run", json={"plan_id": plan_id}), 201)["id"]
+    return plan_id, cid
+
+
+def _calibrate(client, cid) -> tuple[np.ndarray, dict]:
+    cal = check(client.post(f"/v1/campaigns/{cid}/calibrate", json={}), 201)
+    return np.array(cal["T_tool_lidar"]["matrix"]), cal["result"]["uncertainty"]
+
+
+def _samples_file(client, cid) -> Path:
+    return Path(check(client.get(f"/v1/campaigns/{cid}"))["directory"]) / "samples.jsonl"
+
+
+def test_killed_service_resumes_the_campaign_without_losing_a_sample(sim_cell, service_factory):
+    svc = service_factory(sim_cell, n_poses=N, scans_per_pose=3).start()
+    with svc.client() as c:
+        plan_id, cid = _start(c)
+        wait_for(c, cid, lambda p: p["samples"] >= 4)
+        path = _samples_file(c, cid)
+    svc.kill()
+    before = path.read_bytes()
+    n_before = before.count(b"\n")
+    assert n_before >= 4
+    svc.start()
+    with svc.client() as c:
+        prog = check(c.get(f"/v1/campaigns/{cid}/progress"))
+        assert prog["status"] == "interrupted" and prog["samples"] >= n_before
+        check(c.post("/v1/devices/robot/arm"))
+        check(c.post(f"/v1/campaigns/{cid}/start"))
+        prog = wait_for(c, cid, lambda p: p["status"] in ("done", "failed"))
+        assert prog["status"] == "done", prog
+        after = path.read_bytes()
+        assert after.startswith(before)  # every sample stored before the kill is there, unchanged
+        assert prog["samples"] + prog["rejected"] == N
+        T_resumed, u1 = _calibrate(c, cid)
+        # The same plan again, uninterrupted.
+        _, cid2 = _start(c, plan_id)
+        assert wait_for(c, cid2, lambda p: p["status"] in ("done", "failed"))["status"] == "done"
+        T_plain, u2 = _calibrate(c, cid2)
+    for T in (T_resumed, T_plain):
+        assert rotation_error_deg(T, TRUE_T_TOOL_LIDAR) < 0.05 and translation_error_mm(T, TRUE_T_TOOL_LIDAR) < 0.5
+    # The two agree to within their own uncertainty (5 sd of the difference; deg and mm).
+    tol_deg = 5 * math.hypot(max(u1["sd_rot_deg"]), max(u2["sd_rot_deg"]))
+    tol_mm = 5 * math.hypot(max(u1["sd_trans_mm"]), max(u2["sd_trans_mm"]))
+    assert rotation_error_deg(T_resumed, T_plain) < tol_deg
+    assert translation_error_mm(T_resumed, T_plain) < tol_mm
+
+
+def test_lost_robot_link_fails_the_campaign_cleanly_and_it_resumes(sim_cell, service_factory):
+    svc = service_factory(sim_cell, n_poses=8, scans_per_pose=2).start()
+    with svc.client() as c:
+        _, cid = _start(c)
+        wait_for(c, cid, lambda p: p["samples"] >= 2)
+        assert control(sim_cell.robot_control, cmd="down", seconds=3.0)["ok"]
+        prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"), timeout_s=60)
+        assert prog["status"] == "failed" and "Driver" in (prog["error"] or ""), prog
+        kept = prog["samples"]
+        # The service still answers, and reports the robot's trouble.
+        assert c.get("/v1/health").status_code == 200
+        time.sleep(3.5)  # the fake listens again
+        check(c.post("/v1/devices/robot/arm"))
+        check(c.post(f"/v1/campaigns/{cid}/start"))
+        prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"))
+        assert prog["status"] == "done" and prog["samples"] >= kept, prog
+
+
+def test_unsafe_targets_never_reach_the_controller(sim_cell, service_factory):
+    svc = service_factory(sim_cell, n_poses=N).start()
+    with svc.client() as c:
+        check(c.post("/v1/devices/robot/arm"))
+        plan = check(c.post("/v1/plans", json={"n_poses": N}), 201)["plan"]
+        moves = control(sim_cell.robot_control, cmd="status")["moves_started"]
+        targets = [{"xyz_mm": t["xyz_mm"], "quat_wxyz": t["quat_wxyz"]} for t in plan["targets"]]
+        targets[0] = {**targets[0], "xyz_mm": [v + 9000.0 for v in targets[0]["xyz_mm"]]}
+        r = check(c.post("/v1/plans/check", json={"targets": targets}))
+        assert not r["accepted"] and any("workspace box" in p["reason"] for p in r["problems"])
+        r = c.post("/v1/plans", json={"n_poses": N, "speed_mm_s": 1999.0})
+        assert r.status_code == 422 and "speed" in r.json()["detail"]
+        assert control(sim_cell.robot_control, cmd="status")["moves_started"] == moves
