@@ -418,6 +418,11 @@ def _cmd_serve(a) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from api.cli_cell import sim_robot_argv
+
+    code = sim_robot_argv(list(sys.argv[1:] if argv is None else argv))
+    if code is not None:
+        return code
     parser = _build_parser()
     args = parser.parse_args(argv)
     from cellcal.errors import CalibrationError, UntrustedResultError

@@ -21,7 +21,7 @@ import numpy as np
 
 EXIT_DEVICE = 4
 
-__all__ = ["add_robot_parser", "add_sim_robot_parser", "cmd_demo", "robot_from_args"]
+__all__ = ["add_robot_parser", "add_sim_robot_parser", "cmd_demo", "robot_from_args", "sim_robot_argv"]
 
 
 def add_robot_parser(sub) -> None:
@@ -35,8 +35,8 @@ def add_robot_parser(sub) -> None:
         c.add_argument("--rws-version", type=int, choices=(1, 2), default=1, help="ABB: 1 = RobotWare 6, 2 = RobotWare 7")
         c.add_argument("--user", default="Default User", help="ABB RWS user")
         c.add_argument("--password", default="robotics", help="ABB RWS password")
-        c.add_argument("--tool", default="tool0", help="ABB tool the robtarget is read for")
-        c.add_argument("--wobj", default="wobj0", help="ABB work object")
+        c.add_argument("--tool", default="tool0", help="ABB tooldata the move is made with (poses are always the flange, tool0)")
+        c.add_argument("--wobj", default="wobj0", help="ABB wobjdata the move is made in")
         c.add_argument("--json", action="store_true", help="print one JSON object")
         if name == "move":
             c.add_argument("--to", type=float, nargs=7, required=True, metavar=("X", "Y", "Z", "QW", "QX", "QY", "QZ"),
@@ -47,6 +47,8 @@ def add_robot_parser(sub) -> None:
             c.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                            help="workspace box, base frame, mm (without --config)")
             c.add_argument("--speed-cap", type=float, help="speed cap, mm/s (without --config)")
+            c.add_argument("--arm", action="store_true",
+                           help="arm the robot first where the controller allows it (ABB: motors on, start CellCal)")
         c.set_defaults(handler=_cmd_robot)
 
 
@@ -108,7 +110,11 @@ def _cmd_robot(a) -> int:
                 n = float(np.linalg.norm(q))
                 if abs(n - 1.0) > 1e-3:
                     raise ValueError(f"--to: the quaternion {q.tolist()} is not a unit quaternion (norm {n:.4g})")
-                sp = robot.move_to(T_from_xyz_quat(a.to[:3], q / n), a.speed, a.timeout)
+                T = T_from_xyz_quat(a.to[:3], q / n)
+                robot.limits.check(T, a.speed)  # refused before anything is armed, let alone moved
+                if a.arm:
+                    robot.arm()
+                sp = robot.move_to(T, a.speed, a.timeout)
                 out = _pose_json(sp)
     except DriverError as e:
         print(f"cellcal robot {a.robot_command}: {type(e).__name__}: {e}", file=sys.stderr)
@@ -132,6 +138,26 @@ def add_sim_robot_parser(sms) -> None:
     fr.add_argument("--kind", choices=("abb", "ur"), required=True)
     fr.add_argument("rest", nargs=argparse.REMAINDER, help="the fake's options (see --kind K --help)")
     fr.set_defaults(handler=_cmd_sim_robot)
+
+
+def sim_robot_argv(argv: list[str]) -> int | None:
+    """``cellcal sim robot --kind K ...``: run the fake with the rest of argv as its own options
+    (argparse cannot pass options through a subcommand); None when argv is another command."""
+    if argv[:2] != ["sim", "robot"]:
+        return None
+    rest = argv[2:]
+    kind = None
+    for i, word in enumerate(rest):
+        if word == "--kind" and i + 1 < len(rest):
+            kind, rest = rest[i + 1], rest[:i] + rest[i + 2:]
+            break
+        if word.startswith("--kind="):
+            kind, rest = word.split("=", 1)[1], rest[:i] + rest[i + 1:]
+            break
+    if kind not in ("abb", "ur"):
+        print("cellcal sim robot: --kind abb|ur is required", file=sys.stderr)
+        return 2
+    return _cmd_sim_robot(argparse.Namespace(kind=kind, rest=rest))
 
 
 def _cmd_sim_robot(a) -> int:

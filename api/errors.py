@@ -9,6 +9,7 @@ validation error's field locations; a stored-but-untrusted calibration's id).
     store.ConflictError           409
     runner.RunnerBusy             409
     drivers MotionRefused         409 (nothing moved; the message names the broken limit)
+    drivers DeviceStateError      409 (the device is in the wrong state for the request)
     other drivers DriverError     503 (a device cannot be reached or reports a fault)
     cellcal DatasetError          422, with file, line, field
     other cellcal CalibrationError 422
@@ -122,6 +123,10 @@ async def _motion_refused(request: Request, exc: Exception) -> JSONResponse:
     return _body(409, "motion_refused", str(exc))
 
 
+async def _device_state(request: Request, exc: Exception) -> JSONResponse:
+    return _body(409, "device_state", str(exc))
+
+
 async def _driver_error(request: Request, exc: Exception) -> JSONResponse:
     return _body(503, "device_error", f"{type(exc).__name__}: {exc}", headers={"Retry-After": "5"})
 
@@ -171,12 +176,13 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(NotFoundError, _not_found)
     app.add_exception_handler(ConflictError, _conflict)
-    from drivers.errors import DriverError, MotionRefused
+    from drivers.errors import DeviceStateError, DriverError, MotionRefused
 
     from .runner import RunnerBusy
 
     app.add_exception_handler(RunnerBusy, _runner_busy)
     app.add_exception_handler(MotionRefused, _motion_refused)
+    app.add_exception_handler(DeviceStateError, _device_state)
     app.add_exception_handler(DriverError, _driver_error)
     app.add_exception_handler(DatasetError, _dataset_error)
     app.add_exception_handler(CalibrationError, _calibration_error)
