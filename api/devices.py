@@ -119,6 +119,13 @@ class Devices:
             self.last_error.pop("scanner", None)
             return self._scanner
 
+    def cached_status(self) -> dict[str, DeviceStatus] | None:
+        """The last status if younger than ``status_ttl_s``, else None (no device is asked)."""
+        with self._status_lock:
+            if self._status is not None and time.monotonic() - self._status[0] < self.status_ttl_s:
+                return self._status[1]
+        return None
+
     def status(self, connect: bool = False) -> dict[str, DeviceStatus]:
         """Both devices' status; ``connect`` tries to connect first. Never raises. Answers from
         the last reading when it is younger than ``status_ttl_s``: dashboards poll this, and

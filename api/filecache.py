@@ -36,6 +36,16 @@ class StatCache:
         self.hits = 0
         self.misses = 0
 
+    def peek(self, name: str, paths: tuple[Path, ...]):
+        """The cached value if the files are unchanged, else None (nothing is computed)."""
+        stamp = tuple(_stamp(Path(p)) for p in paths)
+        with self._lock:
+            hit = self._entries.get(name)
+            if hit is not None and hit[0] == stamp:
+                self.hits += 1
+                return hit[1]
+        return None
+
     def get(self, name: str, paths: tuple[Path, ...], compute: Callable[[], object]):
         stamp = tuple(_stamp(Path(p)) for p in paths)
         with self._lock:

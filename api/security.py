@@ -147,7 +147,8 @@ def require(role: Role):
 
     Unauthorized (401) without a known key, Forbidden (403) with a key of a lower role."""
 
-    def check(request: Request, key: str | None = Security(_api_key)) -> Principal:
+    # async: a pure lookup, so no threadpool hop (see routes.deps)
+    async def check(request: Request, key: str | None = Security(_api_key)) -> Principal:
         keyring: KeyRing = request.app.state.keyring
         who = keyring.lookup(key)
         if who is None:

@@ -97,8 +97,10 @@ def _runner(request: Request):
 
 
 @router.get("/devices", summary="robot and scanner status; ?connect=true tries to connect first")
-def devices(request: Request, connect: bool = False, _: Principal = Depends(require(Role.read))):
-    st = _devices(request).status(connect=connect)
+async def devices(request: Request, connect: bool = False, _: Principal = Depends(require(Role.read))):
+    st = None if connect else _devices(request).cached_status()
+    if st is None:  # asks the controller and the scanner: off the event loop
+        st = await asyncio.to_thread(_devices(request).status, connect)
     return {name: s.__dict__ for name, s in st.items()}
 
 
@@ -151,12 +153,12 @@ def check(body: PlanCheck, store: Store = Depends(get_store), settings: Settings
 
 
 @router.get("/plans", summary="stored plans, newest first")
-def list_plans(store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
+async def list_plans(store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     return [{"id": r.id, "created_s": r.created_s, "source": r.source, "n_targets": r.n_targets} for r in store.plans()]
 
 
 @router.get("/plans/{plan_id}", response_model=PlanOut, summary="one stored plan")
-def get_plan(plan_id: str, store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
+async def get_plan(plan_id: str, store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     rec = store.plan(plan_id)
     return _plan_out(rec.id, rec.source, rec.plan, [])
 
@@ -254,7 +256,7 @@ def progress_of(request: Request, campaign_id: str, store: Store) -> Progress:
 
 
 @router.get("/campaigns/{campaign_id}/progress", response_model=Progress, summary="where a campaign is")
-def progress(campaign_id: str, request: Request, store: Store = Depends(get_store),
+async def progress(campaign_id: str, request: Request, store: Store = Depends(get_store),
              _: Principal = Depends(require(Role.read))):
     return progress_of(request, campaign_id, store)
 

@@ -193,7 +193,7 @@ def calibrate_campaign(store: Store, settings: Settings, campaign_id: str, body:
 
 
 @router.get("/calibrations", response_model=list[CalibrationSummary], summary="calibration history, newest first")
-def list_calibrations(campaign_id: str | None = Query(None, description="only this campaign's"),
+async def list_calibrations(campaign_id: str | None = Query(None, description="only this campaign's"),
                       store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
                       _: Principal = Depends(require(Role.read))):
     if campaign_id is not None:
@@ -210,7 +210,7 @@ def _active_or_404(store: Store, cell: str) -> CalibrationRecord:
 
 
 @router.get("/calibrations/active", response_model=CalibrationOut, summary="the cell's active calibration")
-def get_active(store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
+async def get_active(store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
                _: Principal = Depends(require(Role.read))):
     active = _active_or_404(store, settings.service.cell)
     return _full(active, active)
@@ -225,13 +225,13 @@ def _activation(a: ActivationRecord, store: Store) -> ActivationOut:
 
 
 @router.get("/calibrations/active/history", response_model=list[ActivationOut], summary="activations, newest first")
-def activation_history(store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
+async def activation_history(store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
                        _: Principal = Depends(require(Role.read))):
     return [_activation(a, store) for a in store.activations(settings.service.cell)]
 
 
 @router.get("/calibrations/{calibration_id}", response_model=CalibrationOut, summary="one calibration with its result")
-def get_calibration(calibration_id: str, store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
+async def get_calibration(calibration_id: str, store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
                     _: Principal = Depends(require(Role.read))):
     return _full(store.calibration(calibration_id), store.active(settings.service.cell))
 

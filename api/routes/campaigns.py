@@ -1,11 +1,13 @@
 """Campaigns: list, inspect, import an existing directory, simulate one.
 
-Routes are plain ``def`` functions: FastAPI runs them in its threadpool, so reading and
-writing campaign directories never blocks the event loop.
+Routes that read or write campaign directories are plain ``def`` functions: FastAPI runs them
+in its threadpool, so file I/O never blocks the event loop. Cheap store lookups are ``async``:
+the threadpool hop costs more than they do when many clients poll.
 """
 
 from __future__ import annotations
 
+import asyncio
 import shutil
 from pathlib import Path
 from typing import Literal
@@ -109,12 +111,17 @@ def _register(store: Store, campaign: Campaign, directory: Path, campaign_id: st
 
 
 @router.get("/campaigns", response_model=list[CampaignSummary], summary="every campaign, newest first")
-def list_campaigns(store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
+async def list_campaigns(store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     return [_summary(r) for r in store.campaigns()]
 
 
 #: campaign files parsed for reads, valid while the files are unchanged
 CACHE = StatCache()
+
+
+def _detail_files(directory: str) -> tuple[Path, ...]:
+    d = Path(directory)
+    return (d / "samples.jsonl", d / "campaign.json", d / "truth.json")
 
 
 def _detail_parts(directory: str) -> dict:
@@ -125,13 +132,16 @@ def _detail_parts(directory: str) -> dict:
         return {"meta": campaign.meta, "has_truth": campaign.truth_T_tool_lidar is not None,
                 "truncated_tail": campaign.truncated_tail, "samples": _samples(campaign)}
 
-    return CACHE.get("detail:" + directory, (d / "samples.jsonl", d / "campaign.json", d / "truth.json"), compute)
+    return CACHE.get("detail:" + directory, _detail_files(directory), compute)
 
 
 @router.get("/campaigns/{campaign_id}", response_model=CampaignDetail, summary="one campaign: status, fixture, samples")
-def get_campaign(campaign_id: str, store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
+async def get_campaign(campaign_id: str, store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     rec = store.campaign(campaign_id)
-    return CampaignDetail(**_summary(rec).model_dump(), **_detail_parts(rec.directory))
+    parts = CACHE.peek("detail:" + rec.directory, _detail_files(rec.directory))
+    if parts is None:  # parsing the samples takes long enough to matter: off the event loop
+        parts = await asyncio.to_thread(_detail_parts, rec.directory)
+    return CampaignDetail(**_summary(rec).model_dump(), **parts)
 
 
 @router.post("/campaigns/import", response_model=CampaignSummary, status_code=201,

@@ -38,7 +38,7 @@ class Ready(BaseModel):
 
 
 @router.get("/health", response_model=Health, summary="liveness: the process answers")
-def health() -> Health:
+async def health() -> Health:
     return Health(status="ok")
 
 

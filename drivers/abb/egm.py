@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 from google.protobuf.message import DecodeError
 
-from cellcal.geometry import T_from_xyz_quat
+from cellcal.geometry import T_from_xyz_quat, T_to_xyz_quat
 from drivers.abb import egm_pb2
 from drivers.base import ScanBuffer, StampedPose
 from drivers.errors import DriverConnectionError, DriverTimeout, ProtocolError
@@ -199,8 +199,6 @@ class EgmReceiver:
             self._send_hold(pose, addr)
 
     def _send_hold(self, pose: EgmPose, addr) -> None:
-        from cellcal.geometry import T_to_xyz_quat
-
         self._reply_seq = (self._reply_seq + 1) % _U32
         msg = egm_pb2.EgmSensor()
         msg.header.seqno = self._reply_seq

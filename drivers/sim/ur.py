@@ -35,8 +35,14 @@ Faults over the JSON-lines control port (robots.md "Fault control"): ``status``,
 does: runtime_state STOPPED), ``protective_stop`` / ``clear_protective_stop``, ``down``,
 ``noise``, plus ``set_tcp`` (``T_flange_tcp`` 4x4 mm) for tests.
 
+A stopped program (stopScript, dashboard ``stop``, power off, a refused move, protective stop,
+``down``) also stops the arm with its deceleration ramp.
+
 Run it as a process: ``python -m drivers.sim.ur --host 127.0.0.20`` prints ``ur rtde H:30004
 dashboard H:29999 script H:30003 control H:P`` and then ``ready``; stops on SIGTERM/SIGINT.
+:class:`FakeURProcess` does that for tests (ur_rtde clients need the fake in another process).
+Options: ``--version``, ``--tcp-offset x,y,z,rx,ry,rz`` (m, rad), ``--scanner-control H:P``,
+``--noise-mm``, ``--noise-deg``.
 """
 
 from __future__ import annotations
@@ -59,17 +65,17 @@ from cellcal.geometry import T_from_ur_pose, T_to_ur_pose, inv_T, log_so3
 from drivers.sim.motion import MotionSettings, ScannerLink, SimMotion, pseudo_joints_deg
 
 __all__ = [
+    "UR10E_DH",
     "FakeUR",
     "FakeURProcess",
-    "UR10E_DH",
-    "ur10e_fk",
-    "ur10e_ik",
-    "output_type",
-    "input_type",
     "add_arguments",
     "build_arg_parser",
-    "serve",
+    "input_type",
     "main",
+    "output_type",
+    "serve",
+    "ur10e_fk",
+    "ur10e_ik",
 ]
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
@@ -225,12 +231,17 @@ def ur10e_fk(q_rad) -> np.ndarray:
     return T
 
 
-def ur10e_ik(T_base_tool, q_seed, *, iterations: int = 30, tol_mm: float = 1e-7, tol_rad: float = 1e-9):
+def ur10e_ik(T_base_tool, q_seed, *, iterations: int = 12, tol_mm: float = 1e-7, tol_rad: float = 1e-9):
     """Joint angles (6,) rad that put the UR10e flange at T_base_tool (4, 4, mm), by damped
     least squares from q_seed (6,) rad (so consecutive poses give consecutive solutions); None
     if it does not converge (e.g. out of reach)."""
     T_goal = np.asarray(T_base_tool, dtype=float)
     p_goal = T_goal[:3, 3] / 1000.0
+    # Out of reach: the wrist centre is farther from the shoulder than the arm can stretch.
+    d, a = UR10E_DH["d"], UR10E_DH["a"]
+    wrist = p_goal - d[5] * T_goal[:3, 2]
+    if np.linalg.norm(wrist - [0.0, 0.0, d[0]]) > abs(a[1]) + abs(a[2]) + d[3] + d[4]:
+        return None
     q = np.asarray(q_seed, dtype=float).reshape(6).copy()
     for _ in range(iterations):
         chain = _fk_chain(q)
@@ -277,7 +288,7 @@ class FakeUR:
 
     def __init__(self, host: str = "127.0.0.1", *, rtde_port: int = RTDE_PORT, dashboard_port: int = DASHBOARD_PORT,
                  script_port: int = SCRIPT_PORT, control_port: int | None = 0, version: str = "5.11.0",
-                 T_home=None, T_flange_tcp=None, settings: MotionSettings = MotionSettings(),
+                 T_home=None, T_flange_tcp=None, settings: MotionSettings | None = None,
                  scanner_control: tuple[str, int] | None = None, serial: str = "20195500123", seed: int = 0):
         self.host = host
         self._ports = {"rtde": int(rtde_port), "dashboard": int(dashboard_port), "script": int(script_port)}
@@ -288,6 +299,7 @@ class FakeUR:
             from cellcal.sim import paper_cell, sample_tool_poses
 
             T_home = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]
+        settings = MotionSettings() if settings is None else settings
         self._link = None if scanner_control is None else ScannerLink(*scanner_control)
         self.motion = SimMotion(T_home, settings, on_settled=self._on_settled, seed=seed)
         self._base_settings = settings
@@ -452,7 +464,7 @@ class FakeUR:
                     self._script_step()
                 if moving and self._link is not None:
                     self._link.push(self.motion.pose())
-            except Exception as e:  # keep the controller alive whatever one step does
+            except Exception as e:  # noqa: BLE001 - keep the controller alive whatever one step does
                 print(f"fake ur: tick error {type(e).__name__}: {e}", file=sys.stderr)
 
     def _on_settled(self, T: np.ndarray) -> None:
@@ -1056,11 +1068,13 @@ class FakeURProcess:
         return self.control("status")
 
     def stop(self) -> None:
+        import subprocess
+
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
                 self.proc.wait(timeout=5.0)
-            except Exception:
+            except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=5.0)
         if self.proc.stdout is not None:

@@ -37,7 +37,14 @@ import numpy as np
 
 from cellcal.geometry import T_from_ur_pose, T_to_ur_pose, inv_T, rotation_error_deg
 from drivers.base import Robot, RobotState, StampedPose
-from drivers.errors import DeviceFault, DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, ProtocolError
+from drivers.errors import (
+    DeviceFault,
+    DeviceStateError,
+    DriverConnectionError,
+    DriverError,
+    DriverTimeout,
+    ProtocolError,
+)
 
 __all__ = ["UrRobot", "read_controller_version"]
 
@@ -138,7 +145,7 @@ def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control
 
         r = rtde_receive.RTDEReceiveInterface(host, frequency_hz)
         c = rtde_control.RTDEControlInterface(host, frequency_hz) if with_control else None
-    except Exception as e:  # ur_rtde raises RuntimeError, logic_error...: report any as text
+    except Exception as e:  # noqa: BLE001 - ur_rtde raises RuntimeError, logic_error...: report any as text
         conn.send(("err", f"{type(e).__name__}: {e}"))
         return
     conn.send(("ok", None))
@@ -166,7 +173,7 @@ def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control
             else:
                 raise ValueError(f"unknown request {op!r}")
             conn.send(("ok", res))
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001 - every failure goes back to the parent as text
             conn.send(("err", f"{type(e).__name__}: {e}"))
 
 

@@ -586,6 +586,26 @@ def test_fake_egm_stream_shows_motion(robot):
     assert len(stamps) == len(items) and stamps[-1] > stamps[0]
 
 
+@needs_fake
+def test_fake_rws_polled_stream_during_a_move(fake):
+    """No EGM port: the stream polls the robtarget over RWS (~20 Hz) from its own thread while
+    the move polls cc_done from the caller's: one session shared by both."""
+    r = AbbRobot("127.0.0.1", _limits([0, 0, 0], half=5000.0, cap=500.0), rws_port=fake.port, egm_port=None)
+    r.connect()
+    try:
+        r.arm()
+        home = r.pose().T_base_tool
+        T = make_T(home[:3, :3], home[:3, 3] + [0.0, 0.0, 100.0])
+        r.start_stream()
+        r.move_to(T, 100.0, 5.0)
+        r.stop_stream()
+        zs = np.array([p.T_base_tool[2, 3] for p in r.poses.take().scans])
+        assert ((zs > home[2, 3] + 5.0) & (zs < home[2, 3] + 95.0)).sum() >= 3  # mm, poses on the way
+        r.move_to(home, 300.0, 5.0)
+    finally:
+        r.close()
+
+
 def _write_counts(status: dict) -> dict:
     return {"moves_started": status["moves_started"], **status.get("commands_received", {})}
 

@@ -17,8 +17,8 @@ import pytest
 rtde_receive = pytest.importorskip("rtde_receive")
 rtde_control = pytest.importorskip("rtde_control")
 
-from cellcal.geometry import T_from_ur_pose, rotation_error_deg  # noqa: E402
-from drivers.sim.ur import FakeURProcess  # noqa: E402
+from cellcal.geometry import T_from_ur_pose, rotation_error_deg
+from drivers.sim.ur import FakeURProcess
 
 # Standard DH of the UR10e as Universal Robots publishes it (d, a in m; alpha in rad), written out
 # again here so the test does not check the fake's kinematics with the fake's own code.
@@ -44,6 +44,13 @@ def wait_for(pred, timeout_s, what):
             return v
         time.sleep(0.01)
     pytest.fail(f"{what}: not within {timeout_s} s")
+
+
+def caught_up(fake, recv):
+    """Wait until the receive stream carries a sample from after now (the fake's clock): the
+    done signal and the receive stream travel on different connections."""
+    t = fake.status()["timestamp"]
+    wait_for(lambda: recv.getTimestamp() > t, 2.0, "receive stream caught up")
 
 
 @pytest.fixture(scope="module")
@@ -85,8 +92,7 @@ def test_control_connects_uploads_script_and_moveL_lands(fake, recv, ctrl):
     start = recv.getActualTCPPose()
     target = [start[0] - 0.03, start[1] + 0.02, start[2] - 0.04, *start[3:]]
     assert ctrl.moveL(target, 0.25, 1.2)
-    # The done signal and the receive stream travel on different connections: allow one cycle.
-    time.sleep(0.02)
+    caught_up(fake, recv)
     got = recv.getActualTCPPose()
     assert np.allclose(got[:3], target[:3], atol=1e-5)  # m
     assert rotation_error_deg(T_from_ur_pose(got), T_from_ur_pose(target)) < math.degrees(1e-5)
@@ -96,7 +102,7 @@ def test_control_connects_uploads_script_and_moveL_lands(fake, recv, ctrl):
 def test_moveJ_lands_on_the_forward_kinematics(fake, recv, ctrl):
     q = [0.3, -1.2, 1.4, -1.57, -1.57, 0.2]
     assert ctrl.moveJ(q, 1.5, 2.0)
-    time.sleep(0.02)
+    caught_up(fake, recv)
     T_expect = ur10e_flange_m(q)
     T_got = T_from_ur_pose(recv.getActualTCPPose())
     assert np.allclose(T_got[:3, 3] / 1000.0, T_expect[:3, 3], atol=1e-5)  # m
@@ -105,7 +111,7 @@ def test_moveJ_lands_on_the_forward_kinematics(fake, recv, ctrl):
     # After a linear move within reach the joints still agree with the pose (numeric IK).
     p = recv.getActualTCPPose()
     assert ctrl.moveL([p[0] + 0.03, p[1] - 0.02, p[2] + 0.01, *p[3:]], 0.25, 1.2)
-    time.sleep(0.02)
+    caught_up(fake, recv)
     q2 = recv.getActualQ()
     T_q2 = ur10e_flange_m(q2)
     T_got = T_from_ur_pose(recv.getActualTCPPose())
@@ -119,7 +125,7 @@ def test_tcp_offset_set_and_read_back(fake, recv, ctrl):
     ctrl.setTcp([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
     try:
         assert np.allclose(ctrl.getTCPOffset(), [0, 0, 0.1, 0, 0, 0], atol=1e-12)
-        time.sleep(0.02)
+        caught_up(fake, recv)
         T_tcp = T_from_ur_pose(recv.getActualTCPPose())
         # actual_TCP_pose = flange pose composed with the 100 mm offset along flange z.
         assert np.allclose(T_tcp[:3, 3], flange[:3, 3] + 100.0 * flange[:3, 2], atol=1e-6)
@@ -130,7 +136,7 @@ def test_tcp_offset_set_and_read_back(fake, recv, ctrl):
 def test_stop_script_stops_the_program(fake, recv, ctrl):
     ctrl.stopScript()
     wait_for(lambda: not ctrl.isProgramRunning(), 2.0, "program stopped")
-    assert recv.getRuntimeState() == 1  # STOPPED
+    wait_for(lambda: recv.getRuntimeState() == 1, 1.0, "runtime state STOPPED on the receive stream")
     assert fake.status()["commands_received"]["stop_script"] >= 1
 
 
@@ -173,7 +179,8 @@ def test_refused_move_stops_the_script_like_an_unreachable_target():
             f.control("refuse_moves", on=True)
             pose = r.getActualTCPPose()
             assert c.moveL([pose[0] + 0.02, *pose[1:]], 0.1, 1.0) is False
-            assert r.getRuntimeState() == 1  # STOPPED
+            # The receive interface has its own stream: it shows STOPPED a cycle later at most.
+            wait_for(lambda: r.getRuntimeState() == 1, 1.0, "runtime state STOPPED")
             assert f.status()["moves_started"] == 0
         finally:
             c.disconnect()
@@ -215,12 +222,25 @@ def test_noise_fault_perturbs_reported_poses(fake, recv):
     assert recv.getActualTCPPose() == a  # noise off: a still arm reports one pose
 
 
+def test_polyscope_x_version_skips_the_dashboard():
+    """Reporting 10.7 the fake is PolyScope X to ur_rtde: no dashboard connection, and (below
+    10.10) no script upload either, so no control program runs."""
+    with FakeURProcess("127.0.0.24", "--version", "10.7.0") as f:
+        c = rtde_control.RTDEControlInterface(f.host)
+        try:
+            st = f.status()
+            assert st["connections"]["dashboard"] == 0 and st["connections"]["rtde"] == 1
+            assert st["scripts_received"] == 0 and not c.isProgramRunning()
+        finally:
+            c.disconnect()
+
+
 # --- raw RTDE ------------------------------------------------------------------------------
 
 
 class RawRtde:
-    def __init__(self, host):
-        self.sock = socket.create_connection((host, 30004), timeout=2.0)
+    def __init__(self, host, port=30004):
+        self.sock = socket.create_connection((host, port), timeout=2.0)
         self.buf = b""
 
     def send(self, typ, payload=b""):
@@ -253,7 +273,7 @@ def test_raw_rtde_protocol_replies(fake):
     a, b = RawRtde(fake.host), RawRtde(fake.host)
     try:
         assert a.request("V", struct.pack(">H", 2)) == b"\x01"
-        major, minor, bugfix, build = struct.unpack(">IIII", a.request("v"))
+        major, minor, bugfix, _build = struct.unpack(">IIII", a.request("v"))
         assert (major, minor, bugfix) == (5, 11, 0)
         # S before any output recipe is refused.
         assert a.request("S") == b"\x00"
@@ -275,7 +295,7 @@ def test_raw_rtde_protocol_replies(fake):
         while len(stamps) < 100:
             t, body = a.recv()
             if t == "U":
-                rid, ts, *rest = struct.unpack(">Bd6diI", body)
+                rid, ts, *_rest = struct.unpack(">Bd6diI", body)
                 assert rid == 1
                 stamps.append(ts)
         dt = np.diff(stamps)
@@ -290,6 +310,27 @@ def test_raw_rtde_protocol_replies(fake):
     finally:
         a.close()
         b.close()
+
+
+def test_in_process_fake_with_free_ports_and_down_restores_them():
+    """For pure-Python clients the fake can run in-process on any free ports; ``down`` closes
+    them (connections refused) and listens again on the same ports."""
+    from drivers.sim.ur import FakeUR
+
+    with FakeUR("127.0.0.25", rtde_port=0, dashboard_port=0, script_port=0, control_port=None) as f:
+        addr = f.addresses()["rtde"]
+        a = socket.create_connection(addr, timeout=2.0)
+        a.close()
+        f.down(0.3)
+        with pytest.raises(ConnectionRefusedError):
+            socket.create_connection(addr, timeout=2.0)
+        assert not f.status()["program_running"]
+        time.sleep(0.6)
+        b = RawRtde(*addr)
+        try:
+            assert struct.unpack(">IIII", b.request("v"))[:3] == (5, 11, 0)
+        finally:
+            b.close()
 
 
 def test_dashboard_replies(fake):

@@ -10,11 +10,17 @@ import pytest
 
 pytest.importorskip("rtde_control")
 
-from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm  # noqa: E402
-from drivers.errors import DeviceFault, DriverConnectionError, DriverError, DriverTimeout, MotionRefused  # noqa: E402
-from drivers.limits import MotionLimits  # noqa: E402
-from drivers.sim.ur import FakeURProcess  # noqa: E402
-from drivers.ur.robot import UrRobot, read_controller_version  # noqa: E402
+from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
+from drivers.errors import (
+    DeviceFault,
+    DriverConnectionError,
+    DriverError,
+    DriverTimeout,
+    MotionRefused,
+)
+from drivers.limits import MotionLimits
+from drivers.sim.ur import FakeURProcess
+from drivers.ur.robot import UrRobot, read_controller_version
 
 # Two shared cores run several test files at once and the fake is Python: a 0.1 s scheduling gap
 # is possible, so tests not about staleness allow 0.3 s (still well inside the 1 s link-loss bound).
@@ -229,7 +235,7 @@ def test_stale_pose_is_refused_not_returned():
         r = UrRobot(f.host, BOX, stale_after_s=0.2)
         try:
             r.connect()
-            r.pose()
+            p0 = r.pose()
             f.control("stall", seconds=0.8)
             # Samples already in flight may still arrive; after stale_after_s none is fresh.
             time.sleep(0.3)
@@ -238,7 +244,7 @@ def test_stale_pose_is_refused_not_returned():
             # ur_rtde itself has not noticed yet (its deadline is 2.5 s); once the fake streams
             # again, poses are fresh again.
             p = wait_for(lambda: r.pose(), 3.0, "fresh pose after the stall")
-            assert p.controller_stamp_s > 0.8
+            assert p.controller_stamp_s > p0.controller_stamp_s + 0.7  # s: from after the stall
         finally:
             r.close()
 
@@ -292,6 +298,23 @@ def test_protective_stop_mid_move_is_a_device_fault():
             r.close()
 
 
+def test_target_the_controller_refuses_is_a_device_fault():
+    with FakeURProcess("127.0.0.48") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+        try:
+            r.connect()
+            T1 = r.pose().T_base_tool.copy()
+            T1[0, 3] -= 50.0
+            f.control("refuse_moves", on=True)
+            with pytest.raises(DeviceFault, match="control script is not running"):
+                r.move_to(T1, 100.0, timeout_s=5.0)
+            st = f.status()
+            assert st["commands_received"]["movel"] == 1 and st["moves_started"] == 0
+            assert not r.state().armed  # the script stopped, as after an unreachable target
+        finally:
+            r.close()
+
+
 def test_polyscope_x_controller_reconnects_without_crashing():
     """Major >= 10: ur_rtde's own reconnect() segfaults (robots.md D.3); the driver never calls
     it and rebuilds its objects in a fresh child process, so this process survives."""
@@ -309,6 +332,70 @@ def test_polyscope_x_controller_reconnects_without_crashing():
             assert r.state().armed
         finally:
             r.close()
+
+
+def test_connect_times_out_when_the_server_never_streams():
+    """An RTDE server that answers the setup (V, v, O, S) but never sends data: ur_rtde's
+    constructor then waits forever holding its GIL; the driver gives up after connect_timeout_s
+    and kills the child that holds it."""
+    import socket
+    import struct
+
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.46", 30004))
+    srv.listen(4)
+    srv.settimeout(0.2)
+    done = threading.Event()
+
+    def answer(conn):
+        buf = b""
+        conn.settimeout(0.2)
+        while not done.is_set():
+            try:
+                data = conn.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            buf += data
+            while len(buf) >= 3 and len(buf) >= struct.unpack_from(">H", buf)[0]:
+                size, typ = struct.unpack_from(">HB", buf)
+                body, buf = buf[3:size], buf[size:]
+                reply = {"V": b"\x01", "v": struct.pack(">IIII", 5, 11, 0, 1), "S": b"\x01"}.get(chr(typ))
+                if chr(typ) == "O":
+                    names = [n for n in body[8:].decode().split(",") if n]
+                    reply = b"\x01" + ",".join("DOUBLE" for _ in names).encode()
+                if reply is not None:
+                    conn.sendall(struct.pack(">HB", len(reply) + 3, typ) + reply)
+
+    def serve():
+        while not done.is_set():
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            threading.Thread(target=answer, args=(conn,), daemon=True).start()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        r = UrRobot("127.0.0.46", BOX, connect_timeout_s=1.5)
+        with pytest.raises(DriverTimeout, match="did not connect within"):
+            r.connect()
+        import multiprocessing
+
+        # The child stuck in ur_rtde's constructor was killed, not leaked.
+        assert not [p for p in multiprocessing.active_children() if p.name == "ur-rtde-127.0.0.46"]
+        assert not r.state().connected
+    finally:
+        done.set()
+        srv.close()
+        th.join(timeout=2.0)
 
 
 def test_connect_times_out_on_a_server_that_never_answers():
