@@ -50,6 +50,7 @@ __all__ = ["UrRobot", "read_controller_version"]
 
 RTDE_PORT = 30004
 ROBOT_MODE_RUNNING = 7
+DASHBOARD_PORT = 29999
 SAFETY_NORMAL = 1
 RUNTIME_PLAYING = 2
 ROBOT_MODE_NAMES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
@@ -352,6 +353,49 @@ class UrRobot(Robot):
         v = np.asarray(s["speed"])
         moving = bool(np.linalg.norm(v[:3]) > SETTLE_SPEED_M_S or np.linalg.norm(v[3:]) > SETTLE_ROT_RAD_S)
         return RobotState(True, bool(armed), moving, fault=fault, mode=ROBOT_MODE_NAMES.get(s["robot_mode"], str(s["robot_mode"])))
+
+    # ------------------------------------------------------------------ arming
+
+    def dashboard(self, command: str, timeout_s: float = 2.5) -> str:
+        """One dashboard-server command (port 29999, a line each way); the reply line."""
+        try:
+            with socket.create_connection((self.host, DASHBOARD_PORT), timeout=timeout_s) as sock:
+                f = sock.makefile("rwb")
+                f.readline()  # the welcome line
+                f.write((command + "\n").encode())
+                f.flush()
+                reply = f.readline()
+        except OSError as e:
+            raise DriverConnectionError(f"UR {self.host}: dashboard {command!r}: {e}") from e
+        if not reply:
+            raise DriverConnectionError(f"UR {self.host}: dashboard closed the connection on {command!r}")
+        return reply.decode(errors="replace").strip()
+
+    def arm(self, timeout_s: float = 15.0) -> RobotState:
+        """Power on and release the brakes over the dashboard if the arm is off, and (re)start
+        the ur_rtde control script by connecting again if it is not running. A protective or
+        emergency stop is not cleared here: that is the operator's decision, at the pendant."""
+        if self._lost is not None:
+            self.connect()
+        st = self.state()
+        if st.armed:
+            return st
+        if st.fault:
+            raise DeviceStateError(f"UR {self.host}: {st.fault}: clear it at the pendant, then arm again")
+        deadline = time.monotonic() + timeout_s
+        s = self._request("sample")
+        if s["robot_mode"] != ROBOT_MODE_RUNNING:
+            for command in ("power on", "brake release"):
+                self.dashboard(command)
+            while self._request("sample")["robot_mode"] != ROBOT_MODE_RUNNING:
+                if time.monotonic() > deadline:
+                    raise DriverTimeout(f"UR {self.host}: the arm did not reach RUNNING within {timeout_s:g} s "
+                                        f"after power on and brake release")
+                time.sleep(0.05)
+        if not self._request("sample")["program_running"]:
+            # ur_rtde uploads its control script when it connects; a fresh connection restarts it.
+            self.connect(max(1.0, deadline - time.monotonic()))
+        return self.state()
 
     # ------------------------------------------------------------------ motion
 

@@ -12,6 +12,7 @@ pytest.importorskip("rtde_control")
 
 from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
 from drivers.errors import (
+    DeviceStateError,
     DeviceFault,
     DriverConnectionError,
     DriverError,
@@ -413,3 +414,21 @@ def test_connect_times_out_on_a_server_that_never_answers():
         assert not r.state().connected
     finally:
         srv.close()
+
+
+def test_arm_powers_on_restarts_the_script_and_leaves_protective_stops_to_the_operator():
+    with FakeURProcess("127.0.0.47") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+        try:
+            r.connect()
+            assert r.dashboard("power off").lower().startswith("powering off")
+            wait_for(lambda: not r.state().armed, 5, "not armed after power off")
+            st = r.arm()
+            assert st.armed and st.mode == "RUNNING"
+            assert f.status()["moves_started"] == 0  # arming moves nothing
+            f.control("protective_stop")
+            wait_for(lambda: r.state().fault, 5, "protective stop reported")
+            with pytest.raises(DeviceStateError, match="protective stop.*pendant"):
+                r.arm()
+        finally:
+            r.close()
