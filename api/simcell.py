@@ -7,6 +7,8 @@ fixture pose a few mm and a fraction of a degree off the hidden truth, as CAD va
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import queue
 import re
@@ -14,10 +16,12 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -71,6 +75,18 @@ def free_ur_host(first: int = 100, last: int = 250) -> str:
         if all(_port_free(host, p) for p in (30004, 29999, 30003)):
             return host
     raise SimCellError(f"no free 127.0.0.{first}-{last} address for the UR fake's fixed ports")
+
+
+@contextlib.contextmanager
+def _host_choice_lock():
+    """An exclusive lock (flock) shared by every process of this user on this machine."""
+    path = Path(tempfile.gettempdir()) / f"cellcal-ur-hosts-{os.getuid()}.lock"
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _free_udp_port(host: str) -> int:
@@ -194,9 +210,12 @@ class SimCellProcesses:
                 raise SimCellError(f"ABB fake printed no addresses: {rb.lines}")
             self.rws_port = int(m.group(2))
         else:
-            self.robot_host = self.ur_host or free_ur_host()
-            rb = self._spawn("ur", ["drivers.sim.ur", "--host", self.robot_host, "--control-port", "0",
-                                    "--scanner-control", link])
+            # Choosing a free address and starting the fake on it is one step for every cell
+            # started on this machine, so two cells started at once never pick the same one.
+            with _host_choice_lock():
+                self.robot_host = self.ur_host or free_ur_host()
+                rb = self._spawn("ur", ["drivers.sim.ur", "--host", self.robot_host, "--control-port", "0",
+                                        "--scanner-control", link])
             c = re.search(r"control (\S+):(\d+)", " ".join(rb.lines))
             if not c:
                 raise SimCellError(f"UR fake printed no control address: {rb.lines}")
