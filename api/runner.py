@@ -39,7 +39,7 @@ from cellcal.errors import CalibrationError
 from cellcal.features import extract_corner
 from cellcal.geometry import rotation_error_deg
 from cellcal.scan import Scan
-from drivers.errors import DriverError, MotionRefused
+from drivers.errors import DeviceStateError, DriverError, MotionRefused
 
 __all__ = ["CampaignState", "EventLog", "RunOptions", "CampaignRunner", "RunnerBusy", "median_scan",
            "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
@@ -366,6 +366,12 @@ class CampaignRunner:
         o = job.options
         n = len(job.targets)
         t_start = time.perf_counter()
+        st = robot.state()
+        if not st.connected or not st.armed or st.fault:
+            # The robot's state, not this target, stops the run: fail it rather than reject
+            # every remaining target one by one.
+            why = st.fault or ("not connected" if not st.connected else "not armed")
+            raise DeviceStateError(f"the robot cannot move: {why}")
         self.events.publish(job.campaign_id, "moving", target=i, of=n)
         settled = robot.move_to(job.targets[i], o.speed_mm_s, o.move_timeout_s)
         t_moved = time.perf_counter()

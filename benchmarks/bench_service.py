@@ -57,6 +57,7 @@ def per_pose_overhead(robot: str, poses: int) -> dict:
         plan = generate_plan(plan_request(settings))
         store = Store(Path(tmp) / "db.sqlite3")
         devices = Devices(settings)
+        devices.robot().arm()
         runner = CampaignRunner(store, devices)
         cid = create_campaign(store, Path(tmp), plan.targets, RunOptions(speed_mm_s=800.0, scans_per_pose=5, settle_s=0.02),
                               {"fixture": {"kind": "inner-corner"}})

@@ -148,3 +148,16 @@ def test_median_scan_combines_valid_returns_and_checks_the_fan():
     assert m.ranges_mm.tolist() == [1001.0, 0.0, 1202.0, 0.0]
     with pytest.raises(ValueError, match="another fan"):
         median_scan([a, Scan(np.zeros(4), 0.2, 0.01)])
+
+
+def test_a_robot_that_is_not_armed_fails_the_run_at_once_without_moving(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0])
+    robot.armed = False
+    runner = CampaignRunner(store, Devices(robot, sick))
+    cid = _campaign(store, tmp, targets[:5])
+    runner.start(cid)
+    assert runner.wait(30)
+    assert store.campaign(cid).status == CampaignState.FAILED and robot.moves == 0
+    assert "not armed" in runner.job.error
+    assert not (read_campaign(store.campaign(cid).directory).path / REJECTED_FILE).exists()  # no target blamed
