@@ -9,6 +9,7 @@ OpenAPI docs at /docs (schema at /openapi.json); every route under /v1.
 
 from __future__ import annotations
 
+import gc
 import sys
 from contextlib import asynccontextmanager
 from typing import Callable
@@ -75,6 +76,9 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         modbus = start_modbus(app)
+        # Everything imported and built so far lives as long as the service: out of the
+        # collector's sight, a full collection no longer stalls every request in flight.
+        gc.freeze()
         yield
         if modbus is not None:
             modbus.stop()

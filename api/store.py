@@ -170,6 +170,7 @@ class Store:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._clock = clock
         self._lock = threading.Lock()
+        self._calibration_cache: dict[str, CalibrationRecord] = {}
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
@@ -308,7 +309,19 @@ class Store:
             row = self._db.execute("SELECT * FROM calibrations WHERE id = ?", (calibration_id,)).fetchone()
         if row is None:
             raise NotFoundError(f"no calibration {calibration_id!r}")
-        return _calibration(row)
+        return self._parsed(row)
+
+    def _parsed(self, row: sqlite3.Row) -> CalibrationRecord:
+        # A calibration row never changes once written, so its parsed record is kept: reading
+        # the result JSON again on every poll was most of a read request's cost.
+        rec = self._calibration_cache.get(row["id"])
+        if rec is None:
+            rec = _calibration(row)
+            with self._lock:
+                self._calibration_cache[row["id"]] = rec
+                while len(self._calibration_cache) > 512:
+                    self._calibration_cache.pop(next(iter(self._calibration_cache)))
+        return rec
 
     def calibrations(self, campaign_id: str | None = None) -> list[CalibrationRecord]:
         """The calibration history, newest first (of one campaign if campaign_id is given)."""
@@ -318,7 +331,7 @@ class Store:
             sql, args = sql + " WHERE campaign_id = ?", (campaign_id,)
         with self._lock:
             rows = self._db.execute(sql + " ORDER BY created_s DESC, rowid DESC", args).fetchall()
-        return [_calibration(r) for r in rows]
+        return [self._parsed(r) for r in rows]
 
     # -- activation ------------------------------------------------------------------------
     def activate(self, cell: str, calibration_id: str, activated_by: str) -> ActivationRecord:

@@ -183,7 +183,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", choices=("abb", "ur", "both"), default="both")
     ap.add_argument("--poses", type=int, default=30)
-    ap.add_argument("--requests", type=int, default=60, help="requests per client (50 clients)")
+    ap.add_argument("--requests", type=int, default=100, help="requests per client (50 clients)")
     ap.add_argument("--poll-ms", type=float, default=100.0,
                     help="the polling run's interval per client, ms (default 100: 50 clients x 10 Hz = 500 requests/s)")
     ap.add_argument("--skip-overhead", action="store_true")

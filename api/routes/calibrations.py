@@ -118,9 +118,20 @@ def drift(T_tool_lidar: np.ndarray, other: CalibrationRecord | None) -> dict | N
     }
 
 
-def _pose(T: np.ndarray) -> Pose:
+_POSES: dict[str, Pose] = {}
+
+
+def _pose(T: np.ndarray, calibration_id: str | None = None) -> Pose:
+    """The pose of a (4, 4) T in the API's three forms; a stored calibration's is computed once."""
+    if calibration_id is not None and calibration_id in _POSES:
+        return _POSES[calibration_id]
     xyz, q = T_to_xyz_quat(T)
-    return Pose(matrix=T.tolist(), xyz_mm=xyz.tolist(), quat_wxyz=q.tolist())
+    pose = Pose(matrix=T.tolist(), xyz_mm=xyz.tolist(), quat_wxyz=q.tolist())
+    if calibration_id is not None:
+        if len(_POSES) > 4096:
+            _POSES.clear()
+        _POSES[calibration_id] = pose
+    return pose
 
 
 def _fields(rec: CalibrationRecord, active: CalibrationRecord | None) -> dict:
@@ -128,7 +139,7 @@ def _fields(rec: CalibrationRecord, active: CalibrationRecord | None) -> dict:
     return dict(
         id=rec.id, url=calibration_url(rec.id), campaign_id=rec.campaign_id, campaign_url=campaign_url(rec.campaign_id),
         created_s=rec.created_s, method=rec.method, params=rec.params, trusted=rec.trusted,
-        untrusted_reason=rec.untrusted_reason, active=is_active, T_tool_lidar=_pose(rec.T_tool_lidar), drift=rec.drift,
+        untrusted_reason=rec.untrusted_reason, active=is_active, T_tool_lidar=_pose(rec.T_tool_lidar, rec.id), drift=rec.drift,
         drift_vs_active=None if is_active else drift(rec.T_tool_lidar, active),
     )
 
