@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import StreamingResponse
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from cellcal.geometry import T_from_xyz_quat
 
@@ -46,8 +47,23 @@ class _Request(BaseModel):
 
 
 class Pose(_Request):
-    xyz_mm: list[float] = Field(min_length=3, max_length=3)
-    quat_wxyz: list[float] = Field(min_length=4, max_length=4)
+    xyz_mm: list[float] = Field(min_length=3, max_length=3, description="flange position, base frame, mm")
+    quat_wxyz: list[float] = Field(min_length=4, max_length=4, description="unit quaternion (w, x, y, z)")
+
+    @field_validator("xyz_mm")
+    @classmethod
+    def _finite(cls, v):
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("must be finite numbers (mm)")
+        return v
+
+    @field_validator("quat_wxyz")
+    @classmethod
+    def _unit(cls, v):
+        n = math.sqrt(sum(x * x for x in v)) if all(math.isfinite(x) for x in v) else float("nan")
+        if not abs(n - 1.0) <= 1e-3:
+            raise ValueError(f"must be a unit quaternion (w, x, y, z); its norm is {n:.6g}")
+        return v
 
 
 class PlanGenerate(_Request):
@@ -139,10 +155,7 @@ def check(body: PlanCheck, store: Store = Depends(get_store), settings: Settings
     problems = settings_problems(settings)
     if problems:
         raise BadRequest("cannot check a plan: " + "; ".join(problems))
-    try:
-        T = np.stack([T_from_xyz_quat(p.xyz_mm, np.asarray(p.quat_wxyz) / np.linalg.norm(p.quat_wxyz)) for p in body.targets])
-    except (ValueError, ZeroDivisionError, FloatingPointError) as e:
-        raise BadRequest(f"targets: {e}") from None
+    T = np.stack([T_from_xyz_quat(p.xyz_mm, np.asarray(p.quat_wxyz) / np.linalg.norm(p.quat_wxyz)) for p in body.targets])
     req = plan_request(settings, n_poses=len(T), speed_mm_s=body.speed_mm_s)
     found = [p.to_json() for p in check_plan(T, req)]
     pj = {"targets": [{"matrix": t.tolist()} for t in T], "request": req.to_json(), "source": "uploaded"}

@@ -195,3 +195,48 @@ def test_plc_runs_calibrates_and_activates_over_modbus(cell):
     finally:
         plc.close()
         server.stop()
+
+
+BAD = [
+    ("post", "/v1/plans", {"n_poses": "30"}, 422),  # strict: a string is not a number
+    ("post", "/v1/plans", {"n_poses": 2}, 422),
+    ("post", "/v1/plans", {"n_poses": 30, "bogus": 1}, 422),
+    ("post", "/v1/plans", {"speed_mm_s": -5}, 422),
+    ("post", "/v1/plans/check", {"targets": [{"xyz_mm": [0, 0, 0], "quat_wxyz": [0, 0, 0, 0]}]}, 422),
+    ("post", "/v1/plans/check", {"targets": [{"xyz_mm": [0, 0], "quat_wxyz": [1, 0, 0, 0]}]}, 422),
+    ("post", "/v1/plans/check", '{"targets": [{"xyz_mm": [1e400, 0, 0], "quat_wxyz": [1, 0, 0, 0]}]}', 422),
+    ("post", "/v1/plans/check", {"targets": "all of them"}, 422),
+    ("post", "/v1/campaigns/run", {"plan_id": 5}, 422),
+    ("post", "/v1/campaigns/run", {}, 422),
+    ("post", "/v1/campaigns/run", {"plan_id": "pln-x", "scans_per_pose": 0}, 422),
+    ("post", "/v1/campaigns/cmp-nope/pause", None, 404),
+    ("post", "/v1/campaigns/cmp-nope/start", None, 404),
+    ("get", "/v1/campaigns/cmp-nope/progress", None, 404),
+    ("get", "/v1/campaigns/cmp-nope/events", None, 404),
+    ("get", "/v1/plans/pln-nope", None, 404),
+    ("get", "/v1/devices?connect=maybe", None, 422),
+]
+
+
+def test_bad_requests_to_the_acquisition_routes_get_a_4xx_saying_what(cell):
+    client, _, robots = cell
+    for method, path, body, status in BAD:
+        if isinstance(body, str):  # raw JSON text, e.g. a number no float holds
+            r = client.post(path, content=body.encode(), headers={**H["admin"], "content-type": "application/json"})
+        else:
+            r = getattr(client, method)(path, headers=H["admin"], **({} if body is None else {"json": body}))
+        assert r.status_code == status, (path, body, r.status_code, r.text)
+        assert r.json()["detail"], (path, body)
+    r = client.post("/v1/plans", content=b"{not json", headers={**H["operate"], "content-type": "application/json"})
+    assert r.status_code == 422 and "not valid JSON" in r.json()["detail"]
+    assert client.post("/v1/devices/robot/arm", headers=H["operate"]).status_code == 403  # admin only
+    assert all(r.moves == 0 for r in robots)
+
+
+def test_planning_without_a_configured_cell_says_what_is_missing(tmp_path):
+    app = create_app(settings_from_dict({"service": {"data_dir": str(tmp_path)}}), keyring=_keyring())
+    with TestClient(app) as client:
+        r = client.post("/v1/plans", json={}, headers=H["operate"])
+        assert r.status_code == 422 and "no [robot]" in r.json()["detail"] and "[plan.reference]" in r.json()["detail"]
+        r = client.post("/v1/devices/robot/arm", headers=H["admin"])
+        assert r.status_code == 503 and "no robot is configured" in r.json()["detail"]
