@@ -105,6 +105,7 @@ from drivers.sim.abb_rws import (
     render_json_v2,
     render_xhtml,
 )
+from drivers.sim.control import serve_control_port
 from drivers.sim.motion import MotionSettings, ScannerLink, SimMotion, pseudo_joints_deg
 
 __all__ = ["CELLCAL_SYMBOLS", "ERRNO_STANDIN", "FakeIRC5", "add_arguments", "build_arg_parser", "main", "serve"]
@@ -656,33 +657,7 @@ class FakeIRC5:
             return {"ok": False, "error": f"{type(e).__name__}: {e}"}
 
     def _control_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._control.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            _spawn(functools.partial(self._serve_control, conn), "fake-abb-control-conn")
-
-    def _serve_control(self, conn: socket.socket) -> None:
-        conn.settimeout(0.5)
-        buf = b""
-        with conn:
-            while not self._stop.is_set():
-                try:
-                    data = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return
-                if not data:
-                    return
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    if line.strip():
-                        conn.sendall((json.dumps(self.control(line)) + "\n").encode())
+        serve_control_port(self._control, self.control, self._stop, "fake-abb-control")
 
     # ------------------------------------------------------------------ the RAPID program
 

@@ -48,6 +48,7 @@ import time
 
 import numpy as np
 
+from drivers.sim.control import serve_control_port
 from drivers.errors import ProtocolError
 from drivers.sick.codec import (
     PASSWORD_HASH,
@@ -346,32 +347,7 @@ class FakeLMS4121R:
             s.start()
 
     def _control_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._control.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            _spawn(functools.partial(self._serve_control, conn), "fake-lms-control-conn")
-
-    def _serve_control(self, conn: socket.socket) -> None:
-        conn.settimeout(0.5)
-        buf = b""
-        with conn:
-            while not self._stop.is_set():
-                try:
-                    data = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return
-                if not data:
-                    return
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    conn.sendall((json.dumps(self.control(line)) + "\n").encode())
+        serve_control_port(self._control, self.control, self._stop, "fake-lms-control")
 
     def control(self, line: bytes | str | dict) -> dict:
         """Run one control command (a JSON object, see the module docstring); returns the reply."""

@@ -62,6 +62,7 @@ import time
 import numpy as np
 
 from cellcal.geometry import T_from_ur_pose, T_to_ur_pose, inv_T, log_so3
+from drivers.sim.control import serve_control_port
 from drivers.sim.motion import MotionSettings, ScannerLink, SimMotion, pseudo_joints_deg
 
 __all__ = [
@@ -678,35 +679,7 @@ class FakeUR:
             s.start()
 
     def _control_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._control.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            _spawn(lambda c=conn: self._serve_control(c), "fake-ur-control-conn")
-
-    def _serve_control(self, conn: socket.socket) -> None:
-        conn.settimeout(0.5)
-        buf = b""
-        with conn:
-            while not self._stop.is_set():
-                try:
-                    data = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    return
-                if not data:
-                    return
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    try:
-                        conn.sendall((json.dumps(self.control(line)) + "\n").encode())
-                    except OSError:
-                        return
+        serve_control_port(self._control, self.control, self._stop, "fake-ur-control")
 
     def status(self) -> dict:
         with self._lock:

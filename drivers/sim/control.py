@@ -1,0 +1,51 @@
+"""The JSON-lines control port every fake has (scanner, ABB, UR): one JSON object a line in,
+one JSON reply a line out, on a listening socket of the fake's own. The fakes differ in their
+commands (their ``control(line) -> dict``), not in how the port is served."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+from typing import Callable
+
+__all__ = ["serve_control_port"]
+
+
+def _serve_connection(conn: socket.socket, handle: Callable[[bytes], dict], stop: threading.Event) -> None:
+    conn.settimeout(0.5)
+    buf = b""
+    with conn:
+        while not stop.is_set():
+            try:
+                data = conn.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            buf += data
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                if not line.strip():
+                    continue
+                try:
+                    conn.sendall((json.dumps(handle(line)) + "\n").encode())
+                except OSError:
+                    return
+
+
+def serve_control_port(listener: socket.socket, handle: Callable[[bytes], dict], stop: threading.Event,
+                       name: str) -> None:
+    """Accept control connections on ``listener`` (a listening socket with a timeout) until
+    ``stop`` is set or the socket is closed; each connection is served on its own daemon thread,
+    every line answered with ``handle(line)`` as one JSON line."""
+    while not stop.is_set():
+        try:
+            conn, _ = listener.accept()
+        except TimeoutError:
+            continue
+        except OSError:
+            return
+        threading.Thread(target=_serve_connection, args=(conn, handle, stop), name=f"{name}-conn", daemon=True).start()
