@@ -240,3 +240,26 @@ def test_planning_without_a_configured_cell_says_what_is_missing(tmp_path):
         assert r.status_code == 422 and "no [robot]" in r.json()["detail"] and "[plan.reference]" in r.json()["detail"]
         r = client.post("/v1/devices/robot/arm", headers=H["admin"])
         assert r.status_code == 503 and "no robot is configured" in r.json()["detail"]
+
+
+def test_modbus_starts_and_stops_with_the_service_when_enabled(tmp_path):
+    import socket
+
+    from pymodbus.client import ModbusTcpClient
+
+    from api.modbus import IR
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    settings = settings_from_dict({"service": {"data_dir": str(tmp_path)},
+                                   "modbus": {"enabled": True, "port": port}})
+    with TestClient(create_app(settings, keyring=_keyring())):
+        plc = ModbusTcpClient("127.0.0.1", port=port)
+        assert plc.connect()
+        regs = plc.read_input_registers(0, count=IR.COUNT, device_id=1).registers
+        plc.close()
+        assert regs[IR.MAP_VERSION] == 1 and regs[IR.SERVICE_STATE] == 1  # 1: not configured (no devices)
+    plc = ModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+    assert not plc.connect()  # stopped with the service
+    plc.close()

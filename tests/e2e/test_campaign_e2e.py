@@ -102,3 +102,50 @@ def test_unsafe_targets_never_reach_the_controller(sim_cell, service_factory):
         r = c.post("/v1/plans", json={"n_poses": N, "speed_mm_s": 1999.0})
         assert r.status_code == 422 and "speed" in r.json()["detail"]
         assert control(sim_cell.robot_control, cmd="status")["moves_started"] == moves
+
+
+def test_serve_sim_starts_the_fakes_and_takes_them_down_with_it(tmp_path):
+    import json as _json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import httpx
+
+    from api.security import hash_key
+    from conftest import HEADERS, KEY, _free_port, toml
+
+    keys = tmp_path / "keys.json"
+    keys.write_text(_json.dumps({"keys": {hash_key(KEY): {"role": "admin", "name": "e2e"}}}))
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(toml({"service": {"data_dir": str(tmp_path / "data"), "api_key_file": str(keys)}}))
+    port = _free_port()
+    p = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--config", str(cfg), "--sim", "--robot", "abb",
+                          "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 60
+        while True:
+            try:
+                r = httpx.get(f"http://127.0.0.1:{port}/v1/devices", params={"connect": "true"}, headers=HEADERS, timeout=10)
+                break
+            except httpx.TransportError:
+                assert p.poll() is None and time.monotonic() < end, p.stderr.read() if p.poll() is not None else "no answer"
+                time.sleep(0.2)
+        dev = r.json()
+        assert dev["robot"]["connected"] and dev["robot"]["kind"] == "abb" and dev["scanner"]["connected"]
+        children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+        assert len(children) >= 2  # the scanner and robot fakes
+    finally:
+        p.send_signal(signal.SIGTERM)
+        code = p.wait(60)
+    assert code in (0, -signal.SIGTERM), p.stderr.read()[-3000:]  # uvicorn re-raises the signal after a clean shutdown
+    for pid in children:  # the fakes went with the service
+        end = time.monotonic() + 10
+        while True:
+            try:
+                os.kill(int(pid), 0)
+            except ProcessLookupError:
+                break
+            assert time.monotonic() < end, f"fake {pid} outlived the service"
+            time.sleep(0.1)
