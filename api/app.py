@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import gc
 import sys
+import threading
 from contextlib import asynccontextmanager
 from typing import Callable
 
@@ -76,6 +77,9 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         modbus = start_modbus(app)
+        if settings.service.resume_interrupted:
+            # Connecting can take seconds: not in the way of the service answering.
+            threading.Thread(target=runner.resume_interrupted, name="resume-interrupted", daemon=True).start()
         # Everything imported and built so far lives as long as the service: out of the
         # collector's sight, a full collection no longer stalls every request in flight.
         gc.freeze()

@@ -235,6 +235,24 @@ class CampaignRunner:
                 out.append(rec.id)
         return out
 
+    def resume_interrupted(self) -> str | None:
+        """Start the newest interrupted campaign again if the robot is armed; its id, or None
+        (nothing interrupted, robot not armed or unreachable: said in an event)."""
+        waiting = [r for r in self.store.campaigns() if r.status == CampaignState.INTERRUPTED]
+        if not waiting:
+            return None
+        rec = waiting[0]
+        try:
+            st = self.devices.robot().state()
+        except DriverError as e:
+            self.events.publish(rec.id, "resume_skipped", reason=f"{type(e).__name__}: {e}")
+            return None
+        if not st.armed or st.fault:
+            self.events.publish(rec.id, "resume_skipped", reason=st.fault or "the robot is not armed")
+            return None
+        self.start(rec.id)
+        return rec.id
+
     @property
     def job(self) -> _Job | None:
         return self._job

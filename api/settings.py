@@ -68,6 +68,9 @@ class ServiceSettings(_Strict):
     campaigns_dir: where simulated and acquired campaigns are written (default data_dir/campaigns).
     api_key_file: JSON or TOML key file (see api.security); None: a generated admin key in data_dir.
     cell: this cell's name; one calibration is active per cell.
+    resume_interrupted: at start, resume a campaign a stopped or killed service left
+    interrupted, if the robot is armed (default off: after a power cut the robot should not
+    start moving again until someone says so; POST /v1/campaigns/{id}/start does it then).
     """
 
     data_dir: Path = DEFAULT_DATA_DIR
@@ -75,6 +78,7 @@ class ServiceSettings(_Strict):
     campaigns_dir: Path | None = None
     api_key_file: Path | None = None
     cell: str = Field("default", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    resume_interrupted: bool = False
 
     @property
     def database_path(self) -> Path:

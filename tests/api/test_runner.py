@@ -161,3 +161,18 @@ def test_a_robot_that_is_not_armed_fails_the_run_at_once_without_moving(cell):
     assert store.campaign(cid).status == CampaignState.FAILED and robot.moves == 0
     assert "not armed" in runner.job.error
     assert not (read_campaign(store.campaign(cid).directory).path / REJECTED_FILE).exists()  # no target blamed
+
+
+def test_resume_interrupted_starts_the_campaign_only_with_an_armed_robot(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0])
+    cid = _campaign(store, tmp, targets[:6], scans_per_pose=2)
+    store.update_campaign(cid, status=CampaignState.RUNNING)  # left running by a killed service
+    runner = CampaignRunner(store, Devices(robot, sick))
+    assert runner.recover() == [cid]
+    robot.armed = False
+    assert runner.resume_interrupted() is None and robot.moves == 0
+    assert runner.events.since(0, cid)[-1]["type"] == "resume_skipped"
+    robot.armed = True
+    assert runner.resume_interrupted() == cid
+    assert runner.wait(60) and store.campaign(cid).status == CampaignState.DONE

@@ -98,11 +98,11 @@ class Service:
                 self.proc.wait(10)
 
 
-def write_config(tmp: Path, cell: SimCellProcesses, **plan) -> Path:
+def write_config(tmp: Path, cell: SimCellProcesses, service: dict | None = None, **plan) -> Path:
     keys = tmp / "keys.json"
     keys.write_text(json.dumps({"keys": {hash_key(KEY): {"role": "admin", "name": "e2e"}}}))
     raw = cell.settings_dict()
-    raw["service"] = {"data_dir": str(tmp / "data"), "api_key_file": str(keys)}
+    raw["service"] = {"data_dir": str(tmp / "data"), "api_key_file": str(keys), **(service or {})}
     raw["plan"].update(plan)
     path = tmp / "cell.toml"
     path.write_text(toml(raw))
@@ -119,8 +119,8 @@ def sim_cell(request):
 def service_factory(tmp_path):
     made = []
 
-    def make(cell, **plan) -> Service:
-        s = Service(write_config(tmp_path, cell, **plan))
+    def make(cell, service: dict | None = None, **plan) -> Service:
+        s = Service(write_config(tmp_path, cell, service, **plan))
         made.append(s)
         return s
 

@@ -4,6 +4,7 @@ unsafe motion before anything moves. Parametrised over both robot kinds (conftes
 
 from __future__ import annotations
 
+import json as _json
 import math
 import time
 from pathlib import Path
@@ -37,7 +38,7 @@ def _samples_file(client, cid) -> Path:
 
 
 def test_killed_service_resumes_the_campaign_without_losing_a_sample(sim_cell, service_factory):
-    svc = service_factory(sim_cell, n_poses=N, scans_per_pose=3).start()
+    svc = service_factory(sim_cell, {"resume_interrupted": True}, n_poses=N, scans_per_pose=3).start()
     with svc.client() as c:
         plan_id, cid = _start(c)
         wait_for(c, cid, lambda p: p["samples"] >= 4)
@@ -48,11 +49,12 @@ def test_killed_service_resumes_the_campaign_without_losing_a_sample(sim_cell, s
     assert n_before >= 4
     svc.start()
     with svc.client() as c:
-        prog = check(c.get(f"/v1/campaigns/{cid}/progress"))
-        assert prog["status"] == "interrupted" and prog["samples"] >= n_before
-        check(c.post("/v1/devices/robot/arm"))
-        check(c.post(f"/v1/campaigns/{cid}/start"))
+        # resume_interrupted: the new service found the campaign interrupted and, the robot
+        # being armed, resumed it by itself.
         prog = wait_for(c, cid, lambda p: p["status"] in ("done", "failed"))
+        ev = c.get(f"/v1/campaigns/{cid}/events", params={"follow": "false"}).text
+        kinds = [_json.loads(x[6:])["type"] for x in ev.splitlines() if x.startswith("data: ")]
+        assert kinds[:2] == ["interrupted", "started"], kinds
         assert prog["status"] == "done", prog
         after = path.read_bytes()
         assert after.startswith(before)  # every sample stored before the kill is there, unchanged
@@ -105,7 +107,7 @@ def test_unsafe_targets_never_reach_the_controller(sim_cell, service_factory):
 
 
 def test_serve_sim_starts_the_fakes_and_takes_them_down_with_it(tmp_path):
-    import json as _json
+
     import os
     import signal
     import subprocess
