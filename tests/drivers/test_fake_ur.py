@@ -321,11 +321,18 @@ def test_in_process_fake_with_free_ports_and_down_restores_them():
         addr = f.addresses()["rtde"]
         a = socket.create_connection(addr, timeout=2.0)
         a.close()
-        f.down(0.3)
+        f.down(1.5)  # long enough that a loaded machine still tries while it is down
         with pytest.raises(ConnectionRefusedError):
             socket.create_connection(addr, timeout=2.0)
         assert not f.status()["program_running"]
-        time.sleep(0.6)
+        deadline = time.monotonic() + 10.0
+        while True:  # listening again on the same port
+            try:
+                socket.create_connection(addr, timeout=2.0).close()
+                break
+            except ConnectionRefusedError:
+                assert time.monotonic() < deadline, "the fake did not listen again"
+                time.sleep(0.05)
         b = RawRtde(*addr)
         try:
             assert struct.unpack(">IIII", b.request("v"))[:3] == (5, 11, 0)
