@@ -504,11 +504,17 @@ def test_egm_goes_silent_during_a_stall(make_fake):
 
 def test_down_refuses_connections_then_comes_back(fake, client):
     assert client.get_controller_state() == "motoron"
-    control(fake, {"cmd": "down", "seconds": 0.5})
+    control(fake, {"cmd": "down", "seconds": 1.5})  # long enough for a loaded machine to try while down
     with pytest.raises(requests.ConnectionError):
         client.get_controller_state()
-    time.sleep(0.7)
-    assert client.get_controller_state() == "motoron"
+    deadline = time.monotonic() + 10.0
+    while True:
+        try:
+            assert client.get_controller_state() == "motoron"
+            break
+        except requests.ConnectionError:
+            assert time.monotonic() < deadline, "the fake did not come back"
+            time.sleep(0.05)
     assert fake.status()["auth_challenges"] >= 1
 
 
