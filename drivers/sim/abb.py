@@ -78,7 +78,6 @@ import json
 import math
 import re
 import secrets
-import signal
 import socket
 import socketserver
 import ssl
@@ -105,7 +104,7 @@ from drivers.sim.abb_rws import (
     render_json_v2,
     render_xhtml,
 )
-from drivers.sim.control import serve_control_port
+from drivers.sim.control import run_until_signalled, serve_control_port
 from drivers.sim.motion import MotionSettings, ScannerLink, SimMotion, pseudo_joints_deg
 
 __all__ = ["CELLCAL_SYMBOLS", "ERRNO_STANDIN", "FakeIRC5", "add_arguments", "build_arg_parser", "main", "serve"]
@@ -1365,25 +1364,13 @@ def fake_from_args(a) -> FakeIRC5:
 
 def serve(a, out=sys.stdout) -> int:
     """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
-    stop = threading.Event()
 
-    def on_signal(signum, frame):
-        stop.set()
+    def line(fake) -> str:
+        egm = f"{fake.egm_target[0]}:{fake.egm_target[1]}" if fake.egm_target else "none"
+        ctl = fake.control_address
+        return f"abb rws {fake.base_url} egm {egm} control " + (f"{ctl[0]}:{ctl[1]}" if ctl else "none")
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    fake = fake_from_args(a)
-    fake.start()
-    egm = f"{fake.egm_target[0]}:{fake.egm_target[1]}" if fake.egm_target else "none"
-    ctl = fake.control_address
-    print(f"abb rws {fake.base_url} egm {egm} control " + (f"{ctl[0]}:{ctl[1]}" if ctl else "none"), file=out)
-    print("ready", file=out, flush=True)
-    try:
-        while not stop.wait(0.2):
-            pass
-    finally:
-        fake.stop()
-    return 0
+    return run_until_signalled(fake_from_args(a), line, out)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -49,3 +49,26 @@ def serve_control_port(listener: socket.socket, handle: Callable[[bytes], dict],
         except OSError:
             return
         threading.Thread(target=_serve_connection, args=(conn, handle, stop), name=f"{name}-conn", daemon=True).start()
+
+
+def run_until_signalled(fake, address_line: Callable[[object], str], out) -> int:
+    """The fakes' process life: start ``fake``, print ``address_line(fake)`` and then ``ready``,
+    serve until SIGTERM or SIGINT, stop the fake cleanly; exit status 0."""
+    import signal
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    fake.start()
+    try:
+        print(address_line(fake), file=out)
+        print("ready", file=out, flush=True)
+        while not stop.wait(0.2):
+            pass
+    finally:
+        fake.stop()
+    return 0

@@ -39,7 +39,6 @@ import functools
 import json
 import math
 import operator
-import signal
 import socket
 import struct
 import sys
@@ -48,7 +47,7 @@ import time
 
 import numpy as np
 
-from drivers.sim.control import serve_control_port
+from drivers.sim.control import run_until_signalled, serve_control_port
 from drivers.errors import ProtocolError
 from drivers.sick.codec import (
     PASSWORD_HASH,
@@ -677,27 +676,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def serve(a, out=sys.stdout) -> int:
     """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
-    stop = threading.Event()
-
-    def on_signal(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     fake = FakeLMS4121R(a.host, a.port, control_port=None if a.control_port < 0 else a.control_port,
                         rate_hz=a.rate_hz, noise_mm=a.noise_mm, seed=a.seed, dialect=a.dialect,
                         clock_start_us=a.clock_start_us, counter_start=a.counter_start)
-    fake.start()
-    host, port = fake.address
-    ctl = fake.control_address
-    print(f"scanner {host}:{port} control " + (f"{ctl[0]}:{ctl[1]}" if ctl else "none"), file=out)
-    print("ready", file=out, flush=True)
-    try:
-        while not stop.wait(0.2):
-            pass
-    finally:
-        fake.stop()
-    return 0
+
+    def line(f) -> str:
+        ctl = f.control_address
+        return f"scanner {f.address[0]}:{f.address[1]} control " + (f"{ctl[0]}:{ctl[1]}" if ctl else "none")
+
+    return run_until_signalled(fake, line, out)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -52,7 +52,6 @@ import dataclasses
 import json
 import math
 import re
-import signal
 import socket
 import struct
 import sys
@@ -62,7 +61,7 @@ import time
 import numpy as np
 
 from cellcal.geometry import T_from_ur_pose, T_to_ur_pose, inv_T, log_so3
-from drivers.sim.control import serve_control_port
+from drivers.sim.control import run_until_signalled, serve_control_port
 from drivers.sim.motion import MotionSettings, ScannerLink, SimMotion, pseudo_joints_deg
 
 __all__ = [
@@ -1100,28 +1099,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def serve(a, out=sys.stdout) -> int:
     """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
-    stop = threading.Event()
-
-    def on_signal(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     tcp = None if a.tcp_offset is None else T_from_ur_pose(a.tcp_offset)
     fake = FakeUR(a.host, control_port=None if a.control_port < 0 else a.control_port, version=a.version,
                   T_flange_tcp=tcp, scanner_control=a.scanner_control, seed=a.seed,
                   settings=MotionSettings(pose_noise_mm=a.noise_mm, pose_noise_deg=a.noise_deg))
-    fake.start()
-    ad = fake.addresses()
-    line = " ".join(f"{k} {h}:{p}" for k, (h, p) in ad.items())
-    print(f"ur {line}" + ("" if "control" in ad else " control none"), file=out)
-    print("ready", file=out, flush=True)
-    try:
-        while not stop.wait(0.2):
-            pass
-    finally:
-        fake.stop()
-    return 0
+
+    def line(f) -> str:
+        ad = f.addresses()
+        return "ur " + " ".join(f"{k} {h}:{p}" for k, (h, p) in ad.items()) + ("" if "control" in ad else " control none")
+
+    return run_until_signalled(fake, line, out)
 
 
 def main(argv: list[str] | None = None) -> int:
