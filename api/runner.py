@@ -250,7 +250,12 @@ class CampaignRunner:
         if not st.armed or st.fault:
             self.events.publish(rec.id, "resume_skipped", reason=st.fault or "the robot is not armed")
             return None
-        self.start(rec.id)
+        try:
+            self.start(rec.id)
+        except (RunnerBusy, OSError, ValueError, KeyError) as e:  # runs on a thread of its own at start-up
+            log.warning("resuming campaign %s failed: %s", rec.id, e)
+            self.events.publish(rec.id, "resume_skipped", reason=f"{type(e).__name__}: {e}")
+            return None
         return rec.id
 
     @property
