@@ -332,6 +332,10 @@ class CampaignRunner:
 
     def _set_state(self, job: _Job, state: str, **data) -> None:
         job.state = state
+        if state == CampaignState.FAILED:
+            log.warning("campaign %s failed: %s", job.campaign_id, data.get("error", job.error))
+        else:
+            log.info("campaign %s: %s (%d samples)", job.campaign_id, state, job.accepted)
         self.store.update_campaign(job.campaign_id, status=state, sample_count=job.accepted)
         self.events.publish(job.campaign_id, "state", state=state, samples=job.accepted, **data)
 

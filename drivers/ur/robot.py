@@ -187,12 +187,14 @@ class UrRobot(Robot):
     ``host``: controller address. ``limits``: drivers.limits.MotionLimits. ``tcp_offset_T``:
     (4, 4) flange->TCP, mm, the TCP the controller is configured with (None: read it from the
     controller at connect). ``frequency_hz``: RTDE output rate asked for. ``stale_after_s``: a
-    pose whose controller timestamp has not advanced for this long is stale (pose() raises).
+    pose whose controller timestamp has not advanced for this long is stale (pose() raises);
+    0.5 s keeps a lost link inside the 1 s bound without failing a campaign over a scheduling
+    pause of the cell PC (0.1 s did, on a loaded 2-core machine).
     ``connect_timeout_s``: bound on connect(). ``accel_mm_s2``: moveL acceleration.
     """
 
     def __init__(self, host: str, limits, *, tcp_offset_T=None, frequency_hz: float = 500.0,
-                 stale_after_s: float = 0.1, connect_timeout_s: float = 5.0, accel_mm_s2: float = 1200.0,
+                 stale_after_s: float = 0.5, connect_timeout_s: float = 5.0, accel_mm_s2: float = 1200.0,
                  stream_capacity: int = 4096):
         super().__init__(limits, stream_capacity)
         self.host = host

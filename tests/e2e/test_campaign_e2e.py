@@ -62,7 +62,8 @@ def test_killed_service_resumes_the_campaign_without_losing_a_sample(sim_cell, s
         T_resumed, u1 = _calibrate(c, cid)
         # The same plan again, uninterrupted.
         _, cid2 = _start(c, plan_id)
-        assert wait_for(c, cid2, lambda p: p["status"] in ("done", "failed"))["status"] == "done"
+        prog2 = wait_for(c, cid2, lambda p: p["status"] in ("done", "failed"))
+        assert prog2["status"] == "done", prog2
         T_plain, u2 = _calibrate(c, cid2)
     for T in (T_resumed, T_plain):
         assert rotation_error_deg(T, TRUE_T_TOOL_LIDAR) < 0.05 and translation_error_mm(T, TRUE_T_TOOL_LIDAR) < 0.5
