@@ -39,7 +39,7 @@ from cellcal.errors import CalibrationError
 from cellcal.features import extract_corner
 from cellcal.geometry import rotation_error_deg
 from cellcal.scan import Scan
-from drivers.errors import DeviceStateError, DriverError, MotionRefused
+from drivers.errors import DeviceStateError, DriverError, DriverTimeout, MotionRefused
 
 __all__ = ["CampaignState", "EventLog", "RunOptions", "CampaignRunner", "RunnerBusy", "median_scan",
            "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
@@ -416,7 +416,7 @@ class CampaignRunner:
                 if s.scan_stamp_s >= t_settle:
                     stamped.append(s)
             t_scanned = time.perf_counter()
-            after = robot.pose()
+            after = self._pose_after_scans(robot)
             t_pose = time.perf_counter()
             scan_s += t_scanned - t_wait
             pose_s += t_pose - t_scanned
@@ -452,6 +452,18 @@ class CampaignRunner:
         self.events.publish(job.campaign_id, "sample", target=i, of=n, samples=job.accepted,
                             progress=round(100.0 * (i + 1) / n, 1))
         job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
+
+    @staticmethod
+    def _pose_after_scans(robot, attempts: int = 3):
+        """The pose read after the scans; a read that times out is tried again (a pause on a
+        busy network is not a lost link), a lost link is not."""
+        for k in range(attempts):
+            try:
+                return robot.pose()
+            except DriverTimeout:
+                if k == attempts - 1:
+                    raise
+                log.info("pose read timed out; reading again")
 
     def _reject(self, job: _Job, i: int, scan: Scan | None, reason: str) -> None:
         rec = {"target_index": i, "reason": reason, "time_s": time.time()}

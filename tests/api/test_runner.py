@@ -176,3 +176,32 @@ def test_resume_interrupted_starts_the_campaign_only_with_an_armed_robot(cell):
     robot.armed = True
     assert runner.resume_interrupted() == cid
     assert runner.wait(60) and store.campaign(cid).status == CampaignState.DONE
+
+
+def test_a_pose_read_that_times_out_once_is_read_again(cell):
+    from drivers.errors import DriverTimeout
+
+    fake, sick, store, targets, tmp = cell
+
+    class Flaky(ArmDouble):
+        timeouts = 0
+        reads = 0
+
+        def _move_to(self, T, speed, timeout_s):
+            self.reads = -1  # the settled-pose read inside the move does not count
+            return super()._move_to(T, speed, timeout_s)
+
+        def pose(self, timeout_s=None):
+            self.reads += 1
+            if self.moves == 2 and self.reads == 1 and self.timeouts == 0:  # the read after move 2's scans
+                self.timeouts += 1
+                raise DriverTimeout("pose read timed out (test double)")
+            return super().pose(timeout_s)
+
+    robot = Flaky(fake, targets[0])
+    runner = CampaignRunner(store, Devices(robot, sick))
+    cid = _campaign(store, tmp, targets[:4], scans_per_pose=2, min_samples=3)
+    runner.start(cid)
+    assert runner.wait(60)
+    assert robot.timeouts == 1 and store.campaign(cid).status == CampaignState.DONE
+    assert store.campaign(cid).sample_count == 4
