@@ -219,11 +219,14 @@ class RobotState:
 class StampedPose:
     """T_base_tool: (4, 4) flange (or configured TCP) pose in the base frame, mm; host_stamp_s:
     host wall clock when it was read; controller_stamp_s: the controller's own time, where it has
-    one (raw, mapped to host time by cellcal.timesync where needed)."""
+    one (raw); measured_stamp_s: that controller time mapped onto the host wall clock by
+    cellcal.timesync (drivers.clock.ControllerClock), i.e. when the controller measured the
+    pose, free of the network's delay; None where the stream has no controller clock."""
 
     T_base_tool: object
     host_stamp_s: float
     controller_stamp_s: float | None = None
+    measured_stamp_s: float | None = None
 
 
 class Robot(abc.ABC):

@@ -14,6 +14,7 @@ answer, it echoes the feedback pose as the planned pose, i.e. "stay where you ar
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import threading
 import time
@@ -24,6 +25,7 @@ from google.protobuf.message import DecodeError
 from cellcal.geometry import T_from_xyz_quat, T_to_xyz_quat
 from drivers.abb import egm_pb2
 from drivers.base import ScanBuffer, StampedPose
+from drivers.clock import ControllerClock
 from drivers.errors import DriverConnectionError, DriverTimeout, ProtocolError
 
 __all__ = ["EgmPose", "EgmReceiver", "parse_egm_robot"]
@@ -94,6 +96,7 @@ class EgmReceiver:
         self._latest: EgmPose | None = None
         self._last_mono: float | None = None
         self._last_seq: int | None = None
+        self._clock = ControllerClock(wrap_ms_bits=32)  # header.tm: the controller's u32 ms clock
         self._reply_seq = 0
         self._lock = threading.Lock()
         self._got_first = threading.Event()
@@ -173,6 +176,7 @@ class EgmReceiver:
             self._handle(data, addr)
 
     def _handle(self, data: bytes, addr) -> None:
+        recv_mono = time.monotonic()
         try:
             pose = parse_egm_robot(data, time.time())
         except ProtocolError as exc:
@@ -189,6 +193,9 @@ class EgmReceiver:
                     if 1 < step < _U32 // 2:
                         self.missed += step - 1
             self._last_seq = pose.seqno
+            if pose.controller_stamp_s is not None:
+                tm = int(round(pose.controller_stamp_s * 1000.0))
+                pose = dataclasses.replace(pose, measured_stamp_s=self._clock.update(tm, recv_mono))
             self.received += 1
             self._latest = pose
             self._last_mono = time.monotonic()

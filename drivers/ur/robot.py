@@ -37,6 +37,7 @@ import numpy as np
 
 from cellcal.geometry import T_from_ur_pose, T_to_ur_pose, inv_T, rotation_error_deg
 from drivers.base import Robot, RobotState, StampedPose
+from drivers.clock import ControllerClock
 from drivers.errors import (
     DeviceFault,
     DeviceStateError,
@@ -476,6 +477,8 @@ class UrRobot(Robot):
     def _stream_reader(self) -> None:
         conn, T_inv = self._stream_conn, inv_T(self.T_flange_tcp)
         last = -math.inf
+        clock = ControllerClock()  # RTDE timestamp: s since controller start, no wrap
+        wall_minus_mono = time.time() - time.monotonic()
         while self._streaming.is_set():
             try:
                 if not conn.poll(0.1):
@@ -485,7 +488,8 @@ class UrRobot(Robot):
                 return
             if ts > last:
                 last = ts
-                self.poses.put(StampedPose(T_from_ur_pose(pose) @ T_inv, host_t, ts))
+                measured = clock.update(ts, host_t - wall_minus_mono)  # the child stamps wall time
+                self.poses.put(StampedPose(T_from_ur_pose(pose) @ T_inv, host_t, ts, measured))
 
     def stop_stream(self) -> None:
         if not self._streaming.is_set():

@@ -110,6 +110,9 @@ def test_pose_stream_shows_motion_during_a_move(fake, robot):
     poses = robot.poses.take().scans
     stamps = np.array([p.controller_stamp_s for p in poses])
     assert len(poses) > 50 and np.all(np.diff(stamps) > 0)  # s: only advancing samples are kept
+    measured = np.array([p.measured_stamp_s for p in poses])  # RTDE time mapped onto the host clock
+    assert np.all(np.diff(measured) > 0)
+    assert np.all(measured <= np.array([p.host_stamp_s for p in poses]) + 1e-3)  # s: not after receipt
     d_start = np.array([translation_error_mm(p.T_base_tool, T0) for p in poses])
     d_end = np.array([translation_error_mm(p.T_base_tool, T1) for p in poses])
     between = (d_start > 1.0) & (d_end > 1.0)  # mm from both ends: the arm was on its way
