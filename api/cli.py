@@ -387,8 +387,23 @@ def _add_serve_parser(sub) -> None:
     sv.set_defaults(handler=_cmd_serve)
 
 
-def _cmd_serve(a) -> int:
+def _run_uvicorn(app, a) -> None:
+    """uvicorn.run, and return normally on SIGTERM / SIGINT: uvicorn shuts down gracefully and
+    then raises the signal again, which would kill the process before the caller's cleanup
+    (the simulated cell's fakes) runs. A no-op handler installed first takes that signal."""
+    import signal
+
     import uvicorn
+
+    previous = {sig: signal.signal(sig, lambda s, f: None) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        uvicorn.run(app, host=a.host, port=a.port, access_log=a.access_log)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _cmd_serve(a) -> int:
 
     from api.app import create_app
     from api.settings import load_settings
@@ -401,7 +416,7 @@ def _cmd_serve(a) -> int:
     if not a.sim:
         if a.robot:
             raise UsageError("--robot works with --sim only (a real cell's robot is [robot].kind of the config)")
-        uvicorn.run(create_app(settings), host=a.host, port=a.port, access_log=a.access_log)
+        _run_uvicorn(create_app(settings), a)
         return 0
     from api.settings import settings_from_dict
     from api.simcell import SimCellProcesses
@@ -413,7 +428,7 @@ def _cmd_serve(a) -> int:
         settings = settings_from_dict(raw, "<serve --sim>")
         print(f"cellcal serve --sim: scanner fake {cell.scanner[0]}:{cell.scanner[1]}, {kind} fake at {cell.robot_host}"
               f" (control {cell.robot_control[0]}:{cell.robot_control[1]})", file=sys.stderr, flush=True)
-        uvicorn.run(create_app(settings), host=a.host, port=a.port, access_log=a.access_log)
+        _run_uvicorn(create_app(settings), a)
     return 0
 
 

@@ -82,6 +82,9 @@ def _check(r: httpx.Response, what: str) -> dict:
     return r.json()
 
 
+_FINAL = ("done", "failed", "aborted", "interrupted")
+
+
 def _follow(client: httpx.Client, campaign_id: str, total: int, progress) -> dict:
     """Read the campaign's SSE stream until it ends; returns the last state event."""
     last = {}
@@ -176,10 +179,15 @@ def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: 
         cid = camp["id"]
         say(f"campaign {cid}: move, settle, scan, persist ...")
         last = _follow(c, cid, n_poses, progress)
-        timing["campaign_s"] = time.monotonic() - t0
-        if last.get("state") != "done":
+        prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
+        end = time.monotonic() + 120.0
+        while prog["status"] not in _FINAL and time.monotonic() < end:  # a stream cut short: ask
+            time.sleep(0.2)
             prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
-            raise DemoError(f"campaign {cid} ended {last.get('state', 'without a final state')}: {prog.get('error')}")
+        timing["campaign_s"] = time.monotonic() - t0
+        if prog["status"] != "done":
+            raise DemoError(f"campaign {cid} ended {prog['status']}: {prog.get('error')}")
+        last = {**last, "samples": prog["samples"]}
         say("calibrating (joint estimator) ...")
         cal = _check(c.post(f"/v1/campaigns/{cid}/calibrate", json={}), "calibrate")
         timing["calibrate_s"] = time.monotonic() - t0

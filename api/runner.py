@@ -336,8 +336,9 @@ class CampaignRunner:
             log.warning("campaign %s failed: %s", job.campaign_id, data.get("error", job.error))
         else:
             log.info("campaign %s: %s (%d samples)", job.campaign_id, state, job.accepted)
-        self.store.update_campaign(job.campaign_id, status=state, sample_count=job.accepted)
+        # The event first: a reader that sees the final status in the store finds its event.
         self.events.publish(job.campaign_id, "state", state=state, samples=job.accepted, **data)
+        self.store.update_campaign(job.campaign_id, status=state, sample_count=job.accepted)
 
     @staticmethod
     def _ended(job: _Job) -> str:

@@ -426,6 +426,11 @@ class UrRobot(Robot):
             if st.fault:
                 raise DeviceFault(f"UR {self.host}: move aborted: {st.fault}", code=s["safety_mode"])
             if not s["program_running"]:
+                # The script stops at a protective stop too, and the fields of one sample are
+                # read by separate ur_rtde calls: look again before blaming the target.
+                fault = self._safety_fault_soon()
+                if fault is not None:
+                    raise DeviceFault(f"UR {self.host}: move aborted: {fault[0]}", code=fault[1])
                 raise DeviceFault(f"UR {self.host}: move aborted: the control script stopped "
                                   f"(runtime state {s['runtime_state']}; unreachable target?)")
             T_now = self._flange(s["pose"])
@@ -448,6 +453,21 @@ class UrRobot(Robot):
                     pass  # the timeout is the error to report; a failed stop shows in state()
                 raise DriverTimeout(f"UR {self.host}: move did not settle within {timeout_s:g} s")
             time.sleep(0.002)
+
+    def _safety_fault_soon(self, window_s: float = 0.1) -> tuple[str, int] | None:
+        """(fault text, safety mode) if a safety fault shows within ``window_s``, else None."""
+        end = time.monotonic() + window_s
+        while True:
+            try:
+                s = self._fresh_sample(self.stale_after_s)
+            except DriverError:
+                return None
+            st = self._state_of(s)
+            if st.fault:
+                return st.fault, s["safety_mode"]
+            if time.monotonic() > end:
+                return None
+            time.sleep(0.005)
 
     def _refusal(self) -> DriverError:
         try:
