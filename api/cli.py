@@ -1,8 +1,9 @@
-"""The ``cellcal`` command line: simulate, solve, demo, reproduce.
+"""The ``cellcal`` command line: simulate, solve, demo, reproduce, scanner, sim, serve, robot
+(the cell commands are in api/cli_cell.py).
 
 Exit status: 0 on success, 2 on bad input (one line on stderr saying what and where), 3 when
 a calibration was computed but is too uncertain to trust (one line saying why and what pose to
-add), 1 on an unexpected internal error.
+add), 4 on a device or connection error or a refused move, 1 on an unexpected internal error.
 """
 
 from __future__ import annotations
@@ -223,7 +224,7 @@ def _cmd_reproduce(a) -> int:
 
 
 def _add_scanner_parser(sub) -> None:
-    sc = sub.add_parser("scanner", help="SICK LMS4121R tools: decode a raw CoLa-B byte stream")
+    sc = sub.add_parser("scanner", help="SICK LMS4121R tools: info and capture over CoLa-B, decode a raw byte stream")
     scs = sc.add_subparsers(dest="scanner_command", required=True, metavar="SUBCOMMAND")
     d = scs.add_parser("decode", help="decode a raw CoLa-B byte stream (as `nc HOST 2112 > FILE` saves it) into scans")
     d.add_argument("file", metavar="FILE|-", help="the byte stream; - reads standard input")
