@@ -55,11 +55,15 @@ def run_until_signalled(fake, address_line: Callable[[object], str], out) -> int
     """The fakes' process life: start ``fake``, print ``address_line(fake)`` and then ``ready``,
     serve until SIGTERM or SIGINT, stop the fake cleanly; exit status 0."""
     import signal
+    import time
 
-    stop = threading.Event()
+    # A plain flag, not a threading.Event: the handler runs on the main thread between two
+    # bytecodes, possibly while Event.wait holds the Event's lock, and Event.set would then
+    # wait for that lock forever (seen: a fake that never exited on SIGTERM).
+    stop = [False]
 
     def on_signal(signum, frame):
-        stop.set()
+        stop[0] = True
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
@@ -67,8 +71,8 @@ def run_until_signalled(fake, address_line: Callable[[object], str], out) -> int
     try:
         print(address_line(fake), file=out)
         print("ready", file=out, flush=True)
-        while not stop.wait(0.2):
-            pass
+        while not stop[0]:
+            time.sleep(0.1)
     finally:
         fake.stop()
     return 0
