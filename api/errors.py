@@ -103,36 +103,21 @@ async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
     return _body(exc.status_code, exc.kind, exc.detail, headers, **exc.extra)
 
 
-async def _not_found(request: Request, exc: NotFoundError) -> JSONResponse:
-    return _body(404, "not_found", str(exc))
+def _plain(status: int, kind: str):
+    """A handler answering ``status`` with ``kind`` and the exception's own message."""
 
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        return _body(status, kind, str(exc))
 
-async def _conflict(request: Request, exc: ConflictError) -> JSONResponse:
-    return _body(409, "conflict", str(exc))
+    return handler
 
 
 async def _dataset_error(request: Request, exc: DatasetError) -> JSONResponse:
     return _body(422, "dataset_error", str(exc), file=exc.file, line=exc.line, field=exc.field, reason=exc.reason)
 
 
-async def _runner_busy(request: Request, exc: Exception) -> JSONResponse:
-    return _body(409, "conflict", str(exc))
-
-
-async def _motion_refused(request: Request, exc: Exception) -> JSONResponse:
-    return _body(409, "motion_refused", str(exc))
-
-
-async def _device_state(request: Request, exc: Exception) -> JSONResponse:
-    return _body(409, "device_state", str(exc))
-
-
 async def _driver_error(request: Request, exc: Exception) -> JSONResponse:
     return _body(503, "device_error", f"{type(exc).__name__}: {exc}", headers={"Retry-After": "5"})
-
-
-async def _calibration_error(request: Request, exc: CalibrationError) -> JSONResponse:
-    return _body(422, "calibration_error", str(exc))
 
 
 def _field(e: dict) -> str:
@@ -173,19 +158,17 @@ async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
 
 def install_error_handlers(app: FastAPI) -> None:
     """Register every mapping above on ``app``."""
-    app.add_exception_handler(ApiError, _api_error)
-    app.add_exception_handler(NotFoundError, _not_found)
-    app.add_exception_handler(ConflictError, _conflict)
     from drivers.errors import DeviceStateError, DriverError, MotionRefused
 
     from .runner import RunnerBusy
 
-    app.add_exception_handler(RunnerBusy, _runner_busy)
-    app.add_exception_handler(MotionRefused, _motion_refused)
-    app.add_exception_handler(DeviceStateError, _device_state)
+    app.add_exception_handler(ApiError, _api_error)
+    for exc_type, status, kind in ((NotFoundError, 404, "not_found"), (ConflictError, 409, "conflict"),
+                                   (RunnerBusy, 409, "conflict"), (MotionRefused, 409, "motion_refused"),
+                                   (DeviceStateError, 409, "device_state"), (CalibrationError, 422, "calibration_error")):
+        app.add_exception_handler(exc_type, _plain(status, kind))
     app.add_exception_handler(DriverError, _driver_error)
     app.add_exception_handler(DatasetError, _dataset_error)
-    app.add_exception_handler(CalibrationError, _calibration_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(Exception, _unexpected)
