@@ -10,9 +10,10 @@ with a delay that is never negative but sometimes large (TCP bunching, a busy ho
 squares fit through all pairs would carry the mean delay and its jitter; the *lower envelope*
 of ``host_s - device_s`` carries only the smallest delay, which on a LAN is tens of
 microseconds. :class:`ClockMap` keeps the minimum of ``host_s - device_s`` in consecutive bins
-of device time (O(1) per update, so it keeps up with a 600 Hz stream), fits a straight line
-through the bin minima of the last ``window_bins`` bins (the drift is the slope) and maps any
-device stamp through that line.
+of device time (O(1) per update, so it keeps up with a 600 Hz stream), fits the straight line
+that lies below the bin minima of the last ``window_bins`` bins and is highest at their mean
+device time (the lower convex hull; the drift is its slope) and maps any device stamp through
+that line.
 
 Pure: no clocks are read here; the host stamps come in as arguments (use a monotonic clock,
 since a wall clock stepped by NTP would look like a device clock jump).
@@ -26,6 +27,35 @@ from collections import deque
 from cellcal.errors import CalibrationError
 
 __all__ = ["ClockMap", "unwrap_counter"]
+
+
+def _envelope_line(xs: list[float], ys: list[float]) -> tuple[float, float, float]:
+    """The line below every point (xs ascending) that is highest at the mean of xs, as
+    (x_ref, y at x_ref, slope).
+
+    This is the linear programme "minimise the summed gaps y_i - line(x_i) subject to every gap
+    >= 0" of the clock-skew literature (Moon, Skelly, Towsley 1999). Its solution is the edge of
+    the lower convex hull that spans the mean x, so bins whose smallest delay was still large
+    (a busy host for a whole bin) lie above the hull and do not pull the line, as they would a
+    least-squares fit.
+    """
+    hull: list[tuple[float, float]] = []
+    for p in zip(xs, ys):
+        while len(hull) >= 2:
+            (x1, y1), (x2, y2) = hull[-2], hull[-1]
+            # drop the middle point unless it makes a strict left (convex-from-below) turn
+            if (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1) <= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(p)
+    mx = sum(xs) / len(xs)
+    for (x1, y1), (x2, y2) in zip(hull, hull[1:]):
+        if x2 >= mx:
+            slope = (y2 - y1) / (x2 - x1)
+            return x1, y1, slope
+    x1, y1 = hull[-1]
+    return x1, y1, 0.0
 
 
 def unwrap_counter(prev_unwrapped: int, raw: int, bits: int = 32) -> int:
@@ -157,16 +187,7 @@ class ClockMap:
         if len(xs) < 2 or xs[-1] - xs[0] < self.min_span_s:
             i = min(range(len(ys)), key=ys.__getitem__)
             return xs[i], ys[i], 0.0
-        n = len(xs)
-        mx = sum(xs) / n
-        my = sum(ys) / n
-        sxx = sum((x - mx) ** 2 for x in xs)
-        sxy = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
-        slope = sxy / sxx
-        # The bin minima still sit on their own small delays: shift the line down onto the
-        # lowest of them so that no sample lies below the envelope.
-        shift = min(y - (my + slope * (x - mx)) for x, y in zip(xs, ys))
-        return mx, my + shift, slope
+        return _envelope_line(xs, ys)
 
     # ------------------------------------------------------------------ queries
 

@@ -56,6 +56,31 @@ def test_drift_and_mapping_with_random_delays(drift_ppm):
     assert np.mean(np.abs(err)) < 0.5 * np.mean(host[-600:] - truth[-600:])
 
 
+def test_whole_bins_of_late_samples_do_not_move_the_map():
+    """A host busy for whole bins (every sample in them late by >= 4 ms) must not tilt or lift the
+    envelope: those bin minima lie above the lower hull. A least-squares line through the bin
+    minima would be pulled up by ~0.7 ms and tilted by ~100 ppm here."""
+    rng = np.random.default_rng(7)
+    dev, host, truth = synthetic(rng, seconds=12.0, drift_ppm=20.0, delay_s=0.1e-3)
+    dev_s = (dev.astype(np.int64) - int(dev[0])) * 1e-6
+    busy = (dev_s >= 9.0) & (dev_s < 11.0)  # device seconds 9..11: 4 bins of 0.5 s
+    host = host + np.where(busy, 4e-3 + rng.exponential(1e-3, host.size), 0.0)
+    cm = ClockMap()
+    stamps = []
+    for d, h in zip(dev.tolist(), host.tolist()):
+        cm.update(d, h)
+        stamps.append(cm.to_host(d))
+    stamps = np.array(stamps)
+    assert abs(cm.drift_ppm - 20.0) < 5.0, cm.drift_ppm  # ppm
+    late = dev_s > 3.0
+    err = stamps[late] - truth[late]
+    # every mapped stamp after the first 3 s within 0.2 ms of the truth, busy bins included
+    assert np.max(np.abs(err)) < 0.2e-3, np.max(np.abs(err))
+    # and the stamps step by the sample period: no jump of the map when busy bins come and go
+    step_err = np.abs(np.diff(stamps[late]) - np.diff(truth[late]))
+    assert np.max(step_err) < 0.2e-3, np.max(step_err)
+
+
 def test_offset_is_host_minus_device_at_latest_sample():
     rng = np.random.default_rng(2)
     dev, host, truth = synthetic(rng, seconds=6.0, start_us=123_456_789)
