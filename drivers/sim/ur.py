@@ -357,6 +357,13 @@ class FakeUR:
 
     def _close_listeners(self) -> None:
         for sock in self._listeners.values():
+            # close() alone leaves the socket listening while the accept thread still waits in
+            # poll() on it (the kernel holds the file until that call returns), so a client
+            # could still connect during a "down"; shutdown() stops listening at once.
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
             try:
                 sock.close()
             except OSError:
