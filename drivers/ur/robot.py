@@ -138,15 +138,28 @@ def _stream_loop(r, out, on: threading.Event, lock: threading.Lock) -> None:
         time.sleep(0.0002)
 
 
-def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control: bool) -> None:
+def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control: bool,
+                 in_use_wait_s: float = 0.0) -> None:
     """The child: builds the ur_rtde objects, then answers ``(op, *args)`` requests on ``conn``
-    with ``("ok", result)`` or ``("err", text)`` until the pipe closes."""
+    with ``("ok", result)`` or ``("err", text)`` until the pipe closes.
+
+    ``in_use_wait_s``: how long to keep retrying while the controller says the input registers
+    are in use. Right after the previous connection was closed the controller may not have
+    freed them yet; a register held by a fieldbus adapter stays in use and fails after this."""
     try:
         import rtde_control
         import rtde_receive
 
         r = rtde_receive.RTDEReceiveInterface(host, frequency_hz)
-        c = rtde_control.RTDEControlInterface(host, frequency_hz) if with_control else None
+        c = None
+        give_up = time.monotonic() + in_use_wait_s
+        while with_control and c is None:
+            try:
+                c = rtde_control.RTDEControlInterface(host, frequency_hz)
+            except RuntimeError as e:
+                if "already in use" not in str(e) or time.monotonic() >= give_up:
+                    raise
+                time.sleep(0.1)
     except Exception as e:  # noqa: BLE001 - ur_rtde raises RuntimeError, logic_error...: report any as text
         conn.send(("err", f"{type(e).__name__}: {e}"))
         return
@@ -229,7 +242,8 @@ class UrRobot(Robot):
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
         s_parent, s_child = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_worker_main, args=(self.host, self.frequency_hz, child, s_child, True),
+        proc = ctx.Process(target=_worker_main, args=(self.host, self.frequency_hz, child, s_child, True,
+                                                      min(2.0, 0.5 * timeout_s)),
                            name=f"ur-rtde-{self.host}", daemon=True)
         proc.start()
         child.close()
@@ -283,6 +297,11 @@ class UrRobot(Robot):
 
     def _link_lost(self, reason: str) -> DriverConnectionError:
         self._lost = reason
+        if self._proc is not None:
+            # End the child now (close() reaps it): left alone, ur_rtde's own thread would
+            # reconnect when the controller is back and hold the input registers (and that
+            # reconnect is what crashes on PolyScope X).
+            self._proc.terminate()
         return DriverConnectionError(f"UR {self.host}: {reason}")
 
     def _request(self, op: str, *args, timeout_s: float = REQUEST_TIMEOUT_S):

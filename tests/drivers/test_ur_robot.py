@@ -1,7 +1,10 @@
 """drivers.ur.robot.UrRobot against the UR fake (drivers/sim/ur.py) running as a subprocess on
-its own loopback address from 127.0.0.35-49 (fixed ports). Fake noise is zero throughout."""
+its own loopback address from 127.0.0.35-49 (44 and 45 here) (fixed ports). Fake noise is zero throughout."""
 
 import math
+import multiprocessing
+import socket
+import struct
 import threading
 import time
 
@@ -220,6 +223,9 @@ def test_link_loss_mid_move_raises_and_reconnect_works(fault):
                 r.move_to(T1, 100.0, timeout_s=1.3)
             timer.join()
             assert not r.state().connected
+            # the ur_rtde child is ended at once, so that its own thread cannot reconnect later
+            wait_for(lambda: not [p for p in multiprocessing.active_children() if p.name == f"ur-rtde-{host}"],
+                     2.0, "the ur_rtde child ended after the link loss")
             with pytest.raises(DriverConnectionError):
                 r.pose()
             wait_for(lambda: not f.status()["down"], 5.0, "fake back up")
@@ -435,3 +441,42 @@ def test_arm_powers_on_restarts_the_script_and_leaves_protective_stops_to_the_op
                 r.arm()
         finally:
             r.close()
+
+
+def _hold_input_register(host: str, name: str = "input_int_register_0") -> socket.socket:
+    """A raw RTDE connection that takes ``name`` in an input recipe (as a fieldbus adapter or a
+    connection the controller has not torn down yet would hold it)."""
+    s = socket.create_connection((host, 30004), timeout=2.0)
+    payload = name.encode()
+    s.sendall(struct.pack(">HB", len(payload) + 3, ord("I")) + payload)
+    head = s.recv(3)
+    size, typ = struct.unpack(">HB", head)
+    body = s.recv(size - 3)
+    assert chr(typ) == "I" and body[0] == 1, body  # recipe 1: the register is now held
+    return s
+
+
+def test_connect_waits_for_input_registers_the_controller_is_still_freeing():
+    with FakeURProcess("127.0.0.44") as f:
+        held = _hold_input_register(f.host)
+        threading.Timer(0.6, held.close).start()  # s: freed while connect() is retrying
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=5.0)
+        try:
+            r.connect()
+            assert r.state().connected and r.pose() is not None
+        finally:
+            r.close()
+
+
+def test_registers_held_for_good_fail_connect_with_the_controllers_reason():
+    with FakeURProcess("127.0.0.45") as f:
+        held = _hold_input_register(f.host)
+        r = UrRobot(f.host, BOX, connect_timeout_s=3.0)
+        try:
+            t0 = time.monotonic()
+            with pytest.raises(DriverConnectionError, match="already in use"):
+                r.connect()
+            assert time.monotonic() - t0 < 3.0 + 1.0  # s: within the connect bound (plus a kill)
+        finally:
+            r.close()
+            held.close()
