@@ -39,7 +39,7 @@ from cellcal.errors import CalibrationError
 from cellcal.features import extract_corner
 from cellcal.geometry import rotation_error_deg
 from cellcal.scan import Scan
-from drivers.errors import DeviceStateError, DriverError, DriverTimeout, MotionRefused
+from drivers.errors import DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, MotionRefused
 
 __all__ = ["CampaignState", "EventLog", "RunOptions", "CampaignRunner", "RunnerBusy", "median_scan",
            "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
@@ -73,7 +73,9 @@ class RunOptions:
     """speed_mm_s: TCP speed of every move; move_timeout_s: per move; settle_s: extra wait after
     the robot reports settled; scans_per_pose: scans combined per sample; scan_timeout_s: for
     each scan; still_mm / still_deg: how far the pose may move while scanning; retries: re-scans
-    of one pose before it counts as failed; min_samples: fewer accepted samples fail the run."""
+    of one pose before it counts as failed; min_samples: fewer accepted samples fail the run;
+    reconnect_s: after a lost device link, how long to try to connect again before the run fails
+    (the target is then taken again from the start, once; 0: fail at once)."""
 
     speed_mm_s: float = 250.0
     move_timeout_s: float = 60.0
@@ -84,6 +86,7 @@ class RunOptions:
     still_deg: float = 0.005
     retries: int = 2
     min_samples: int = 6
+    reconnect_s: float = 2.0
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -373,32 +376,64 @@ class CampaignRunner:
                 if job.abort.is_set():
                     self._set_state(job, self._ended(job), target=i)
                     return
-                try:
-                    self._take(job, writer, robot, scanner, i)
-                except MotionRefused as e:
-                    self._reject(job, i, None, f"move refused: {e}")
-                except DriverError as e:
-                    if job.abort.is_set():
-                        self._set_state(job, self._ended(job), target=i)
+                relinked = False
+                while True:
+                    try:
+                        self._take(job, writer, robot, scanner, i)
+                    except MotionRefused as e:
+                        self._reject(job, i, None, f"move refused: {e}")
+                    except DriverError as e:
+                        if job.abort.is_set():
+                            self._set_state(job, self._ended(job), target=i)
+                            return
+                        if isinstance(e, DriverConnectionError) and not relinked and job.options.reconnect_s > 0:
+                            # A link that comes back within reconnect_s (a stalled stream, a
+                            # switch hiccup) costs one target's time, not the campaign.
+                            relinked = True
+                            devices = self._relink(job, i, e)
+                            if devices is not None:
+                                robot, scanner = devices
+                                continue
+                        job.error = f"target {i}: {type(e).__name__}: {e}"
+                        self._set_state(job, CampaignState.FAILED, error=job.error, target=i)
                         return
-                    job.error = f"target {i}: {type(e).__name__}: {e}"
-                    self._set_state(job, CampaignState.FAILED, error=job.error, target=i)
-                    return
+                    break
         if job.accepted < job.options.min_samples:
             job.error = f"only {job.accepted} of {n} targets gave a usable sample (need {job.options.min_samples})"
             self._set_state(job, CampaignState.FAILED, error=job.error)
             return
         self._set_state(job, CampaignState.DONE)
 
+    def _relink(self, job: _Job, i: int, lost: DriverError):
+        """Connect robot and scanner again within ``reconnect_s``: (robot, scanner), or None if the
+        link did not come back (or the run was aborted meanwhile)."""
+        self.events.publish(job.campaign_id, "link_lost", target=i, error=f"{type(lost).__name__}: {lost}")
+        log.warning("campaign %s, target %d: %s; connecting again", job.campaign_id, i, lost)
+        deadline = time.monotonic() + job.options.reconnect_s
+        while not job.abort.is_set():
+            try:
+                robot, scanner = self.devices.robot(), self.devices.scanner()
+                if robot.state().connected:
+                    self.events.publish(job.campaign_id, "link_restored", target=i)
+                    return robot, scanner
+            except DriverError as e:
+                log.info("reconnect: %s", e)
+            if time.monotonic() >= deadline:
+                return None
+            job.abort.wait(0.2)
+        return None
+
     def _take(self, job: _Job, writer: CampaignWriter, robot, scanner, i: int) -> None:
         o = job.options
         n = len(job.targets)
         t_start = time.perf_counter()
         st = robot.state()
-        if not st.connected or not st.armed or st.fault:
+        if not st.connected:
+            raise DriverConnectionError(f"the robot link is lost: {st.fault or 'not connected'}")
+        if not st.armed or st.fault:
             # The robot's state, not this target, stops the run: fail it rather than reject
             # every remaining target one by one.
-            why = st.fault or ("not connected" if not st.connected else "not armed")
+            why = st.fault or "not armed"
             raise DeviceStateError(f"the robot cannot move: {why}")
         self.events.publish(job.campaign_id, "moving", target=i, of=n)
         settled = robot.move_to(job.targets[i], o.speed_mm_s, o.move_timeout_s)

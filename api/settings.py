@@ -178,7 +178,9 @@ class PlanSettings(_Strict):
 
     reference: the taught reference flange pose (base frame) from which the scanner sees the
     corner; plans vary around it. mount: the nominal (CAD) T_tool_lidar. n_poses, speed_mm_s
-    (capped by robot.speed_cap_mm_s), scans_per_pose (combined per sample), settle_s, seed."""
+    (capped by robot.speed_cap_mm_s), scans_per_pose (combined per sample), settle_s, seed;
+    reconnect_s: how long a campaign tries to get a lost device link back (the target is then
+    taken again) before it fails (0: fail at once)."""
 
     reference: PoseSettings | None = None
     mount: PoseSettings | None = None
@@ -187,6 +189,7 @@ class PlanSettings(_Strict):
     scans_per_pose: int = Field(5, ge=1, le=100)
     settle_s: float = Field(0.05, ge=0, le=10)
     seed: int = 0
+    reconnect_s: float = Field(2.0, ge=0, le=600)
 
 
 class ModbusSettings(_Strict):

@@ -206,7 +206,7 @@ def start_run(app, plan_id: str, started_by: str, *, scans_per_pose: int | None 
     speed = float(rec.plan.get("request", {}).get("speed_mm_s", p.speed_mm_s))
     options = RunOptions(speed_mm_s=min(speed, settings.robot.speed_cap_mm_s),
                          scans_per_pose=scans_per_pose or p.scans_per_pose,
-                         settle_s=p.settle_s if settle_s is None else settle_s)
+                         settle_s=p.settle_s if settle_s is None else settle_s, reconnect_s=p.reconnect_s)
     meta = {"fixture": {"kind": settings.fixture.kind},
             "robot": {"kind": settings.robot.kind, "address": settings.robot.address, "tool": settings.robot.tool,
                       "work_object": settings.robot.work_object},

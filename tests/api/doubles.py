@@ -28,14 +28,23 @@ class ArmDouble(Robot):
         self.moves = 0
         self.fail_on_move = fail_on_move
         self.armed = True
+        self.connected = True
+        self.link_down_s = 0.0  # after the failing move, connect() fails for this long
+        self._down_until = 0.0
+        self.connects = 0
 
     def connect(self, timeout_s=None):
-        pass
+        self.connects += 1
+        if time.monotonic() < self._down_until:
+            raise DriverConnectionError("connection refused (test double)")
+        self.connected = True
 
     def close(self):
         pass
 
     def state(self):
+        if not self.connected:
+            return RobotState(False, False, False, fault="link lost (test double)")
         return RobotState(True, self.armed, self.arm.moving())
 
     def pose(self, timeout_s=None):
@@ -53,6 +62,8 @@ class ArmDouble(Robot):
     def _move_to(self, T, speed, timeout_s):
         self.moves += 1
         if self.fail_on_move is not None and self.moves == self.fail_on_move:
+            self.connected = False
+            self._down_until = time.monotonic() + self.link_down_s
             raise DriverConnectionError("link lost (test double)")
         self.arm.start_move(T, speed)
         assert self.arm.wait_settled(timeout_s)
@@ -64,6 +75,9 @@ class Devices:
         self._robot, self._scanner = robot, scanner
 
     def robot(self):
+        # as api.devices.Devices: a robot that is not connected is connected again
+        if not self._robot.state().connected:
+            self._robot.connect()
         return self._robot
 
     def scanner(self):

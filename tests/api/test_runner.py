@@ -74,11 +74,44 @@ def test_a_target_without_the_corner_is_kept_aside_and_the_run_goes_on(cell):
     assert [r["target_index"] for r in rejected] == [4] and "scan" in rejected[0]
 
 
+def test_a_link_back_within_reconnect_s_costs_one_retake_not_the_run(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0], fail_on_move=4)
+    robot.link_down_s = 0.5  # s, inside reconnect_s
+    events = EventLog()
+    runner = CampaignRunner(store, Devices(robot, sick), events)
+    cid = _campaign(store, tmp, targets[:8], scans_per_pose=2, reconnect_s=3.0)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.DONE and rec.sample_count == 8
+    assert [s.extra["target_index"] for s in read_campaign(rec.directory).samples] == list(range(8))
+    ev = [e for e in events.since(0, cid) if e["type"] in ("link_lost", "link_restored")]
+    assert [(e["type"], e["target"]) for e in ev] == [("link_lost", 3), ("link_restored", 3)]
+    assert robot.connects >= 2  # refused while down, then connected
+    assert robot.moves == 9  # target 3 was moved to twice
+
+
+def test_a_link_that_stays_down_fails_the_run_after_reconnect_s(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0], fail_on_move=3)
+    robot.link_down_s = 60.0
+    runner = CampaignRunner(store, Devices(robot, sick))
+    cid = _campaign(store, tmp, targets[:6], scans_per_pose=2, reconnect_s=0.6)
+    t0 = time.monotonic()
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.FAILED and rec.sample_count == 2
+    assert "target 2" in runner.job.error and "DriverConnectionError" in runner.job.error
+    assert time.monotonic() - t0 >= 0.6  # s: it did try for reconnect_s
+
+
 def test_link_loss_fails_the_run_and_a_restart_resumes_without_retaking(cell):
     fake, sick, store, targets, tmp = cell
     robot = ArmDouble(fake, targets[0], fail_on_move=6)
     runner = CampaignRunner(store, Devices(robot, sick))
-    cid = _campaign(store, tmp, targets[:10], scans_per_pose=2)
+    cid = _campaign(store, tmp, targets[:10], scans_per_pose=2, reconnect_s=0.0)
     runner.start(cid)
     assert runner.wait(120)
     rec = store.campaign(cid)

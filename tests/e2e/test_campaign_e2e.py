@@ -79,17 +79,41 @@ def test_lost_robot_link_fails_the_campaign_cleanly_and_it_resumes(sim_cell, ser
     with svc.client() as c:
         _, cid = _start(c)
         wait_for(c, cid, lambda p: p["samples"] >= 2)
-        assert control(sim_cell.robot_control, cmd="down", seconds=3.0)["ok"]
+        # Down for longer than the runner's reconnect_s (2 s): the campaign must fail.
+        assert control(sim_cell.robot_control, cmd="down", seconds=6.0)["ok"]
+        t_down = time.monotonic()
         prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"), timeout_s=60)
         assert prog["status"] == "failed" and "Driver" in (prog["error"] or ""), prog
         kept = prog["samples"]
+        kinds = _event_kinds(c, cid)
+        assert "link_lost" in kinds and "link_restored" not in kinds, kinds
         # The service still answers, and reports the robot's trouble.
         assert c.get("/v1/health").status_code == 200
-        time.sleep(3.5)  # the fake listens again
+        time.sleep(max(0.0, 6.5 - (time.monotonic() - t_down)))  # the fake listens again
         check(c.post("/v1/devices/robot/arm"))
         check(c.post(f"/v1/campaigns/{cid}/start"))
         prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"))
         assert prog["status"] == "done" and prog["samples"] >= kept, prog
+
+
+def test_short_robot_link_loss_is_ridden_out_and_the_campaign_completes(sim_cell, service_factory):
+    svc = service_factory(sim_cell, n_poses=8, scans_per_pose=2).start()
+    with svc.client() as c:
+        _, cid = _start(c)
+        wait_for(c, cid, lambda p: p["samples"] >= 2)
+        # The controller is unreachable for less than reconnect_s (2 s): a switch hiccup.
+        assert control(sim_cell.robot_control, cmd="down", seconds=0.8)["ok"]
+        prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"), timeout_s=120)
+        assert prog["status"] == "done", prog
+        assert prog["samples"] + prog["rejected"] == N, prog
+        kinds = _event_kinds(c, cid)
+        i_lost = kinds.index("link_lost")
+        assert "link_restored" in kinds[i_lost:], kinds
+
+
+def _event_kinds(client, cid) -> list[str]:
+    ev = client.get(f"/v1/campaigns/{cid}/events", params={"follow": "false"}).text
+    return [_json.loads(x[6:])["type"] for x in ev.splitlines() if x.startswith("data: ")]
 
 
 def test_unsafe_targets_never_reach_the_controller(sim_cell, service_factory):
