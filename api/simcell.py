@@ -7,7 +7,6 @@ fixture pose a few mm and a fraction of a degree off the hidden truth, as CAD va
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import os
 import queue
@@ -22,6 +21,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 from cellcal.geometry import T_to_xyz_quat
 from cellcal.sim import PAPER_T_BASE_CORNER, PAPER_T_TOOL_LIDAR, paper_cell, sample_tool_poses
 
-__all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "reference_pose", "free_ur_host"]
+__all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "reference_pose", "reserve_ur_host"]
 
 #: The hidden truth of the simulated cell (what `cellcal demo` compares against).
 TRUE_T_TOOL_LIDAR = np.array(PAPER_T_TOOL_LIDAR)
@@ -67,26 +67,24 @@ def _port_free(host: str, port: int) -> bool:
             return False
 
 
-def free_ur_host(first: int = 100, last: int = 250) -> str:
-    """A 127.0.0.x address whose UR ports (30004, 29999, 30003) are free: the UR fake's ports
-    are fixed, so parallel cells take distinct loopback addresses."""
+def reserve_ur_host(first: int = 100, last: int = 250) -> tuple[str, IO]:
+    """A 127.0.0.x address whose UR ports (30004, 29999, 30003) are free, and the open lock
+    file that reserves it: the UR fake's ports are fixed, so parallel cells take distinct
+    loopback addresses. The reservation (an flock on a file per address, shared by every process
+    of this user) lasts until the file is closed or its process dies; free ports alone are not
+    enough, since a fake that is "down" has closed them and another cell would take its address."""
     for x in range(first, last + 1):
         host = f"127.0.0.{x}"
-        if all(_port_free(host, p) for p in (30004, 29999, 30003)):
-            return host
-    raise SimCellError(f"no free 127.0.0.{first}-{last} address for the UR fake's fixed ports")
-
-
-@contextlib.contextmanager
-def _host_choice_lock():
-    """An exclusive lock (flock) shared by every process of this user on this machine."""
-    path = Path(tempfile.gettempdir()) / f"cellcal-ur-hosts-{os.getuid()}.lock"
-    with open(path, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
+        fh = open(Path(tempfile.gettempdir()) / f"cellcal-ur-host-{os.getuid()}-{host}.lock", "a")
         try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.close()
+            continue
+        if all(_port_free(host, p) for p in (30004, 29999, 30003)):
+            return host, fh
+        fh.close()  # taken by something that is not a cell of ours
+    raise SimCellError(f"no free 127.0.0.{first}-{last} address for the UR fake's fixed ports")
 
 
 def _free_udp_port(host: str) -> int:
@@ -147,6 +145,7 @@ class SimCellProcesses:
         self.procs: list[_Proc] = []
         self.scanner = self.scanner_control = self.robot_control = None
         self.robot_host = None
+        self._host_lock: IO | None = None  # the reservation of robot_host (UR), held until stop()
         self.rws_port = self.egm_port = None
 
     # --- processes ---------------------------------------------------------------------------
@@ -210,12 +209,12 @@ class SimCellProcesses:
                 raise SimCellError(f"ABB fake printed no addresses: {rb.lines}")
             self.rws_port = int(m.group(2))
         else:
-            # Choosing a free address and starting the fake on it is one step for every cell
-            # started on this machine, so two cells started at once never pick the same one.
-            with _host_choice_lock():
-                self.robot_host = self.ur_host or free_ur_host()
-                rb = self._spawn("ur", ["drivers.sim.ur", "--host", self.robot_host, "--control-port", "0",
-                                        "--scanner-control", link])
+            if self.ur_host:
+                self.robot_host = self.ur_host
+            else:
+                self.robot_host, self._host_lock = reserve_ur_host()
+            rb = self._spawn("ur", ["drivers.sim.ur", "--host", self.robot_host, "--control-port", "0",
+                                    "--scanner-control", link])
             c = re.search(r"control (\S+):(\d+)", " ".join(rb.lines))
             if not c:
                 raise SimCellError(f"UR fake printed no control address: {rb.lines}")
@@ -235,6 +234,9 @@ class SimCellProcesses:
                     os.killpg(p.pid, signal.SIGKILL)
                     p.wait(5)
         self.procs.clear()
+        if self._host_lock is not None:
+            self._host_lock.close()  # after the fake is gone: its address may be taken again
+            self._host_lock = None
 
     def __enter__(self):
         return self.start()

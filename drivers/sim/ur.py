@@ -697,6 +697,9 @@ class FakeUR:
                 "q": self._update_joints().tolist(),
                 "connections": dict(self.connections),
                 "clients": len(self._sessions),
+                # input registers held, per holder (peer address of its connection, "closed" if
+                # the holder's connection is gone: that would be a leak)
+                "input_claims": {n: s.peer for n, s in sorted(self._claims.items())},
                 "commands_received": dict(self.commands_received),
                 "motion_commands": sum(self.commands_received[k] for k in _MOTION_KINDS),
                 "scripts_received": self.scripts_received,
@@ -817,6 +820,10 @@ class _Session:
     def __init__(self, dev: FakeUR, conn: socket.socket):
         self.dev = dev
         self.conn = conn
+        try:
+            self.peer = "%s:%d" % conn.getpeername()[:2]
+        except OSError:
+            self.peer = "?"
         self.closed = threading.Event()
         self._send_lock = threading.Lock()
 

@@ -90,7 +90,8 @@ def test_lost_robot_link_fails_the_campaign_cleanly_and_it_resumes(sim_cell, ser
         # The service still answers, and reports the robot's trouble.
         assert c.get("/v1/health").status_code == 200
         time.sleep(max(0.0, 6.5 - (time.monotonic() - t_down)))  # the fake listens again
-        check(c.post("/v1/devices/robot/arm"))
+        r = c.post("/v1/devices/robot/arm")
+        assert r.status_code == 200, (r.text, control(sim_cell.robot_control, cmd="status"))
         check(c.post(f"/v1/campaigns/{cid}/start"))
         prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"))
         assert prog["status"] == "done" and prog["samples"] >= kept, prog
