@@ -118,6 +118,23 @@ def drift(T_tool_lidar: np.ndarray, other: CalibrationRecord | None) -> dict | N
     }
 
 
+_DRIFTS: dict[tuple[str, str], dict] = {}
+
+
+def _drift_between(rec: CalibrationRecord, other: CalibrationRecord | None) -> dict | None:
+    """drift() of two stored calibrations (immutable once stored), computed once per pair:
+    listings ask for it on every read."""
+    if other is None:
+        return None
+    key = (rec.id, other.id)
+    d = _DRIFTS.get(key)
+    if d is None:
+        if len(_DRIFTS) > 4096:
+            _DRIFTS.clear()
+        d = _DRIFTS[key] = drift(rec.T_tool_lidar, other)
+    return dict(d)
+
+
 _POSES: dict[str, Pose] = {}
 
 
@@ -140,7 +157,7 @@ def _fields(rec: CalibrationRecord, active: CalibrationRecord | None) -> dict:
         id=rec.id, url=calibration_url(rec.id), campaign_id=rec.campaign_id, campaign_url=campaign_url(rec.campaign_id),
         created_s=rec.created_s, method=rec.method, params=rec.params, trusted=rec.trusted,
         untrusted_reason=rec.untrusted_reason, active=is_active, T_tool_lidar=_pose(rec.T_tool_lidar, rec.id), drift=rec.drift,
-        drift_vs_active=None if is_active else drift(rec.T_tool_lidar, active),
+        drift_vs_active=None if is_active else _drift_between(rec, active),
     )
 
 
