@@ -139,20 +139,21 @@ def _stream_loop(r, out, on: threading.Event, lock: threading.Lock) -> None:
 
 
 def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control: bool,
-                 in_use_wait_s: float = 0.0) -> None:
+                 in_use_until: float = 0.0) -> None:
     """The child: builds the ur_rtde objects, then answers ``(op, *args)`` requests on ``conn``
     with ``("ok", result)`` or ``("err", text)`` until the pipe closes.
 
-    ``in_use_wait_s``: how long to keep retrying while the controller says the input registers
-    are in use. Right after the previous connection was closed the controller may not have
-    freed them yet; a register held by a fieldbus adapter stays in use and fails after this."""
+    ``in_use_until``: time.monotonic() (one clock for every process on the host) until which
+    to keep retrying while the controller says the input registers are in use. Right after the
+    previous connection was closed the controller may not have freed them yet; a register held
+    by a fieldbus adapter stays in use, and then the controller's reason is reported in time."""
     try:
         import rtde_control
         import rtde_receive
 
         r = rtde_receive.RTDEReceiveInterface(host, frequency_hz)
         c = None
-        give_up = time.monotonic() + in_use_wait_s
+        give_up = in_use_until
         while with_control and c is None:
             try:
                 c = rtde_control.RTDEControlInterface(host, frequency_hz)
@@ -242,8 +243,10 @@ class UrRobot(Robot):
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
         s_parent, s_child = ctx.Pipe(duplex=False)
+        # the child stops retrying busy registers a little before our deadline, to say why
+        in_use_until = deadline - min(1.0, 0.25 * timeout_s)
         proc = ctx.Process(target=_worker_main, args=(self.host, self.frequency_hz, child, s_child, True,
-                                                      min(2.0, 0.5 * timeout_s)),
+                                                      in_use_until),
                            name=f"ur-rtde-{self.host}", daemon=True)
         proc.start()
         child.close()

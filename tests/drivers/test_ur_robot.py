@@ -471,12 +471,13 @@ def test_connect_waits_for_input_registers_the_controller_is_still_freeing():
 def test_registers_held_for_good_fail_connect_with_the_controllers_reason():
     with FakeURProcess("127.0.0.45") as f:
         held = _hold_input_register(f.host)
-        r = UrRobot(f.host, BOX, connect_timeout_s=3.0)
+        # 6 s: a loaded machine can take 2-3 s just to start the ur_rtde child
+        r = UrRobot(f.host, BOX, connect_timeout_s=6.0)
         try:
             t0 = time.monotonic()
             with pytest.raises(DriverConnectionError, match="already in use"):
                 r.connect()
-            assert time.monotonic() - t0 < 3.0 + 1.0  # s: within the connect bound (plus a kill)
+            assert time.monotonic() - t0 < 6.0 + 1.0  # s: within the connect bound (plus a kill)
         finally:
             r.close()
             held.close()
