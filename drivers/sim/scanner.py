@@ -124,13 +124,15 @@ class FakeLMS4121R:
     None opens no control channel, 0 any free port. ``rate_hz``: scan rate (600 native).
     ``clock_start_us`` / ``counter_start``: device clock and counters at scan 0 (defaults wrap
     the u32 clock after 30 s and the u16 counters after ~5 s at 600 Hz). ``cell``: a
-    cellcal.sim.SimCell (default paper_cell()). ``noise_mm``: uniform range noise, drawn for ``variants`` cached telegrams per pose from ``seed``."""
+    cellcal.sim.SimCell (default paper_cell()). ``noise_mm``: uniform range noise, drawn for ``variants`` cached telegrams per pose from ``seed``.
+    ``send_log``: path of the JSON-lines log of every scan telegram sent (module docstring)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 2112, *, control_port: int | None = None,
                  rate_hz: float = 600.0, cell=None, T_base_tool=None,
                  serial: str = "23450001", firmware: str = "1.5.0.0R", device_type: str = "LMS4121R-13000",
                  clock_start_us: int = U32 - 30_000_000, counter_start: int = U16 - 3000,
-                 noise_mm: float = 0.0, variants: int = 4, seed: int = 0, dialect: str = "B"):
+                 noise_mm: float = 0.0, variants: int = 4, seed: int = 0, dialect: str = "B",
+                 send_log: str | None = None):
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 2000):
             raise ValueError(f"fake scanner: rate_hz {rate_hz} must be in (0, 2000]")
         if dialect not in ("A", "B"):
@@ -175,6 +177,8 @@ class FakeLMS4121R:
         self._fault_rng = np.random.default_rng(self.seed + 1)
         self.telegrams_sent = 0
         self.connections = 0
+        self._wall_minus_mono = time.time() - time.monotonic()
+        self._send_log = _SendLog(send_log) if send_log else None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -213,6 +217,8 @@ class FakeLMS4121R:
         for sock in (self._listener, self._control):
             if sock is not None:
                 sock.close()
+        if self._send_log is not None:
+            self._send_log.close()
 
     def __enter__(self):
         return self.start()
@@ -226,6 +232,16 @@ class FakeLMS4121R:
         """Index of the latest scan taken by ``now`` (host monotonic s)."""
         now = time.monotonic() if now is None else now
         return math.floor((now - self.t0) * self.rate_hz)
+
+    def measured_s(self, k: int) -> float:
+        """Host wall-clock time (s) at which scan k's first shot was measured."""
+        return self.t0 + k / self.rate_hz + self._wall_minus_mono
+
+    def log_sent(self, ks: list[int]) -> None:
+        """Record scans ``ks`` as written to a client now (``send_log``)."""
+        if self._send_log is not None and ks:
+            sent = time.time()
+            self._send_log.write([(self.scan_fields(k)[1], self.scan_fields(k)[2], self.measured_s(k), sent) for k in ks])
 
     def scan_fields(self, k: int) -> tuple[int, int, int, int]:
         """(telegram counter, scan counter, time since start-up us, time of transmission us) of scan k."""
@@ -391,6 +407,7 @@ class _Session:
         self.closed = threading.Event()
         self._send_lock = threading.Lock()
         self._stream_thread: threading.Thread | None = None
+        self._polled: int | None = None  # scan index of a polled (sRA) reply being sent
 
     def start(self) -> None:
         _spawn(self._read_loop, "fake-lms-session")
@@ -437,9 +454,12 @@ class _Session:
             for dialect, payload in _split_requests(buf):
                 if self.dev.stalled:
                     continue  # a stalled device never answers
+                self._polled = None
                 reply = self._answer(dialect, payload)
                 if reply is not None:
                     self.send(reply)
+                    if self._polled is not None:
+                        self.dev.log_sent([self._polled])
         self.close()
 
     def _answer(self, dialect: str, payload: bytes) -> bytes | None:
@@ -495,6 +515,7 @@ class _Session:
         dev = self.dev
         if name == "LMDscandata":
             k = dev.scan_index()
+            self._polled = k
             return dev.telegrams().frame(k, dev.scan_fields(k), kind=b"sRA")
         values = {
             "SCdevicestate": lambda: b"\x01",
@@ -589,10 +610,11 @@ class _Session:
                 next_k = now_k - max_batch + 1
             tel = dev.telegrams()
             interval = max(1, dev.scan_config.output_interval)
-            parts = []
+            parts, ks = [], []
             for k in range(next_k, now_k + 1):
                 if k % interval == 0:
                     parts.append(tel.frame(k, dev.scan_fields(k), corrupt=dev._take_corrupt()))
+                    ks.append(k)
             next_k = now_k + 1
             if parts and self.subscribed.is_set():
                 if dev.fragment or dev._garbage:
@@ -600,7 +622,30 @@ class _Session:
                         self.send(p)
                 else:
                     self.send(b"".join(parts))
+                if not self.closed.is_set():
+                    dev.log_sent(ks)
                 dev.telegrams_sent += len(parts)
+
+
+class _SendLog:
+    """JSON lines of (scan counter, device stamp us, measured_s, sent_s), one per telegram sent;
+    flushed after every batch so a reader of the file sees what was sent so far."""
+
+    def __init__(self, path: str):
+        self._fh = open(path, "a", encoding="utf-8")
+        self._lock = threading.Lock()
+
+    def write(self, rows: list[tuple[int, int, float, float]]) -> None:
+        text = "".join(json.dumps({"scan_counter": c, "time_since_startup_us": us, "measured_s": round(m, 6),
+                                   "sent_s": round(t, 6)}) + "\n" for c, us, m, t in rows)
+        with self._lock:
+            if not self._fh.closed:
+                self._fh.write(text)
+                self._fh.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            self._fh.close()
 
 
 def _ascii_login_ok(level: str, password: str) -> bool:
@@ -672,13 +717,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--counter-start", type=int, default=U16 - 3000,
                    help="scan and telegram counter (u16) at the first scan (default: wraps 5 s after start)")
     p.add_argument("--dialect", choices=("A", "B"), default="B", help="B (default) or A: factory CoLa-A")
+    p.add_argument("--send-log", metavar="FILE", default=None,
+                   help="append one JSON line per scan telegram sent: scan_counter, time_since_startup_us, "
+                        "measured_s and sent_s (host wall clock, s)")
 
 
 def serve(a, out=sys.stdout) -> int:
     """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
     fake = FakeLMS4121R(a.host, a.port, control_port=None if a.control_port < 0 else a.control_port,
                         rate_hz=a.rate_hz, noise_mm=a.noise_mm, seed=a.seed, dialect=a.dialect,
-                        clock_start_us=a.clock_start_us, counter_start=a.counter_start)
+                        clock_start_us=a.clock_start_us, counter_start=a.counter_start, send_log=a.send_log)
 
     def line(f) -> str:
         ctl = f.control_address

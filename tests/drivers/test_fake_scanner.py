@@ -278,3 +278,32 @@ def test_request_splitter_handles_fragments_and_junk():
         got += list(_split_requests(buf))
     assert got == [("B", frame[8:-1]), ("A", b"sRN X")]
     assert bytes(buf) == frame[:5]  # the incomplete frame waits for its rest
+
+
+def test_send_log_records_when_each_scan_was_measured_and_sent(tmp_path):
+    path = tmp_path / "send.jsonl"
+    with FakeLMS4121R(port=0, send_log=str(path)) as f:
+        c = RawClient(f.address)
+        try:
+            c.ask("sEN", "LMDscandata", b"\x01")
+            deadline = time.monotonic() + 30.0
+            while len(c.scans) < 120 and time.monotonic() < deadline:
+                c.pump(0.05)
+            c.ask("sEN", "LMDscandata", b"\x00")
+        finally:
+            c.close()
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    by_stamp = {r["time_since_startup_us"]: r for r in rows}
+    got = c.scans[:120]
+    assert len(got) == 120
+    for sd in got:
+        r = by_stamp[sd.time_since_startup_us]  # every telegram received was logged
+        assert r["scan_counter"] == sd.scan_counter
+        assert r["sent_s"] >= r["measured_s"]  # never sent before it was measured
+    # measured on the device's schedule: consecutive scans 1/600 s apart on the device clock,
+    # and the logged host times follow the same schedule (computed, not read, so exact to 1 us)
+    first = by_stamp[got[0].time_since_startup_us]
+    for sd in got[1:]:
+        r = by_stamp[sd.time_since_startup_us]
+        d_us = (sd.time_since_startup_us - got[0].time_since_startup_us) % (1 << 32)
+        assert abs((r["measured_s"] - first["measured_s"]) - d_us * 1e-6) < 2e-6
