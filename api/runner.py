@@ -5,14 +5,23 @@ thread. For each target of the campaign's plan:
 
 1. ``robot.move_to(target, speed, timeout)``; the driver checks the workspace, orientation and
    speed limits and that the robot is armed before anything moves, and returns the settled pose;
-2. wait ``settle_s`` more, then take ``scans_per_pose`` scans stamped (host clock, the scanner's
-   clock mapped by cellcal.timesync) after the settle time, so no scan from the motion slips in;
+2. wait ``settle_s`` more, then take ``scans_per_pose`` scans measured after the settle time on
+   both clocks: the host stamp (the scanner's clock mapped by cellcal.timesync) and the device's
+   own stamp against the settle time mapped to the device clock (``Scanner.device_time_at``,
+   u32 wrap-aware), so no scan from the motion slips in; both are kept in the sample's ``extra``
+   (``scan_device_us``, ``settle_device_us``) for a check against the device's own log;
 3. read the pose again: if it moved by more than ``still_mm`` / ``still_deg`` while scanning, the
    pose is scanned again (up to ``retries`` times);
-4. combine the scans beam by beam (median of the valid returns) and check that the corner is in
-   it (cellcal.features); a scan without it is kept in ``rejected.jsonl`` with the reason, not
-   in the samples;
+4. combine the scans beam by beam (median of the valid returns), check that the corner is in it
+   (cellcal.features) and that the fixture pose it implies through the pose agrees with the
+   campaign's (cellcal.consistency: a stale view, another pose's scan, cannot); a sample failing
+   either is kept in ``rejected.jsonl`` with the reason, not in the samples;
 5. append the sample (cellcal.dataset, fsynced) and update the campaign's status in the store.
+
+Both links are treated alike: a DriverConnectionError of the robot or the scanner, or no scan
+for ``scan_timeout_s`` while the scanner streams, is a lost link (event ``link_lost``); robot
+and scanner get ``reconnect_s`` to come back (the scanner counts as back when a scan arrives that
+was received after the loss), then the target is taken again (``link_restored``), once.
 
 Pause takes effect between poses; abort stops the arm at once. Every step is published as an
 event (:class:`EventLog`) for the SSE endpoint and the Modbus status. A campaign whose service
@@ -34,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cellcal.consistency import FixtureConsistency, corner_pose_candidates
 from cellcal.dataset import CampaignWriter, Sample, read_campaign
 from cellcal.errors import CalibrationError
 from cellcal.features import extract_corner
@@ -48,6 +58,16 @@ log = logging.getLogger("cellcal.runner")
 
 PLAN_FILE = "plan.json"
 REJECTED_FILE = "rejected.jsonl"
+U32 = 1 << 32  # the scanner's device clock (time_since_startup_us) wraps here
+# How long a pose waits for the scanner's clock map to be ready (a few seconds of streaming
+# after a connect) before the run fails: without it no scan can be checked on the device clock.
+CLOCK_READY_S = 5.0
+
+
+def device_after(stamp_us: int, settle_us: int) -> bool:
+    """True if the u32 device stamp ``stamp_us`` is at or after ``settle_us`` (modular difference
+    in [0, 2**31): a stamp just after the wrap counts as after a settle time just before it)."""
+    return (int(stamp_us) - int(settle_us)) % U32 < U32 >> 1
 
 
 class CampaignState:
@@ -66,6 +86,23 @@ class CampaignState:
 
 class RunnerBusy(RuntimeError):
     """Another campaign is running (one cell, one arm)."""
+
+
+class _ScannerLinkError(DriverConnectionError):
+    """The scanner's link is lost: its driver said so, or it sent no usable scan in time."""
+
+    device = "scanner"
+
+
+def _next_scan(scanner, timeout_s: float):
+    """scanner.next_scan; a scanner that sends nothing for timeout_s while it should stream, or
+    whose driver reports its link down, is a lost scanner link (_ScannerLinkError)."""
+    try:
+        return scanner.next_scan(timeout_s)
+    except DriverTimeout as e:
+        raise _ScannerLinkError(f"the scanner sent no scan for {timeout_s:g} s while streaming: {e}") from e
+    except DriverConnectionError as e:
+        raise _ScannerLinkError(f"the scanner link is lost: {e}") from e
 
 
 @dataclass(frozen=True)
@@ -156,6 +193,10 @@ class _Job:
     targets: np.ndarray
     options: RunOptions
     fixture_kind: str
+    #: the campaign's fixture-pose check (cellcal.consistency), built when the run starts
+    consistency: FixtureConsistency | None = None
+    #: the plan's CAD mount T_tool_lidar and nominal fixture pose T_base_corner (4, 4, mm), if known
+    prior: dict = field(default_factory=dict)
     pause: threading.Event = field(default_factory=threading.Event)
     abort: threading.Event = field(default_factory=threading.Event)
     resume: threading.Event = field(default_factory=threading.Event)
@@ -172,10 +213,12 @@ class _Job:
 
 
 def create_campaign(store, directory: Path, targets: np.ndarray, options: RunOptions, meta: dict,
-                    plan_id: str | None = None) -> str:
+                    plan_id: str | None = None, *, T_tool_lidar_nominal=None, T_base_corner_nominal=None) -> str:
     """A new campaign in ``directory`` for ``targets`` (N, 4, 4 flange poses, base frame, mm):
-    campaign.json from meta (fixture kind, robot, scanner), plan.json with the targets and the
-    run options, registered in the store as planned. Returns its id."""
+    campaign.json from meta (fixture kind, robot, scanner), plan.json with the targets, the run
+    options and, when given, the plan's CAD mount ``T_tool_lidar_nominal`` and nominal fixture
+    pose ``T_base_corner_nominal`` (4, 4, mm; the per-sample consistency check starts from
+    them), registered in the store as planned. Returns its id."""
     from api.store import new_id
 
     targets = np.asarray(targets, dtype=float).reshape(-1, 4, 4)
@@ -184,6 +227,9 @@ def create_campaign(store, directory: Path, targets: np.ndarray, options: RunOpt
     meta = {**meta, "campaign_id": campaign_id, "plan_id": plan_id, "acquired": "stop-and-scan"}
     CampaignWriter.create(directory, meta).close()
     plan = {"plan_id": plan_id, "targets": targets.tolist(), "options": options.to_json()}
+    for key, T in (("T_tool_lidar_nominal", T_tool_lidar_nominal), ("T_base_corner_nominal", T_base_corner_nominal)):
+        if T is not None:
+            plan[key] = np.asarray(T, dtype=float).reshape(4, 4).tolist()
     tmp = directory / (PLAN_FILE + ".tmp")
     tmp.write_text(json.dumps(plan))
     os.replace(tmp, directory / PLAN_FILE)
@@ -283,7 +329,8 @@ class CampaignRunner:
                 raise RunnerBusy(f"campaign {campaign_id} is {rec.status}; only a campaign that is "
                                  f"{', '.join(CampaignState.RESUMABLE)} can be started")
             meta = json.loads((directory / "campaign.json").read_text())
-            job = _Job(campaign_id, directory, targets, options, meta["fixture"]["kind"].split("-")[0])
+            job = _Job(campaign_id, directory, targets, options, meta["fixture"]["kind"].split("-")[0],
+                       prior={k: plan[k] for k in ("T_tool_lidar_nominal", "T_base_corner_nominal") if k in plan})
             self._job = job
             self.store.update_campaign(campaign_id, status=CampaignState.RUNNING)
             job.thread = threading.Thread(target=self._run, args=(job,), name=f"campaign-{campaign_id}", daemon=True)
@@ -359,6 +406,7 @@ class CampaignRunner:
         done, job.accepted, job.rejected = _done_targets(job.directory)
         n = len(job.targets)
         self.events.publish(job.campaign_id, "started", targets=n, already=len(done), samples=job.accepted)
+        job.consistency = self._consistency(job)
         robot = self.devices.robot()
         scanner = self.devices.scanner()
         with CampaignWriter.open(job.directory) as writer:
@@ -386,15 +434,20 @@ class CampaignRunner:
                         if job.abort.is_set():
                             self._set_state(job, self._ended(job), target=i)
                             return
+                        job.error = f"target {i}: {type(e).__name__}: {e}"
                         if isinstance(e, DriverConnectionError) and not relinked and job.options.reconnect_s > 0:
                             # A link that comes back within reconnect_s (a stalled stream, a
                             # switch hiccup) costs one target's time, not the campaign.
                             relinked = True
-                            devices = self._relink(job, i, e)
+                            devices, why = self._relink(job, i, e)
                             if devices is not None:
                                 robot, scanner = devices
                                 continue
-                        job.error = f"target {i}: {type(e).__name__}: {e}"
+                            if why:
+                                job.error = f"target {i}: {type(e).__name__}: {e}; {why}"
+                        if job.abort.is_set():
+                            self._set_state(job, self._ended(job), target=i)
+                            return
                         self._set_state(job, CampaignState.FAILED, error=job.error, target=i)
                         return
                     break
@@ -404,24 +457,79 @@ class CampaignRunner:
             return
         self._set_state(job, CampaignState.DONE)
 
+    @staticmethod
+    def _consistency(job: _Job) -> FixtureConsistency:
+        """The campaign's fixture-pose check, with the samples stored before (a resumed run)
+        taken in as accepted."""
+        check = FixtureConsistency(job.fixture_kind, job.prior.get("T_tool_lidar_nominal"),
+                                   job.prior.get("T_base_corner_nominal"))
+        for s in read_campaign(job.directory).samples:
+            try:
+                cand = corner_pose_candidates(s.scan, extract_corner(s.scan, job.fixture_kind, scan_id=s.index))
+            except CalibrationError:
+                continue  # stored by an older check; cellcal.solve skips it with its reason
+            v = check.check(s.T_base_tool, cand)
+            if v.ok:
+                check.accept(s.T_base_tool, cand, v)
+        return check
+
     def _relink(self, job: _Job, i: int, lost: DriverError):
-        """Connect robot and scanner again within ``reconnect_s``: (robot, scanner), or None if the
-        link did not come back (or the run was aborted meanwhile)."""
-        self.events.publish(job.campaign_id, "link_lost", target=i, error=f"{type(lost).__name__}: {lost}")
+        """Connect robot and scanner again within ``reconnect_s``: ((robot, scanner), None), or
+        (None, what did not come back) if the links did not (or the run was aborted meanwhile).
+        The scanner is back only when a scan received after the loss arrives."""
+        device = "scanner" if getattr(lost, "device", None) == "scanner" else "robot"
+        self.events.publish(job.campaign_id, "link_lost", target=i, device=device, error=f"{type(lost).__name__}: {lost}")
         log.warning("campaign %s, target %d: %s; connecting again", job.campaign_id, i, lost)
-        deadline = time.monotonic() + job.options.reconnect_s
+        t_lost = time.time()
+        t0 = time.monotonic()
+        deadline = t0 + job.options.reconnect_s
+        why = f"the {device} link did not come back within {job.options.reconnect_s:g} s"
         while not job.abort.is_set():
             try:
-                robot, scanner = self.devices.robot(), self.devices.scanner()
-                if robot.state().connected:
-                    self.events.publish(job.campaign_id, "link_restored", target=i)
-                    return robot, scanner
+                robot = self.devices.robot()
+                if not robot.state().connected:
+                    raise DriverConnectionError("the robot is not connected")
+                try:
+                    scanner = self.devices.scanner()
+                    left = deadline - time.monotonic()
+                    s = scanner.next_scan(max(0.05, min(0.5, left)))
+                except DriverError as e:
+                    raise _ScannerLinkError(f"the scanner: {e}") from e
+                if s.receive_stamp_s >= t_lost:
+                    self.events.publish(job.campaign_id, "link_restored", target=i, device=device,
+                                        outage_s=round(time.monotonic() - t0, 3))
+                    return (robot, scanner), None
+                # a scan buffered before the loss is no sign of life: read on
+                if time.monotonic() >= deadline:
+                    return None, "the scanner sent no scan received after the loss"
+                continue
             except DriverError as e:
                 log.info("reconnect: %s", e)
+                why = f"the links did not come back within {job.options.reconnect_s:g} s: {type(e).__name__}: {e}"
             if time.monotonic() >= deadline:
-                return None
-            job.abort.wait(0.2)
-        return None
+                return None, why
+            job.abort.wait(0.05)
+        return None, None
+
+    @staticmethod
+    def _settle_device_us(job: _Job, scanner, t_settle: float) -> int:
+        """The settle time on the scanner's device clock (u32 us). While the driver's clock map is
+        not ready, scans are read and dropped (they cannot be checked) for up to CLOCK_READY_S."""
+        deadline = time.monotonic() + CLOCK_READY_S
+        while True:
+            try:
+                return int(scanner.device_time_at(t_settle)) % U32
+            except DeviceStateError as e:
+                if time.monotonic() >= deadline:
+                    raise DeviceStateError(f"the scanner's clock map is not ready after {CLOCK_READY_S:g} s: {e}") from e
+                if job.abort.is_set():
+                    raise DriverError("aborted") from e
+                try:
+                    scanner.next_scan(0.1)  # a driver may deliver none until its map is ready
+                except DriverTimeout:
+                    pass
+                except DriverConnectionError as lost:
+                    raise _ScannerLinkError(f"the scanner link is lost: {lost}") from lost
 
     def _take(self, job: _Job, writer: CampaignWriter, robot, scanner, i: int) -> None:
         o = job.options
@@ -445,12 +553,24 @@ class CampaignRunner:
             t_wait = time.perf_counter()
             time.sleep(o.settle_s)
             t_settle = time.time()
-            scanner.latest()  # drop what was buffered during the move
+            settle_us = self._settle_device_us(job, scanner, t_settle)
+            try:
+                scanner.latest()  # drop what was buffered during the move
+            except DriverError as e:
+                raise _ScannerLinkError(f"the scanner link is lost: {e}") from e
             stamped = []
+            # A scan measured before the settle time does not count: with none measured after it
+            # for scan_timeout_s (a stream that stalled, or lags behind), the scanner link is lost.
+            fresh_by = time.monotonic() + o.scan_timeout_s
             while len(stamped) < o.scans_per_pose:
-                s = scanner.next_scan(o.scan_timeout_s)
-                if s.scan_stamp_s >= t_settle:
+                left = fresh_by - time.monotonic()
+                if left <= 0:
+                    raise _ScannerLinkError(f"the scanner delivered no scan measured after the settle time "
+                                            f"within {o.scan_timeout_s:g} s")
+                s = _next_scan(scanner, left)
+                if s.scan_stamp_s >= t_settle and device_after(s.time_since_startup_us, settle_us):
                     stamped.append(s)
+                    fresh_by = time.monotonic() + o.scan_timeout_s
             t_scanned = time.perf_counter()
             after = self._pose_after_scans(robot)
             t_pose = time.perf_counter()
@@ -469,9 +589,15 @@ class CampaignRunner:
         timing = {"move_s": t_moved - t_start, "scan_s": scan_s, "pose_s": pose_s}
         scan = median_scan([s.scan for s in stamped])
         try:
-            extract_corner(scan, job.fixture_kind, scan_id=f"target {i}")
+            feature = extract_corner(scan, job.fixture_kind, scan_id=f"target {i}")
+            candidates = corner_pose_candidates(scan, feature)
         except CalibrationError as e:
             self._reject(job, i, scan, str(e))
+            job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
+            return
+        verdict = job.consistency.check(settled.T_base_tool, candidates)
+        if not verdict.ok:
+            self._reject(job, i, scan, verdict.reason, consistency=verdict.to_json())
             job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
             return
         sample = Sample(
@@ -480,9 +606,13 @@ class CampaignRunner:
             scan_stamp_s=float(np.median([s.scan_stamp_s for s in stamped])),
             extra={"target_index": i, "scans_combined": len(stamped),
                    "controller_stamp_s": settled.controller_stamp_s,
-                   "scan_counters": [s.scan_counter for s in stamped]},
+                   "scan_counters": [s.scan_counter for s in stamped],
+                   "scan_device_us": [int(s.time_since_startup_us) for s in stamped],
+                   "settle_device_us": settle_us,
+                   "consistency": verdict.to_json()},
         )
         writer.append(sample)
+        job.consistency.accept(settled.T_base_tool, candidates, verdict)
         job.accepted += 1
         self.store.update_campaign(job.campaign_id, sample_count=job.accepted)
         self.events.publish(job.campaign_id, "sample", target=i, of=n, samples=job.accepted,
@@ -501,8 +631,8 @@ class CampaignRunner:
                     raise
                 log.info("pose read timed out; reading again")
 
-    def _reject(self, job: _Job, i: int, scan: Scan | None, reason: str) -> None:
-        rec = {"target_index": i, "reason": reason, "time_s": time.time()}
+    def _reject(self, job: _Job, i: int, scan: Scan | None, reason: str, **detail) -> None:
+        rec = {"target_index": i, "reason": reason, "time_s": time.time(), **detail}
         if scan is not None:
             rec["scan"] = {"start_angle_deg": math.degrees(scan.start_angle_rad), "step_deg": math.degrees(scan.step_rad),
                            "ranges_mm": scan.ranges_mm.tolist()}

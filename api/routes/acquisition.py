@@ -212,7 +212,12 @@ def start_run(app, plan_id: str, started_by: str, *, scans_per_pose: int | None 
                       "work_object": settings.robot.work_object},
             "scanner": {"model": "SICK LMS4121R", "address": settings.scanner.address},
             "started_by": started_by}
-    cid = create_campaign(store, settings.service.campaigns_path, _targets(rec.plan), options, meta, plan_id=rec.id)
+    # The plan's CAD mount and fixture pose start the runner's per-sample consistency check.
+    req = rec.plan.get("request") or {}
+    mount = req.get("T_tool_lidar_nominal") or (None if p.mount is None else p.mount.T())
+    fixture = req.get("T_base_corner") or (None if settings.fixture is None else settings.fixture.T())
+    cid = create_campaign(store, settings.service.campaigns_path, _targets(rec.plan), options, meta, plan_id=rec.id,
+                          T_tool_lidar_nominal=mount, T_base_corner_nominal=fixture)
     runner.start(cid)
     return cid
 

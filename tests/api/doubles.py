@@ -1,13 +1,16 @@
-"""Test doubles shared by the service tests: the simulated arm in-process as a Robot, and a
-Devices holder. They stand in for a brand driver so the runner and the routes are tested
-without a controller process; the protocol-level runs are in tests/e2e."""
+"""Test doubles shared by the service tests: the simulated arm in-process as a Robot, the
+project's SICK driver with the device-clock query the runner needs, and a Devices holder. They
+stand in for a brand driver so the runner and the routes are tested without a controller
+process; the protocol-level runs are in tests/e2e."""
 
 import time
 
 
+from cellcal.errors import CalibrationError
 from cellcal.sim import paper_cell
 from drivers.base import Robot, RobotState, StampedPose
-from drivers.errors import DriverConnectionError
+from drivers.errors import DeviceStateError, DriverConnectionError
+from drivers.sick.device import SickLMS4000
 from drivers.limits import MotionLimits
 from drivers.sim.motion import MotionSettings, SimMotion
 
@@ -19,8 +22,9 @@ class ArmDouble(Robot):
     """A robot double: the simulated arm in-process, its settled pose pushed to the scanner
     fake. Stands in for a brand driver so the runner's logic is tested without a controller."""
 
-    def __init__(self, fake_scanner, T_home, fail_on_move: int | None = None):
+    def __init__(self, fake_scanner, T_home, fail_on_move: int | None = None, after_move=None):
         super().__init__(LIMITS)
+        self.after_move = after_move  # called with the move's number once it has settled
         self.fake = fake_scanner
         self.arm = SimMotion(T_home, MotionSettings(max_speed_mm_s=4000, accel_mm_s2=40000,
                                                     rot_speed_rad_s=20, rot_accel_rad_s2=200),
@@ -67,7 +71,33 @@ class ArmDouble(Robot):
             raise DriverConnectionError("link lost (test double)")
         self.arm.start_move(T, speed)
         assert self.arm.wait_settled(timeout_s)
+        if self.after_move is not None:
+            self.after_move(self.moves)
         return self.pose()
+
+
+class Sick(SickLMS4000):
+    """The project's SICK driver; ``device_time_at`` (the Scanner interface, drivers/base.py) is
+    the driver's own where it has one, else the inverse of its clock map here."""
+
+    def device_time_at(self, wall_s: float) -> int:
+        own = getattr(SickLMS4000, "device_time_at", None)
+        if own is not None and not getattr(own, "__isabstractmethod__", False):
+            return own(self, wall_s)
+        host_mono = wall_s - self._wall_minus_mono
+        with self._clock_lock:
+            clock = self.clock
+            try:
+                if hasattr(clock, "to_device"):
+                    return clock.to_device(host_mono)
+                # to_host is a straight line of slope ~1 near the latest sample: two steps of
+                # the secant method are exact to well under a microsecond.
+                u = clock._last_us % (1 << 32)
+                for _ in range(2):
+                    u = int(round(u + (host_mono - clock.to_host(u)) * 1e6)) % (1 << 32)
+                return u
+            except CalibrationError as e:
+                raise DeviceStateError(f"{self.where}: the clock map is not ready: {e}") from e
 
 
 class Devices:

@@ -13,19 +13,21 @@ from api.runner import (REJECTED_FILE, CampaignRunner, CampaignState, EventLog, 
 from api.store import Store
 from cellcal.calibrate import solve
 from cellcal.dataset import read_campaign
-from cellcal.geometry import make_T, rotation_error_deg, translation_error_mm
+from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
 from cellcal.scan import Scan
 from cellcal.sim import sample_tool_poses
-from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
 
-from doubles import CELL, ArmDouble, Devices
+from doubles import CELL, ArmDouble, Devices, Sick
+
+# The plan's CAD mount: the true one off by 1.5 deg and 5 mm (the planner's mount margin).
+CAD_MOUNT = CELL.T_tool_lidar @ make_T(exp_so3(np.radians(1.5) * np.array([0.6, -0.48, 0.64])), [3.0, 4.0, 0.0])
 
 @pytest.fixture()
 def cell(tmp_path):
     targets = sample_tool_poses(CELL, 14, np.random.default_rng(3))
     with FakeLMS4121R(port=0, noise_mm=2.0, variants=4, seed=5) as fake:
-        sick = SickLMS4000(*fake.address)
+        sick = Sick(*fake.address)
         sick.connect()
         sick.start()
         store = Store(tmp_path / "db.sqlite3")
@@ -34,9 +36,10 @@ def cell(tmp_path):
         store.close()
 
 
-def _campaign(store, tmp_path, targets, **opt):
+def _campaign(store, tmp_path, targets, mount=CAD_MOUNT, **opt):
     return create_campaign(store, tmp_path / "campaigns", targets, RunOptions(speed_mm_s=900, **opt),
-                           {"fixture": {"kind": "inner-corner"}})
+                           {"fixture": {"kind": "inner-corner"}}, T_tool_lidar_nominal=mount,
+                           T_base_corner_nominal=None if mount is None else CELL.T_base_corner)
 
 
 def test_runs_a_plan_to_a_campaign_that_calibrates(cell):
