@@ -298,6 +298,9 @@ def _add_scanner_device_parsers(scs) -> None:
     i.set_defaults(handler=_cmd_scanner_info)
     c.add_argument("--count", type=int, required=True, metavar="N", help="number of scans to capture")
     c.add_argument("--jsonl", required=True, metavar="FILE", help="output file, one JSON object per scan; - for stdout")
+    c.add_argument("--read-stamps", action="store_true",
+                   help="time arrivals by when the bytes are read, not by the socket's kernel receive stamps "
+                        "(the portable path; for comparison)")
     c.set_defaults(handler=_cmd_scanner_capture)
 
 
@@ -350,7 +353,8 @@ def _cmd_scanner_capture(a) -> int:
         out = sys.stdout if a.jsonl == "-" else open(a.jsonl, "w", encoding="utf-8")
     except OSError as e:
         raise UsageError(f"--jsonl {a.jsonl}: {e.strerror or e}") from e
-    dev = SickLMS4000(a.host, a.port, timeout_s=a.timeout_s, buffer_size=min(max(1024, a.count), 1 << 16))
+    dev = SickLMS4000(a.host, a.port, timeout_s=a.timeout_s, buffer_size=min(max(1024, a.count), 1 << 16),
+                      kernel_stamps=not a.read_stamps)
     try:
         dev.connect()
         dev.start()
@@ -360,8 +364,11 @@ def _cmd_scanner_capture(a) -> int:
         dev.close()
         if out is not sys.stdout:
             out.close()
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(dev.unstamped_reasons.items()))
     print(f"cellcal scanner capture: {a.count} scans, {dev.dropped_total} dropped by a full buffer, "
-          f"{dev.link_drops} link drops, {dev.bad_frames} bad frames", file=sys.stderr)
+          f"{dev.scans_unstamped} dropped as unstamped ({reasons or 'none'}), {dev.link_drops} link drops, "
+          f"{dev.bad_frames} bad frames, {dev.backlog_reads} reads behind the stream, "
+          f"arrivals timed by {dev.stamp_source or 'nothing'}", file=sys.stderr)
     return 0
 
 

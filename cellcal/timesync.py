@@ -15,6 +15,20 @@ that lies below the bin minima of the last ``window_bins`` bins and is highest a
 device time (the lower convex hull; the drift is its slope) and maps any device stamp through
 that line.
 
+A busy host must not be able to move the map. A delay that lasts (a reader that has fallen
+behind and reads seconds-old bytes) would, once the bins of small delay have left the window,
+be taken for offset, and a growing backlog for drift. Two bounds make that impossible. The drift
+is bounded, ``|drift| <= max_drift_ppm`` (default 100 ppm: a quartz is good to tens of ppm over
+temperature and age, and both the device's and the host's count; a slewing NTP may add tens
+more on the host's clock): the hull's slope is clamped to it. And the offset may come down
+freely (a smaller delay is evidence) but may rise no faster than the drift bound allows: every
+sample ever taken since the last reset (``x_i``, ``y_i = host_i - device_i``) proves that the
+true line lies at or below ``y_i + max_drift * |x - x_i|``, so the map's line is never above the
+lowest of these cones (kept in O(1) as the sample with the smallest ``y_i - max_drift * x_i``).
+How long ago a sample last touched the line (within ``support_s``), :meth:`ClockMap.support_age_s`,
+says how old the evidence is: a map stamp extrapolated over a device time ``a`` from its last
+support can be off by at most ``2 * max_drift * a`` more than the delay of that support.
+
 Pure: no clocks are read here; the host stamps come in as arguments (use a monotonic clock,
 since a wall clock stepped by NTP would look like a device clock jump).
 """
@@ -83,13 +97,17 @@ class ClockMap:
     ``reset_s``: a device stamp more than this far behind the latest one (reboot), or a sample
     more than this far *below* the fitted line (a negative delay: the device clock jumped ahead)
     means the device clock was reset: the estimator starts again from that sample.
+    ``max_drift_ppm``: the largest drift believed possible, ppm (module docstring): the slope of
+    the line is clamped to it and the line never rises above the cones of the samples.
+    ``support_s``: a sample within this much of the line (s) supports it (:meth:`support_age_s`).
 
     Device stamps are unwrapped relative to the first sample's raw value: ``device_s`` below means
     (that raw value + the counted wraps and steps) * 1e-6.
     """
 
     def __init__(self, bin_s: float = 0.5, window_bins: int = 60, bits: int = 32,
-                 min_span_s: float = 2.0, reset_s: float = 1.0):
+                 min_span_s: float = 2.0, reset_s: float = 1.0, max_drift_ppm: float = 100.0,
+                 support_s: float = 1e-3):
         if not (math.isfinite(bin_s) and bin_s > 0):
             raise CalibrationError(f"ClockMap: bin_s {bin_s} must be a positive number of seconds")
         if int(window_bins) != window_bins or window_bins < 2:
@@ -100,11 +118,18 @@ class ClockMap:
             raise CalibrationError(f"ClockMap: min_span_s {min_span_s} must be >= 0")
         if not (reset_s > 0):
             raise CalibrationError(f"ClockMap: reset_s {reset_s} must be > 0")
+        if not (math.isfinite(max_drift_ppm) and 0 < max_drift_ppm < 1e5):
+            raise CalibrationError(f"ClockMap: max_drift_ppm {max_drift_ppm} must be in (0, 1e5)")
+        if not (math.isfinite(support_s) and support_s > 0):
+            raise CalibrationError(f"ClockMap: support_s {support_s} must be a positive number of seconds")
         self.bin_s = float(bin_s)
         self.window_bins = int(window_bins)
         self.bits = int(bits)
         self.min_span_s = float(min_span_s)
         self.reset_s = float(reset_s)
+        self.max_drift_ppm = float(max_drift_ppm)
+        self._d = self.max_drift_ppm * 1e-6
+        self.support_s = float(support_s)
         self.resets = 0
         self._clear()
 
@@ -115,6 +140,8 @@ class ClockMap:
         # Each bin: [bin index, min residual host_s - device_s, device_s at that minimum].
         self._bins: deque[list] = deque(maxlen=self.window_bins)
         self._fit: tuple[float, float, float] | None = None  # (x_ref_s, y at x_ref, slope)
+        self._cone: tuple[float, float] | None = None  # (x, y) of the sample with the least y - max_drift * x
+        self._support_x: float | None = None  # device time of the latest sample within support_s of the line
 
     # ------------------------------------------------------------------ updates
 
@@ -147,6 +174,14 @@ class ClockMap:
 
     def _add(self, x: float, y: float) -> None:
         self._n += 1
+        cone = self._cone
+        if cone is None or y - self._d * x < cone[1] - self._d * cone[0]:
+            self._cone = (x, y)
+        self._add_to_bin(x, y)
+        if y - self._line(x) <= self.support_s:
+            self._support_x = x if self._support_x is None else max(self._support_x, x)
+
+    def _add_to_bin(self, x: float, y: float) -> None:
         k = math.floor(x / self.bin_s)
         bins = self._bins
         for b in reversed(bins):
@@ -170,9 +205,11 @@ class ClockMap:
     # ------------------------------------------------------------------ the fit
 
     def _line(self, x: float) -> float:
-        """Lower envelope of host_s - device_s at device time x (s since the origin)."""
+        """Lower envelope of host_s - device_s at device time x (s since the origin), never above
+        the drift-bounded cone of the best sample."""
         x_ref, y_ref, slope = self._get_fit()
-        return y_ref + slope * (x - x_ref)
+        xc, yc = self._cone
+        return min(y_ref + slope * (x - x_ref), yc + self._d * abs(x - xc))
 
     def _get_fit(self) -> tuple[float, float, float]:
         if self._fit is None:
@@ -187,7 +224,13 @@ class ClockMap:
         if len(xs) < 2 or xs[-1] - xs[0] < self.min_span_s:
             i = min(range(len(ys)), key=ys.__getitem__)
             return xs[i], ys[i], 0.0
-        return _envelope_line(xs, ys)
+        x_ref, y_ref, slope = _envelope_line(xs, ys)
+        if abs(slope) <= self._d:
+            return x_ref, y_ref, slope
+        # The hull is steeper than any clock drifts (a backlog growing or draining): the highest
+        # line below every bin minimum with the bounded slope solves the same programme.
+        slope = math.copysign(self._d, slope)
+        return 0.0, min(y - slope * x for x, y in zip(xs, ys)), slope
 
     # ------------------------------------------------------------------ queries
 
@@ -209,6 +252,27 @@ class ClockMap:
         u = unwrap_counter(self._last_us, int(device_us), self.bits)
         x = (u - self._origin_us) * 1e-6
         return x + self._line(x)
+
+    def to_device(self, host_s: float) -> int:
+        """The raw device counter reading (us, ``bits`` wide) at host time ``host_s`` (the clock of
+        the ``host_s`` arguments): the inverse of :meth:`to_host`."""
+        if self._origin_us is None:
+            raise CalibrationError("ClockMap: no samples yet, cannot map host time to device time")
+        host_s = float(host_s)
+        if not math.isfinite(host_s):
+            raise CalibrationError(f"ClockMap.to_device: host_s {host_s} is not finite")
+        x = (self._last_us - self._origin_us) * 1e-6
+        for _ in range(4):  # x + line(x) = host_s; the line's slope is <= max_drift, so this contracts at once
+            x = host_s - self._line(x)
+        return (self._origin_us + round(x * 1e6)) % (1 << self.bits)
+
+    def support_age_s(self, device_us: int) -> float:
+        """Device time (s) between stamp ``device_us`` (raw, unwrapped nearest the latest sample)
+        and the latest sample that lay within ``support_s`` of the line; inf if none did."""
+        if self._origin_us is None or self._support_x is None:
+            return math.inf
+        u = unwrap_counter(self._last_us, int(device_us), self.bits)
+        return abs((u - self._origin_us) * 1e-6 - self._support_x)
 
     @property
     def offset_s(self) -> float:

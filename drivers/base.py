@@ -7,7 +7,12 @@ Streaming scans go through a :class:`ScanBuffer`: bounded, so a slow consumer ge
 scans and a count of what it missed, never a stale backlog.
 
 States: ``disconnected`` -> ``connected`` (read only: info, poll) -> ``streaming`` (subscribed
-to the scan stream). A scanner has no motion, so there is no ``armed`` state here.
+to the scan stream); ``recovering`` while a lost or stalled link is being restored (then back to
+the state it had, or ``disconnected`` when it could not be). A scanner has no motion, so there
+is no ``armed`` state here.
+
+Time stamps are true or the scan is not delivered: a driver drops (and counts in its
+``scans_unstamped``) every scan it cannot stamp with confidence.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ class ScannerState(str, enum.Enum):
     DISCONNECTED = "disconnected"
     CONNECTED = "connected"
     STREAMING = "streaming"
+    RECOVERING = "recovering"
 
 
 @dataclass(frozen=True)
@@ -51,6 +57,10 @@ class StampedScan:
     host wall-clock time the telegram arrived, s. Raw device values: ``time_since_startup_us``
     (u32 device clock at the first shot), ``time_of_transmission_us`` (u32), ``scan_counter`` and
     ``telegram_counter`` (u16, they wrap), ``serial`` (device serial number), ``device_status``.
+    ``stamp_source``: how the arrival was timed: ``"kernel"`` (the socket's kernel receive stamp),
+    ``"read"`` (when the driver read the bytes), ``""`` unknown. ``support_age_s``: device time
+    between this scan and the latest arrival that supported the clock map (s): a stamp is off by
+    at most the drift bound times twice this, beyond the smallest transport delay.
     """
 
     scan: Scan
@@ -62,10 +72,13 @@ class StampedScan:
     time_of_transmission_us: int
     serial: int = 0
     device_status: int = 0
+    stamp_source: str = ""
+    support_age_s: float | None = None
 
     def to_record(self) -> dict:
         """The JSON object of one scan as `cellcal scanner capture` writes it (issue 4):
-        {"scan": {start_angle_deg, step_deg, ranges_mm, rssi}, "scan_stamp_s", "device": {...}}."""
+        {"scan": {start_angle_deg, step_deg, ranges_mm, rssi}, "scan_stamp_s", "receive_stamp_s",
+        "stamp": {"source", "support_age_s"}, "device": {...}}; host stamps on the wall clock, s."""
         s = self.scan
         return {
             "scan": {
@@ -75,6 +88,8 @@ class StampedScan:
                 "rssi": None if s.rssi is None else s.rssi.tolist(),
             },
             "scan_stamp_s": self.scan_stamp_s,
+            "receive_stamp_s": self.receive_stamp_s,
+            "stamp": {"source": self.stamp_source, "support_age_s": self.support_age_s},
             "device": {
                 "scan_counter": self.scan_counter,
                 "telegram_counter": self.telegram_counter,
@@ -96,7 +111,9 @@ class ScanBatch:
 
 class ScanBuffer:
     """A bounded, thread-safe FIFO of the latest ``capacity`` items (one producer thread, any
-    consumers). When full, the oldest item is discarded and counted in ``dropped``."""
+    consumers). When full, the oldest item is discarded and counted in ``dropped``.
+    :meth:`interrupt` makes waiting and later :meth:`get` calls on an empty buffer raise at once
+    (a lost link), until :meth:`resume`."""
 
     def __init__(self, capacity: int = 1024):
         if int(capacity) != capacity or capacity < 1:
@@ -107,6 +124,7 @@ class ScanBuffer:
         self._dropped_since_take = 0
         self.dropped_total = 0
         self.put_total = 0
+        self._interrupt: BaseException | None = None
 
     def __len__(self) -> int:
         with self._cond:
@@ -138,11 +156,29 @@ class ScanBuffer:
             return ScanBatch(items, dropped)
 
     def get(self, timeout_s: float):
-        """The oldest buffered item, waiting at most ``timeout_s``; DriverTimeout if none came."""
+        """The oldest buffered item, waiting at most ``timeout_s``; DriverTimeout if none came,
+        the :meth:`interrupt` exception if the buffer is empty and interrupted."""
         with self._cond:
-            if not self._cond.wait_for(lambda: self._items, timeout=timeout_s):
+            if not self._cond.wait_for(lambda: self._items or self._interrupt is not None, timeout=timeout_s):
                 raise DriverTimeout(f"no scan arrived within {timeout_s:g} s")
-            return self._items.popleft()
+            if self._items:
+                return self._items.popleft()
+            raise self._interrupt
+
+    def interrupt(self, exc: BaseException) -> None:
+        """Wake every waiting :meth:`get`; while the buffer is empty, get raises ``exc``."""
+        with self._cond:
+            self._interrupt = exc
+            self._cond.notify_all()
+
+    def resume(self) -> None:
+        """Undo :meth:`interrupt`: get waits for items again."""
+        with self._cond:
+            self._interrupt = None
+
+    @property
+    def interrupted(self) -> BaseException | None:
+        return self._interrupt
 
     def clear(self) -> None:
         with self._cond:
@@ -157,7 +193,7 @@ class Scanner(abc.ABC):
     @property
     @abc.abstractmethod
     def state(self) -> ScannerState:
-        """disconnected, connected or streaming."""
+        """disconnected, connected, streaming, or recovering (a lost link being restored)."""
 
     @abc.abstractmethod
     def connect(self, timeout_s: float | None = None) -> None:
@@ -182,11 +218,21 @@ class Scanner(abc.ABC):
     @abc.abstractmethod
     def latest(self, max_scans: int | None = None) -> ScanBatch:
         """The streamed scans buffered since the last call (oldest first) and how many were
-        dropped because the buffer was full. Never blocks."""
+        dropped because the buffer was full. Never blocks. With nothing buffered while the link
+        is down or being recovered: DriverConnectionError."""
 
     @abc.abstractmethod
     def next_scan(self, timeout_s: float) -> StampedScan:
-        """The oldest buffered streamed scan, waiting up to ``timeout_s``."""
+        """The oldest buffered streamed scan, waiting up to ``timeout_s``. DriverTimeout means
+        only "the link is fine, no scan yet"; a link that is down, being recovered, or silent for
+        the driver's stream timeout while streaming raises DriverConnectionError (at once, also
+        for a call already waiting)."""
+
+    @abc.abstractmethod
+    def device_time_at(self, wall_s: float) -> int:
+        """The device clock's raw reading (the clock of ``StampedScan.time_since_startup_us``, u32
+        us for the SICK) at host wall time ``wall_s`` (s), through the driver's current clock map;
+        DeviceStateError while the map is not ready (no confident stamps yet)."""
 
     @abc.abstractmethod
     def poll(self, timeout_s: float | None = None) -> StampedScan:

@@ -9,14 +9,24 @@ CoLa-A (ASCII) answers, log in and send ``sWN EIHstCola 1`` in ASCII, then recon
 each scan, stamped, into a bounded :class:`~drivers.base.ScanBuffer`; replies to requests go to
 the waiting caller, matched by kind and name (scans interleave with replies).
 
-Time: each scan's ``time_of_transmission_us`` and its host receive time feed a
-cellcal.timesync.ClockMap (lower envelope of the transport delay, drift fit, u32 unwrap) on the
-host's monotonic clock; the scan's first-shot stamp ``time_since_startup_us`` is mapped through
-it and shifted to wall-clock time.
+Time: each scan's ``time_of_transmission_us`` and its arrival time feed a
+cellcal.timesync.ClockMap (lower envelope of the transport delay, bounded drift, u32 unwrap) on
+the host's monotonic clock; the scan's first-shot stamp ``time_since_startup_us`` is mapped
+through it and shifted to wall-clock time. The arrival is the kernel's receive stamp of the
+socket (drivers/sick/transport.py), so a reader that is starved or paused reads late but stamps
+true; where the kernel gives none, the time of a read that left nothing waiting on the socket
+(a read with a backlog is late by an unknown amount and does not feed the map). A scan is
+delivered only if its stamp can be trusted: the map has spanned ``min_span_s`` of device time
+since the link (or the device clock) started, a supporting arrival lies within
+``max_stamp_error_s / (2 * max_drift)`` of device time, and the stamp is not later than the
+arrival. Every other scan is dropped and counted in ``scans_unstamped`` (by reason in
+``unstamped_reasons``), never delivered with a guessed stamp.
 
 A dropped link (reset, EOF, or no scan for ``stream_timeout_s`` while streaming) is recovered
 by the reader thread: reconnect, log in, reconfigure and resubscribe, retrying for up to
-``reconnect_timeout_s``. Errors belong to the drivers.errors tree, chaining their cause.
+``reconnect_timeout_s``; meanwhile the state is ``recovering`` and ``next_scan``/``latest`` raise
+DriverConnectionError once the buffer is empty. Errors belong to the drivers.errors tree,
+chaining their cause.
 """
 
 from __future__ import annotations
@@ -57,7 +67,7 @@ from drivers.sick.codec import (
     encode_telegram,
     is_reply_to,
 )
-from drivers.sick.transport import Transport
+from drivers.sick.transport import Received, Transport
 
 __all__ = ["DEFAULT_OUTPUT_RANGE", "SickLMS4000"]
 
@@ -76,16 +86,21 @@ class SickLMS4000(Scanner):
     RSSI1 and the time block, every scan). ``buffer_size``: streamed scans
     kept for the consumer (1024 = 1.7 s at 600 Hz). ``reconnect``: recover a dropped link while
     connected. ``stream_timeout_s``: no scan for this long while streaming counts as a dropped link.
+    ``kernel_stamps``: time arrivals by the socket's kernel receive stamps where available (else
+    by clean reads only). ``max_stamp_error_s``: the extrapolation error a delivered stamp may
+    carry from the age of the clock map's support (module docstring). ``clock``: the ClockMap
+    to use (default ClockMap(): 100 ppm drift bound, 2 s span before the first stamp).
     """
 
     def __init__(self, host: str, port: int = 2112, *, timeout_s: float = 5.0, connect_timeout_s: float = 3.0,
                  probe_timeout_s: float = 1.0, user_level: int = 3, password_hash: int | None = None,
                  output_range: OutputRange = DEFAULT_OUTPUT_RANGE, scan_config: ScanDataConfig | None = None,
                  buffer_size: int = 1024, reconnect: bool = True, reconnect_timeout_s: float = 10.0,
-                 stream_timeout_s: float = 2.0, switch_dialect: bool = True):
+                 stream_timeout_s: float = 2.0, switch_dialect: bool = True, kernel_stamps: bool = True,
+                 max_stamp_error_s: float = 2e-3, clock: ClockMap | None = None):
         for name, v in (("timeout_s", timeout_s), ("connect_timeout_s", connect_timeout_s),
                         ("probe_timeout_s", probe_timeout_s), ("reconnect_timeout_s", reconnect_timeout_s),
-                        ("stream_timeout_s", stream_timeout_s)):
+                        ("stream_timeout_s", stream_timeout_s), ("max_stamp_error_s", max_stamp_error_s)):
             if not (0 < v < float("inf")):
                 raise ValueError(f"SickLMS4000: {name} {v} must be a finite number of seconds > 0")
         self.host = host
@@ -101,7 +116,11 @@ class SickLMS4000(Scanner):
         self.stream_timeout_s = float(stream_timeout_s)
         self.switch_dialect = bool(switch_dialect)
         self._buffer = ScanBuffer(buffer_size)
-        self._clock = ClockMap()
+        self._clock = ClockMap() if clock is None else clock
+        self.kernel_stamps = bool(kernel_stamps)
+        self.max_stamp_error_s = float(max_stamp_error_s)
+        # How far (device s) a stamp may lie from the map's latest support: 2 * drift * age <= error.
+        self.max_support_age_s = self.max_stamp_error_s / (2e-6 * self._clock.max_drift_ppm)
         self._clock_lock = threading.Lock()
         self._wall_minus_mono = time.time() - time.monotonic()
         self._transport: Transport | None = None
@@ -120,6 +139,13 @@ class SickLMS4000(Scanner):
         self.reconnects = 0
         self.scans_received = 0
         self.bad_frames = 0
+        #: Scans received but not delivered because they could not be stamped with confidence.
+        self.scans_unstamped = 0
+        #: Reads that left bytes waiting on the socket: the reader was behind the stream.
+        self.backlog_reads = 0
+        self.unstamped_reasons: dict[str, int] = {}
+        #: How arrivals were timed while the last link was up: "kernel" or "read".
+        self.stamp_source = ""
 
     # ------------------------------------------------------------------ Scanner interface
 
@@ -136,6 +162,7 @@ class SickLMS4000(Scanner):
             return
         self._closing.clear()
         self._link_error = None
+        self._buffer.resume()
         self._open_session(timeout_s)
         self._state = ScannerState.CONNECTED
         self._reader = threading.Thread(target=self._read_loop, name=f"lms4000-reader-{self.port}", daemon=True)
@@ -158,6 +185,7 @@ class SickLMS4000(Scanner):
             self._reader.join(timeout=2.0)
         self._reader = None
         self._state = ScannerState.DISCONNECTED
+        self._buffer.resume()
 
     def info(self) -> ScannerInfo:
         if self._info is None:
@@ -172,33 +200,82 @@ class SickLMS4000(Scanner):
         self._state = ScannerState.STREAMING
 
     def stop(self, timeout_s: float | None = None) -> None:
+        self._want_stream = False  # also for a link being recovered: it comes back unsubscribed
         self._require_connected("stop")
-        self._want_stream = False
         self._request(Telegram("sEN", "LMDscandata", b"\x00"), timeout_s)
         self._state = ScannerState.CONNECTED
 
     def latest(self, max_scans: int | None = None) -> ScanBatch:
         batch = self._buffer.take(max_scans)
-        if not batch.scans and self._link_error is not None:
-            raise self._link_error
+        if not batch.scans:
+            down = self._down_error()
+            if down is not None:
+                raise down
         return batch
 
     def next_scan(self, timeout_s: float) -> StampedScan:
         try:
             return self._buffer.get(timeout_s)
+        except DriverConnectionError as e:
+            raise (self._down_error() or DriverConnectionError(f"{self.where}: {e}")) from e
         except DriverTimeout as e:
-            if self._link_error is not None:
-                raise self._link_error from e
-            raise DriverTimeout(f"{self.where}: no scan within {timeout_s:g} s (state {self._state.value})") from e
+            down = self._down_error()
+            if down is not None:
+                raise down from e
+            unstamped = f", {self.scans_unstamped} dropped so far as unstamped {self.unstamped_reasons}" \
+                if self.scans_unstamped else ""
+            raise DriverTimeout(f"{self.where}: no scan within {timeout_s:g} s (state {self._state.value}{unstamped})") from e
+
+    def device_time_at(self, wall_s: float) -> int:
+        with self._clock_lock:
+            if not self._clock.ready:
+                raise DeviceStateError(f"{self.where}: the device clock map is not ready (it needs "
+                                       f"{self._clock.min_span_s:g} s of scans since the stream or the device clock started)")
+            return self._clock.to_device(float(wall_s) - self._wall_minus_mono)
+
+    def _down_error(self) -> DriverConnectionError | None:
+        """The error for a consumer while the link is down or being recovered, else None."""
+        if self._link_error is not None:
+            err = DriverConnectionError(f"{self.where}: the link is down: {self._link_error}")
+            err.__cause__ = self._link_error
+            return err
+        cause = self._buffer.interrupted
+        if self._state is ScannerState.RECOVERING or cause is not None:
+            err = DriverConnectionError(f"{self.where}: the link is being recovered: {cause}")
+            err.__cause__ = cause
+            return err
+        return None
 
     def poll(self, timeout_s: float | None = None) -> StampedScan:
+        """Ask for one scan. Its stamp comes from the clock map when that is confident, else from
+        the round trip (the device answered between sending and arrival: error <= half of it);
+        a poll whose round trip is too long for ``max_stamp_error_s`` is asked again until the
+        timeout (DriverTimeout)."""
         self._require_connected("poll")
-        reply, recv_mono = self._request(Telegram("sRN", "LMDscandata"), timeout_s, with_stamp=True)
-        try:
-            sd = decode_scandata(reply.args)
-        except ProtocolError as e:
-            raise ProtocolError(f"{self.where}: sRA LMDscandata: {e}") from e
-        return self._stamp(sd, recv_mono)
+        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
+        deadline = time.monotonic() + timeout
+        tries = 0
+        while True:
+            sent_mono = time.monotonic()
+            reply, rcv = self._request(Telegram("sRN", "LMDscandata"), max(1e-3, deadline - sent_mono), with_stamp=True)
+            tries += 1
+            try:
+                sd = decode_scandata(reply.args)
+            except ProtocolError as e:
+                raise ProtocolError(f"{self.where}: sRA LMDscandata: {e}") from e
+            stamped = self._stamp(sd, rcv)
+            if stamped is None:
+                rtt = rcv.arrival_mono - sent_mono
+                if 0.5 * rtt <= self.max_stamp_error_s:
+                    tx_mono = sent_mono + 0.5 * rtt
+                    scan_mono = tx_mono - ((sd.time_of_transmission_us - sd.time_since_startup_us) % (1 << 32)) * 1e-6
+                    stamped = self._stamped(sd, scan_mono, rcv, None)
+            if stamped is not None:
+                return stamped
+            if time.monotonic() >= deadline:
+                raise DriverTimeout(f"{self.where}: sRN LMDscandata: no poll of {tries} answered within a round trip of "
+                                    f"{2e3 * self.max_stamp_error_s:g} ms while the clock map is not confident, "
+                                    f"within {timeout:g} s: no stamp to trust")
 
     def request(self, kind: str, name: str, args: bytes = b"", timeout_s: float | None = None) -> Telegram:
         """Send one SOPAS request (e.g. ``request("sRN", "LocationName")``) and return its checked
@@ -222,6 +299,8 @@ class SickLMS4000(Scanner):
             raise DriverConnectionError(f"{self.where}: {what}: the link is down") from self._link_error
         if self._state is ScannerState.DISCONNECTED:
             raise DeviceStateError(f"{self.where}: {what}: not connected (call connect first)")
+        if self._state is ScannerState.RECOVERING and threading.current_thread() is not self._reader:
+            raise DriverConnectionError(f"{self.where}: {what}: the link is being recovered")
 
     def _open_session(self, timeout_s: float | None) -> None:
         """Connect, settle the dialect, log in and read the identity (in the calling thread)."""
@@ -249,9 +328,10 @@ class SickLMS4000(Scanner):
             raise
 
     def _open_transport(self) -> None:
-        t = Transport(self.host, self.port)
+        t = Transport(self.host, self.port, kernel_stamps=self.kernel_stamps)
         t.open(self.connect_timeout_s)
         self._transport = t
+        self.stamp_source = "kernel" if t.kernel_stamps else "read"
         self._decoder = FrameDecoder()
         while not self._replies.empty():
             self._replies.get_nowait()
@@ -349,14 +429,15 @@ class SickLMS4000(Scanner):
             while not self._replies.empty():
                 self._replies.get_nowait()  # answers to earlier requests that timed out
             t.send(encode_telegram(req), timeout)
-            reply, recv_mono = self._await_reply(req, timeout)
+            reply, rcv = self._await_reply(req, timeout)
         check_reply(req, reply)
-        return (reply, recv_mono) if with_stamp else reply
+        return (reply, rcv) if with_stamp else reply
 
-    def _await_reply(self, req: Telegram, timeout_s: float, first: bytes = b"") -> tuple[Telegram, float]:
+    def _await_reply(self, req: Telegram, timeout_s: float, first: bytes = b"") -> tuple[Telegram, Received]:
         deadline = time.monotonic() + timeout_s
         direct = self._reader is None or self._reader is threading.current_thread()
-        pending = self._dispatch(first, time.monotonic()) if first else []
+        # bytes read by the dialect probe: their read time is no arrival time to trust
+        pending = self._dispatch(Received(first, time.monotonic(), False, -1)) if first else []
         while True:
             for item in pending:
                 if is_reply_to(req, item[0]):
@@ -365,8 +446,7 @@ class SickLMS4000(Scanner):
             if left <= 0:
                 raise DriverTimeout(f"{self.where}: no reply to {req.kind} {req.name} within {timeout_s:g} s")
             if direct:
-                data = self._recv_or_timeout(left, req)
-                pending = self._dispatch(data, time.monotonic())
+                pending = self._dispatch(self._recv_or_timeout(left, req))
             else:
                 try:
                     pending = [self._replies.get(timeout=left)]
@@ -376,46 +456,70 @@ class SickLMS4000(Scanner):
                     raise DriverConnectionError(f"{self.where}: link lost waiting for the reply to {req.kind} {req.name}") \
                         from pending[0][1]
 
-    def _recv_or_timeout(self, left: float, req: Telegram) -> bytes:
+    def _recv_or_timeout(self, left: float, req: Telegram) -> Received:
         try:
-            return self._transport.recv(left)
+            return self._transport.recv_stamped(left)
         except DriverTimeout as e:
             raise DriverTimeout(f"{self.where}: no reply to {req.kind} {req.name} within the timeout") from e
 
     # ------------------------------------------------------------------ reading
 
-    def _dispatch(self, data: bytes, recv_mono: float) -> list[tuple[Telegram, float]]:
-        """Deframe ``data``: scans go to the buffer, other telegrams are returned."""
+    def _dispatch(self, rcv: Received) -> list[tuple[Telegram, Received]]:
+        """Deframe one read: stamped scans go to the buffer, other telegrams are returned."""
         out = []
         before = self._decoder.skipped
-        for payload in self._decoder.feed(data):
+        if rcv.waiting > 0:
+            self.backlog_reads += 1
+        for payload in self._decoder.feed(rcv.data):
             try:
                 t = decode_telegram(payload)
                 if t.kind == "sSN":
                     if t.name == "LMDscandata":
-                        self._buffer.put(self._stamp(decode_scandata(t.args), recv_mono))
+                        sd = decode_scandata(t.args)
                         self.scans_received += 1
-                        self._last_scan_mono = recv_mono
+                        self._last_scan_mono = max(self._last_scan_mono, rcv.arrival_mono)
+                        stamped = self._stamp(sd, rcv)
+                        if stamped is not None:
+                            self._buffer.put(stamped)
                     continue  # other events are not ours
             except (ProtocolError, ValueError):
                 # ValueError: a telegram that parses but cannot be a scan (e.g. a step of 0).
                 self.bad_frames += 1
                 continue
-            out.append((t, recv_mono))
+            out.append((t, rcv))
         self.bad_frames += self._decoder.skipped - before
         return out
 
-    def _stamp(self, sd: ScanData, recv_mono: float) -> StampedScan:
+    def _stamp(self, sd: ScanData, rcv: Received) -> StampedScan | None:
+        """The scan with its mapped stamp, or None (counted) if the stamp cannot be trusted."""
         with self._clock_lock:
-            # The transmission stamp is the one closest to the host's receive time.
-            self._clock.update(sd.time_of_transmission_us, recv_mono)
-            scan_mono = self._clock.to_host(sd.time_since_startup_us)
+            cm = self._clock
+            if rcv.clean:
+                # The transmission stamp is the one closest to the host's receive time.
+                cm.update(sd.time_of_transmission_us, rcv.arrival_mono)
+            if not cm.ready:
+                reason = "clock_not_ready"
+            else:
+                age = cm.support_age_s(sd.time_since_startup_us)
+                scan_mono = cm.to_host(sd.time_since_startup_us)
+                if age > self.max_support_age_s:
+                    reason = "clock_support_stale"
+                elif scan_mono > rcv.arrival_mono:
+                    reason = "stamp_after_arrival"  # the device clock ran ahead of the map
+                else:
+                    return self._stamped(sd, scan_mono, rcv, age)
+        self.scans_unstamped += 1
+        self.unstamped_reasons[reason] = self.unstamped_reasons.get(reason, 0) + 1
+        return None
+
+    def _stamped(self, sd: ScanData, scan_mono: float, rcv: Received, support_age_s: float | None) -> StampedScan:
         w = self._wall_minus_mono
         return StampedScan(
-            scan=sd.to_scan(), scan_stamp_s=scan_mono + w, receive_stamp_s=recv_mono + w,
+            scan=sd.to_scan(), scan_stamp_s=scan_mono + w, receive_stamp_s=rcv.arrival_mono + w,
             scan_counter=sd.scan_counter, telegram_counter=sd.telegram_counter,
             time_since_startup_us=sd.time_since_startup_us, time_of_transmission_us=sd.time_of_transmission_us,
             serial=sd.serial_number, device_status=sd.device_status,
+            stamp_source="kernel" if rcv.kernel else "read", support_age_s=support_age_s,
         )
 
     def _read_loop(self) -> None:
@@ -425,13 +529,14 @@ class SickLMS4000(Scanner):
                 if t is None:
                     raise DriverConnectionError(f"{self.where}: not connected")
                 try:
-                    data = t.recv(0.2)
+                    rcv = t.recv_stamped(0.2)
                 except DriverTimeout:
+                    # nothing waiting on the socket either: the device (or the link) went silent
                     if self._want_stream and time.monotonic() - self._last_scan_mono > self.stream_timeout_s:
                         raise DriverConnectionError(
                             f"{self.where}: no scan for {self.stream_timeout_s:g} s while subscribed") from None
                     continue
-                for item in self._dispatch(data, time.monotonic()):
+                for item in self._dispatch(rcv):
                     self._replies.put(item)
             except DriverError as e:
                 if self._closing.is_set():
@@ -455,6 +560,8 @@ class SickLMS4000(Scanner):
         if not self.reconnect:
             self._fail(cause)
             return False
+        self._state = ScannerState.RECOVERING
+        self._buffer.interrupt(cause)
         deadline = time.monotonic() + self.reconnect_timeout_s
         delay, last = 0.05, cause
         while not self._closing.is_set() and time.monotonic() < deadline:
@@ -464,6 +571,8 @@ class SickLMS4000(Scanner):
                     self._configure_and_subscribe(None)
                     self._last_scan_mono = time.monotonic()
                 self.reconnects += 1
+                self._state = ScannerState.STREAMING if self._want_stream else ScannerState.CONNECTED
+                self._buffer.resume()
                 return True
             except DriverError as e:
                 last = e
@@ -483,3 +592,4 @@ class SickLMS4000(Scanner):
             self._link_error.__cause__ = err
         self._want_stream = False
         self._state = ScannerState.DISCONNECTED
+        self._buffer.interrupt(self._link_error)

@@ -36,11 +36,12 @@ ROOT = Path(__file__).resolve().parents[2]
 class FakeProcess:
     """`python -m drivers.sim.scanner` on a free loopback port, with its control channel."""
 
-    def __init__(self):
+    def __init__(self, clock_wrap_s: float = 8.0, counter_wrap_s: float = 2000 / 600, extra=()):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "drivers.sim.scanner", "--host", "127.0.0.1", "--port", "0", "--control-port", "0",
-             # the u32 microsecond clock wraps 8 s and the u16 counters 3.3 s after start: inside the stream
-             "--clock-start-us", str((1 << 32) - 8_000_000), "--counter-start", str(65536 - 2000)],
+             # by default the u32 microsecond clock wraps 8 s and the u16 counters 3.3 s after start
+             "--clock-start-us", str((1 << 32) - round(clock_wrap_s * 1e6)),
+             "--counter-start", str(65536 - round(counter_wrap_s * 600)), *extra],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         first = self.proc.stdout.readline().split()  # scanner H:P control H:P
@@ -76,16 +77,36 @@ def counters(scans) -> np.ndarray:
     return unwrap_array([s.scan_counter for s in scans], 16)
 
 
-def collect(dev, seconds, poll_s=0.05):
-    """Everything streamed for ``seconds``, taken every ``poll_s``; (scans, dropped)."""
+def collect(dev, seconds, poll_s=0.05, downs=None):
+    """Everything streamed for ``seconds``, taken every ``poll_s``; (scans, dropped). With a list
+    ``downs``, a DriverConnectionError from latest (the link being recovered) is appended to it."""
     scans, dropped = [], 0
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         time.sleep(poll_s)
-        b = dev.latest()
+        try:
+            b = dev.latest()
+        except DriverConnectionError as e:
+            if downs is None:
+                raise
+            downs.append((e, dev.state))
+            continue
         scans += b.scans
         dropped += b.dropped
     return scans, dropped
+
+
+def first_scan(dev):
+    """The first delivered scan: the clock map needs 2 s of stream before it stamps (generous deadline)."""
+    return dev.next_scan(15.0)
+
+
+def wait_until(pred, timeout_s=15.0, poll_s=0.01):
+    """Poll ``pred`` until true; fail after a generous ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, "condition not met within the deadline"
+        time.sleep(poll_s)
 
 
 def segments(c: np.ndarray) -> list[np.ndarray]:
@@ -132,19 +153,31 @@ def test_unknown_command_is_a_sopas_error(fake_proc):
         assert dev.request("sRN", "LocationName").kind == "sRA"
 
 
-def test_stream_10s_at_600hz_no_scan_lost_or_duplicated(fake_proc):
-    dev = SickLMS4000("127.0.0.1", fake_proc.port, timeout_s=2.0)
-    with dev:
-        dev.start()
-        assert dev.state is ScannerState.STREAMING
-        t0 = time.monotonic()
-        scans, dropped = collect(dev, 10.0)
-        elapsed = time.monotonic() - t0
-        dev.stop()
+def test_stream_10s_at_600hz_no_scan_lost_or_duplicated():
+    # its own fake: the u16 counters wrap 7 s and the u32 clock 11 s after its start, inside the
+    # 10 s collected after the clock map is ready (2 s of stream after connecting)
+    fp = FakeProcess(clock_wrap_s=11.0, counter_wrap_s=7.0)
+    dev = SickLMS4000("127.0.0.1", fp.port, timeout_s=2.0)
+    try:
+        with dev:
+            dev.start()
+            assert dev.state is ScannerState.STREAMING
+            first = dev.next_scan(10.0)  # s: generous; the first stamp needs 2 s of clock evidence
+            t0 = time.monotonic()
+            scans, dropped = collect(dev, 10.0)
+            elapsed = time.monotonic() - t0
+            scans.insert(0, first)
+            dev.stop()
+    finally:
+        fp.stop()
     c = counters(scans)
     rate = len(scans) / elapsed
     print(f"\nstream: {len(scans)} scans in {elapsed:.2f} s = {rate:.1f} Hz, dropped {dropped}, "
-          f"bad frames {dev.bad_frames}, link drops {dev.link_drops}, drift {dev.clock.drift_ppm:.2f} ppm")
+          f"bad frames {dev.bad_frames}, link drops {dev.link_drops}, drift {dev.clock.drift_ppm:.2f} ppm, "
+          f"unstamped {dev.scans_unstamped} {dev.unstamped_reasons}")
+    # only the first 2 s, before the clock map has its span, go undelivered (1200 scans at 600 Hz)
+    assert set(dev.unstamped_reasons) <= {"clock_not_ready"} and dev.scans_unstamped < 2400
+    assert all(s.stamp_source == "kernel" for s in scans)  # Linux: the socket's receive stamps
     assert dropped == 0 and dev.dropped_total == 0
     assert dev.link_drops == 0 and dev.bad_frames == 0
     assert np.all(np.diff(c) == 1), "scan counters must be contiguous (no loss, no duplicate)"
@@ -168,10 +201,16 @@ def test_link_drop_in_the_middle_is_recovered(fake_proc):
     dev = SickLMS4000("127.0.0.1", fake_proc.port, timeout_s=2.0)
     with dev:
         dev.start()
+        head = first_scan(dev)
         before, d1 = collect(dev, 2.0)
+        before.insert(0, head)
         assert fake_proc.control(cmd="drop")["ok"]
-        after, d2 = collect(dev, 2.0)
+        downs = []
+        after, d2 = collect(dev, 2.0, downs=downs)
         assert dev.state is ScannerState.STREAMING
+    # while the link was being recovered, the consumer was told so (not a timeout); the state said it
+    assert all("being recovered" in str(e) for e, _ in downs)
+    assert all(st in (ScannerState.RECOVERING, ScannerState.STREAMING) for _, st in downs)
     assert d1 == d2 == 0
     assert dev.link_drops == 1 and dev.reconnects == 1
     c = counters(before + after)
@@ -188,11 +227,14 @@ def test_slow_consumer_gets_latest_scans_and_a_drop_count(fake):
     dev = SickLMS4000(*fake.address, timeout_s=2.0, buffer_size=50)
     with dev:
         dev.start()
-        time.sleep(0.6)
+        first_scan(dev)
+        dev.latest()
+        put0 = dev._buffer.put_total
+        wait_until(lambda: dev._buffer.put_total >= put0 + 360)  # 0.6 s at 600 Hz, nobody taking
         b = dev.latest()
         newest_index = fake.scan_index()
     assert len(b.scans) == 50
-    assert b.dropped >= 250  # 0.6 s at 600 Hz = 360 scans, 50 kept
+    assert b.dropped >= 300  # >= 360 scans arrived, 50 kept
     assert np.all(np.diff(counters(b.scans)) == 1)
     # the kept ones are the newest: the last is within 50 scans (83 ms) of the fake's latest
     newest = (fake.counter_start + newest_index) % 65536
@@ -212,7 +254,9 @@ def test_stalled_device_times_out_within_the_timeout(fake):
 def test_corrupt_and_garbage_frames_are_skipped(fake):
     with SickLMS4000(*fake.address, timeout_s=2.0) as dev:
         dev.start()
+        head = first_scan(dev)
         first, d1 = collect(dev, 0.3)
+        first.insert(0, head)
         fake.corrupt_checksum(3)
         fake.send_garbage(500)
         fake.set_fragment(True)
@@ -311,13 +355,19 @@ def test_cli_scanner_capture(fake_proc, tmp_path, capsys):
     recs = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(recs) == 300
     r = recs[0]
-    assert set(r) == {"scan", "scan_stamp_s", "device"}
+    assert set(r) == {"scan", "scan_stamp_s", "receive_stamp_s", "stamp", "device"}
+    assert r["stamp"]["source"] == "kernel" and 0 <= r["stamp"]["support_age_s"] < 10.0
+    assert all(x["scan_stamp_s"] < x["receive_stamp_s"] for x in recs)
     assert set(r["scan"]) == {"start_angle_deg", "step_deg", "ranges_mm", "rssi"}
     assert set(r["device"]) == {"scan_counter", "telegram_counter", "time_since_startup_us",
                                 "time_of_transmission_us", "serial"}
     assert r["scan"]["start_angle_deg"] == pytest.approx(55.0) and len(r["scan"]["ranges_mm"]) == 841
     assert np.all(np.diff(unwrap_array([x["device"]["scan_counter"] for x in recs], 16)) == 1)
-    assert "300 scans, 0 dropped" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "300 scans, 0 dropped by a full buffer" in err
+    # the first 2 s of the stream are not stamped yet: about 1200 scans at 600 Hz, all for that reason
+    n = int(err.split(" dropped as unstamped")[0].rsplit(" ", 1)[1])
+    assert 600 < n < 3000 and "clock_not_ready" in err
 
 
 def test_cli_sim_scanner_process():
