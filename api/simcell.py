@@ -1,6 +1,6 @@
 """The simulated cell as processes: the fake SICK scanner and a fake ABB or UR controller, each
-its own process on loopback, the robot fake pushing its flange pose to the scanner fake so the
-scans follow the arm. ``cellcal serve --sim`` and ``cellcal demo`` start one and connect the real
+its own process on loopback, the robot fake telling the scanner fake the arm's trajectory so
+each scan shows the cell as it was when it was measured (drivers/sim/motion.py). ``cellcal serve --sim`` and ``cellcal demo`` start one and connect the real
 drivers to it; the settings it returns describe it like a real cell (a nominal mount and
 fixture pose a few mm and a fraction of a degree off the hidden truth, as CAD values are).
 """
@@ -128,12 +128,15 @@ class SimCellProcesses:
     """Start with :meth:`start` (or as a context manager), stop with :meth:`stop` (idempotent).
 
     kind: "abb" or "ur". noise_mm: the scanner's uniform range noise (the paper's 2 mm).
+    ``log_dir``: a directory for the fakes' truth logs (off by default): the scanner fake's send
+    log ``scanner-send.jsonl`` and the robot fake's motion log ``robot-motion.jsonl``
+    (:attr:`send_log` / :attr:`motion_log`; drivers/sim/truth.py checks a campaign against them).
     Addresses after start: ``scanner`` (host, port), ``scanner_control``, ``robot_host``,
     ``rws_port`` / ``egm_port`` (ABB), ``robot_control`` (host, port).
     """
 
     def __init__(self, kind: str = "abb", *, noise_mm: float = 2.0, seed: int = 0, ur_host: str | None = None,
-                 startup_timeout_s: float = 30.0, python: str = sys.executable):
+                 startup_timeout_s: float = 30.0, python: str = sys.executable, log_dir=None):
         if kind not in ("abb", "ur"):
             raise ValueError(f"robot kind {kind!r} must be 'abb' or 'ur'")
         self.kind = kind
@@ -147,6 +150,11 @@ class SimCellProcesses:
         self.robot_host = None
         self._host_lock: IO | None = None  # the reservation of robot_host (UR), held until stop()
         self.rws_port = self.egm_port = None
+        self.send_log = self.motion_log = None
+        if log_dir is not None:
+            Path(log_dir).mkdir(parents=True, exist_ok=True)
+            self.send_log = Path(log_dir) / "scanner-send.jsonl"
+            self.motion_log = Path(log_dir) / "robot-motion.jsonl"
 
     # --- processes ---------------------------------------------------------------------------
 
@@ -189,8 +197,10 @@ class SimCellProcesses:
         return self
 
     def _start(self) -> None:
+        send = ["--send-log", str(self.send_log)] if self.send_log else []
+        motion = ["--motion-log", str(self.motion_log)] if self.motion_log else []
         sc = self._spawn("scanner", ["drivers.sim.scanner", "--host", "127.0.0.1", "--port", "0", "--control-port", "0",
-                                     "--noise-mm", str(self.noise_mm), "--seed", str(self.seed)])
+                                     "--noise-mm", str(self.noise_mm), "--seed", str(self.seed), *send])
         m = re.search(r"scanner (\S+):(\d+) control (\S+):(\d+)", " ".join(sc.lines))
         if not m:
             raise SimCellError(f"scanner fake printed no addresses: {sc.lines}")
@@ -201,7 +211,8 @@ class SimCellProcesses:
             self.robot_host = "127.0.0.1"
             self.egm_port = _free_udp_port("127.0.0.1")
             rb = self._spawn("abb", ["drivers.sim.abb", "--host", "127.0.0.1", "--rws-port", "0", "--egm-host", "127.0.0.1",
-                                     "--egm-port", str(self.egm_port), "--control-port", "0", "--scanner-control", link])
+                                     "--egm-port", str(self.egm_port), "--control-port", "0", "--scanner-control", link,
+                                     *motion])
             text = " ".join(rb.lines)
             m = re.search(r"rws https?://(\S+):(\d+)", text)
             c = re.search(r"control (\S+):(\d+)", text)
@@ -214,7 +225,7 @@ class SimCellProcesses:
             else:
                 self.robot_host, self._host_lock = reserve_ur_host()
             rb = self._spawn("ur", ["drivers.sim.ur", "--host", self.robot_host, "--control-port", "0",
-                                    "--scanner-control", link])
+                                    "--scanner-control", link, *motion])
             c = re.search(r"control (\S+):(\d+)", " ".join(rb.lines))
             if not c:
                 raise SimCellError(f"UR fake printed no control address: {rb.lines}")

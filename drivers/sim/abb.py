@@ -327,7 +327,7 @@ class FakeIRC5:
                  settings: MotionSettings | None = None, rapid_running: bool = False,
                  tools: dict[str, str] | None = None, wobjs: dict[str, str] | None = None,
                  symbols: dict[str, tuple[str, str]] | None = None, rmmp_auto_grant: bool = True,
-                 seed: int = 0):
+                 seed: int = 0, motion_log: str | None = None):
         if rws_version not in (1, 2):
             raise ValueError(f"fake ABB: rws_version {rws_version} must be 1 or 2")
         if not (math.isfinite(egm_rate_hz) and 0 < egm_rate_hz <= 1000):
@@ -353,8 +353,8 @@ class FakeIRC5:
 
             T_home = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]
         self._scanner = None if scanner_control is None else ScannerLink(*scanner_control)
-        self.motion = SimMotion(np.asarray(T_home, dtype=float), settings or MotionSettings(),
-                                on_settled=self._on_settled, seed=seed)
+        self.motion = SimMotion(np.asarray(T_home, dtype=float), settings or MotionSettings(), seed=seed,
+                                link=self._scanner, motion_log=motion_log)
 
         self._lock = threading.RLock()
         self.symbols: dict[str, Symbol] = {}
@@ -469,6 +469,7 @@ class FakeIRC5:
             self._egm.close()
         if self._scanner is not None:
             self._scanner.close()
+        self.motion.close()
 
     def __enter__(self):
         return self.start()
@@ -660,11 +661,6 @@ class FakeIRC5:
 
     # ------------------------------------------------------------------ the RAPID program
 
-    def _on_settled(self, T: np.ndarray) -> None:
-        # Runs under the motion lock: it must not take self._lock (lock order: self._lock, then motion).
-        if self._scanner is not None:
-            self._scanner.push(T, force=True)
-
     def _sym(self, name: str) -> Symbol:
         return self.symbols[name]
 
@@ -755,7 +751,7 @@ class FakeIRC5:
                     if run and not moving:
                         self._start_move_locked()
                 elif not moving and mv.started:
-                    # MoveL ... fine + WaitRob \InPos: standing still, the scanner has the pose.
+                    # MoveL ... fine + WaitRob \InPos: standing still (the scanner fake knew the segment before it began).
                     self._set("cc_done", mv.seq)
                     self._set("cc_status", 0.0)
                     self._set("cc_msg", "")
@@ -775,8 +771,7 @@ class FakeIRC5:
             t = time.monotonic()
             try:
                 self._program_step()
-                if self._scanner is not None and self.motion.moving():
-                    self._scanner.push(self.motion.pose())
+                self.motion.heartbeat()  # the horizon promised to the scanner fake
                 if self._egm is not None:
                     self._egm.drain_replies()
                     if t >= next_egm:
@@ -1333,7 +1328,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--egm-rate", type=float, default=250.0, help="EGM messages per second (default 250)")
     p.add_argument("--control-port", type=int, default=0, help="JSON fault-control port (default 0 = any free; -1 = none)")
     p.add_argument("--scanner-control", type=_host_port, default=None, metavar="HOST:PORT",
-                   help="the scanner fake's control port: push every pose to it")
+                   help="the scanner fake's control port: tell it the arm's trajectory")
+    p.add_argument("--motion-log", metavar="FILE", default=None,
+                   help="append one JSON line per motion segment as it ends: start_s / end_s (host wall clock), "
+                        "start_mono / end_mono, T_start / T_end (flange, base frame, mm)")
     p.add_argument("--username", default="Default User")
     p.add_argument("--password", default="robotics")
     p.add_argument("--session-limit", type=int, default=70, help="RWS sessions before 503 (default 70)")
@@ -1359,7 +1357,8 @@ def fake_from_args(a) -> FakeIRC5:
                     control_port=None if a.control_port < 0 else a.control_port,
                     scanner_control=a.scanner_control, username=a.username, password=a.password,
                     session_limit=a.session_limit, certfile=a.cert, keyfile=a.key, settings=settings,
-                    rapid_running=a.rapid_running, tools=dict(a.tooldata), wobjs=dict(a.wobjdata), seed=a.seed)
+                    rapid_running=a.rapid_running, tools=dict(a.tooldata), wobjs=dict(a.wobjdata), seed=a.seed,
+                    motion_log=a.motion_log)
 
 
 def serve(a, out=sys.stdout) -> int:

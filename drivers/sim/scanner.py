@@ -11,13 +11,21 @@ polling (``sRN LMDscandata`` -> ``sRA``), and ``sFA`` for unknown commands (2 un
 CoLa-A (ASCII) commands a client needs to switch a factory-set device to CoLa-B
 (``dialect="A"``: binary frames are ignored until ``sWN EIHstCola 1``).
 
-Scans are ray-cast in the simulated cell (cellcal.sim) from the current flange pose (settable,
-:meth:`FakeLMS4121R.set_pose`; default: one pose from sample_tool_poses with seed 7): DIST1 in
+Scans are ray-cast in the simulated cell (cellcal.sim) from the flange pose at each scan's own
+measuring time: a robot fake tells the scanner the arm's trajectory over the control port
+(drivers/sim/motion.py: ``segment`` / ``until`` / ``trajectory`` commands, the one time law both
+evaluate), or, until one does, from a fixed pose (settable, :meth:`FakeLMS4121R.set_pose` /
+``{"cmd": "pose"}``, which returns to this fixed mode; default: one pose from sample_tool_poses
+with seed 7). A scan measured past the horizon the robot promised is held until the horizon
+passes it; a view that cannot be made in time (held longer than ``hold_limit_s``, a moving view
+still unmade ``view_budget_s`` after its measuring time, or a time the trajectory is not known
+for) is not sent but counted (status ``views_refused``, by reason): never sent stale. DIST1 in
 tenths of a millimetre (scale 0.1), 841 beams from 55 deg (550000) in steps of 833, RSSI1 and the
 time block. The device clock and counters run from the server's start: scan k is taken at
 ``t0 + k / rate_hz``; its scan and telegram counters are u16 and its microsecond stamps u32,
-starting close to their wrap so that tests see them wrap. Telegrams are encoded once per pose
-and configuration and only counters, stamps and checksum are patched per telegram.
+starting close to their wrap so that tests see them wrap. Telegrams at rest are encoded once
+per pose and configuration and only counters, stamps and checksum are patched per telegram;
+while the arm moves every scan is ray-cast on its own (about 1 ms).
 
 Faults, by method or over the control channel (a TCP port speaking one JSON object per line,
 each answered with one JSON line): ``{"cmd": "drop"}`` (reset every client connection),
@@ -25,7 +33,10 @@ each answered with one JSON line): ``{"cmd": "drop"}`` (reset every client conne
 that arrive meanwhile are never answered), ``{"cmd": "fragment", "on": true}`` (write in random
 pieces), ``{"cmd": "corrupt", "count": n}`` (the next n scan telegrams carry a wrong checksum),
 ``{"cmd": "garbage", "bytes": n}`` (n random bytes before the next frame), ``{"cmd": "pose",
-"T_base_tool": [[...4x4...]]}``, ``{"cmd": "status"}``.
+"T_base_tool": [[...4x4...]]}``, ``{"cmd": "status"}``. The send log (``send_log``) is one
+JSON line per scan telegram sent: ``scan_counter``, ``time_since_startup_us``, ``measured_s``
+and ``sent_s`` (host wall clock, s), ``view_xyz_mm`` (the flange position the view was cast
+from) and ``moving``.
 
 Run it as a process: ``python -m drivers.sim.scanner --host 127.0.0.1 --port 2112`` prints
 ``scanner HOST:PORT control HOST:PORT`` and then ``ready`` once it listens, and stops cleanly on
@@ -44,10 +55,13 @@ import struct
 import sys
 import threading
 import time
+from bisect import bisect_right
+from collections import OrderedDict
 
 import numpy as np
 
 from drivers.sim.control import run_until_signalled, serve_control_port
+from drivers.sim.motion import Segment
 from drivers.errors import ProtocolError
 from drivers.sick.codec import (
     PASSWORD_HASH,
@@ -125,14 +139,16 @@ class FakeLMS4121R:
     ``clock_start_us`` / ``counter_start``: device clock and counters at scan 0 (defaults wrap
     the u32 clock after 30 s and the u16 counters after ~5 s at 600 Hz). ``cell``: a
     cellcal.sim.SimCell (default paper_cell()). ``noise_mm``: uniform range noise, drawn for ``variants`` cached telegrams per pose from ``seed``.
-    ``send_log``: path of the JSON-lines log of every scan telegram sent (module docstring)."""
+    ``send_log``: path of the JSON-lines log of every scan telegram sent (module docstring).
+    ``view_budget_s``: a moving view not made by this long after its measuring time is refused;
+    ``hold_limit_s``: a scan past the robot's promised horizon for this long is refused."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 2112, *, control_port: int | None = None,
                  rate_hz: float = 600.0, cell=None, T_base_tool=None,
                  serial: str = "23450001", firmware: str = "1.5.0.0R", device_type: str = "LMS4121R-13000",
                  clock_start_us: int = U32 - 30_000_000, counter_start: int = U16 - 3000,
                  noise_mm: float = 0.0, variants: int = 4, seed: int = 0, dialect: str = "B",
-                 send_log: str | None = None):
+                 send_log: str | None = None, view_budget_s: float = 0.05, hold_limit_s: float = 0.5):
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 2000):
             raise ValueError(f"fake scanner: rate_hz {rate_hz} must be in (0, 2000]")
         if dialect not in ("A", "B"):
@@ -179,6 +195,14 @@ class FakeLMS4121R:
         self.connections = 0
         self._wall_minus_mono = time.time() - time.monotonic()
         self._send_log = _SendLog(send_log) if send_log else None
+        self.view_budget_s = float(view_budget_s)
+        self.hold_limit_s = float(hold_limit_s)
+        self._traj: _Trajectory | None = None  # None: the fixed pose (no robot told a trajectory)
+        self._rest_views: OrderedDict[bytes, _Telegrams] = OrderedDict()
+        self._moving_views: OrderedDict[int, tuple[bytes, np.ndarray]] = OrderedDict()
+        self._config_gen = 0  # bumped when the output range or data config changes
+        self.views_refused: dict[str, int] = {"late": 0, "no_trajectory": 0, "unknown": 0}
+        self.views_cast = 0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -237,11 +261,14 @@ class FakeLMS4121R:
         """Host wall-clock time (s) at which scan k's first shot was measured."""
         return self.t0 + k / self.rate_hz + self._wall_minus_mono
 
-    def log_sent(self, ks: list[int]) -> None:
-        """Record scans ``ks`` as written to a client now (``send_log``)."""
+    def log_sent(self, ks: list[int], views: list[tuple[np.ndarray, bool]] | None = None) -> None:
+        """Record scans ``ks`` as written to a client now (``send_log``); ``views``: per scan
+        the flange position (3,) mm it was cast from and whether the arm was moving."""
         if self._send_log is not None and ks:
             sent = time.time()
-            self._send_log.write([(self.scan_fields(k)[1], self.scan_fields(k)[2], self.measured_s(k), sent) for k in ks])
+            views = views or [(self._pose[:3, 3], False)] * len(ks)
+            self._send_log.write([(self.scan_fields(k)[1], self.scan_fields(k)[2], self.measured_s(k), sent, xyz, mv)
+                                  for k, (xyz, mv) in zip(ks, views)])
 
     def scan_fields(self, k: int) -> tuple[int, int, int, int]:
         """(telegram counter, scan counter, time since start-up us, time of transmission us) of scan k."""
@@ -250,10 +277,90 @@ class FakeLMS4121R:
         return counter, counter, t_us % U32, (t_us + 1500) % U32  # transmission 1.5 ms after the first shot
 
     def set_pose(self, T_base_tool) -> None:
-        """Move the simulated flange: later scans see the cell from T_base_tool (4, 4, base frame, mm)."""
+        """Fix the simulated flange: later scans see the cell from T_base_tool (4, 4, base frame,
+        mm), whatever trajectory a robot told before (it takes a new ``trajectory`` to follow one)."""
         with self._lock:
             self._pose = np.array(T_base_tool, dtype=float)
             self._telegrams = None
+            self._traj = None
+
+    def trajectory_command(self, msg: dict) -> dict:
+        """Apply a robot fake's ``segment``, ``until`` or ``trajectory`` message (motion.py)."""
+        with self._lock:
+            if self._traj is None:
+                if msg["cmd"] != "trajectory":
+                    raise ValueError(f"{msg['cmd']} before a trajectory: a robot starts with 'trajectory'")
+                self._traj = _Trajectory()
+            traj = self._traj
+        return traj.apply(msg)
+
+    def pose_at(self, t: float | None = None) -> np.ndarray | None:
+        """The flange pose (4, 4, mm) a scan measured at t (s, CLOCK_MONOTONIC; default now) is
+        cast from, or None while t is past the robot's horizon or not known."""
+        traj = self._traj
+        if traj is None:
+            return self._pose.copy()
+        st = traj.view_at(time.monotonic() if t is None else t)
+        return None if st is HOLD or st is None else st[0]
+
+    def view(self, k: int, *, budget: bool = True):
+        """Scan k's view: (telegrams, index into them, flange position (3,) mm, moving), or
+        ``HOLD`` (past the promised horizon: not yet), or ``REFUSED`` (counted by reason)."""
+        traj = self._traj
+        if traj is None:
+            return self.telegrams(), k, self._pose[:3, 3], False
+        t_k = self.t0 + k / self.rate_hz
+        st = traj.view_at(t_k)
+        if st is HOLD:
+            if time.monotonic() - t_k <= self.hold_limit_s:
+                return HOLD
+            return self._refuse("no_trajectory")
+        if st is None:
+            return self._refuse("unknown")
+        T, moving = st
+        if not moving:
+            return self._rest_view(T), k, T[:3, 3], False
+        with self._lock:
+            cached = self._moving_views.get(k)
+        if cached is not None and cached[0] == T.tobytes():
+            return cached[1], 0, T[:3, 3], True
+        if budget and time.monotonic() - t_k > self.view_budget_s:
+            return self._refuse("late")
+        rng = np.random.default_rng([self.seed, k]) if self.noise_mm > 0 else None
+        tel = _Telegrams([self._encode_view(T, rng)])
+        with self._lock:
+            self.views_cast += 1
+            self._moving_views[k] = (T.tobytes(), tel)
+            while len(self._moving_views) > 64:
+                self._moving_views.popitem(last=False)
+        return tel, 0, T[:3, 3], True
+
+    def _refuse(self, reason: str):
+        with self._lock:
+            self.views_refused[reason] += 1
+        return REFUSED
+
+    def _rest_view(self, T: np.ndarray) -> _Telegrams:
+        key = T.tobytes()
+        with self._lock:
+            tel = self._rest_views.get(key)
+            if tel is not None:
+                self._rest_views.move_to_end(key)
+                return tel
+        rng = np.random.default_rng(self.seed)
+        frames = [self._encode_view(T, rng if self.noise_mm > 0 else None)
+                  for _ in range(self.variants if self.noise_mm > 0 else 1)]
+        tel = _Telegrams(frames)
+        with self._lock:
+            self._rest_views[key] = tel
+            while len(self._rest_views) > 8:
+                self._rest_views.popitem(last=False)
+        return tel
+
+    def _config_changed_locked(self) -> None:
+        self._telegrams = None
+        self._rest_views.clear()
+        self._moving_views.clear()
 
     def telegrams(self) -> _Telegrams:
         with self._lock:
@@ -268,29 +375,31 @@ class FakeLMS4121R:
         return slice(i0, i1 + 1)
 
     def _encode_telegrams(self) -> _Telegrams:
+        rng = np.random.default_rng(self.seed)
+        return _Telegrams([self._encode_view(self._pose, rng if self.noise_mm > 0 else None)
+                           for _ in range(self.variants if self.noise_mm > 0 else 1)])
+
+    def _encode_view(self, T_base_tool: np.ndarray, rng) -> bytes:
+        """One scan telegram ray-cast from T_base_tool (4, 4, base frame, mm), counters zero."""
         from cellcal.sim import simulate_scan
 
-        rng = np.random.default_rng(self.seed)
         sl = self._beam_slice()
         start = round(FIRST_ANGLE + sl.start * BEAM_PITCH)
         cfg = self.scan_config
-        frames = []
-        for _ in range(self.variants if self.noise_mm > 0 else 1):
-            sim = simulate_scan(self.cell, self._pose, rng if self.noise_mm > 0 else None, noise_mm=self.noise_mm)
-            ranges = sim.scan.ranges_mm[sl]
-            dist = Channel("DIST1", 0.1, 0.0, start, STEP, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
-            channels = [dist]
-            if cfg.remission:
-                cos = np.nan_to_num(sim.cos_incidence[sl], nan=0.0)
-                rssi = np.where(ranges > 0, 300.0 + 700.0 * np.abs(cos), 0.0)
-                channels.append(Channel("RSSI1", 1.0, 0.0, start, STEP, np.rint(rssi).astype(np.uint16)))
-            sd = ScanData(
-                version=1, device_number=1, serial_number=int(self.serial) if self.serial.isdigit() else 0,
-                scan_frequency=round(self.rate_hz * 100), measurement_frequency=8640, channels16=tuple(channels),
-                time=DeviceTime(1970, 1, 1, 0, 0, 0, 0) if cfg.time else None,
-            )
-            frames.append(encode_frame(b"sSN LMDscandata " + encode_scandata(sd)))
-        return _Telegrams(frames)
+        sim = simulate_scan(self.cell, T_base_tool, rng, noise_mm=self.noise_mm if rng is not None else 0.0)
+        ranges = sim.scan.ranges_mm[sl]
+        dist = Channel("DIST1", 0.1, 0.0, start, STEP, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
+        channels = [dist]
+        if cfg.remission:
+            cos = np.nan_to_num(sim.cos_incidence[sl], nan=0.0)
+            rssi = np.where(ranges > 0, 300.0 + 700.0 * np.abs(cos), 0.0)
+            channels.append(Channel("RSSI1", 1.0, 0.0, start, STEP, np.rint(rssi).astype(np.uint16)))
+        sd = ScanData(
+            version=1, device_number=1, serial_number=int(self.serial) if self.serial.isdigit() else 0,
+            scan_frequency=round(self.rate_hz * 100), measurement_frequency=8640, channels16=tuple(channels),
+            time=DeviceTime(1970, 1, 1, 0, 0, 0, 0) if cfg.time else None,
+        )
+        return encode_frame(b"sSN LMDscandata " + encode_scandata(sd))
 
     # ------------------------------------------------------------------ faults
 
@@ -364,6 +473,16 @@ class FakeLMS4121R:
     def _control_loop(self) -> None:
         serve_control_port(self._control, self.control, self._stop, "fake-lms-control")
 
+    def status(self) -> dict:
+        traj = self._traj
+        with self._lock:
+            refused = dict(self.views_refused)
+        return {"scan_index": self.scan_index(), "telegrams_sent": self.telegrams_sent,
+                "connections": self.connections, "clients": len(self._sessions),
+                "views_refused": sum(refused.values()), "views_refused_by_reason": refused,
+                "views_cast": self.views_cast,
+                "trajectory": None if traj is None else traj.status()}
+
     def control(self, line: bytes | str | dict) -> dict:
         """Run one control command (a JSON object, see the module docstring); returns the reply."""
         try:
@@ -381,10 +500,11 @@ class FakeLMS4121R:
                 self.send_garbage(int(msg.get("bytes", 64)))
             elif cmd == "pose":
                 self.set_pose(np.array(msg["T_base_tool"], dtype=float).reshape(4, 4))
+            elif cmd in ("segment", "until", "trajectory"):
+                return {"ok": True, **self.trajectory_command(msg)}  # the robot's stream: kept short
             elif cmd != "status":
                 return {"ok": False, "error": f"unknown command {cmd!r}"}
-            return {"ok": True, "scan_index": self.scan_index(), "telegrams_sent": self.telegrams_sent,
-                    "connections": self.connections, "clients": len(self._sessions)}
+            return {"ok": True, **self.status()}
         except (ValueError, KeyError, TypeError) as e:
             return {"ok": False, "error": f"{type(e).__name__}: {e}"}
 
@@ -407,7 +527,7 @@ class _Session:
         self.closed = threading.Event()
         self._send_lock = threading.Lock()
         self._stream_thread: threading.Thread | None = None
-        self._polled: int | None = None  # scan index of a polled (sRA) reply being sent
+        self._polled: tuple | None = None  # (scan index, view xyz, moving) of a polled (sRA) reply being sent
 
     def start(self) -> None:
         _spawn(self._read_loop, "fake-lms-session")
@@ -459,7 +579,8 @@ class _Session:
                 if reply is not None:
                     self.send(reply)
                     if self._polled is not None:
-                        self.dev.log_sent([self._polled])
+                        k, xyz, moving = self._polled
+                        self.dev.log_sent([k], [(xyz, moving)])
         self.close()
 
     def _answer(self, dialect: str, payload: bytes) -> bytes | None:
@@ -515,8 +636,14 @@ class _Session:
         dev = self.dev
         if name == "LMDscandata":
             k = dev.scan_index()
-            self._polled = k
-            return dev.telegrams().frame(k, dev.scan_fields(k), kind=b"sRA")
+            known = dev._traj.latest_known_index(dev) if dev._traj is not None else k
+            v = dev.view(min(k, known), budget=False)  # a poll is one scan: made however late
+            if v is HOLD or v is REFUSED:
+                return Telegram.sfa(3)  # no view can be made for any recent time
+            tel, j, xyz, moving = v
+            k = min(k, known)
+            self._polled = (k, xyz, moving)
+            return tel.frame(j, dev.scan_fields(k), kind=b"sRA")
         values = {
             "SCdevicestate": lambda: b"\x01",
             "FirmwareVersion": lambda: encode_flexstring(dev.firmware),
@@ -551,14 +678,14 @@ class _Session:
                     return Telegram.sfa(4)
                 with dev._lock:
                     dev.output_range = r
-                    dev._telegrams = None
+                    dev._config_changed_locked()
             elif name == "LMDscandatacfg":
                 cfg = ScanDataConfig.decode(args)
                 if cfg.output_interval < 1:
                     return Telegram.sfa(4)
                 with dev._lock:
                     dev.scan_config = cfg
-                    dev._telegrams = None
+                    dev._config_changed_locked()
             else:
                 if len(args) == 0:
                     return Telegram.sfa(5)
@@ -608,14 +735,21 @@ class _Session:
                 continue
             if now_k - next_k >= max_batch:
                 next_k = now_k - max_batch + 1
-            tel = dev.telegrams()
             interval = max(1, dev.scan_config.output_interval)
-            parts, ks = [], []
-            for k in range(next_k, now_k + 1):
+            parts, ks, views = [], [], []
+            k = next_k
+            while k <= now_k:
                 if k % interval == 0:
-                    parts.append(tel.frame(k, dev.scan_fields(k), corrupt=dev._take_corrupt()))
-                    ks.append(k)
-            next_k = now_k + 1
+                    v = dev.view(k)
+                    if v is HOLD:
+                        break  # past the robot's horizon: this scan and later ones wait
+                    if v is not REFUSED:
+                        tel, j, xyz, moving = v
+                        parts.append(tel.frame(j, dev.scan_fields(k), corrupt=dev._take_corrupt()))
+                        ks.append(k)
+                        views.append((xyz, moving))
+                k += 1
+            next_k = k
             if parts and self.subscribed.is_set():
                 if dev.fragment or dev._garbage:
                     for p in parts:
@@ -623,21 +757,122 @@ class _Session:
                 else:
                     self.send(b"".join(parts))
                 if not self.closed.is_set():
-                    dev.log_sent(ks)
+                    dev.log_sent(ks, views)
                 dev.telegrams_sent += len(parts)
 
 
+HOLD = "hold"  # FakeLMS4121R.view: past the promised horizon, not yet
+REFUSED = "refused"  # FakeLMS4121R.view: the view cannot be made (counted)
+
+
+class _Trajectory:
+    """The arm's trajectory as a robot fake told it (drivers/sim/motion.py ScannerLink): the
+    segments in start order, the horizon ``known_until`` (s, CLOCK_MONOTONIC) up to which no
+    further change can come, and intervals the scanner knows it missed (``unknown``)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.segments: list[Segment] = []
+        self._starts: list[float] = []
+        self.known_until = -math.inf
+        self.unknown: list[tuple[float, float]] = []
+        self.source_changes = 0
+        self.conflicts = 0
+        self.messages = 0
+
+    def _put_locked(self, seg: Segment) -> None:
+        for i in range(len(self.segments) - 1, max(-1, len(self.segments) - 4), -1):
+            if self.segments[i].id == seg.id:
+                old = self.segments[i]
+                changed = old.profile.stop_at if old.profile else None
+                if seg.profile is not None and seg.profile.stop_at is not None and changed is None:
+                    if seg.profile.stop_at < self.known_until:
+                        # A stop taking effect before the promised horizon: views already made
+                        # for that span may be wrong; never serve the span again.
+                        self.conflicts += 1
+                        self.unknown.append((seg.profile.stop_at, self.known_until))
+                self.segments[i] = seg
+                return
+        if seg.t_start < self.known_until:
+            self.conflicts += 1
+            self.unknown.append((seg.t_start, self.known_until))
+        if self.segments and seg.t_start < self._starts[-1]:
+            # Out of order (a robot fake restarted with an older clock reading): start afresh.
+            self.segments.clear()
+            self._starts.clear()
+        self.segments.append(seg)
+        self._starts.append(seg.t_start)
+        if len(self.segments) > 512:
+            del self.segments[:256]
+            del self._starts[:256]
+
+    def apply(self, msg: dict) -> dict:
+        cmd = msg["cmd"]
+        with self._lock:
+            self.messages += 1
+            if cmd == "until":
+                self.known_until = max(self.known_until, float(msg["t"]))
+            else:
+                seg = Segment.from_dict(msg["segment"])
+                if cmd == "trajectory":
+                    # A (re)connection: what came between the last horizon and this segment's
+                    # start was missed.
+                    if seg.t_start > self.known_until and math.isfinite(self.known_until):
+                        self.unknown.append((self.known_until, seg.t_start))
+                    if not any(s.id == seg.id for s in self.segments[-4:]):
+                        self.source_changes += 1
+                    if self.segments and seg.t_start < self._starts[-1] and not any(
+                            s.id == seg.id for s in self.segments[-4:]):
+                        self.segments.clear()
+                        self._starts.clear()
+                    # Before this segment's start nothing is known on a first connection.
+                    if not self.segments:
+                        self.unknown.append((-math.inf, seg.t_start))
+                        self.known_until = max(self.known_until, seg.t_start)
+                self._put_locked(seg)
+                if cmd == "trajectory" and msg.get("until") is not None:
+                    self.known_until = max(self.known_until, float(msg["until"]))
+                if len(self.unknown) > 256:
+                    del self.unknown[:128]
+            return {"known_until": self.known_until}
+
+    def view_at(self, t: float):
+        """(pose (4, 4), moving) at t (s, CLOCK_MONOTONIC); HOLD past the horizon; None unknown."""
+        with self._lock:
+            if t > self.known_until:
+                return HOLD
+            for a, b in self.unknown[-16:]:
+                if a <= t < b:
+                    return None
+            i = bisect_right(self._starts, t) - 1
+            if i < 0:
+                return None
+            seg = self.segments[i]
+        T, _ = seg.pose_at(t)
+        return T, seg.moving_at(t)
+
+    def latest_known_index(self, dev: "FakeLMS4121R") -> int:
+        return math.floor((self.known_until - dev.t0) * dev.rate_hz)
+
+    def status(self) -> dict:
+        with self._lock:
+            return {"segments": len(self.segments), "known_until": self.known_until,
+                    "unknown_intervals": len(self.unknown), "conflicts": self.conflicts,
+                    "source_changes": self.source_changes, "messages": self.messages}
+
+
 class _SendLog:
-    """JSON lines of (scan counter, device stamp us, measured_s, sent_s), one per telegram sent;
-    flushed after every batch so a reader of the file sees what was sent so far."""
+    """JSON lines of (scan counter, device stamp us, measured_s, sent_s, view xyz, moving), one
+    per telegram sent; flushed after every batch so a reader of the file sees what was sent so far."""
 
     def __init__(self, path: str):
         self._fh = open(path, "a", encoding="utf-8")
         self._lock = threading.Lock()
 
-    def write(self, rows: list[tuple[int, int, float, float]]) -> None:
+    def write(self, rows: list[tuple]) -> None:
         text = "".join(json.dumps({"scan_counter": c, "time_since_startup_us": us, "measured_s": round(m, 6),
-                                   "sent_s": round(t, 6)}) + "\n" for c, us, m, t in rows)
+                                   "sent_s": round(t, 6), "view_xyz_mm": [round(float(x), 3) for x in xyz],
+                                   "moving": bool(mv)}) + "\n" for c, us, m, t, xyz, mv in rows)
         with self._lock:
             if not self._fh.closed:
                 self._fh.write(text)

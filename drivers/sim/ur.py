@@ -42,7 +42,7 @@ Run it as a process: ``python -m drivers.sim.ur --host 127.0.0.20`` prints ``ur 
 dashboard H:29999 script H:30003 control H:P`` and then ``ready``; stops on SIGTERM/SIGINT.
 :class:`FakeURProcess` does that for tests (ur_rtde clients need the fake in another process).
 Options: ``--version``, ``--tcp-offset x,y,z,rx,ry,rz`` (m, rad), ``--scanner-control H:P``,
-``--noise-mm``, ``--noise-deg``.
+``--motion-log FILE``, ``--noise-mm``, ``--noise-deg``.
 """
 
 from __future__ import annotations
@@ -284,12 +284,14 @@ class FakeUR:
     ``version``: "MAJOR.MINOR.BUGFIX[.BUILD]". ``T_home``: (4, 4) initial flange pose, base frame,
     mm (default: the simulated cell's home, as the scanner fake). ``T_flange_tcp``: (4, 4) mm,
     the controller's TCP offset. ``scanner_control``: (host, port) of the scanner fake's control
-    port to push poses to."""
+    port to tell the arm's trajectory (drivers/sim/motion.py ScannerLink). ``motion_log``: path
+    of the segment log (drivers/sim/motion.py MotionLog)."""
 
     def __init__(self, host: str = "127.0.0.1", *, rtde_port: int = RTDE_PORT, dashboard_port: int = DASHBOARD_PORT,
                  script_port: int = SCRIPT_PORT, control_port: int | None = 0, version: str = "5.11.0",
                  T_home=None, T_flange_tcp=None, settings: MotionSettings | None = None,
-                 scanner_control: tuple[str, int] | None = None, serial: str = "20195500123", seed: int = 0):
+                 scanner_control: tuple[str, int] | None = None, serial: str = "20195500123", seed: int = 0,
+                 motion_log: str | None = None):
         self.host = host
         self._ports = {"rtde": int(rtde_port), "dashboard": int(dashboard_port), "script": int(script_port)}
         self._control_port = control_port
@@ -301,7 +303,7 @@ class FakeUR:
             T_home = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]
         settings = MotionSettings() if settings is None else settings
         self._link = None if scanner_control is None else ScannerLink(*scanner_control)
-        self.motion = SimMotion(T_home, settings, on_settled=self._on_settled, seed=seed)
+        self.motion = SimMotion(T_home, settings, seed=seed, link=self._link, motion_log=motion_log)
         self._base_settings = settings
         self.T_flange_tcp = np.eye(4) if T_flange_tcp is None else np.array(T_flange_tcp, dtype=float)
         self._lock = threading.RLock()
@@ -387,6 +389,7 @@ class FakeUR:
             self._control.close()
         if self._link is not None:
             self._link.close()
+        self.motion.close()
 
     def __enter__(self):
         return self.start()
@@ -466,17 +469,11 @@ class FakeUR:
     def _tick_loop(self) -> None:
         while not self._stop.wait(0.002):
             try:
-                moving = self.motion.moving()
                 with self._lock:
                     self._script_step()
-                if moving and self._link is not None:
-                    self._link.push(self.motion.pose())
+                self.motion.heartbeat()  # the horizon promised to the scanner fake
             except Exception as e:  # noqa: BLE001 - keep the controller alive whatever one step does
                 print(f"fake ur: tick error {type(e).__name__}: {e}", file=sys.stderr)
-
-    def _on_settled(self, T: np.ndarray) -> None:
-        if self._link is not None:
-            self._link.push(T, force=True)
 
     def _script_step(self) -> None:
         """One cycle of rtde_control.script's control loop (under the lock)."""
@@ -1102,7 +1099,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-port", type=int, default=0,
                    help="JSON fault-control port (default 0 = any free port; -1 = none)")
     p.add_argument("--scanner-control", type=_host_port, default=None, metavar="HOST:PORT",
-                   help="push every pose to the scanner fake's control port")
+                   help="tell the scanner fake's control port the arm's trajectory")
+    p.add_argument("--motion-log", metavar="FILE", default=None,
+                   help="append one JSON line per motion segment as it ends: start_s / end_s (host wall clock), "
+                        "start_mono / end_mono, T_start / T_end (flange, base frame, mm)")
     p.add_argument("--version", default="5.11.0", help="controller version to report (default 5.11.0)")
     p.add_argument("--tcp-offset", type=_ur_pose, default=None, metavar="X,Y,Z,RX,RY,RZ",
                    help="the controller's TCP relative to the flange, m and rotation vector (default 0)")
@@ -1115,7 +1115,7 @@ def serve(a, out=sys.stdout) -> int:
     """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
     tcp = None if a.tcp_offset is None else T_from_ur_pose(a.tcp_offset)
     fake = FakeUR(a.host, control_port=None if a.control_port < 0 else a.control_port, version=a.version,
-                  T_flange_tcp=tcp, scanner_control=a.scanner_control, seed=a.seed,
+                  T_flange_tcp=tcp, scanner_control=a.scanner_control, seed=a.seed, motion_log=a.motion_log,
                   settings=MotionSettings(pose_noise_mm=a.noise_mm, pose_noise_deg=a.noise_deg))
 
     def line(f) -> str:

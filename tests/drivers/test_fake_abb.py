@@ -581,9 +581,12 @@ def test_scanner_fake_sees_the_settled_pose(make_fake, T_home):
         target = offset(T_home, -30.0, 20.0, 10.0)
         seq = command_move(c, target, 300.0)
         wait_for(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, 5.0, "cc_done")
-        # "settled" implies the scanner already has the final pose (pushed and acknowledged).
-        assert translation_error_mm(scanner._pose, target) < 0.01  # mm
-        assert fake._scanner.pushes >= 2  # poses during the move and the final one
+        # "settled": the scanner fake, told the move's segment before it began, casts scans
+        # measured now from the target (once the robot's horizon has passed now).
+        now = time.monotonic()
+        wait_for(lambda: scanner.pose_at(now) is not None, 5.0, "the scanner's horizon")
+        assert translation_error_mm(scanner.pose_at(now), target) < 0.01  # mm
+        assert fake._scanner.acknowledged >= 2  # the initial trajectory and the move's segment
 
 
 def test_motors_off_stops_the_program(fake, client):

@@ -307,3 +307,101 @@ def test_send_log_records_when_each_scan_was_measured_and_sent(tmp_path):
         r = by_stamp[sd.time_since_startup_us]
         d_us = (sd.time_since_startup_us - got[0].time_since_startup_us) % (1 << 32)
         assert abs((r["measured_s"] - first["measured_s"]) - d_us * 1e-6) < 2e-6
+
+
+# ---------------------------------------------------------------------- views that follow the arm's trajectory
+
+
+def _measured_mono(fake, sd) -> float:
+    """The host monotonic time (s) at which the fake measured scan ``sd`` (from its device stamp)."""
+    d_us = (sd.time_since_startup_us - fake.clock_start_us) % (1 << 32)
+    k = round(d_us * fake.rate_hz / 1e6)
+    return fake.t0 + k / fake.rate_hz
+
+
+def test_a_scan_sent_while_the_arm_moves_shows_the_pose_at_its_measuring_time(tmp_path):
+    from drivers.sim.motion import MotionSettings, ScannerLink, SimMotion
+
+    T0 = _default_pose()
+    T1 = T0.copy()
+    T1[:3, 3] += [0.0, 0.0, 120.0]  # 120 mm along base z: the corner's ranges change along the way
+    send_log, motion_log = tmp_path / "send.jsonl", tmp_path / "motion.jsonl"
+    # a generous budget: on a loaded host the assertion is about which pose a view shows, not speed
+    with FakeLMS4121R(port=0, control_port=0, rate_hz=200.0, send_log=str(send_log), view_budget_s=2.0,
+                      hold_limit_s=5.0) as fake:
+        link = ScannerLink(*fake.control_address)
+        arm = SimMotion(T0, MotionSettings(max_speed_mm_s=150, accel_mm_s2=600), link=link, motion_log=str(motion_log))
+        c = RawClient(fake.address)
+        try:
+            arm.heartbeat()
+            assert link.wait_idle(10.0)
+            c.ask("sEN", "LMDscandata", b"\x01")
+            arm.start_move(T1, 150)
+            t_end = arm._seg.end_time()
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline and (time.monotonic() < t_end + 0.3 or not c.scans
+                                                     or _measured_mono(fake, c.scans[-1]) < t_end + 0.1):
+                arm.heartbeat()
+                c.pump(0.005)
+            c.ask("sEN", "LMDscandata", b"\x00")
+        finally:
+            c.close()
+            arm.close()
+            link.close()
+        status = fake.status()
+    seg = arm._seg
+    cell = paper_cell()
+    moving = [sd for sd in c.scans if seg.moving_at(_measured_mono(fake, sd))]
+    assert len(moving) >= 20, (len(moving), status)  # ~0.95 s of motion at 200 Hz, some may be refused
+    rest_view = simulate_scan(cell, T0, None).scan.ranges_mm
+    differs = 0
+    for sd in c.scans:
+        T_true = seg.pose_at(_measured_mono(fake, sd))[0]
+        want = simulate_scan(cell, T_true, None).scan.ranges_mm
+        assert np.max(np.abs(sd.ranges_mm() - want)) <= 0.05 + 1e-9  # mm: the DIST1 quantum, exactly that pose
+        differs += np.max(np.abs(sd.ranges_mm() - rest_view)) > 5.0
+    assert differs >= 20  # the views really changed with the pose (the test could fail)
+    # the send log and the motion log agree with what the client saw
+    rows = {r["time_since_startup_us"]: r for r in map(json.loads, send_log.read_text().splitlines())}
+    seg_row = [r for r in map(json.loads, motion_log.read_text().splitlines()) if r["id"] == seg.id][-1]
+    for sd in c.scans:
+        r = rows[sd.time_since_startup_us]
+        t = _measured_mono(fake, sd)
+        assert np.allclose(r["view_xyz_mm"], seg.pose_at(t)[0][:3, 3], atol=1e-3)
+        assert r["moving"] == seg.moving_at(t)
+        # on the wall clock, moving exactly between the logged start and end (1 us rounding)
+        inside = seg_row["start_s"] + 1e-6 < r["measured_s"] < seg_row["end_s"] - 1e-6
+        outside = r["measured_s"] < seg_row["start_s"] - 1e-6 or r["measured_s"] > seg_row["end_s"] + 1e-6
+        assert (inside and r["moving"]) or (outside and not r["moving"]) or not (inside or outside)
+    assert np.allclose(seg_row["T_end"], T1, atol=1e-6)
+
+
+def test_a_view_that_cannot_be_made_is_refused_and_counted():
+    from drivers.sim.motion import Profile, Segment
+
+    T0 = _default_pose()
+    T1 = T0.copy()
+    T1[:3, 3] += [0.0, 0.0, 100.0]
+    with FakeLMS4121R(port=0, rate_hz=200.0, view_budget_s=0.0, hold_limit_s=0.2) as fake:
+        now = time.monotonic()
+        rest = Segment(0, T0, T0, None, t_start=now - 1.0)
+        assert fake.control({"cmd": "trajectory", "segment": rest.to_dict(), "until": now + 0.3})["ok"]
+        move = Segment(1, T0, T1, Profile(now + 0.3, 0.5, 2.0))  # moving from 0.3 s on
+        assert fake.control({"cmd": "segment", "segment": move.to_dict()})["ok"]
+        assert fake.control({"cmd": "until", "t": now + 1.0})["ok"]  # then no word for ever
+        c = RawClient(fake.address)
+        try:
+            c.ask("sEN", "LMDscandata", b"\x01")
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and (fake.views_refused["no_trajectory"] < 10
+                                                     or time.monotonic() < now + 1.5):
+                c.pump(0.05)
+        finally:
+            c.close()
+        st = fake.status()
+    got = [_measured_mono(fake, sd) for sd in c.scans]
+    assert got and max(got) <= now + 0.3 + 1e-6  # only rest views, none moving, none past the horizon
+    assert st["views_refused_by_reason"]["late"] >= 50  # 0.7 s of motion at 200 Hz, no budget
+    assert st["views_refused_by_reason"]["no_trajectory"] >= 10  # past the horizon, held too long
+    assert st["views_refused"] == sum(st["views_refused_by_reason"].values())
+    assert st["trajectory"]["segments"] == 2

@@ -1,13 +1,15 @@
 """The simulated arm both controller fakes move (drivers/sim/motion.py), on a fake clock."""
 
+import json
 import math
+import time
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from cellcal.geometry import make_T, rotation_error_deg
-from drivers.sim.motion import MotionSettings, ScannerLink, SimMotion
+from drivers.sim.motion import MotionSettings, ScannerLink, Segment, SimMotion
 from drivers.sim.scanner import FakeLMS4121R
 
 
@@ -92,13 +94,114 @@ def test_reported_pose_noise_is_off_by_default_and_on_when_set():
     assert 0 < d < 5 * 0.5 * math.sqrt(3)  # mm
 
 
-def test_scanner_link_moves_the_fake_scanners_pose_and_survives_a_missing_scanner():
+class LinkRecorder:
+    """Stands in for ScannerLink: records what the arm tells the scanner, in order."""
+
+    lead_s = 0.05
+    heartbeat_s = 0.01
+
+    def __init__(self):
+        self.msgs = []
+
+    def attach(self, seg):
+        self.msgs.append(("trajectory", seg.to_dict()))
+
+    def segment(self, seg):
+        self.msgs.append(("segment", seg.to_dict()))
+
+    def until(self, t):
+        self.msgs.append(("until", t))
+
+
+def test_segment_round_trip_evaluates_the_same_law_bit_for_bit():
+    """The scanner fake rebuilds each segment from its JSON and evaluates the same code: the
+    poses must be identical, not just close (its rest-view cache is keyed by the exact pose)."""
+    arm, clock, _ = _arm(max_speed_mm_s=300, accel_mm_s2=900)
+    duration = arm.start_move(T_B, 300)
+    clock.t = 0.4 * duration
+    arm.stop()
+    seg = Segment.from_dict(json.loads(json.dumps(arm.segment())))
+    for t in np.linspace(-0.5, 2 * duration, 57):
+        assert np.array_equal(seg.pose_at(t)[0], arm.pose(t))
+    assert seg.moving_at(0.2 * duration) and not seg.moving_at(2 * duration)
+
+
+def test_a_command_takes_effect_at_the_promised_horizon_and_is_told_before_it():
+    clock = Clock()
+    link = LinkRecorder()
+    arm = SimMotion(T_A, MotionSettings(), clock=clock, link=link)
+    arm.heartbeat()  # promises "no change before 0.05 s"
+    assert link.msgs[-1] == ("until", pytest.approx(0.05))
+    clock.t = 0.005
+    arm.heartbeat()  # less than heartbeat_s later: no new promise
+    assert len(link.msgs) == 2
+    arm.start_move(T_B, 500)
+    kind, seg = link.msgs[-1]
+    assert kind == "segment" and seg["t_start"] == pytest.approx(0.05)  # not 0.005: the promise holds
+    assert np.array_equal(arm.pose(0.049), T_A) and arm.moving()  # still at rest, already "moving"
+    clock.t = 0.3
+    arm.heartbeat()
+    assert link.msgs[-1] == ("until", pytest.approx(0.35))
+    arm.stop()  # the stop, too, waits for the horizon and is told as a changed segment
+    kind, seg = link.msgs[-1]
+    assert kind == "segment" and seg["profile"]["stop_at"] == pytest.approx(0.35)
+    # every segment start / stop is at or after every horizon told before it
+    horizon = -math.inf
+    for kind, m in link.msgs:
+        if kind == "until":
+            horizon = max(horizon, m)
+        elif kind == "segment":
+            assert m["t_start"] >= horizon - 1e-12 or m["profile"]["stop_at"] >= horizon - 1e-12
+
+
+def test_motion_log_records_each_segment_with_its_times_and_poses(tmp_path):
+    path = tmp_path / "motion.jsonl"
+    clock = Clock()
+    arm = SimMotion(T_A, MotionSettings(), clock=clock, motion_log=str(path))
+    d1 = arm.start_move(T_B, 500)
+    clock.t = d1 / 2
+    d2 = arm.start_move(T_A, 500)  # replaces the first from where it is
+    clock.t = d1 / 2 + d2 + 0.1
+    assert not arm.moving()
+    arm.close()
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    assert [r.get("replaced", False) for r in rows] == [True, False]
+    assert rows[0]["start_mono"] == 0.0 and rows[0]["end_mono"] == pytest.approx(d1 / 2, abs=1e-6)
+    assert rows[1]["start_mono"] == pytest.approx(d1 / 2, abs=1e-6)
+    assert rows[1]["end_mono"] == pytest.approx(d1 / 2 + d2, abs=1e-6)
+    assert np.allclose(rows[0]["T_end"], rows[1]["T_start"], atol=1e-6)  # continuous
+    assert np.allclose(rows[1]["T_end"], T_A, atol=1e-6)
+    # wall and monotonic differ by one offset
+    offs = [r["start_s"] - r["start_mono"] for r in rows] + [r["end_s"] - r["end_mono"] for r in rows]
+    assert max(offs) - min(offs) < 1e-5
+
+
+def test_scanner_link_tells_the_fake_scanner_the_trajectory_and_survives_a_missing_scanner():
     with FakeLMS4121R(port=0, control_port=0) as fake:
         link = ScannerLink(*fake.control_address)
-        assert link.push(T_B, force=True)
-        assert np.array_equal(fake._pose, T_B)
-        assert not link.push(T_A)  # inside min_interval_s: rate-limited, not sent
+        arm = SimMotion(T_A, MotionSettings(max_speed_mm_s=200, accel_mm_s2=800), link=link)
+        arm.heartbeat()
+        assert link.wait_idle(10.0)  # connected: the scanner knows the arm from now on
+        arm.start_move(T_B, 200)
+        t_end = arm._seg.end_time()
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < min(deadline, t_end + 0.2):
+            arm.heartbeat()
+            time.sleep(0.005)
+        arm.heartbeat()
+        assert link.wait_idle(10.0)
+        # the scanner evaluates the arm's own law: the same pose at any time it knows
+        for t in np.linspace(arm._seg.t_start - 0.04, t_end + 0.1, 23):
+            assert np.array_equal(fake.pose_at(t), arm.pose(t))
+        assert fake.pose_at(time.monotonic() + 5.0) is None  # past the horizon: not known yet
+        assert link.failures == 0 and link.refused == 0 and link.acknowledged >= 2
         addr = fake.control_address
         link.close()
-    dead = ScannerLink(*addr, timeout_s=0.5)
-    assert not dead.push(T_A, force=True) and dead.failures == 1  # no scanner: counted, no raise
+    dead = ScannerLink(*addr, timeout_s=0.5, retry_s=0.05)
+    arm = SimMotion(T_A, MotionSettings(), link=dead)
+    arm.start_move(T_B, 500)  # the arm moves without its scanner: counted, no raise
+    deadline = time.monotonic() + 10.0
+    while dead.failures == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert dead.failures >= 1 and arm.moving()
+    dead.close()

@@ -1,5 +1,12 @@
 """drivers.ur.robot.UrRobot against the UR fake (drivers/sim/ur.py) running as a subprocess on
-its own loopback address from 127.0.0.35-49 (44 and 45 here) (fixed ports). Fake noise is zero throughout."""
+a loopback address of its own (the UR ports are fixed): each fake reserves one with
+api.simcell.reserve_ur_host, so concurrent runs, xdist workers and simulated cells never meet
+another's fake. Fake noise is zero throughout.
+
+Nothing here races the host's clock: faults are injected when the fake reports the arm moving
+(not after a timer), waits poll a condition up to a bound with a wide margin (a loaded 2-core
+machine can take seconds to spawn the ur_rtde child), and intervals are read on the fake's own
+controller clock."""
 
 import math
 import multiprocessing
@@ -7,12 +14,14 @@ import socket
 import struct
 import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
 
 pytest.importorskip("rtde_control")
 
+from api.simcell import reserve_ur_host
 from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
 from drivers.errors import (
     DeviceStateError,
@@ -24,12 +33,63 @@ from drivers.errors import (
 )
 from drivers.limits import MotionLimits
 from drivers.sim.ur import FakeURProcess
-from drivers.ur.robot import UrRobot, read_controller_version
+from drivers.ur.robot import IN_USE_RETRY_S, UrRobot, read_controller_version
 
 # Two shared cores run several test files at once and the fake is Python: a 0.1 s scheduling gap
 # is possible, so tests not about staleness allow 0.3 s (still well inside the 1 s link-loss bound).
 STALE_S = 0.3
+# Bounds (s) on connect() and on every wait: a test fails past them and never sleeps for them.
+CONNECT_S = 60.0
+WAIT_S = 30.0
 BOX = MotionLimits(np.array([500.0, 300.0, 200.0]), np.array([2000.0, 1500.0, 1200.0]), speed_cap_mm_s=400.0)
+
+
+@contextmanager
+def reserved_host():
+    """A loopback address whose UR ports are free, reserved (flock) until the block ends."""
+    host, lock = reserve_ur_host(20, 99)
+    try:
+        yield host
+    finally:
+        lock.close()
+
+
+@contextmanager
+def ur_fake(*args: str):
+    """The UR fake as a process on a reserved address; ``args``: its extra options."""
+    with reserved_host() as host, FakeURProcess(host, *args, start_timeout_s=WAIT_S) as f:
+        yield f
+
+
+class When(threading.Thread):
+    """Runs ``action()`` as soon as ``pred()`` holds (polled every 5 ms, at most WAIT_S);
+    :meth:`check` joins and re-raises what went wrong in the thread."""
+
+    def __init__(self, pred, action, what: str):
+        super().__init__(daemon=True)
+        self.pred, self.action, self.what, self.error = pred, action, what, None
+        self.start()
+
+    def run(self):
+        try:
+            deadline = time.monotonic() + WAIT_S
+            while not self.pred():
+                if time.monotonic() > deadline:
+                    raise AssertionError(f"{self.what}: not within {WAIT_S} s")
+                time.sleep(0.005)
+            self.action()
+        except BaseException as e:  # noqa: BLE001 - handed to the test thread by check()
+            self.error = e
+
+    def check(self):
+        self.join(WAIT_S + 10.0)
+        assert not self.is_alive(), f"{self.what}: the action did not finish"
+        if self.error is not None:
+            raise self.error
+
+
+def moving(f) -> bool:
+    return f.status()["moving"]
 
 
 def wait_for(pred, timeout_s, what):
@@ -51,14 +111,13 @@ def fake_pose(f):
 
 @pytest.fixture(scope="module")
 def fake():
-    f = FakeURProcess("127.0.0.35")
-    yield f
-    f.stop()
+    with ur_fake() as f:
+        yield f
 
 
 @pytest.fixture(scope="module")
 def robot(fake):
-    r = UrRobot(fake.host, BOX, accel_mm_s2=2500.0, stale_after_s=STALE_S)
+    r = UrRobot(fake.host, BOX, accel_mm_s2=2500.0, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
     r.connect()
     yield r
     r.close()
@@ -90,7 +149,7 @@ def test_ten_target_stop_and_go_lands_on_each_target(fake, robot):
     T0 = robot.pose().T_base_tool
     before = fake.status()["commands_received"]["movel"]
     for k, T in enumerate(_targets(T0, 10, np.random.default_rng(5))):
-        settled = robot.move_to(T, 300.0, timeout_s=5.0)
+        settled = robot.move_to(T, 300.0, timeout_s=WAIT_S)
         assert translation_error_mm(settled.T_base_tool, T) < 0.01, f"target {k}"  # mm
         assert rotation_error_deg(settled.T_base_tool, T) < 0.001, f"target {k}"  # deg
         T_true = fake_pose(fake)  # the fake's own arm agrees with what the driver reports
@@ -106,11 +165,17 @@ def test_pose_stream_shows_motion_during_a_move(fake, robot):
     robot.poses.clear()
     robot.start_stream()
     try:
-        robot.move_to(T1, 200.0, timeout_s=5.0)
-        time.sleep(0.05)
+        settled = robot.move_to(T1, 200.0, timeout_s=WAIT_S)
+
+        def caught_up():  # the stream runs on its own pipe: until it carried the settled sample
+            poses.extend(robot.poses.take().scans)
+            return poses and poses[-1].controller_stamp_s >= settled.controller_stamp_s
+
+        poses = []
+        wait_for(caught_up, WAIT_S, "the stream caught up with the settled pose")
     finally:
         robot.stop_stream()
-    poses = robot.poses.take().scans
+    poses += robot.poses.take().scans
     stamps = np.array([p.controller_stamp_s for p in poses])
     assert len(poses) > 50 and np.all(np.diff(stamps) > 0)  # s: only advancing samples are kept
     measured = np.array([p.measured_stamp_s for p in poses])  # RTDE time mapped onto the host clock
@@ -128,18 +193,17 @@ def test_pose_stream_shows_motion_during_a_move(fake, robot):
 def test_stop_mid_move_stops_the_arm_and_the_move_reports_it(fake, robot):
     T0 = robot.pose().T_base_tool
     T1 = T0.copy()
-    T1[0, 3] += 150.0  # mm: ~0.8 s at 200 mm/s
+    T1[0, 3] += 300.0  # mm: ~2 s at 150 mm/s
     before = fake.status()["commands_received"]["stopl"]
-    timer = threading.Timer(0.25, robot.stop)
-    timer.start()
+    stopper = When(lambda: moving(fake), robot.stop, "the arm moving")
     with pytest.raises(DeviceFault, match="short of its target"):
-        robot.move_to(T1, 200.0, timeout_s=5.0)
-    timer.join()
+        robot.move_to(T1, 150.0, timeout_s=WAIT_S)
+    stopper.check()
     st = fake.status()
     assert st["commands_received"]["stopl"] == before + 1 and not st["moving"]
     T_stop = np.array(st["pose"])
-    assert 1.0 < translation_error_mm(T_stop, T0) < 149.0  # mm: it stopped on the way
-    back = robot.move_to(T0, 300.0, timeout_s=5.0)  # still armed and usable
+    assert 1.0 < translation_error_mm(T_stop, T0) < 299.0  # mm: it stopped on the way
+    back = robot.move_to(T0, 300.0, timeout_s=WAIT_S)  # still armed and usable
     assert translation_error_mm(back.T_base_tool, T0) < 0.01
 
 
@@ -153,14 +217,12 @@ def test_unsafe_moves_are_refused_before_anything_is_sent(fake, robot):
     with pytest.raises(MotionRefused, match="exceeds the cap"):
         robot.move_to(T0, 1000.0, timeout_s=5.0)
     # Not armed: the program stopped from the dashboard (no fault, just no control script).
-    import socket
-
-    with socket.create_connection((fake.host, 29999), timeout=2.0) as s:
+    with socket.create_connection((fake.host, 29999), timeout=WAIT_S) as s:
         f = s.makefile("rb")
         f.readline()
         s.sendall(b"stop\n")
         assert f.readline().strip() == b"Stopped"
-    wait_for(lambda: not robot.state().armed, 2.0, "robot not armed")
+    wait_for(lambda: not robot.state().armed, WAIT_S, "robot not armed")
     with pytest.raises(MotionRefused, match="not armed"):
         robot.move_to(T0, 100.0, timeout_s=5.0)
     after = fake.status()
@@ -169,10 +231,12 @@ def test_unsafe_moves_are_refused_before_anything_is_sent(fake, robot):
 
 
 def test_scanner_link_receives_the_settled_flange_pose():
-    """--scanner-control: the fake pushes poses to a scanner fake's control port; a stand-in
-    JSON server here records them (and acks, as drivers/sim/scanner.py does)."""
+    """--scanner-control: the fake tells a scanner fake's control port the arm's trajectory; a
+    stand-in JSON server here records the segments (and acks, as drivers/sim/scanner.py does)."""
     import json
     import socket
+
+    from drivers.sim.motion import Segment
 
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
@@ -183,7 +247,9 @@ def test_scanner_link_receives_the_settled_flange_pose():
         conn, _ = srv.accept()
         with conn:
             for line in conn.makefile("rb"):
-                got.append(np.array(json.loads(line)["T_base_tool"]))
+                msg = json.loads(line)
+                if msg["cmd"] in ("segment", "trajectory"):
+                    got.append(Segment.from_dict(msg["segment"]).end_pose())
                 conn.sendall(b'{"ok": true}\n')
 
     th = threading.Thread(target=serve, daemon=True)
@@ -196,7 +262,12 @@ def test_scanner_link_receives_the_settled_flange_pose():
                 T1 = r.pose().T_base_tool.copy()
                 T1[:3, 3] += [30.0, 0.0, -20.0]
                 r.move_to(T1, 200.0, timeout_s=5.0)
-                assert len(got) >= 3  # pushes while moving, then the settled pose
+                # the initial trajectory, then the move's segment (sent by the link's own
+                # thread before the move began; polled with a generous deadline)
+                deadline = time.monotonic() + 10.0
+                while len(got) < 2 and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                assert len(got) >= 2
                 assert translation_error_mm(got[-1], T1) < 0.01  # mm
                 assert rotation_error_deg(got[-1], T1) < 0.001
             finally:
@@ -207,62 +278,70 @@ def test_scanner_link_receives_the_settled_flange_pose():
 
 @pytest.mark.parametrize("fault", ["down", "drop"])
 def test_link_loss_mid_move_raises_and_reconnect_works(fault):
-    host = {"down": "127.0.0.36", "drop": "127.0.0.37"}[fault]
-    with FakeURProcess(host) as f:
-        r = UrRobot(host, BOX, stale_after_s=STALE_S)
+    with ur_fake() as f:
+        host = f.host
+        r = UrRobot(host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
             T0 = r.pose().T_base_tool
             T1 = T0.copy()
             T1[1, 3] += 300.0  # mm: ~3 s at 100 mm/s
-            timer = threading.Timer(0.3, lambda: f.control(fault, seconds=0.5))
-            timer.start()
-            # The move's own deadline is 1.3 s: the link dies at 0.3 s, so a DriverTimeout would
-            # mean the loss went unnoticed for 1 s; it must surface as a lost link instead.
+            injector = When(lambda: moving(f), lambda: f.control(fault, seconds=0.5), "the arm moving")
+            # The link dies while the arm moves. Unnoticed, the move would end otherwise: landed
+            # (after a drop, if ur_rtde reconnected by itself), a DeviceFault for the stopped
+            # script (after a down) or a DriverTimeout at its deadline. It must be a lost link.
             with pytest.raises(DriverConnectionError):
-                r.move_to(T1, 100.0, timeout_s=1.3)
-            timer.join()
+                r.move_to(T1, 100.0, timeout_s=WAIT_S)
+            injector.check()
             assert not r.state().connected
             # the ur_rtde child is ended at once, so that its own thread cannot reconnect later
             wait_for(lambda: not [p for p in multiprocessing.active_children() if p.name == f"ur-rtde-{host}"],
-                     2.0, "the ur_rtde child ended after the link loss")
+                     WAIT_S, "the ur_rtde child ended after the link loss")
             with pytest.raises(DriverConnectionError):
                 r.pose()
-            wait_for(lambda: not f.status()["down"], 5.0, "fake back up")
-            wait_for(lambda: (r.connect() or True), 8.0, "reconnect")
+            wait_for(lambda: not f.status()["down"], WAIT_S, "fake back up")
+            wait_for(lambda: (r.connect() or True), CONNECT_S, "reconnect")
             assert r.state().armed
-            wait_for(lambda: not f.status()["moving"], 3.0, "arm stopped after the reboot")
+            wait_for(lambda: not f.status()["moving"], WAIT_S, "arm stopped after the reboot")
             p = r.pose()
             assert translation_error_mm(p.T_base_tool, fake_pose(f)) < 1e-6  # mm
-            back = r.move_to(T0, 300.0, timeout_s=5.0)
+            back = r.move_to(T0, 300.0, timeout_s=WAIT_S)
             assert translation_error_mm(back.T_base_tool, T0) < 0.01  # mm
         finally:
             r.close()
 
 
 def test_stale_pose_is_refused_not_returned():
-    with FakeURProcess("127.0.0.38") as f:
-        r = UrRobot(f.host, BOX, stale_after_s=0.2)
+    stall_s = 2.0  # below ur_rtde's own 2.5 s read deadline, so the link itself stays up
+    with ur_fake() as f:
+        r = UrRobot(f.host, BOX, stale_after_s=0.2, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
-            p0 = r.pose()
-            f.control("stall", seconds=0.8)
-            # Samples already in flight may still arrive; after stale_after_s none is fresh.
-            time.sleep(0.3)
-            with pytest.raises(DriverTimeout, match="has not advanced"):
-                r.pose()
-            # ur_rtde itself has not noticed yet (its deadline is 2.5 s); once the fake streams
+            r.pose()
+            t_stall = f.control("stall", seconds=stall_s)["timestamp"]  # s, the fake's clock
+            # Samples sent before the stall may still arrive (a loaded host delivers them late);
+            # each one returned is from before the stall, and then pose() refuses.
+            deadline = time.monotonic() + WAIT_S
+            while True:
+                try:
+                    p = r.pose()
+                except DriverTimeout as e:
+                    assert "has not advanced" in str(e)
+                    break
+                assert p.controller_stamp_s <= t_stall  # s: no pose made up during the stall
+                assert time.monotonic() < deadline, "pose() never refused during the stall"
+            # ur_rtde itself has not noticed (its deadline is 2.5 s); once the fake streams
             # again, poses are fresh again.
-            p = wait_for(lambda: r.pose(), 3.0, "fresh pose after the stall")
-            assert p.controller_stamp_s > p0.controller_stamp_s + 0.7  # s: from after the stall
+            p = wait_for(lambda: r.pose(), WAIT_S, "fresh pose after the stall")
+            assert p.controller_stamp_s >= t_stall + stall_s  # s: from after the stall
         finally:
             r.close()
 
 
 def test_tcp_offset_read_from_controller_and_flange_returned():
     # The controller's TCP: 100 mm along flange z, turned 30 deg about z (m, rotation vector).
-    with FakeURProcess("127.0.0.39", "--tcp-offset", f"0.01,0,0.1,0,0,{math.radians(30)}") as f:
-        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+    with ur_fake("--tcp-offset", f"0.01,0,0.1,0,0,{math.radians(30)}") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
             assert np.allclose(r.T_flange_tcp[:3, 3], [10.0, 0.0, 100.0], atol=1e-9)  # mm
@@ -271,14 +350,14 @@ def test_tcp_offset_read_from_controller_and_flange_returned():
             assert rotation_error_deg(T, fake_pose(f)) < 1e-6
             T1 = T.copy()
             T1[:3, 3] += [20.0, 10.0, -15.0]
-            settled = r.move_to(T1, 200.0, timeout_s=5.0)
+            settled = r.move_to(T1, 200.0, timeout_s=WAIT_S)
             assert translation_error_mm(settled.T_base_tool, T1) < 0.01  # mm
             assert translation_error_mm(fake_pose(f), T1) < 0.01  # the fake's flange went there
         finally:
             r.close()
         # Configured explicitly (the same TCP): identical flange poses.
         tcp = np.array(r.T_flange_tcp)
-        r2 = UrRobot(f.host, BOX, tcp_offset_T=tcp, stale_after_s=STALE_S)
+        r2 = UrRobot(f.host, BOX, tcp_offset_T=tcp, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r2.connect()
             assert translation_error_mm(r2.pose().T_base_tool, fake_pose(f)) < 1e-6
@@ -287,37 +366,36 @@ def test_tcp_offset_read_from_controller_and_flange_returned():
 
 
 def test_protective_stop_mid_move_is_a_device_fault():
-    with FakeURProcess("127.0.0.40") as f:
-        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+    with ur_fake() as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
             T1 = r.pose().T_base_tool.copy()
-            T1[2, 3] -= 200.0
-            timer = threading.Timer(0.3, lambda: f.control("protective_stop"))
-            timer.start()
+            T1[2, 3] -= 200.0  # mm: ~2 s at 100 mm/s
+            stop = When(lambda: moving(f), lambda: f.control("protective_stop"), "the arm moving")
             with pytest.raises(DeviceFault, match="protective stop"):
-                r.move_to(T1, 100.0, timeout_s=5.0)
-            timer.join()
+                r.move_to(T1, 100.0, timeout_s=WAIT_S)
+            stop.check()
             st = r.state()
             assert st.connected and not st.armed and st.fault == "protective stop"
             before = f.status()["motion_commands"]
             with pytest.raises(MotionRefused, match="not armed"):
-                r.move_to(T1, 100.0, timeout_s=5.0)
+                r.move_to(T1, 100.0, timeout_s=WAIT_S)
             assert f.status()["motion_commands"] == before
         finally:
             r.close()
 
 
 def test_target_the_controller_refuses_is_a_device_fault():
-    with FakeURProcess("127.0.0.48") as f:
-        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+    with ur_fake() as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
             T1 = r.pose().T_base_tool.copy()
             T1[0, 3] -= 50.0
             f.control("refuse_moves", on=True)
             with pytest.raises(DeviceFault, match="control script is not running"):
-                r.move_to(T1, 100.0, timeout_s=5.0)
+                r.move_to(T1, 100.0, timeout_s=WAIT_S)
             st = f.status()
             assert st["commands_received"]["movel"] == 1 and st["moves_started"] == 0
             assert not r.state().armed  # the script stopped, as after an unreachable target
@@ -328,16 +406,16 @@ def test_target_the_controller_refuses_is_a_device_fault():
 def test_polyscope_x_controller_reconnects_without_crashing():
     """Major >= 10: ur_rtde's own reconnect() segfaults (robots.md D.3); the driver never calls
     it and rebuilds its objects in a fresh child process, so this process survives."""
-    with FakeURProcess("127.0.0.41", "--version", "10.11.0") as f:
-        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+    with ur_fake("--version", "10.11.0") as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
             assert r.controller_version[:2] == (10, 11)
             r.pose()
             f.control("down", seconds=0.5)
-            wait_for(lambda: not r.state().connected, 3.0, "link loss noticed")
-            wait_for(lambda: not f.status()["down"], 5.0, "fake back up")
-            wait_for(lambda: (r.connect() or True), 8.0, "reconnect")
+            wait_for(lambda: not r.state().connected, WAIT_S, "link loss noticed")
+            wait_for(lambda: not f.status()["down"], WAIT_S, "fake back up")
+            wait_for(lambda: (r.connect() or True), CONNECT_S, "reconnect")
             assert translation_error_mm(r.pose().T_base_tool, fake_pose(f)) < 1e-6  # mm
             assert r.state().armed
         finally:
@@ -348,12 +426,14 @@ def test_connect_times_out_when_the_server_never_streams():
     """An RTDE server that answers the setup (V, v, O, S) but never sends data: ur_rtde's
     constructor then waits forever holding its GIL; the driver gives up after connect_timeout_s
     and kills the child that holds it."""
-    import socket
-    import struct
+    with reserved_host() as host:
+        _connect_times_out_when_the_server_never_streams(host)
 
+
+def _connect_times_out_when_the_server_never_streams(host):
     srv = socket.socket()
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    srv.bind(("127.0.0.46", 30004))
+    srv.bind((host, 30004))
     srv.listen(4)
     srv.settimeout(0.2)
     done = threading.Event()
@@ -394,13 +474,13 @@ def test_connect_times_out_when_the_server_never_streams():
     th = threading.Thread(target=serve, daemon=True)
     th.start()
     try:
-        r = UrRobot("127.0.0.46", BOX, connect_timeout_s=1.5)
+        # 1.5 s: the bound under test (on a loaded host the child may still be starting then;
+        # either way connect() gives up at its bound and the child is killed)
+        r = UrRobot(host, BOX, connect_timeout_s=1.5)
         with pytest.raises(DriverTimeout, match="did not connect within"):
             r.connect()
-        import multiprocessing
-
         # The child stuck in ur_rtde's constructor was killed, not leaked.
-        assert not [p for p in multiprocessing.active_children() if p.name == "ur-rtde-127.0.0.46"]
+        assert not [p for p in multiprocessing.active_children() if p.name == f"ur-rtde-{host}"]
         assert not r.state().connected
     finally:
         done.set()
@@ -409,34 +489,40 @@ def test_connect_times_out_when_the_server_never_streams():
 
 
 def test_connect_times_out_on_a_server_that_never_answers():
-    import socket
-
-    srv = socket.socket()
-    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    srv.bind(("127.0.0.42", 30004))
-    srv.listen(4)
-    try:
-        r = UrRobot("127.0.0.42", BOX, connect_timeout_s=1.0)
-        with pytest.raises(DriverTimeout):
+    with reserved_host() as host, socket.socket() as srv:
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        srv.bind((host, 30004))
+        srv.listen(4)  # the kernel accepts; nothing ever answers
+        r = UrRobot(host, BOX, connect_timeout_s=1.0)
+        with pytest.raises(DriverTimeout, match="no RTDE version reply within 1 s"):
             r.connect()
         r.close()
         assert not r.state().connected
-    finally:
-        srv.close()
+        assert not [p for p in multiprocessing.active_children() if p.name == f"ur-rtde-{host}"]
+
+
+def test_connect_to_a_controller_that_is_not_there_fails_at_once_naming_it():
+    """Nothing listens (a controller switched off): connection refused, whatever the bound."""
+    with reserved_host() as host:
+        r = UrRobot(host, BOX)  # the default bound, which is long enough for a busy cell PC
+        with pytest.raises(DriverConnectionError, match=f"UR {host}:30004: cannot reach the RTDE server"):
+            r.connect()
+        assert not r.state().connected
+        assert not [p for p in multiprocessing.active_children() if p.name == f"ur-rtde-{host}"]
 
 
 def test_arm_powers_on_restarts_the_script_and_leaves_protective_stops_to_the_operator():
-    with FakeURProcess("127.0.0.47") as f:
-        r = UrRobot(f.host, BOX, stale_after_s=STALE_S)
+    with ur_fake() as f:
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
             assert r.dashboard("power off").lower().startswith("powering off")
-            wait_for(lambda: not r.state().armed, 5, "not armed after power off")
+            wait_for(lambda: not r.state().armed, WAIT_S, "not armed after power off")
             st = r.arm()
             assert st.armed and st.mode == "RUNNING"
             assert f.status()["moves_started"] == 0  # arming moves nothing
             f.control("protective_stop")
-            wait_for(lambda: r.state().fault, 5, "protective stop reported")
+            wait_for(lambda: r.state().fault, WAIT_S, "protective stop reported")
             with pytest.raises(DeviceStateError, match="protective stop.*pendant"):
                 r.arm()
         finally:
@@ -446,7 +532,7 @@ def test_arm_powers_on_restarts_the_script_and_leaves_protective_stops_to_the_op
 def _hold_input_register(host: str, name: str = "input_int_register_0") -> socket.socket:
     """A raw RTDE connection that takes ``name`` in an input recipe (as a fieldbus adapter or a
     connection the controller has not torn down yet would hold it)."""
-    s = socket.create_connection((host, 30004), timeout=2.0)
+    s = socket.create_connection((host, 30004), timeout=WAIT_S)
     payload = name.encode()
     s.sendall(struct.pack(">HB", len(payload) + 3, ord("I")) + payload)
     head = s.recv(3)
@@ -456,28 +542,40 @@ def _hold_input_register(host: str, name: str = "input_int_register_0") -> socke
     return s
 
 
+def rtde_connections(f) -> int:
+    return f.status()["connections"]["rtde"]
+
+
 def test_connect_waits_for_input_registers_the_controller_is_still_freeing():
-    with FakeURProcess("127.0.0.44") as f:
+    with ur_fake() as f:
         held = _hold_input_register(f.host)
-        threading.Timer(0.6, held.close).start()  # s: freed while connect() is retrying
-        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=5.0)
+        n0 = rtde_connections(f)
+        # Freed once the control interface was refused and is retrying: connections are the
+        # version request, the receive interface, the refused control interface, a retry.
+        freer = When(lambda: rtde_connections(f) >= n0 + 4, held.close, "a retried control connection")
+        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
+            freer.check()
             assert r.state().connected and r.pose() is not None
+            assert "input_int_register_0" in f.status()["input_claims"]  # now the driver's
         finally:
             r.close()
+            held.close()
 
 
 def test_registers_held_for_good_fail_connect_with_the_controllers_reason():
-    with FakeURProcess("127.0.0.45") as f:
+    with ur_fake() as f:
         held = _hold_input_register(f.host)
-        # 6 s: a loaded machine can take 2-3 s just to start the ur_rtde child
-        r = UrRobot(f.host, BOX, connect_timeout_s=6.0)
+        r = UrRobot(f.host, BOX, connect_timeout_s=CONNECT_S)
         try:
-            t0 = time.monotonic()
+            n0 = rtde_connections(f)
+            # The controller's reason, after IN_USE_RETRY_S of retries: not a timeout at the bound.
             with pytest.raises(DriverConnectionError, match="already in use"):
                 r.connect()
-            assert time.monotonic() - t0 < 6.0 + 1.0  # s: within the connect bound (plus a kill)
+            retries = rtde_connections(f) - n0 - 3  # less the version, receive and first control
+            assert 1 <= retries <= IN_USE_RETRY_S / 0.1 + 1  # one try per 0.1 s of the window
+            assert not r.state().connected
         finally:
             r.close()
             held.close()
