@@ -69,6 +69,18 @@ ARRIVAL_TOL_MM = 0.5
 ARRIVAL_TOL_DEG = 0.05
 # A sample request the child does not answer within this is a dead link (s).
 REQUEST_TIMEOUT_S = 0.5
+# Bound on connect() (s). A connect is the raw version request, a process spawn that imports
+# ur_rtde, numpy and this package (0.3 s on an idle PC, 2-6 s on a loaded 2-core one), ur_rtde's
+# receive and control setup and the control script's upload and start (1-2 s on a real
+# controller): 5 s failed on a busy cell PC. An unreachable controller is still reported at
+# once (refused) or after VERSION_TIMEOUT_S (no answer): the version request comes first.
+CONNECT_TIMEOUT_S = 20.0
+# Bound on the raw RTDE version request that opens every connect (s).
+VERSION_TIMEOUT_S = 5.0
+# How long the child keeps retrying input registers the controller says are in use, from its
+# first refusal (s): a just-closed connection of ours is freed within this; a register a
+# fieldbus adapter holds is not, and then the controller's reason is reported.
+IN_USE_RETRY_S = 3.0
 
 
 def read_controller_version(host: str, timeout_s: float = 2.0, port: int = RTDE_PORT) -> tuple[int, int, int, int]:
@@ -143,22 +155,29 @@ def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control
     """The child: builds the ur_rtde objects, then answers ``(op, *args)`` requests on ``conn``
     with ``("ok", result)`` or ``("err", text)`` until the pipe closes.
 
-    ``in_use_until``: time.monotonic() (one clock for every process on the host) until which
-    to keep retrying while the controller says the input registers are in use. Right after the
-    previous connection was closed the controller may not have freed them yet; a register held
-    by a fieldbus adapter stays in use, and then the controller's reason is reported in time."""
+    While the controller says the input registers are in use, the child retries for
+    IN_USE_RETRY_S from the first refusal (right after the previous connection was closed the
+    controller may not have freed them yet), but not past ``in_use_until`` (time.monotonic(),
+    one clock for every process on the host: the parent's deadline less a margin), so that a
+    register held by a fieldbus adapter is reported with the controller's reason in time. The
+    window starts at the refusal, not at the spawn, so a slow child start does not eat it."""
     try:
         import rtde_control
         import rtde_receive
 
         r = rtde_receive.RTDEReceiveInterface(host, frequency_hz)
         c = None
-        give_up = in_use_until
+        give_up = None
         while with_control and c is None:
             try:
                 c = rtde_control.RTDEControlInterface(host, frequency_hz)
             except RuntimeError as e:
-                if "already in use" not in str(e) or time.monotonic() >= give_up:
+                if "already in use" not in str(e):
+                    raise
+                now = time.monotonic()
+                if give_up is None:
+                    give_up = min(now + IN_USE_RETRY_S, in_use_until)
+                if now >= give_up:
                     raise
                 time.sleep(0.1)
     except Exception as e:  # noqa: BLE001 - ur_rtde raises RuntimeError, logic_error...: report any as text
@@ -205,11 +224,13 @@ class UrRobot(Robot):
     pose whose controller timestamp has not advanced for this long is stale (pose() raises);
     0.5 s keeps a lost link inside the 1 s bound without failing a campaign over a scheduling
     pause of the cell PC (0.1 s did, on a loaded 2-core machine).
-    ``connect_timeout_s``: bound on connect(). ``accel_mm_s2``: moveL acceleration.
+    ``connect_timeout_s``: bound on connect(), s (see CONNECT_TIMEOUT_S). ``accel_mm_s2``:
+    moveL acceleration.
     """
 
     def __init__(self, host: str, limits, *, tcp_offset_T=None, frequency_hz: float = 500.0,
-                 stale_after_s: float = 0.5, connect_timeout_s: float = 5.0, accel_mm_s2: float = 1200.0,
+                 stale_after_s: float = 0.5, connect_timeout_s: float = CONNECT_TIMEOUT_S,
+                 accel_mm_s2: float = 1200.0,
                  stream_capacity: int = 4096):
         super().__init__(limits, stream_capacity)
         self.host = host
@@ -239,7 +260,7 @@ class UrRobot(Robot):
         timeout_s = self.connect_timeout_s if timeout_s is None else float(timeout_s)
         self.close()
         deadline = time.monotonic() + timeout_s
-        self.controller_version = read_controller_version(self.host, timeout_s=min(timeout_s, 2.0))
+        self.controller_version = read_controller_version(self.host, timeout_s=min(timeout_s, VERSION_TIMEOUT_S))
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
         s_parent, s_child = ctx.Pipe(duplex=False)
