@@ -5,6 +5,12 @@ from the settings, connected when first needed and again after a lost link.
 streaming) or raise DriverError saying what failed; ``status()`` reports both without raising,
 for /v1/devices and the readiness check. Drivers are built lazily so the service starts (and
 serves stored data) with the cell switched off.
+
+A scanner counts as connected only when it is: its driver's state is connected or streaming
+(not recovering a lost link), and, while streaming, a scan arrived within ``scanner_stall_s``
+(judged from the driver's ``scans_received`` across status readings, so a reading never takes
+scans from the runner). Its detail says the link state, scans received, dropped as unstamped
+(by reason), dropped by a full buffer, link drops and reconnects.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.errors import DriverError
+from drivers.errors import DriverConnectionError, DriverError
 from drivers.limits import MotionLimits
 
 __all__ = ["Devices", "DeviceStatus", "limits_from_settings"]
@@ -80,8 +86,11 @@ class Devices:
         self._lock = threading.RLock()
         self.last_error: dict[str, str] = {}
         self.status_ttl_s = 0.25
+        #: a streaming scanner whose scans_received has not grown for this long is shown stalled
+        self.scanner_stall_s = 1.0
         self._status = None
         self._status_lock = threading.Lock()
+        self._scan_count: tuple[object, int, float] | None = None  # (driver, scans_received, when it last grew)
 
     def robot(self):
         """The connected robot driver; connects (again) if needed. DriverError if it cannot."""
@@ -109,6 +118,8 @@ class Devices:
             if self._scanner is None:
                 self._scanner = self._scanner_factory(self.settings)
             try:
+                if self._scanner.state == getattr(ScannerState, "RECOVERING", None):
+                    raise DriverConnectionError("the scanner's link is being recovered by its driver")
                 if self._scanner.state == ScannerState.DISCONNECTED:
                     self._scanner.connect()
                 if self._scanner.state != ScannerState.STREAMING:
@@ -158,18 +169,60 @@ class Devices:
             return DeviceStatus(False)
         from drivers.base import ScannerState
 
+        address = f"{s.address}:{s.port}"
         try:
             sc = self.scanner() if connect else self._scanner
-            if sc is None:
-                return DeviceStatus(True, False, "sick-lms4000", f"{s.address}:{s.port}", error=self.last_error.get("scanner"))
-            info = sc.info() if sc.state != ScannerState.DISCONNECTED else None
-            detail = {"state": sc.state.value}
-            if info is not None:
-                detail.update(firmware=info.firmware, identity=info.identity, serial=info.serial)
-            return DeviceStatus(True, sc.state != ScannerState.DISCONNECTED, "sick-lms4000", f"{s.address}:{s.port}",
-                                detail=detail)
         except DriverError as e:
-            return DeviceStatus(True, False, "sick-lms4000", f"{s.address}:{s.port}", error=f"{type(e).__name__}: {e}")
+            sc, error = self._scanner, f"{type(e).__name__}: {e}"
+        else:
+            error = None
+        if sc is None:
+            return DeviceStatus(True, False, "sick-lms4000", address, error=error or self.last_error.get("scanner"))
+        state = sc.state
+        detail = {"state": state.value, **self._scanner_counts(sc)}
+        try:
+            if state != ScannerState.DISCONNECTED:
+                info = sc.info()
+                detail.update(firmware=info.firmware, identity=info.identity, serial=info.serial)
+        except DriverError as e:
+            error = error or f"{type(e).__name__}: {e}"
+        connected = state in (ScannerState.CONNECTED, ScannerState.STREAMING) and error is None
+        if state == getattr(ScannerState, "RECOVERING", None):
+            error = error or "the link is lost; the driver is connecting again"
+        elif state == ScannerState.STREAMING:
+            quiet = self._quiet_s(sc, detail.get("scans_received"))
+            detail["quiet_s"] = None if quiet is None else round(quiet, 3)
+            if quiet is not None and quiet > self.scanner_stall_s:
+                connected = False
+                error = error or f"no scan for {quiet:.1f} s while streaming (stalled)"
+        elif state == ScannerState.DISCONNECTED:
+            error = error or self.last_error.get("scanner")
+        return DeviceStatus(True, connected, "sick-lms4000", address, error=error, detail=detail)
+
+    @staticmethod
+    def _scanner_counts(sc) -> dict:
+        """The driver's monitoring figures that it has (received, unstamped, dropped, link drops)."""
+        out = {}
+        for key, attr in (("scans_received", "scans_received"), ("scans_unstamped", "scans_unstamped"),
+                          ("unstamped_reasons", "unstamped_reasons"), ("scans_dropped_buffer_full", "dropped_total"),
+                          ("link_drops", "link_drops"), ("reconnects", "reconnects")):
+            v = getattr(sc, attr, None)
+            if v is not None:
+                out[key] = dict(v) if isinstance(v, dict) else int(v)
+        return out
+
+    def _quiet_s(self, sc, received: int | None) -> float | None:
+        """Seconds since the scanner's ``scans_received`` last grew, as seen by status readings
+        (None: unknown, at the first reading or without the count)."""
+        if received is None:
+            return None
+        now = time.monotonic()
+        with self._status_lock:
+            last = self._scan_count
+            if last is None or last[0] is not sc or received != last[1]:
+                self._scan_count = (sc, received, now)
+                return None if last is None or last[0] is not sc else 0.0
+            return now - last[2]
 
     def close(self) -> None:
         with self._lock:

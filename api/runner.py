@@ -51,8 +51,8 @@ from cellcal.geometry import rotation_error_deg
 from cellcal.scan import Scan
 from drivers.errors import DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, MotionRefused
 
-__all__ = ["CampaignState", "EventLog", "RunOptions", "CampaignRunner", "RunnerBusy", "median_scan",
-           "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
+__all__ = ["CampaignState", "EventLog", "RunOptions", "CampaignRunner", "RunnerBusy", "ScannerLinkLost", "median_scan",
+           "device_after", "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
 
 log = logging.getLogger("cellcal.runner")
 
@@ -88,7 +88,7 @@ class RunnerBusy(RuntimeError):
     """Another campaign is running (one cell, one arm)."""
 
 
-class _ScannerLinkError(DriverConnectionError):
+class ScannerLinkLost(DriverConnectionError):
     """The scanner's link is lost: its driver said so, or it sent no usable scan in time."""
 
     device = "scanner"
@@ -96,13 +96,13 @@ class _ScannerLinkError(DriverConnectionError):
 
 def _next_scan(scanner, timeout_s: float):
     """scanner.next_scan; a scanner that sends nothing for timeout_s while it should stream, or
-    whose driver reports its link down, is a lost scanner link (_ScannerLinkError)."""
+    whose driver reports its link down, is a lost scanner link (ScannerLinkLost)."""
     try:
         return scanner.next_scan(timeout_s)
     except DriverTimeout as e:
-        raise _ScannerLinkError(f"the scanner sent no scan for {timeout_s:g} s while streaming: {e}") from e
+        raise ScannerLinkLost(f"the scanner sent no scan for {timeout_s:g} s while streaming: {e}") from e
     except DriverConnectionError as e:
-        raise _ScannerLinkError(f"the scanner link is lost: {e}") from e
+        raise ScannerLinkLost(f"the scanner link is lost: {e}") from e
 
 
 @dataclass(frozen=True)
@@ -494,7 +494,7 @@ class CampaignRunner:
                     left = deadline - time.monotonic()
                     s = scanner.next_scan(max(0.05, min(0.5, left)))
                 except DriverError as e:
-                    raise _ScannerLinkError(f"the scanner: {e}") from e
+                    raise ScannerLinkLost(f"the scanner: {e}") from e
                 if s.receive_stamp_s >= t_lost:
                     self.events.publish(job.campaign_id, "link_restored", target=i, device=device,
                                         outage_s=round(time.monotonic() - t0, 3))
@@ -529,7 +529,7 @@ class CampaignRunner:
                 except DriverTimeout:
                     pass
                 except DriverConnectionError as lost:
-                    raise _ScannerLinkError(f"the scanner link is lost: {lost}") from lost
+                    raise ScannerLinkLost(f"the scanner link is lost: {lost}") from lost
 
     def _take(self, job: _Job, writer: CampaignWriter, robot, scanner, i: int) -> None:
         o = job.options
@@ -557,7 +557,7 @@ class CampaignRunner:
             try:
                 scanner.latest()  # drop what was buffered during the move
             except DriverError as e:
-                raise _ScannerLinkError(f"the scanner link is lost: {e}") from e
+                raise ScannerLinkLost(f"the scanner link is lost: {e}") from e
             stamped = []
             # A scan measured before the settle time does not count: with none measured after it
             # for scan_timeout_s (a stream that stalled, or lags behind), the scanner link is lost.
@@ -565,7 +565,7 @@ class CampaignRunner:
             while len(stamped) < o.scans_per_pose:
                 left = fresh_by - time.monotonic()
                 if left <= 0:
-                    raise _ScannerLinkError(f"the scanner delivered no scan measured after the settle time "
+                    raise ScannerLinkLost(f"the scanner delivered no scan measured after the settle time "
                                             f"within {o.scan_timeout_s:g} s")
                 s = _next_scan(scanner, left)
                 if s.scan_stamp_s >= t_settle and device_after(s.time_since_startup_us, settle_us):

@@ -54,6 +54,7 @@ def cell(tmp_path):
 
         devices = Devices(settings, robot_factory=make_robot, scanner_factory=lambda s: Sick(*fake.address))
         app = create_app(settings, keyring=_keyring(), devices=devices)
+        app.state.test_fake = fake  # the tests below make the scanner fail
         with TestClient(app) as client:
             yield client, app, robots
 
@@ -81,6 +82,35 @@ def test_device_status_says_what_is_connected(cell):
     r = client.get("/v1/devices", params={"connect": "true"}, headers=H["read"]).json()
     assert r["robot"]["connected"] and r["robot"]["armed"]
     assert r["scanner"]["connected"] and r["scanner"]["detail"]["state"] == "streaming"
+
+
+def _wait_status(client, want, deadline_s: float) -> dict:
+    """Poll /v1/devices until want(scanner status) holds; the last status (fails after deadline_s)."""
+    t_end = time.monotonic() + deadline_s
+    while True:
+        sc = client.get("/v1/devices", headers=H["read"]).json()["scanner"]
+        if want(sc):
+            return sc
+        assert time.monotonic() < t_end, f"scanner status never became as wanted: {sc}"
+        time.sleep(0.05)
+
+
+def test_device_status_shows_a_stalled_scanner_as_not_connected_and_its_figures(cell):
+    client, app, _ = cell
+    sc = client.get("/v1/devices", params={"connect": "true"}, headers=H["read"]).json()["scanner"]
+    assert sc["connected"] and sc["error"] is None
+    d = sc["detail"]
+    for key in ("scans_received", "scans_unstamped", "link_drops", "reconnects", "scans_dropped_buffer_full"):
+        assert isinstance(d[key], int), key
+    got = _wait_status(client, lambda s: s["detail"]["scans_received"] > d["scans_received"], 30)
+    assert got["connected"]  # scans flow
+    fake = app.state.test_fake
+    fake.stall(60.0)
+    down = _wait_status(client, lambda s: not s["connected"], 30)
+    assert ("stalled" in down["error"]) or ("lost" in down["error"]), down
+    fake.stall(0.0)
+    back = _wait_status(client, lambda s: s["connected"] and s["detail"]["state"] == "streaming", 60)
+    assert back["error"] is None
 
 
 def test_plan_preview_then_run_then_calibrate_over_rest(cell):

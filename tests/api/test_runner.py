@@ -241,3 +241,178 @@ def test_a_pose_read_that_times_out_once_is_read_again(cell):
     assert runner.wait(60)
     assert robot.timeouts == 1 and store.campaign(cid).status == CampaignState.DONE
     assert store.campaign(cid).sample_count == 4
+
+
+def test_device_after_is_wrap_aware():
+    from api.runner import U32, device_after
+
+    assert device_after(100, 100) and device_after(101, 100) and not device_after(99, 100)
+    assert device_after(5, U32 - 10)  # just after the wrap is after a settle time just before it
+    assert not device_after(U32 - 10, 5)
+    assert not device_after(100 + (U32 >> 1), 100)  # half the range ahead counts as behind
+
+
+def test_samples_are_scanned_after_settling_by_the_fakes_own_log(tmp_path):
+    """Each stored sample's scans were measured (the fake's send log: its own schedule) after
+    the robot reported settled, and the sample carries their device stamps and the settle time
+    on the device clock."""
+    from api.runner import device_after
+
+    log_path = tmp_path / "send.jsonl"
+    targets = sample_tool_poses(CELL, 6, np.random.default_rng(3))
+    with FakeLMS4121R(port=0, noise_mm=2.0, variants=4, seed=5, send_log=str(log_path)) as fake:
+        sick = Sick(*fake.address)
+        sick.connect()
+        sick.start()
+        store = Store(tmp_path / "db.sqlite3")
+        try:
+            runner = CampaignRunner(store, Devices(ArmDouble(fake, targets[0]), sick))
+            cid = _campaign(store, tmp_path, targets, scans_per_pose=3)
+            runner.start(cid)
+            assert runner.wait(120)
+            rec = store.campaign(cid)
+        finally:
+            sick.close()
+            store.close()
+    assert rec.status == CampaignState.DONE
+    truth = {}
+    for line in log_path.read_text().splitlines():
+        row = json.loads(line)
+        truth[row["time_since_startup_us"]] = row["measured_s"]
+    for s in read_campaign(rec.directory).samples:
+        us, settle = s.extra["scan_device_us"], s.extra["settle_device_us"]
+        assert len(us) == len(s.extra["scan_counters"]) == 3
+        assert all(device_after(u, settle) for u in us)
+        assert all(truth[u] >= s.robot_stamp_s for u in us), "a scan measured before the robot settled was stored"
+
+
+def test_a_scan_before_the_settle_time_on_the_device_clock_is_not_used(cell):
+    """Scans whose host stamps are after the settle time but whose device stamps are not (a
+    clock map that moved) are not combined: the device clock has the last word."""
+    from api.runner import U32
+
+    fake, sick, store, targets, tmp = cell
+
+    class Late(Sick):
+        """The settle time 40 ms later on the device clock than the host stamps say."""
+
+        def device_time_at(self, wall_s):
+            return (super().device_time_at(wall_s) + 40_000) % U32
+
+    late = Late(*fake.address)
+    late.connect()
+    late.start()
+    try:
+        runner = CampaignRunner(store, Devices(ArmDouble(fake, targets[0]), late))
+        cid = _campaign(store, tmp, targets[:4], scans_per_pose=2, min_samples=4)
+        runner.start(cid)
+        assert runner.wait(120)
+        rec = store.campaign(cid)
+        assert rec.status == CampaignState.DONE
+        for s in read_campaign(rec.directory).samples:
+            ahead_us = [(u - s.extra["settle_device_us"]) % U32 for u in s.extra["scan_device_us"]]
+            # every scan at or after the shifted settle time; by the host stamp alone the first
+            # would be 0-2 ms after the true one, i.e. 38-40 ms before the shifted one
+            assert all(a < U32 >> 1 for a in ahead_us), ahead_us
+    finally:
+        late.close()
+
+
+class _FrozenView:
+    """The scanner fake's pose input, which can stop following the arm: the fake then keeps
+    serving the previous pose's view with fresh stamps (a starved simulator)."""
+
+    def __init__(self, fake):
+        self.fake = fake
+        self.frozen = False
+
+    def set_pose(self, T):
+        if not self.frozen:
+            self.fake.set_pose(T)
+
+
+def test_a_stale_view_is_rejected_before_it_can_move_the_result(cell):
+    fake, sick, store, targets, tmp = cell
+    view = _FrozenView(fake)
+    stale = 6  # target whose scans show target 5's view
+
+    class Starving(ArmDouble):
+        def _move_to(self, T, speed, timeout_s):
+            view.frozen = self.moves == stale  # this move takes target self.moves
+            return super()._move_to(T, speed, timeout_s)
+
+    robot = Starving(view, targets[0])
+    events = EventLog()
+    runner = CampaignRunner(store, Devices(robot, sick), events)
+    cid = _campaign(store, tmp, targets, scans_per_pose=3)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.DONE and rec.sample_count == len(targets) - 1
+    rejected = [json.loads(line) for line in (read_campaign(rec.directory).path / REJECTED_FILE).read_text().splitlines()]
+    assert [r["target_index"] for r in rejected] == [stale]
+    assert "does not agree with its pose" in rejected[0]["reason"]
+    c = rejected[0]["consistency"]
+    assert c["d_trans_mm"] > c["bound_mm"] or c["d_rot_deg"] > c["bound_deg"]
+    camp = read_campaign(rec.directory)
+    assert stale not in [s.extra["target_index"] for s in camp.samples]
+    res = solve(camp, method="joint")
+    assert rotation_error_deg(res.T_tool_lidar[:3, :3], CELL.T_tool_lidar[:3, :3]) < 0.05  # deg
+    assert translation_error_mm(res.T_tool_lidar, CELL.T_tool_lidar) < 0.5  # mm
+
+
+def _link_events(events, cid):
+    return [(e["type"], e["target"], e.get("device")) for e in events.since(0, cid)
+            if e["type"] in ("link_lost", "link_restored")]
+
+
+def test_a_scanner_that_stalls_and_comes_back_costs_one_retake(cell):
+    """A stream that stops for longer than scan_timeout_s (shorter than the driver's own stream
+    timeout) is a lost scanner link: link_lost, the target taken again once scans flow."""
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0], after_move=lambda n: fake.stall(2.0) if n == 4 else None)
+    events = EventLog()
+    runner = CampaignRunner(store, Devices(robot, sick), events)
+    cid = _campaign(store, tmp, targets[:7], scans_per_pose=2, scan_timeout_s=1.0, reconnect_s=20.0)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.DONE and rec.sample_count == 7, runner.job.error
+    ev = _link_events(events, cid)
+    assert ("link_lost", 3, "scanner") in ev and ev[ev.index(("link_lost", 3, "scanner")) + 1] == ("link_restored", 3, "scanner")
+    assert all(b[0] == "link_restored" for a, b in zip(ev[::2], ev[1::2])) and len(ev) % 2 == 0  # each loss came back
+    assert robot.moves >= 8  # target 3 was moved to again
+    assert [s.extra["target_index"] for s in read_campaign(rec.directory).samples] == list(range(7))
+
+
+def test_a_scanner_link_that_drops_and_reconnects_costs_one_retake(cell):
+    """The scanner's TCP link is reset (the fake drops every client): the driver reconnects and
+    its clock map starts again; the runner waits for a fresh scan within reconnect_s."""
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0], after_move=lambda n: fake.drop() if n == 3 else None)
+    events = EventLog()
+    runner = CampaignRunner(store, Devices(robot, sick), events)
+    cid = _campaign(store, tmp, targets[:6], scans_per_pose=2, scan_timeout_s=1.0, reconnect_s=30.0)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.DONE and rec.sample_count == 6, runner.job.error
+    ev = _link_events(events, cid)
+    assert ev[:2] == [("link_lost", 2, "scanner"), ("link_restored", 2, "scanner")]
+    assert sick.link_drops >= 1 and sick.reconnects >= 1
+
+
+def test_a_scanner_that_stays_silent_fails_the_run_after_reconnect_s_naming_it(cell):
+    fake, sick, store, targets, tmp = cell
+    robot = ArmDouble(fake, targets[0], after_move=lambda n: fake.stall(60.0) if n == 3 else None)
+    events = EventLog()
+    runner = CampaignRunner(store, Devices(robot, sick), events)
+    cid = _campaign(store, tmp, targets[:6], scans_per_pose=2, scan_timeout_s=1.0, reconnect_s=1.0, min_samples=2)
+    runner.start(cid)
+    assert runner.wait(120)
+    rec = store.campaign(cid)
+    assert rec.status == CampaignState.FAILED and rec.sample_count == 2
+    err = runner.job.error
+    assert err.startswith("target 2: ScannerLinkLost") and "the scanner" in err and "did not come back within 1 s" in err
+    assert _link_events(events, cid) == [("link_lost", 2, "scanner")]
+    fake.stall(0.0)  # let the fixture close the driver promptly
