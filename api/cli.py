@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -301,6 +302,8 @@ def _add_scanner_device_parsers(scs) -> None:
     c.add_argument("--read-stamps", action="store_true",
                    help="time arrivals by when the bytes are read, not by the socket's kernel receive stamps "
                         "(the portable path; for comparison)")
+    c.add_argument("--timing-only", action="store_true",
+                   help="write each scan's stamps and device counters without its ranges (checking timing)")
     c.set_defaults(handler=_cmd_scanner_capture)
 
 
@@ -343,8 +346,22 @@ def _cmd_scanner_info(a) -> int:
     return 0
 
 
+def _await_recovery(dev) -> None:
+    """Wait while ``dev`` (a SickLMS4000) restores a lost link; raise its error if it gives up."""
+    from drivers.base import ScannerState
+    from drivers.errors import DriverConnectionError
+
+    deadline = time.monotonic() + dev.reconnect_timeout_s + 2 * dev.timeout_s + 5.0
+    while dev.state is ScannerState.RECOVERING and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if dev.state is not ScannerState.STREAMING:
+        raise DriverConnectionError(f"{dev.where}: the link was not restored (state {dev.state.value}): "
+                                    f"{dev.link_error}") from dev.link_error
+
+
 @_device_errors
 def _cmd_scanner_capture(a) -> int:
+    from drivers.errors import DriverConnectionError
     from drivers.sick.device import SickLMS4000
 
     if a.count < 1:
@@ -358,8 +375,15 @@ def _cmd_scanner_capture(a) -> int:
     try:
         dev.connect()
         dev.start()
-        for _ in range(a.count):
-            out.write(json.dumps(dev.next_scan(a.timeout_s).to_record()) + "\n")
+        n = 0
+        while n < a.count:
+            try:
+                s = dev.next_scan(a.timeout_s)
+            except DriverConnectionError:
+                _await_recovery(dev)  # the driver restores the link; a link it gives up on raises here
+                continue
+            out.write(json.dumps(s.to_record(with_scan=not a.timing_only)) + "\n")
+            n += 1
     finally:
         dev.close()
         if out is not sys.stdout:

@@ -75,18 +75,21 @@ class StampedScan:
     stamp_source: str = ""
     support_age_s: float | None = None
 
-    def to_record(self) -> dict:
+    def to_record(self, with_scan: bool = True) -> dict:
         """The JSON object of one scan as `cellcal scanner capture` writes it (issue 4):
         {"scan": {start_angle_deg, step_deg, ranges_mm, rssi}, "scan_stamp_s", "receive_stamp_s",
-        "stamp": {"source", "support_age_s"}, "device": {...}}; host stamps on the wall clock, s."""
+        "stamp": {"source", "support_age_s"}, "device": {...}}; host stamps on the wall clock, s.
+        ``with_scan=False`` leaves "scan" out (the timing only)."""
         s = self.scan
-        return {
+        rec = {
             "scan": {
                 "start_angle_deg": math.degrees(s.start_angle_rad),
                 "step_deg": math.degrees(s.step_rad),
                 "ranges_mm": s.ranges_mm.tolist(),
                 "rssi": None if s.rssi is None else s.rssi.tolist(),
             },
+        } if with_scan else {}
+        return rec | {
             "scan_stamp_s": self.scan_stamp_s,
             "receive_stamp_s": self.receive_stamp_s,
             "stamp": {"source": self.stamp_source, "support_age_s": self.support_age_s},

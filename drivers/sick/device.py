@@ -18,8 +18,8 @@ true; where the kernel gives none, the time of a read that left nothing waiting 
 (a read with a backlog is late by an unknown amount and does not feed the map). A scan is
 delivered only if its stamp can be trusted: the map has spanned ``min_span_s`` of device time
 since the link (or the device clock) started, a supporting arrival lies within
-``max_stamp_error_s / (2 * max_drift)`` of device time, and the stamp is not later than the
-arrival. Every other scan is dropped and counted in ``scans_unstamped`` (by reason in
+``(max_stamp_error_s - support_s) / (2 * max_drift)`` of device time (10 s by default: 3 ms,
+1 ms, 100 ppm), and the stamp is not later than the arrival. Every other scan is dropped and counted in ``scans_unstamped`` (by reason in
 ``unstamped_reasons``), never delivered with a guessed stamp.
 
 A dropped link (reset, EOF, or no scan for ``stream_timeout_s`` while streaming) is recovered
@@ -87,8 +87,9 @@ class SickLMS4000(Scanner):
     kept for the consumer (1024 = 1.7 s at 600 Hz). ``reconnect``: recover a dropped link while
     connected. ``stream_timeout_s``: no scan for this long while streaming counts as a dropped link.
     ``kernel_stamps``: time arrivals by the socket's kernel receive stamps where available (else
-    by clean reads only). ``max_stamp_error_s``: the extrapolation error a delivered stamp may
-    carry from the age of the clock map's support (module docstring). ``clock``: the ClockMap
+    by clean reads only). ``max_stamp_error_s``: the error a delivered stamp may carry beyond the
+    link's smallest delay: the map's ``support_s`` plus twice its drift bound times the age of
+    its support (module docstring). ``clock``: the ClockMap
     to use (default ClockMap(): 100 ppm drift bound, 2 s span before the first stamp).
     """
 
@@ -97,7 +98,7 @@ class SickLMS4000(Scanner):
                  output_range: OutputRange = DEFAULT_OUTPUT_RANGE, scan_config: ScanDataConfig | None = None,
                  buffer_size: int = 1024, reconnect: bool = True, reconnect_timeout_s: float = 10.0,
                  stream_timeout_s: float = 2.0, switch_dialect: bool = True, kernel_stamps: bool = True,
-                 max_stamp_error_s: float = 2e-3, clock: ClockMap | None = None):
+                 max_stamp_error_s: float = 3e-3, clock: ClockMap | None = None):
         for name, v in (("timeout_s", timeout_s), ("connect_timeout_s", connect_timeout_s),
                         ("probe_timeout_s", probe_timeout_s), ("reconnect_timeout_s", reconnect_timeout_s),
                         ("stream_timeout_s", stream_timeout_s), ("max_stamp_error_s", max_stamp_error_s)):
@@ -119,8 +120,12 @@ class SickLMS4000(Scanner):
         self._clock = ClockMap() if clock is None else clock
         self.kernel_stamps = bool(kernel_stamps)
         self.max_stamp_error_s = float(max_stamp_error_s)
-        # How far (device s) a stamp may lie from the map's latest support: 2 * drift * age <= error.
-        self.max_support_age_s = self.max_stamp_error_s / (2e-6 * self._clock.max_drift_ppm)
+        # How far (device s) a stamp may lie from the map's latest support: support + 2 * drift * age <= error.
+        slack = self.max_stamp_error_s - self._clock.support_s
+        if slack <= 0:
+            raise ValueError(f"SickLMS4000: max_stamp_error_s {max_stamp_error_s} must exceed the clock map's "
+                             f"support_s {self._clock.support_s}")
+        self.max_support_age_s = slack / (2e-6 * self._clock.max_drift_ppm)
         self._clock_lock = threading.Lock()
         self._wall_minus_mono = time.time() - time.monotonic()
         self._transport: Transport | None = None
@@ -287,6 +292,11 @@ class SickLMS4000(Scanner):
     def dropped_total(self) -> int:
         """Streamed scans pushed out of the full buffer before the consumer took them."""
         return self._buffer.dropped_total
+
+    @property
+    def link_error(self) -> DriverError | None:
+        """The error the link failed with for good (recovery gave up), None while it is up or recovering."""
+        return self._link_error
 
     @property
     def clock(self) -> ClockMap:

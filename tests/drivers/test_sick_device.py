@@ -384,3 +384,110 @@ def test_cli_sim_scanner_process():
     finally:
         if p.poll() is None:
             p.kill()
+
+
+# ---------------------------------------------------------------------- stamps and a lost link
+
+
+def _bench():
+    """benchmarks/bench_scan_stamps.py: the capture-under-load scenario (one definition for both)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_scan_stamps", ROOT / "benchmarks" / "bench_scan_stamps.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_capture_stamps_stay_true_with_busy_cores_and_the_reader_stopped(tmp_path):
+    """Issue 10: 20 s of `cellcal scanner capture` beside 4 busy loops on 2 cores, the capture
+    SIGSTOPped for 2 s and later 1 s: every delivered stamp within 5 ms of when the fake measured
+    that scan (its send log), none lost, the stopped reader seen behind the stream."""
+    bench = _bench()
+    r = bench.run_scenario("hogs+stop", tmp_path, seconds=20.0, hogs=4, stops=bench.STOPS)
+    err = r["errors"]
+    print(f"\nstamp - measured over {err.size} scans: p50 {np.percentile(np.abs(err), 50) * 1e3:.3f} ms, "
+          f"p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms, mean {err.mean() * 1e3:+.3f} ms; "
+          f"unstamped {r['unstamped']} ({r['reasons']}), link drops {r['link_drops']}, reads behind {r['behind']}, "
+          f"load {r['load1']:.1f}")
+    assert r["rc"] == 0, r["stderr"]
+    assert len(r["stopped"]) == 2  # both stops happened while the capture ran
+    assert r["delivered"] == 12000 and r["missing"] == 0  # every delivered scan is one the fake sent
+    assert r["source"] == "kernel"
+    assert r["behind"] > 0  # the stopped reader found seconds of telegrams waiting
+    # Measured here: about -1.5 ms at p50 and p99 alike; the fake writes each telegram when it
+    # measures the scan, 1.5 ms before the transmission time it stamps into it, so a true map is
+    # 1.5 ms early against measured_s. The bound is the issue's 5 ms.
+    assert r["max_ms"] < 5.0
+    # Undelivered: the stream's first 2 s (the clock map not yet spanning min_span_s: ~1200 scans)
+    # and, on a machine this loaded, a few whose map had no support for 10 s (the fake writing
+    # late all that while); never the bulk. A stop may also cost the link (the fake resets a
+    # client whose socket stays full for 0.2 s); the driver restores it with the same device clock.
+    assert r["unstamped"] is not None and r["unstamped"] < 3000
+    assert r["link_drops"] <= 2
+
+
+def test_device_time_at_inverts_the_stamps(fake):
+    with SickLMS4000(*fake.address, timeout_s=2.0) as dev:
+        with pytest.raises(DeviceStateError, match="not ready"):
+            dev.device_time_at(time.time())
+        dev.start()
+        s = first_scan(dev)
+        # through the same map: the device reading at a scan's stamp is its own stamp (to 2 us)
+        d = (dev.device_time_at(s.scan_stamp_s) - s.time_since_startup_us) % (1 << 32)
+        assert min(d, (1 << 32) - d) <= 2
+        now = time.time()
+        got = dev.device_time_at(now)
+    # against the fake's own clock: within 3 ms (the fake writes telegrams 1.5 ms before their
+    # transmission stamps, which a true map carries as 1.5 ms)
+    expect = (fake.clock_start_us + round((now - fake.measured_s(0)) * 1e6)) % (1 << 32)
+    d = (got - expect) % (1 << 32)
+    assert min(d, (1 << 32) - d) < 3000
+    assert dev.scans_unstamped > 0 and set(dev.unstamped_reasons) == {"clock_not_ready"}
+    assert s.stamp_source == "kernel" and s.support_age_s < dev.max_support_age_s
+
+
+def test_stalled_stream_is_a_lost_link_then_recovered(fake):
+    dev = SickLMS4000(*fake.address, timeout_s=0.5, stream_timeout_s=0.5, reconnect_timeout_s=20.0)
+    with dev:
+        dev.start()
+        first_scan(dev)
+        fake.stall(2.0)
+        t0 = time.monotonic()
+        with pytest.raises(DriverConnectionError, match="being recovered|no scan for"):
+            while True:  # drain what was buffered before the stall; then the wait must end in the error
+                dev.next_scan(10.0)
+        # told within the stream timeout plus margin, not after the 10 s the call would wait
+        assert time.monotonic() - t0 < 5.0
+        assert dev.state is ScannerState.RECOVERING
+        with pytest.raises(DriverConnectionError):
+            dev.latest()
+        with pytest.raises(DriverConnectionError, match="being recovered"):
+            dev.poll(timeout_s=0.5)
+        wait_until(lambda: dev.state is ScannerState.STREAMING, timeout_s=30.0)
+        s = dev.next_scan(10.0)
+    assert dev.link_drops >= 1 and dev.reconnects >= 1
+    assert s.scan.n_beams == 841
+
+
+def test_dead_scanner_is_a_lost_link_then_disconnected():
+    f = FakeLMS4121R(port=0, control_port=None).start()
+    dev = SickLMS4000(*f.address, timeout_s=0.5, connect_timeout_s=0.5, stream_timeout_s=0.5, reconnect_timeout_s=1.0)
+    try:
+        dev.connect()
+        dev.start()
+        first_scan(dev)
+        dev.latest()
+        f.stop()  # the device is gone: connection closed, nothing listens
+        with pytest.raises(DriverConnectionError):
+            while True:
+                dev.next_scan(10.0)
+        assert dev.state in (ScannerState.RECOVERING, ScannerState.DISCONNECTED)  # never "streaming" now
+        wait_until(lambda: dev.state is ScannerState.DISCONNECTED, timeout_s=30.0)
+        with pytest.raises(DriverConnectionError, match="link is down"):
+            dev.next_scan(0.1)
+        with pytest.raises(DriverConnectionError, match="link is down"):
+            dev.latest()
+    finally:
+        dev.close()
+        f.stop()
