@@ -203,6 +203,7 @@ class FakeLMS4121R:
         self._config_gen = 0  # bumped when the output range or data config changes
         self.views_refused: dict[str, int] = {"late": 0, "no_trajectory": 0, "unknown": 0}
         self.views_cast = 0
+        self.views_held = 0  # scans that waited for the robot's horizon before their view was made
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -270,11 +271,17 @@ class FakeLMS4121R:
             self._send_log.write([(self.scan_fields(k)[1], self.scan_fields(k)[2], self.measured_s(k), sent, xyz, mv)
                                   for k, (xyz, mv) in zip(ks, views)])
 
-    def scan_fields(self, k: int) -> tuple[int, int, int, int]:
-        """(telegram counter, scan counter, time since start-up us, time of transmission us) of scan k."""
+    def scan_fields(self, k: int, now: float | None = None) -> tuple[int, int, int, int]:
+        """(telegram counter, scan counter, time since start-up us, time of transmission us) of
+        scan k sent at ``now`` (host monotonic s; default: on schedule). Transmission is 1.5 ms
+        after the first shot, or when the scan really goes out if that is later: a device that
+        sends late stamps its transmission late too."""
         counter = (self.counter_start + k) % U16
         t_us = self.clock_start_us + round(k * 1e6 / self.rate_hz)
-        return counter, counter, t_us % U32, (t_us + 1500) % U32  # transmission 1.5 ms after the first shot
+        tx_us = t_us + 1500
+        if now is not None:
+            tx_us = max(tx_us, self.clock_start_us + round((now - self.t0) * 1e6))
+        return counter, counter, t_us % U32, tx_us % U32
 
     def set_pose(self, T_base_tool) -> None:
         """Fix the simulated flange: later scans see the cell from T_base_tool (4, 4, base frame,
@@ -480,7 +487,7 @@ class FakeLMS4121R:
         return {"scan_index": self.scan_index(), "telegrams_sent": self.telegrams_sent,
                 "connections": self.connections, "clients": len(self._sessions),
                 "views_refused": sum(refused.values()), "views_refused_by_reason": refused,
-                "views_cast": self.views_cast,
+                "views_cast": self.views_cast, "views_held": self.views_held,
                 "trajectory": None if traj is None else traj.status()}
 
     def control(self, line: bytes | str | dict) -> dict:
@@ -527,6 +534,7 @@ class _Session:
         self.closed = threading.Event()
         self._send_lock = threading.Lock()
         self._stream_thread: threading.Thread | None = None
+        self._held = -1  # the scan index last held back (past the robot's horizon)
         self._polled: tuple | None = None  # (scan index, view xyz, moving) of a polled (sRA) reply being sent
 
     def start(self) -> None:
@@ -643,7 +651,7 @@ class _Session:
             tel, j, xyz, moving = v
             k = min(k, known)
             self._polled = (k, xyz, moving)
-            return tel.frame(j, dev.scan_fields(k), kind=b"sRA")
+            return tel.frame(j, dev.scan_fields(k, time.monotonic()), kind=b"sRA")
         values = {
             "SCdevicestate": lambda: b"\x01",
             "FirmwareVersion": lambda: encode_flexstring(dev.firmware),
@@ -742,10 +750,13 @@ class _Session:
                 if k % interval == 0:
                     v = dev.view(k)
                     if v is HOLD:
+                        if k != self._held:
+                            self._held = k
+                            dev.views_held += 1
                         break  # past the robot's horizon: this scan and later ones wait
                     if v is not REFUSED:
                         tel, j, xyz, moving = v
-                        parts.append(tel.frame(j, dev.scan_fields(k), corrupt=dev._take_corrupt()))
+                        parts.append(tel.frame(j, dev.scan_fields(k, time.monotonic()), corrupt=dev._take_corrupt()))
                         ks.append(k)
                         views.append((xyz, moving))
                 k += 1

@@ -73,6 +73,11 @@ class SampleTruth:
     #: ``extra.settle_device_us`` on the wall clock minus when the arm truly came to rest, s
     #: (positive: the runner's settle point was after the true settle; None if not stored).
     settle_error_s: float | None = None
+    #: Distance (mm, deg) of the sample's stored pose from the nearest pose the arm truly came
+    #: to rest at: about 0 when the controller reported a true settled pose (a stale or
+    #: interpolated pose reading shows here, apart from stale scans).
+    pose_offset_mm: float | None = None
+    pose_offset_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -137,6 +142,13 @@ class _Motion:
             raise TruthError(f"{path}: no motion segment logged")
         self.segs = segs
         self.starts = [s[0] for s in segs]
+
+    def nearest_rest(self, T: np.ndarray) -> tuple[float, float]:
+        """(mm, deg) from T (4, 4) to the nearest pose the arm came to rest at (by position)."""
+        ends = [self.segs[0][2]] + [s[3] for s in self.segs]
+        d = [float(np.linalg.norm(E[:3, 3] - T[:3, 3])) for E in ends]
+        j = int(np.argmin(d))
+        return d[j], rotation_error_deg(ends[j][:3, :3], T[:3, :3])
 
     def state_at(self, t: float):
         """("moving", segment id, start_s) or ("rest", T (4, 4), rest start_s, rest end_s)."""
@@ -264,7 +276,9 @@ def check_campaign(campaign_dir, send_log, motion_log, *, tol_mm: float = 0.5, t
             if settle_wall is not None and st[0] == "rest" and math.isfinite(st[2]):
                 settle_err = settle_wall - st[2]
         ti = extra.get("target_index")
-        out.append(SampleTruth(s.index, None if ti is None else int(ti), stale, verified, reasons, tuple(scans), settle_err))
+        off_mm, off_deg = motion.nearest_rest(s.T_base_tool)
+        out.append(SampleTruth(s.index, None if ti is None else int(ti), stale, verified, reasons, tuple(scans), settle_err,
+                               off_mm, off_deg))
     return TruthReport(str(campaign_dir), tuple(out))
 
 

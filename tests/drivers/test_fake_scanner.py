@@ -158,7 +158,10 @@ def test_counters_and_clock_advance_and_wrap():
     dt = np.diff(unwrap_array(raw_t, 32))
     assert set(dt.tolist()) <= {1666, 1667}  # us: the 600 Hz period
     tx = unwrap_array([s.time_of_transmission_us for s in scans], 32) - unwrap_array(raw_t, 32)
-    assert np.all(tx == 1500)  # us between first shot and transmission
+    # transmission 1.5 ms after the first shot, or later when the fake sent late (then stamped
+    # when it really went out: never decreasing)
+    assert np.all(tx >= 1500)
+    assert np.all(np.diff(unwrap_array([s.time_of_transmission_us for s in scans], 32)) >= 0)
 
 
 def test_login_and_access_levels(client):
@@ -405,3 +408,92 @@ def test_a_view_that_cannot_be_made_is_refused_and_counted():
     assert st["views_refused_by_reason"]["no_trajectory"] >= 10  # past the horizon, held too long
     assert st["views_refused"] == sum(st["views_refused_by_reason"].values())
     assert st["trajectory"]["segments"] == 2
+
+
+# ---------------------------------------------------------------------- the truth checker (drivers/sim/truth.py)
+
+
+def _truth_fixture(tmp_path):
+    """A campaign and the two logs of a cell whose arm rests at A until 1 s, moves to B (1-2 s),
+    rests at B (2-3 s), moves back to A (3-4 s); wall clock = 1000 s + motion clock."""
+    from cellcal.dataset import CampaignWriter, Sample
+    from cellcal.scan import Scan
+    from drivers.sim.motion import MotionSettings, SimMotion
+
+    T_A = _default_pose()
+    T_B = T_A.copy()
+    T_B[:3, 3] += [0.0, 40.0, 80.0]
+    clock = [0.0]
+    mlog = tmp_path / "motion.jsonl"
+    arm = SimMotion(T_A, MotionSettings(), clock=lambda: clock[0], motion_log=str(mlog))
+    arm._log._wall_minus_mono = 1000.0
+    clock[0] = 1.0
+    d = arm.start_move(T_B, 100.0)
+    clock[0] = 1.0 + d
+    arm.poll()
+    t_b = 1.0 + d  # at rest at B from here
+    clock[0] = t_b + 1.0
+    d2 = arm.start_move(T_A, 100.0)
+    clock[0] = t_b + 1.0 + d2
+    arm.poll()
+    arm.close()
+    sends = []
+
+    def scan(us, t_mono, T, moving=False, counter=None):
+        sends.append({"scan_counter": us % 65536 if counter is None else counter, "time_since_startup_us": us,
+                      "measured_s": 1000.0 + t_mono, "sent_s": 1000.0 + t_mono + 0.002,
+                      "view_xyz_mm": T[:3, 3].tolist(), "moving": moving})
+        return us
+
+    slog = tmp_path / "send.jsonl"
+    camp = tmp_path / "campaign"
+    w = CampaignWriter.create(camp, {"fixture": {"kind": "inner-corner"}})
+    sc = Scan(np.full(10, 1000.0), -0.6, 0.01)
+
+    def sample(T, us_list, stamp, **extra):
+        w.append(Sample(w.next_index, T, sc, scan_stamp_s=stamp,
+                        extra={"target_index": w.next_index, "scan_counters": [u % 65536 for u in us_list], **extra}))
+
+    sample(T_B, [scan(100, t_b + 0.1, T_B), scan(101, t_b + 0.2, T_B)], 1000 + t_b + 0.15,
+           scan_device_us=[100, 101], settle_device_us=90)                                  # 0 fresh
+    sample(T_B, [scan(102, 1.0 + d / 2, arm._seg.pose_at(1.0)[0], moving=True)], 1000 + 1.5, scan_device_us=[102])  # 1 moving
+    sample(T_A, [scan(103, t_b + 0.5, T_B)], 1000 + t_b + 0.5, scan_device_us=[103])       # 2 rest at another pose
+    sample(T_B, [scan(104, t_b + 1.0 + d2 / 2, T_B)], 1000 + t_b + 1.5, scan_device_us=[104])  # 3 during the next move
+    sample(T_B, [scan(105, t_b + 0.3, T_B)], 1000 + t_b + 0.3)                              # 4 counters only
+    sample(T_B, [999_999], 1000 + t_b + 0.3, scan_device_us=[999_999])                       # 5 not in the log
+    sample(T_B, [scan(106, t_b + 0.4, T_A)], 1000 + t_b + 0.4, scan_device_us=[106])       # 6 cast from A
+    w.close()
+    slog.write_text("".join(json.dumps(r) + "\n" for r in sends))
+    return camp, slog, mlog, t_b
+
+
+def test_truth_checker_tells_fresh_samples_from_stale_ones(tmp_path):
+    from drivers.sim.truth import check_campaign
+
+    camp, slog, mlog, t_b = _truth_fixture(tmp_path)
+    rep = check_campaign(camp, slog, mlog)
+    by = {s.index: s for s in rep.samples}
+    assert [by[i].stale for i in range(7)] == [False, True, True, True, False, False, True]
+    assert by[0].verified and by[4].verified and not by[5].verified
+    assert "moved" in by[1].reasons[0] and "moving arm" in by[1].reasons[0]
+    assert "another pose" in by[2].reasons[0]
+    assert "moved" in by[3].reasons[0]
+    assert "cast from another pose" in by[6].reasons[0]
+    assert [x.lag_after_settle_s for x in by[0].scans] == pytest.approx([0.1, 0.2], abs=2e-6)  # s after the settle
+    assert by[0].pose_offset_mm == pytest.approx(0.0, abs=1e-5)
+    # settle_device_us 90 is 10 us of device time before scan 100 (measured 0.1 s after the
+    # true settle); the logged pairs map it onto the wall clock
+    assert by[0].settle_error_s == pytest.approx(0.1 - 10e-6, abs=2e-6)
+    assert rep.stale == 4 and rep.unverified == 1
+
+
+def test_truth_cli_exit_status_and_json(tmp_path, capsys):
+    from drivers.sim.truth import main
+
+    camp, slog, mlog, _ = _truth_fixture(tmp_path)
+    assert main([str(camp), "--send-log", str(slog), "--motion-log", str(mlog), "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["stale"] == 4 and doc["unverified"] == 1 and doc["samples_checked"] == 7
+    (tmp_path / "bad.jsonl").write_text('{"start_s": 1}\n{"start_s": 2}\n')
+    assert main([str(camp), "--send-log", str(slog), "--motion-log", str(tmp_path / "bad.jsonl")]) == 2
+    assert "missing 'end_s'" in capsys.readouterr().err

@@ -1,0 +1,30 @@
+"""A campaign on a busy host, judged by the simulated cell's own truth (api/simtruth.py,
+drivers/sim/truth.py): CPU hogs and campaign readers beside the cell and the service; every
+stored sample's scans must have been measured with the arm at rest at that sample's pose, and
+the result must be right (0.05 deg / 0.5 mm of the hidden truth) or refused as untrusted.
+
+The figures under heavier load (6 hogs, 50 pollers, 100 SSE followers, 30 poses) come from
+benchmarks/bench_campaign_load.py; this test keeps to a load a loaded CI machine survives.
+"""
+
+import pytest
+
+from api.simtruth import run_campaign_under_load
+
+ROT_LIMIT_DEG, TRANS_LIMIT_MM = 0.05, 0.5
+
+
+@pytest.mark.parametrize("robot", ["abb"])
+def test_a_campaign_beside_hogs_and_readers_stores_no_stale_sample(robot, tmp_path):
+    out = run_campaign_under_load(robot, hogs=2, pollers=10, followers=20, n_poses=12, seed=3,
+                                  work_dir=tmp_path, campaign_timeout_s=600.0)
+    assert out["state"] == "done", out.get("error")
+    assert out["samples_checked"] == out["samples"] >= 8
+    assert out["unverified"] == 0, out["stale_reasons"]  # every stored scan is in the fake's log
+    assert out["stale"] == 0, out["stale_reasons"]
+    assert out["pose_offset_mm_max"] < 0.01  # mm: each stored pose is a pose the arm rested at
+    assert out["readers"].get("polls", 0) > 0 and out["readers"].get("events", 0) > 0  # the readers read
+    if out["trusted"]:
+        assert out["error_rot_deg"] <= ROT_LIMIT_DEG and out["error_trans_mm"] <= TRANS_LIMIT_MM, out
+    else:
+        assert out["trusted"] is False and out["untrusted_reason"]  # refused, with its reason
