@@ -154,3 +154,89 @@ def test_forward_clock_jump_restarts_the_estimate():
     feed(cm2, dev, host)
     cm2.update(int(dev[-1]) + 1667, host[-1] + 0.9)
     assert cm2.resets == 0
+
+
+# ---------------------------------------------------------------------- a busy host cannot move the map
+
+D = 100e-6  # ClockMap's default drift bound, 100 ppm
+
+
+def _stamps(cm, dev, host):
+    out = []
+    for d, h in zip(dev.tolist(), host.tolist()):
+        cm.update(d, h)
+        out.append(cm.to_host(d))
+    return np.array(out)
+
+
+def test_sustained_delay_cannot_become_offset():
+    """10 s of normal delays, then 50 s (longer than the 30 s window) in which every sample is
+    0.5 s late, as from a reader that has fallen behind for good. Before, the map took the 0.5 s
+    as offset once the good bins left the window; now it may rise only at the drift bound."""
+    rng = np.random.default_rng(11)
+    dev, host, truth = synthetic(rng, seconds=60.0, drift_ppm=20.0)
+    dev_s = np.arange(dev.size) / 600.0
+    late = dev_s >= 10.0
+    host = host + np.where(late, 0.5 + rng.exponential(2e-3, dev.size), 0.0)
+    cm = ClockMap()
+    err = _stamps(cm, dev, host) - truth
+    assert cm.resets == 0
+    assert np.max(np.abs(err[~late][dev_s[~late] > 3.0])) < 0.2e-3  # s: right while delays are normal
+    # while late: never more than the drift bound lets it rise since the last good sample (+0.2 ms)
+    assert np.all(err[late] < D * (dev_s[late] - 10.0) + 0.2e-3), np.max(err[late] - D * (dev_s[late] - 10.0))
+    assert np.max(err) < 5.2e-3  # s, after 50 s; it was 0.5 s
+    # and the map knows its evidence is old: no sample has touched the line for ~50 s
+    assert cm.support_age_s(int(dev[-1])) > 49.0
+    assert abs(cm.drift_ppm) <= 100.0
+
+
+def test_growing_backlog_cannot_become_drift():
+    """A reader falling further behind (delay growing 50 ms per s for 20 s) looks like a 5 % drift
+    to the hull; the slope is clamped to the 100 ppm bound."""
+    rng = np.random.default_rng(12)
+    dev, host, truth = synthetic(rng, seconds=30.0, drift_ppm=-30.0)
+    dev_s = np.arange(dev.size) / 600.0
+    host = host + np.clip(dev_s - 10.0, 0.0, None) * 0.05
+    cm = ClockMap()
+    err = _stamps(cm, dev, host) - truth
+    assert -100.0 <= cm.drift_ppm <= 100.0
+    grow = dev_s >= 10.0
+    assert np.all(err[grow] < 2 * D * (dev_s[grow] - 10.0) + 0.2e-3)  # s: never more than the bound allows
+    assert np.max(err) < 4.2e-3  # s; an unbounded map followed the backlog (1 s at the end)
+
+
+def test_a_smaller_delay_brings_the_map_down_at_once():
+    """Connected during a backlog (every sample 50 ms late for 5 s), then the reader catches up:
+    the first sample with a small delay lowers the map to it (a smaller delay is evidence)."""
+    rng = np.random.default_rng(13)
+    dev, host, truth = synthetic(rng, seconds=8.0)
+    dev_s = np.arange(dev.size) / 600.0
+    backlog = dev_s < 5.0
+    host = host + np.where(backlog, 0.05, 0.0)
+    cm = ClockMap()
+    err = _stamps(cm, dev, host) - truth
+    assert np.min(err[backlog]) > 0.045  # s: nothing could tell the backlog from offset
+    i = int(np.argmax(~backlog))
+    delay_i = host[i] - truth[i]
+    assert err[i] <= delay_i + 1e-6  # at once: its own delay at most
+    assert np.max(np.abs(err[i + 300:])) < 1e-3  # s: half a second later, within the normal delays
+    assert cm.resets == 0
+
+
+def test_to_device_inverts_to_host_across_the_wrap():
+    rng = np.random.default_rng(14)
+    dev, host, _ = synthetic(rng, seconds=10.0, start_us=WRAP - 5_000_000, drift_ppm=40.0)
+    cm = ClockMap()
+    feed(cm, dev, host)
+    for d in (int(dev[-1]), int(dev[-3000]), (int(dev[-1]) + 200_000) % WRAP):
+        back = cm.to_device(cm.to_host(d))
+        assert min((back - d) % WRAP, (d - back) % WRAP) <= 1  # us
+    assert cm.support_age_s(int(dev[-1])) < 0.1  # s: normal delays keep touching the line
+    with pytest.raises(CalibrationError, match="no samples"):
+        ClockMap().to_device(1.0)
+
+
+def test_drift_bound_is_checked():
+    with pytest.raises(CalibrationError, match="max_drift_ppm"):
+        ClockMap(max_drift_ppm=0.0)
+    assert math.isinf(ClockMap().support_age_s(0))

@@ -491,3 +491,29 @@ def test_dead_scanner_is_a_lost_link_then_disconnected():
     finally:
         dev.close()
         f.stop()
+
+
+def test_read_timed_arrivals_stamp_true_and_a_backlog_does_not_feed_the_map(fake):
+    """The portable path (no kernel stamps): arrivals timed by reads, a read that leaves bytes
+    waiting does not feed the map. The reader is held up by holding the clock lock it needs for
+    every scan, so seconds of telegrams queue; the stamps stay within 3 ms of the fake's truth."""
+    dev = SickLMS4000(*fake.address, timeout_s=2.0, kernel_stamps=False, buffer_size=4096)
+    with dev:
+        dev.start()
+        scans = [first_scan(dev)]
+        with dev._clock_lock:  # the reader blocks at its next scan; the socket fills behind it
+            put0 = dev._buffer.put_total
+            time.sleep(1.0)  # the stall itself, not a synchronisation
+            assert dev._buffer.put_total == put0
+        wait_until(lambda: dev.backlog_reads > 0 and dev._buffer.put_total > put0 + 1200, timeout_s=30.0)
+        scans += dev.latest().scans
+        fed, received = dev.clock.samples, dev.scans_received
+    assert all(s.stamp_source == "read" for s in scans)
+    # the ~600 scans read from a backlog did not feed the map (reads of ~75 scans each, bytes left)
+    assert fed < received - 300, (fed, received)
+    k = np.array([((s.time_since_startup_us - fake.clock_start_us) % (1 << 32)) / (1e6 / fake.rate_hz) for s in scans])
+    assert np.all(np.abs(k - np.rint(k)) < 0.01)  # the fake's scan indices, exactly
+    err = np.array([s.scan_stamp_s - fake.measured_s(int(round(i))) for s, i in zip(scans, k)])
+    print(f"\nread-timed stamps - measured: p50 {np.median(np.abs(err)) * 1e3:.3f} ms, max {np.max(np.abs(err)) * 1e3:.3f} ms "
+          f"over {err.size} scans, {dev.backlog_reads} reads behind")
+    assert np.max(np.abs(err)) < 3e-3  # s; measured ~1.5 ms: the fake writes 1.5 ms before its transmission stamp
