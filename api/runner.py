@@ -108,11 +108,13 @@ def _next_scan(scanner, timeout_s: float):
 @dataclass(frozen=True)
 class RunOptions:
     """speed_mm_s: TCP speed of every move; move_timeout_s: per move; settle_s: extra wait after
-    the robot reports settled; scans_per_pose: scans combined per sample; scan_timeout_s: for
-    each scan; still_mm / still_deg: how far the pose may move while scanning; retries: re-scans
+    the robot reports settled; scans_per_pose: scans combined per sample; scan_timeout_s: the
+    longest wait for the next scan measured after the settle time (longer: the scanner link is
+    lost); still_mm / still_deg: how far the pose may move while scanning; retries: re-scans
     of one pose before it counts as failed; min_samples: fewer accepted samples fail the run;
-    reconnect_s: after a lost device link, how long to try to connect again before the run fails
-    (the target is then taken again from the start, once; 0: fail at once)."""
+    reconnect_s: after a lost robot or scanner link, how long to try to connect again (and, for
+    the scanner, to receive a scan again) before the run fails (the target is then taken again
+    from the start, once; 0: fail at once)."""
 
     speed_mm_s: float = 250.0
     move_timeout_s: float = 60.0

@@ -386,10 +386,17 @@ def test_a_scanner_that_stalls_and_comes_back_costs_one_retake(cell):
 
 
 def test_a_scanner_link_that_drops_and_reconnects_costs_one_retake(cell):
-    """The scanner's TCP link is reset (the fake drops every client): the driver reconnects and
-    its clock map starts again; the runner waits for a fresh scan within reconnect_s."""
+    """The scanner's TCP link is reset and the device stays mute for 3 s (the fake drops every
+    client, then stalls): the driver reports its link down while it connects again, the runner
+    waits for a fresh scan within reconnect_s and takes the target again."""
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0], after_move=lambda n: fake.drop() if n == 3 else None)
+
+    def die(n):
+        if n == 3:
+            fake.drop()
+            fake.stall(3.0)
+
+    robot = ArmDouble(fake, targets[0], after_move=die)
     events = EventLog()
     runner = CampaignRunner(store, Devices(robot, sick), events)
     cid = _campaign(store, tmp, targets[:6], scans_per_pose=2, scan_timeout_s=1.0, reconnect_s=30.0)
@@ -398,8 +405,9 @@ def test_a_scanner_link_that_drops_and_reconnects_costs_one_retake(cell):
     rec = store.campaign(cid)
     assert rec.status == CampaignState.DONE and rec.sample_count == 6, runner.job.error
     ev = _link_events(events, cid)
-    assert ev[:2] == [("link_lost", 2, "scanner"), ("link_restored", 2, "scanner")]
+    assert ("link_lost", 2, "scanner") in ev and ev[ev.index(("link_lost", 2, "scanner")) + 1] == ("link_restored", 2, "scanner")
     assert sick.link_drops >= 1 and sick.reconnects >= 1
+    assert [s.extra["target_index"] for s in read_campaign(rec.directory).samples] == list(range(6))
 
 
 def test_a_scanner_that_stays_silent_fails_the_run_after_reconnect_s_naming_it(cell):
