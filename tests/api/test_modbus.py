@@ -35,7 +35,8 @@ from api.modbus import (
 )
 
 UNIT = 1
-WAIT_S = 5.0  # bound on every wait for the server; a test fails past it, it never sleeps for it
+WAIT_S = 30.0  # bound on every wait for the server; a test fails past it, it never sleeps for it
+CLIENT_S = 10.0  # s: the client's bound on one request (a loaded 2-core host answers late, not never)
 F32_TOL = 1e-4  # float32 round trip of values below ~1000 (mm, deg, %)
 KEY = 0xDEADBEEF
 
@@ -149,7 +150,7 @@ def server(fake):
 
 @pytest.fixture
 def client(server):
-    c = ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0)
+    c = ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0)
     assert c.connect()
     yield c
     c.close()
@@ -320,7 +321,7 @@ def test_sequence_jump_is_not_run(client, fake):
 def test_sequence_wraps_around(fake):
     server = make_server(fake)
     try:
-        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0) as c:
             command(c, Command.NONE, 1)
             assert not c.write_register(HR.SEQUENCE, 0xFFFF, device_id=UNIT).isError()  # a jump: resync
             wait_ack(c, 0xFFFF)
@@ -365,7 +366,7 @@ def test_activate_refused_when_disabled_even_with_a_key(client, fake):
 def test_activate_needs_the_key_and_the_key_is_consumed(fake):
     server = make_server(fake, allow_activate=True, activate_key=KEY)
     try:
-        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0) as c:
             assert flag(read_ir(c), Flag.ACTIVATE_ENABLED)
             assert command(c, Command.ACTIVATE_LAST, 1)[IR.RESULT] == ResultCode.BAD_KEY == 8
             assert command(c, Command.ACTIVATE_LAST, 2, key=KEY ^ 1)[IR.RESULT] == ResultCode.BAD_KEY
@@ -382,7 +383,7 @@ def test_activate_needs_the_key_and_the_key_is_consumed(fake):
 def test_key_written_before_the_command_counts(fake):
     server = make_server(fake, allow_activate=True, activate_key=KEY)
     try:
-        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0) as c:
             assert not c.write_registers(HR.KEY, [KEY >> 16, KEY & 0xFFFF], device_id=UNIT).isError()
             assert command(c, Command.ACTIVATE_LAST, 1)[IR.RESULT] == ResultCode.OK
     finally:
@@ -392,7 +393,7 @@ def test_key_written_before_the_command_counts(fake):
 def test_a_16_bit_key_can_be_written_into_the_low_word_alone(fake):
     server = make_server(fake, allow_activate=True, activate_key=4321)
     try:
-        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0) as c:
             assert not c.write_register(HR.KEY + 1, 4321, device_id=UNIT).isError()
             assert command(c, Command.ACTIVATE_LAST, 1)[IR.RESULT] == ResultCode.OK
             assert fake.calls["activate_last"] == 1
@@ -448,7 +449,7 @@ def test_unit_id_zero_answers_every_unit_id(fake):
     server = ModbusServer(fake, port=0, unit_id=0, refresh_s=0.05)
     server.start()
     try:
-        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0) as c:
             for unit in (0, 1, 17, 255):
                 r = c.read_input_registers(IR.MAP_VERSION, count=1, device_id=unit)
                 assert not r.isError() and r.registers == [1], (unit, r)
@@ -469,7 +470,7 @@ def test_stop_twice_is_fine_and_frees_the_port(fake):
     again = ModbusServer(fake, port=port, refresh_s=0.05)
     again.start()
     try:
-        with ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=port, timeout=CLIENT_S, retries=0) as c:
             assert_still_answers(c)
     finally:
         again.stop()
@@ -487,11 +488,11 @@ def test_port_in_use_and_double_start_raise(fake, server):
 def test_restart_keeps_the_acknowledged_sequence(fake):
     server = make_server(fake)
     try:
-        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0) as c:
             command(c, Command.START_CAMPAIGN, 1)
         server.stop()
         server.start()
-        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=2, retries=0) as c:
+        with ModbusTcpClient("127.0.0.1", port=server.port, timeout=CLIENT_S, retries=0) as c:
             assert c.read_holding_registers(HR.SEQUENCE, count=1, device_id=UNIT).registers == [1]
             assert not send(c, Command.START_CAMPAIGN, 1).isError()  # a cyclic rewrite: not a new command
             regs = command(c, Command.PAUSE, 2)

@@ -27,11 +27,11 @@ def test_the_reservation_holds_across_processes_and_ends_with_its_process():
     host_a, lock_a = reserve_ur_host(241, 245)
     try:
         code = "from api.simcell import reserve_ur_host; print(reserve_ur_host(241, 245)[0])"
-        other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
         assert other.returncode == 0, other.stderr
         assert other.stdout.strip() != host_a
     finally:
         lock_a.close()
     # that process ended, and with it its reservation: the same address is free again
-    again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert again.stdout.strip() == host_a

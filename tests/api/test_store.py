@@ -164,7 +164,7 @@ def test_concurrent_writers_from_threads(store, tmp_path):
     for t in threads:
         t.start()
     for t in threads:
-        t.join(timeout=20)
+        t.join(timeout=120)
     assert errors == []
     cals = store.calibrations(a.id)
     assert len(cals) == 100 and len({c.id for c in cals}) == 100

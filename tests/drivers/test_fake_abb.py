@@ -99,6 +99,17 @@ def robtarget_literal(T: np.ndarray) -> str:
     return f"[[{x:.6f},{y:.6f},{z:.6f}],[{q1:.9f},{q2:.9f},{q3:.9f},{q4:.9f}],[0,0,0,0],[{EAX}]]"
 
 
+# s: bound on every wait for the fake; a test fails past it and never sleeps for it (a loaded
+# 2-core machine can be seconds late). Faults are injected on conditions (the arm on its way,
+# a request inside the stall) and stalls are ended by command, so no test races a timer.
+WAIT_S = 30.0
+
+
+def on_its_way(fake, T_start: np.ndarray, mm: float = 5.0) -> bool:
+    """True once the fake's arm is more than ``mm`` from ``T_start`` (mid-move)."""
+    return float(np.linalg.norm(fake.motion.pose()[:3, 3] - T_start[:3, 3])) > mm
+
+
 def wait_for(pred, timeout_s: float, what: str):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -125,7 +136,7 @@ def offset(T: np.ndarray, dx_mm: float, dy_mm: float = 0.0, dz_mm: float = 0.0) 
 
 
 def control(fake: FakeIRC5, msg: dict) -> dict:
-    with socket.create_connection(fake.control_address, timeout=2.0) as s:
+    with socket.create_connection(fake.control_address, timeout=WAIT_S) as s:
         s.sendall((json.dumps(msg) + "\n").encode())
         return json.loads(s.makefile("rb").readline())
 
@@ -190,9 +201,9 @@ def test_cellcal_handshake_by_hand_reaches_the_target(fake, client, T_home):
     target = offset(T_home, 60.0, -40.0, 25.0)
     seq = command_move(client, target, 200.0)
     # While the move runs the reported pose changes (finite speed: ~80 mm at 200 mm/s).
-    seen = wait_for(lambda: np.linalg.norm(client.get_robtarget().trans - T_home[:3, 3]) > 1.0, 2.0, "motion")
+    seen = wait_for(lambda: np.linalg.norm(client.get_robtarget().trans - T_home[:3, 3]) > 1.0, WAIT_S, "motion")
     assert seen
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, 5.0, "cc_done == cc_seq")
+    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done == cc_seq")
     assert float(client.get_rapid_variable("cc_status")) == 0
     rt = client.get_robtarget()
     assert np.linalg.norm(rt.trans - target[:3, 3]) < 0.01  # mm
@@ -212,7 +223,7 @@ def test_handshake_with_a_tool_and_wobj_moves_the_tcp_onto_the_target(make_fake,
     T_wobj = make_T(np.eye(3), np.array([100.0, -200.0, 50.0]))
     target_tcp_in_wobj = np.linalg.inv(T_wobj) @ offset(T_home, 40.0) @ T_tool
     seq = command_move(c, target_tcp_in_wobj, 300.0)
-    wait_for(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, 5.0, "cc_done")
+    wait_for(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
     assert float(c.get_rapid_variable("cc_status")) == 0
     assert translation_error_mm(fake.motion.pose(), offset(T_home, 40.0)) < 0.01  # the flange, mm
     rt = c.get_robtarget(tool="tProbe", wobj="wFix", coordinate="Wobj")
@@ -252,16 +263,15 @@ def test_execution_start_stop_resetpp_and_panel_state(fake, client):
 def test_stopping_rapid_mid_move_stops_the_arm_and_start_finishes_the_move(fake, client, T_home):
     client.start()
     target = offset(T_home, 300.0)
-    seq = command_move(client, target, 200.0)  # 1.5 s: stopped 0.2 s in, well short of the target
-    wait_for(lambda: fake.motion.moving(), 1.0, "the move to start")
-    time.sleep(0.2)
+    seq = command_move(client, target, 200.0)  # 1.5 s: stopped on its way, well short of the target
+    wait_for(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
     client.stop()
-    wait_for(lambda: not fake.motion.moving(), 2.0, "the arm to stand still")
+    wait_for(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
     stopped_at = client.get_robtarget().trans
     assert np.linalg.norm(stopped_at - target[:3, 3]) > 10.0  # mm: it stopped on the way
     assert int(float(client.get_rapid_variable("cc_done"))) == seq - 1
     client.start()
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, 5.0, "the resumed move")
+    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the resumed move")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) < 0.01
 
 
@@ -269,7 +279,7 @@ def test_refused_move_reports_errno_and_never_moves(fake, client, T_home):
     client.start()
     assert control(fake, {"cmd": "refuse_moves", "on": True})["ok"]
     seq = command_move(client, offset(T_home, 100.0), 200.0)
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, 2.0, "cc_done")
+    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
     assert float(client.get_rapid_variable("cc_status")) == ERRNO_STANDIN["ERR_ROBLIMIT"]
     assert client.get_rapid_variable("cc_msg") == f'"{CC_MSG["ERR_ROBLIMIT"]}"'
     st = control(fake, {"cmd": "status"})
@@ -279,7 +289,7 @@ def test_refused_move_reports_errno_and_never_moves(fake, client, T_home):
     control(fake, {"cmd": "refuse_moves", "on": False})
     client.set_rapid_variable("cc_tool", '"tNone"')
     seq = command_move(client, offset(T_home, 100.0), 200.0)
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, 2.0, "cc_done")
+    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
     assert float(client.get_rapid_variable("cc_status")) == ERRNO_STANDIN["ERR_SYM_ACCESS"]
     assert fake.status()["moves_started"] == 0
 
@@ -304,7 +314,7 @@ def test_manual_mode_writes_need_rmmp_and_auto_mastership_blocks_others(fake, cl
     with pytest.raises(ABBException) as e:
         client.set_rapid_variable("cc_speed", "50")
     assert e.value.code == E_MASTERSHIP
-    client.request_rmmp(timeout=2.0)
+    client.request_rmmp(timeout=WAIT_S)
     client.set_rapid_variable("cc_speed", "50")
     assert client.get_rapid_variable("cc_speed") == "50"
     control(fake, {"cmd": "opmode", "mode": "AUTO"})
@@ -439,7 +449,7 @@ def test_rws2_over_https_when_given_a_certificate(make_fake, tmp_path):
         r = c.get(fake.base_url + "/rw/panel/opmode")
         assert r.status_code == 200 and r.json()["state"][0]["opmode"] == "AUTO"
     with pytest.raises(httpx.HTTPError):
-        httpx.get(fake.base_url.replace("https:", "http:") + "/rw/panel/opmode", timeout=2.0)
+        httpx.get(fake.base_url.replace("https:", "http:") + "/rw/panel/opmode", timeout=WAIT_S)
 
 
 # ---------------------------------------------------------------------- EGM
@@ -451,16 +461,18 @@ def test_egm_streams_poses_that_follow_a_move(make_fake, T_home):
     try:
         fake = make_fake(egm_port=port, rapid_running=True)
         c = RWS(fake.base_url)
-        ok, st = egm.receive_from_robot(1.0)
+        ok, st = egm.receive_from_robot(WAIT_S)
         assert ok and st.motors_on and st.rapid_running
         pos, quat = st.cartesian
         np.testing.assert_allclose(pos, T_home[:3, 3], atol=1e-6)  # mm
         assert rotation_error_deg(T_from_abb(pos, quat), T_home) < 1e-6
         assert egm.send_to_robot(st.joint_angles)  # the client answers the controller's socket
         target = offset(T_home, 0.0, 120.0)
-        seq = command_move(c, target, 300.0)
+        # 100 mm/s, ~1.2 s on the way: a starved fake sends fewer datagrams (load 29 on 2 cores
+        # left fewer than 5 of a 0.4 s move), and a datagram is only as frequent as the fake's loop
+        seq = command_move(c, target, 100.0)
         seqnos, ys, tms = [], [], []
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + WAIT_S
         while time.monotonic() < deadline:
             ok, st = egm.receive_from_robot(0.1)
             if not ok:
@@ -475,7 +487,7 @@ def test_egm_streams_poses_that_follow_a_move(make_fake, T_home):
         assert len(inner) >= 5  # intermediate poses streamed while moving
         while egm.receive_from_robot(0.0)[0]:
             pass  # datagrams queued while this loop was busy with RWS calls
-        ok, st = egm.receive_from_robot(1.0)  # sent after the move settled
+        ok, st = egm.receive_from_robot(WAIT_S)  # sent after the move settled
         assert ok and abs(st.cartesian[0][1] - target[1, 3]) < 0.01  # mm
         assert st.robot_message.header.mtype == st.robot_message.header.MSGTYPE_DATA
         assert fake.status()["egm_received"] >= 1
@@ -488,13 +500,21 @@ def test_egm_goes_silent_during_a_stall(make_fake):
     egm = EGM(port=port)
     try:
         fake = make_fake(egm_port=port, control_port=0)
-        assert egm.receive_from_robot(1.0)[0]
-        control(fake, {"cmd": "stall", "seconds": 0.6})
-        time.sleep(0.05)
-        while egm.receive_from_robot(0.0)[0]:
-            pass  # datagrams sent before the stall
-        assert not egm.receive_from_robot(0.3)[0]
-        assert egm.receive_from_robot(1.0)[0]
+        assert egm.receive_from_robot(WAIT_S)[0]
+        control(fake, {"cmd": "stall", "seconds": 3600.0})  # until ended below
+        tm_stall = fake._egm.tm_ms()  # ms, the controller clock just after the stall began
+        # Datagrams sent before the stall may still be queued; none is measured after it began.
+        seen = 0
+        while True:
+            ok, st = egm.receive_from_robot(0.3)
+            if not ok:
+                break
+            assert st.robot_message.header.tm <= tm_stall
+            seen += 1
+            assert seen < 10_000, "EGM kept streaming during the stall"
+        control(fake, {"cmd": "stall", "seconds": 0.0})  # the stall ends now
+        ok, st = egm.receive_from_robot(WAIT_S)
+        assert ok and st.robot_message.header.tm > tm_stall  # ms: streaming again
     finally:
         egm.socket.close()
 
@@ -520,7 +540,15 @@ def test_down_refuses_connections_then_comes_back(fake, client):
 
 def test_drop_fails_the_call_in_flight_then_works(fake, client):
     client.get_controller_state()
-    control(fake, {"cmd": "stall", "seconds": 1.0})
+    in_flight = threading.Event()
+    wait_stalled = fake._wait_while_stalled
+
+    def spy():  # the request handler, held by the stall: the call is in flight
+        in_flight.set()
+        return wait_stalled()
+
+    fake._wait_while_stalled = spy
+    control(fake, {"cmd": "stall", "seconds": 3600.0})  # until ended below
     result = {}
 
     def call():
@@ -531,24 +559,24 @@ def test_drop_fails_the_call_in_flight_then_works(fake, client):
 
     t = threading.Thread(target=call)
     t.start()
-    time.sleep(0.2)
+    assert in_flight.wait(WAIT_S)
     control(fake, {"cmd": "drop"})
-    t.join(3.0)
+    t.join(WAIT_S)
+    assert not t.is_alive()
     assert isinstance(result.get("error"), requests.ConnectionError)
-    time.sleep(0.9)
+    control(fake, {"cmd": "stall", "seconds": 0.0})
     assert client.get_controller_state() == "motoron"
 
 
 def test_protective_stop_stops_motion_and_shows_in_ctrlstate(fake, client, T_home):
     client.start()
     target = offset(T_home, 0.0, 0.0, 250.0)
-    seq = command_move(client, target, 200.0)  # 1.3 s: stopped 0.15 s in
-    wait_for(lambda: fake.motion.moving(), 1.0, "the move to start")
-    time.sleep(0.15)
+    seq = command_move(client, target, 200.0)  # 1.3 s: stopped on its way
+    wait_for(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
     assert control(fake, {"cmd": "protective_stop"})["ok"]
     assert client.get_controller_state() == "guardstop"
     assert client.get_execution_state().ctrlexecstate == "stopped"
-    wait_for(lambda: not fake.motion.moving(), 2.0, "the arm to stand still")
+    wait_for(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) > 10.0  # mm short of the target
     with pytest.raises(ABBException):
         client.set_controller_state("motoron")
@@ -559,16 +587,16 @@ def test_protective_stop_stops_motion_and_shows_in_ctrlstate(fake, client, T_hom
     assert client.get_controller_state() == "motoroff"
     client.set_controller_state("motoron")
     client.start()
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, 5.0, "the move after the reset")
+    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the move after the reset")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) < 0.01
 
 
 def test_stall_holds_answers_past_a_client_timeout(fake, client):
     client.get_controller_state()
-    control(fake, {"cmd": "stall", "seconds": 0.8})
+    control(fake, {"cmd": "stall", "seconds": 3600.0})  # until ended below
     with pytest.raises(requests.Timeout):
         client._session.get(fake.base_url + "/rw/panel/ctrlstate?json=1", auth=client.auth, timeout=0.3)
-    time.sleep(0.6)
+    control(fake, {"cmd": "stall", "seconds": 0.0})
     assert client.get_controller_state() == "motoron"
 
 
@@ -580,11 +608,11 @@ def test_scanner_fake_sees_the_settled_pose(make_fake, T_home):
         c = RWS(fake.base_url)
         target = offset(T_home, -30.0, 20.0, 10.0)
         seq = command_move(c, target, 300.0)
-        wait_for(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, 5.0, "cc_done")
+        wait_for(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
         # "settled": the scanner fake, told the move's segment before it began, casts scans
         # measured now from the target (once the robot's horizon has passed now).
         now = time.monotonic()
-        wait_for(lambda: scanner.pose_at(now) is not None, 5.0, "the scanner's horizon")
+        wait_for(lambda: scanner.pose_at(now) is not None, WAIT_S, "the scanner's horizon")
         assert translation_error_mm(scanner.pose_at(now), target) < 0.01  # mm
         assert fake._scanner.acknowledged >= 2  # the initial trajectory and the move's segment
 
@@ -659,11 +687,11 @@ def test_cli_prints_ready_serves_and_stops_on_sigterm():
         assert m, line
         c = RWS(m.group(1))
         assert c.get_controller_state() == "motoron"
-        with socket.create_connection((m.group(2), int(m.group(3))), timeout=2.0) as s:
+        with socket.create_connection((m.group(2), int(m.group(3))), timeout=WAIT_S) as s:
             s.sendall(b'{"cmd":"status"}\n')
             assert json.loads(s.makefile("rb").readline())["sessions"] == 1
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=5.0) == 0
+        assert proc.wait(timeout=WAIT_S) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
