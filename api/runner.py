@@ -12,10 +12,11 @@ thread. For each target of the campaign's plan:
    (``scan_device_us``, ``settle_device_us``) for a check against the device's own log;
 3. read the pose again: if it moved by more than ``still_mm`` / ``still_deg`` while scanning, the
    pose is scanned again (up to ``retries`` times);
-4. combine the scans beam by beam (median of the valid returns), check that the corner is in it
+4. combine the scans beam by beam (median of the valid returns), check that it does not repeat
+   the view of one of the last targets although the robot moved, that the corner is in it
    (cellcal.features) and that the fixture pose it implies through the pose agrees with the
-   campaign's (cellcal.consistency: a stale view, another pose's scan, cannot); a sample failing
-   either is kept in ``rejected.jsonl`` with the reason, not in the samples;
+   campaign's (cellcal.consistency: a stale view, another pose's scan, does neither); a sample
+   failing a check is kept in ``rejected.jsonl`` with the reason, not in the samples;
 5. append the sample (cellcal.dataset, fsynced) and update the campaign's status in the store.
 
 Both links are treated alike: a DriverConnectionError of the robot or the scanner, or no scan
@@ -38,12 +39,13 @@ import os
 import threading
 import time
 import warnings
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cellcal.consistency import FixtureConsistency, corner_pose_candidates
+from cellcal.consistency import FixtureConsistency, corner_pose_candidates, repeated_view
 from cellcal.dataset import CampaignWriter, Sample, read_campaign
 from cellcal.errors import CalibrationError
 from cellcal.features import extract_corner
@@ -62,6 +64,9 @@ U32 = 1 << 32  # the scanner's device clock (time_since_startup_us) wraps here
 # How long a pose waits for the scanner's clock map to be ready (a few seconds of streaming
 # after a connect) before the run fails: without it no scan can be checked on the device clock.
 CLOCK_READY_S = 5.0
+# A new scan is compared with the views of this many previous targets (cellcal.consistency.
+# repeated_view): a simulator or device that lags serves one of those.
+RECENT_VIEWS = 3
 
 
 def device_after(stamp_us: int, settle_us: int) -> bool:
@@ -199,6 +204,8 @@ class _Job:
     consistency: FixtureConsistency | None = None
     #: the plan's CAD mount T_tool_lidar and nominal fixture pose T_base_corner (4, 4, mm), if known
     prior: dict = field(default_factory=dict)
+    #: (name, T_base_tool, combined Scan) of the last targets scanned, for the repeated-view check
+    recent_views: deque = field(default_factory=lambda: deque(maxlen=RECENT_VIEWS))
     pause: threading.Event = field(default_factory=threading.Event)
     abort: threading.Event = field(default_factory=threading.Event)
     resume: threading.Event = field(default_factory=threading.Event)
@@ -590,6 +597,12 @@ class CampaignRunner:
             return
         timing = {"move_s": t_moved - t_start, "scan_s": scan_s, "pose_s": pose_s}
         scan = median_scan([s.scan for s in stamped])
+        repeated = repeated_view(scan, settled.T_base_tool, list(job.recent_views))
+        job.recent_views.append((f"target {i}", settled.T_base_tool, scan))
+        if repeated is not None:
+            self._reject(job, i, scan, repeated)
+            job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
+            return
         try:
             feature = extract_corner(scan, job.fixture_kind, scan_id=f"target {i}")
             candidates = corner_pose_candidates(scan, feature)

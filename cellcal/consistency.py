@@ -22,7 +22,14 @@ them, before it is stored:
   the distance in mm and deg.
 
 Without a CAD mount the first ``min_fit`` samples are accepted unchecked and their face readings
-are settled together (cellcal.labelling) when the mount is first fitted. Pure: no I/O, no clocks.
+are settled together (cellcal.labelling) when the mount is first fitted.
+
+A second, more direct test, :func:`repeated_view`: a scan that repeats an earlier pose's scan
+beam by beam although the robot has moved since is that pose's view, whatever it implies. It
+catches the stale views that the fixture-pose bound lets through (a neighbouring target of a
+travel-ordered plan whose view implies a fixture pose within the bound).
+
+Pure: no I/O, no clocks.
 """
 
 from __future__ import annotations
@@ -35,12 +42,12 @@ from .calibrate import _consensus, _rotation_angles_deg, initial_estimate
 from .corner import corner_readings, reading_parity
 from .errors import CalibrationError
 from .features import CornerFeature
-from .geometry import is_rigid
+from .geometry import is_rigid, rotation_error_deg
 from .labelling import resolve_labelling_arrays
 from .scan import Scan
 
 __all__ = ["Bound", "CAD_BOUND", "FITTED_BOUND", "NOMINAL_BOUND", "FixtureConsistency", "Verdict",
-           "corner_pose_candidates"]
+           "corner_pose_candidates", "repeated_view", "same_view_fraction"]
 
 
 @dataclass(frozen=True)
@@ -242,3 +249,51 @@ def _readings(kind: str, n: int) -> list[tuple[int, int, int]]:
     if len(out) != n:
         raise ValueError(f"consistency: {n} corner pose candidates for a {kind} corner with {len(out)} readings")
     return out
+
+
+# Same view: of the beams with a return in both scans, at least SAME_VIEW_FRACTION agree within
+# SAME_VIEW_TOL_MM. Measured with cellcal.sim on travel-ordered plans (5 plans x 29 neighbour
+# pairs, 2 mm uniform noise, one scan or the median of five): two scans of one pose agree on
+# 100 % of their beams, scans of neighbouring targets (median 200 mm apart) on at most 16 %.
+# A move parallel to one face leaves that face's ranges alone (up to two thirds of the beams),
+# hence 0.9. Only poses further apart than MIN_VIEW_MOVE are compared: closer ones may
+# legitimately look alike, and a stale view of them barely moves the result.
+SAME_VIEW_TOL_MM = 5.0
+SAME_VIEW_FRACTION = 0.9
+MIN_SAME_VIEW_BEAMS = 50
+MIN_VIEW_MOVE = Bound(rot_deg=2.0, trans_mm=20.0)
+
+
+def same_view_fraction(a: Scan, b: Scan, tol_mm: float = SAME_VIEW_TOL_MM) -> tuple[float, int]:
+    """(fraction, n): of the n beams with a return in both scans (same fan), the fraction whose
+    ranges agree within tol_mm. (0.0, 0) when no beam has a return in both."""
+    ra, rb = np.asarray(a.ranges_mm, dtype=float), np.asarray(b.ranges_mm, dtype=float)
+    if ra.shape != rb.shape:
+        raise ValueError(f"same view: the scans have {ra.size} and {rb.size} beams; compare scans of one fan")
+    both = (ra > 0) & (rb > 0)
+    n = int(both.sum())
+    if n == 0:
+        return 0.0, 0
+    return float(np.mean(np.abs(ra[both] - rb[both]) <= tol_mm)), n
+
+
+def repeated_view(scan: Scan, T_base_tool, earlier: list) -> str | None:
+    """Why ``scan`` taken at T_base_tool (4, 4, base frame, mm) is an earlier pose's view, or None.
+
+    earlier: (name, T_base_tool, Scan) of the poses taken before (e.g. the last few targets).
+    A scan repeats one of them when the robot moved at least MIN_VIEW_MOVE between the two poses
+    and SAME_VIEW_FRACTION of their common beams (at least MIN_SAME_VIEW_BEAMS) agree within
+    SAME_VIEW_TOL_MM."""
+    T = np.asarray(T_base_tool, dtype=float)
+    for name, T_before, before in earlier:
+        T_before = np.asarray(T_before, dtype=float)
+        moved_mm = float(np.linalg.norm(T[:3, 3] - T_before[:3, 3]))
+        moved_deg = rotation_error_deg(T[:3, :3], T_before[:3, :3])
+        if moved_mm < MIN_VIEW_MOVE.trans_mm and moved_deg < MIN_VIEW_MOVE.rot_deg:
+            continue
+        frac, n = same_view_fraction(scan, before)
+        if n >= MIN_SAME_VIEW_BEAMS and frac >= SAME_VIEW_FRACTION:
+            return (f"the scan repeats the view of {name} ({100 * frac:.0f} % of {n} beams within "
+                    f"{SAME_VIEW_TOL_MM:g} mm) although the robot moved {moved_mm:.1f} mm / {moved_deg:.2f} deg "
+                    f"since: a stale view")
+    return None

@@ -318,44 +318,47 @@ def test_a_scan_before_the_settle_time_on_the_device_clock_is_not_used(cell):
         late.close()
 
 
-class _FrozenView:
-    """The scanner fake's pose input, which can stop following the arm: the fake then keeps
-    serving the previous pose's view with fresh stamps (a starved simulator)."""
+class _LaggingView:
+    """The scanner fake's pose input, which can lag behind the arm: for the targets in ``serve``
+    the fake is shown another target's pose instead, and serves that pose's view with fresh
+    stamps (a starved simulator)."""
 
-    def __init__(self, fake):
-        self.fake = fake
-        self.frozen = False
+    def __init__(self, fake, targets):
+        self.fake, self.targets = fake, targets
+        self.serve: dict[int, int] = {}  # target -> the target whose view it gets
+        self.target = 0
 
     def set_pose(self, T):
-        if not self.frozen:
-            self.fake.set_pose(T)
+        k = self.serve.get(self.target)
+        self.fake.set_pose(T if k is None else self.targets[k])
 
 
-def test_a_stale_view_is_rejected_before_it_can_move_the_result(cell):
+def test_stale_views_are_rejected_with_their_reason_before_they_can_move_the_result(cell):
     fake, sick, store, targets, tmp = cell
-    view = _FrozenView(fake)
-    stale = 6  # target whose scans show target 5's view
+    view = _LaggingView(fake, targets)
+    view.serve = {6: 5, 9: 1}  # target 6 shows target 5's view; target 9 shows target 1's (not a recent one)
 
-    class Starving(ArmDouble):
+    class Lagging(ArmDouble):
         def _move_to(self, T, speed, timeout_s):
-            view.frozen = self.moves == stale  # this move takes target self.moves
+            view.target = self.moves  # this move takes target self.moves
             return super()._move_to(T, speed, timeout_s)
 
-    robot = Starving(view, targets[0])
-    events = EventLog()
-    runner = CampaignRunner(store, Devices(robot, sick), events)
+    robot = Lagging(view, targets[0])
+    runner = CampaignRunner(store, Devices(robot, sick))
     cid = _campaign(store, tmp, targets, scans_per_pose=3)
     runner.start(cid)
     assert runner.wait(120)
     rec = store.campaign(cid)
-    assert rec.status == CampaignState.DONE and rec.sample_count == len(targets) - 1
-    rejected = [json.loads(line) for line in (read_campaign(rec.directory).path / REJECTED_FILE).read_text().splitlines()]
-    assert [r["target_index"] for r in rejected] == [stale]
-    assert "does not agree with its pose" in rejected[0]["reason"]
-    c = rejected[0]["consistency"]
+    assert rec.status == CampaignState.DONE and rec.sample_count == len(targets) - 2
+    rejected = {r["target_index"]: r for r in
+                (json.loads(line) for line in (read_campaign(rec.directory).path / REJECTED_FILE).read_text().splitlines())}
+    assert sorted(rejected) == [6, 9]
+    assert "repeats the view of target 5" in rejected[6]["reason"]
+    assert "does not agree with its pose" in rejected[9]["reason"]
+    c = rejected[9]["consistency"]
     assert c["d_trans_mm"] > c["bound_mm"] or c["d_rot_deg"] > c["bound_deg"]
     camp = read_campaign(rec.directory)
-    assert stale not in [s.extra["target_index"] for s in camp.samples]
+    assert all(s.extra["consistency"]["basis"] in ("nominal fixture", "CAD mount", "fitted mount") for s in camp.samples)
     res = solve(camp, method="joint")
     assert rotation_error_deg(res.T_tool_lidar[:3, :3], CELL.T_tool_lidar[:3, :3]) < 0.05  # deg
     assert translation_error_mm(res.T_tool_lidar, CELL.T_tool_lidar) < 0.5  # mm

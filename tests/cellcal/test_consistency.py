@@ -114,3 +114,23 @@ def test_bad_inputs_are_named():
     assert not v.ok
     with pytest.raises(ValueError, match="refused"):
         check.accept(poses[k], cands[k], v)
+
+
+def test_a_repeated_view_is_named_and_a_new_view_is_not():
+    from cellcal.consistency import repeated_view, same_view_fraction
+
+    rng, poses, _ = _campaign(3, n=3)
+    a0 = simulate_scan(CELL, poses[0], rng, noise_mm=2.0).scan
+    a0_again = simulate_scan(CELL, poses[0], rng, noise_mm=2.0).scan
+    a1 = simulate_scan(CELL, poses[1], rng, noise_mm=2.0).scan
+    frac, n = same_view_fraction(a0, a0_again)
+    assert frac == 1.0 and n > 100  # 2 mm uniform noise: every common beam within 4 mm
+    assert same_view_fraction(a0, a1)[0] < 0.5
+    # pose 0's view served at pose 1: named; pose 1's own view: not
+    why = repeated_view(a0_again, poses[1], [("target 0", poses[0], a0)])
+    assert why is not None and "target 0" in why and "stale view" in why
+    assert repeated_view(a1, poses[1], [("target 0", poses[0], a0)]) is None
+    # the same pose taken twice may look the same
+    assert repeated_view(a0_again, poses[0], [("target 0", poses[0], a0)]) is None
+    with pytest.raises(ValueError, match="beams"):
+        same_view_fraction(a0, type(a0)(a0.ranges_mm[:10], a0.start_angle_rad, a0.step_rad))
