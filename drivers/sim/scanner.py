@@ -50,6 +50,7 @@ import functools
 import json
 import math
 import operator
+import select
 import socket
 import struct
 import sys
@@ -529,6 +530,7 @@ class _Session:
     def __init__(self, dev: FakeLMS4121R, conn: socket.socket):
         self.dev = dev
         self.conn = conn
+        conn.setblocking(False)  # reads and writes wait in select (see _send_all)
         self.level = 0
         self.subscribed = threading.Event()
         self.closed = threading.Event()
@@ -560,21 +562,36 @@ class _Session:
         with self._send_lock:
             try:
                 for piece in self.dev._pieces(data):
-                    self.conn.sendall(piece)
-            except OSError:
+                    self._send_all(piece)
+            except (OSError, ValueError):
                 self.close()
+
+    def _send_all(self, data: bytes) -> None:
+        # A client slow to read (a busy host) only makes the device fall behind (the stream loop
+        # drops what is too old); it never loses its connection for it, as it would if a socket
+        # timeout bounded the send. The socket is non-blocking, so a close wakes this at once.
+        view = memoryview(data)
+        while view:
+            if self.closed.is_set():
+                raise OSError("session closed")
+            try:
+                view = view[self.conn.send(view):]
+            except BlockingIOError:
+                select.select([], [self.conn], [], 0.2)
 
     # ------------------------------------------------------------------ requests
 
     def _read_loop(self) -> None:
-        self.conn.settimeout(0.2)
         buf = bytearray()
         while not self.closed.is_set() and not self.dev._stop.is_set():
             try:
+                ready, _, _ = select.select([self.conn], [], [], 0.2)
+                if not ready:
+                    continue
                 data = self.conn.recv(65536)
-            except TimeoutError:
+            except BlockingIOError:
                 continue
-            except OSError:
+            except (OSError, ValueError):
                 break
             if not data:
                 break

@@ -497,3 +497,29 @@ def test_truth_cli_exit_status_and_json(tmp_path, capsys):
     (tmp_path / "bad.jsonl").write_text('{"start_s": 1}\n{"start_s": 2}\n')
     assert main([str(camp), "--send-log", str(slog), "--motion-log", str(tmp_path / "bad.jsonl")]) == 2
     assert "missing 'end_s'" in capsys.readouterr().err
+
+
+def test_a_client_slow_to_read_falls_behind_but_keeps_its_connection():
+    """A busy host that reads nothing for a while fills the socket: the device falls behind and
+    drops what is too old, it does not close the connection (the fake once did once a send had
+    blocked for 0.2 s)."""
+    with FakeLMS4121R(port=0) as fake:
+        c = RawClient(fake.address)
+        try:
+            # a small receive window: 3 s of scans (6 MB) overflow it and the fake's send buffer
+            # (4 MB at most here), so the fake's sends block for about a second
+            c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 65536)
+            c.ask("sEN", "LMDscandata", b"\x01")
+            c.scans_for(0.1)
+            before = c.scans[-1].scan_counter
+            t_paused = time.monotonic()
+            while time.monotonic() - t_paused < 3.0:  # the scenario: 3 s without a read
+                time.sleep(0.05)
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and (len(c.scans) < 2 or
+                                                     (c.scans[-1].scan_counter - before) % 65536 < 600):
+                c.pump(0.05)  # raises ConnectionError if the fake closed the connection
+        finally:
+            c.close()
+        assert fake.connections == 1
+    assert (c.scans[-1].scan_counter - before) % 65536 >= 600  # streaming again, 1 s of scans later
