@@ -5,9 +5,12 @@ CoLa-A (ASCII) answers, log in and send ``sWN EIHstCola 1`` in ASCII, then recon
 (or fail clearly with ``switch_dialect=False``); log in (``sMN SetAccessMode`` level 3); read
 ``FirmwareVersion``, ``DeviceIdent`` and ``SerialNumber``. :meth:`SickLMS4000.start` writes
 ``LMPoutputRange`` and ``LMDscandatacfg``, sends ``LMCstartmeas`` and ``Run`` and subscribes
-(``sEN LMDscandata 1``). A reader thread keeps the socket drained (600 scans/s, 2 MB/s) and puts
-each scan, stamped, into a bounded :class:`~drivers.base.ScanBuffer`; replies to requests go to
-the waiting caller, matched by kind and name (scans interleave with replies).
+(``sEN LMDscandata 1``). A reader thread keeps the socket drained (600 scans/s, 2 MB/s): it only
+deframes and stamps (the stamps are read at fixed offsets) and puts each scan telegram, stamped
+and still encoded, into a bounded :class:`~drivers.base.ScanBuffer`, so it keeps up at line rate
+on a busy host; ``next_scan`` and ``latest`` decode what they take (a telegram that does not
+decode as a scan is skipped and counted in ``bad_frames``). Replies to requests go to the
+waiting caller, matched by kind and name (scans interleave with replies).
 
 Time: each scan's ``time_of_transmission_us`` and its arrival time feed a
 cellcal.timesync.ClockMap (lower envelope of the transport delay, bounded drift, u32 unwrap) on
@@ -32,6 +35,7 @@ chaining their cause.
 from __future__ import annotations
 
 import queue
+import struct
 import threading
 import time
 
@@ -74,6 +78,12 @@ __all__ = ["DEFAULT_OUTPUT_RANGE", "SickLMS4000"]
 DEFAULT_OUTPUT_RANGE = OutputRange(833, 550000, 1250000)  # the whole 55..125 deg fan at 1/12 deg
 
 _ASCII_PROBE = b"\x02sRN SCdevicestate\x03"
+# The stamps of a scan telegram, read without decoding it (sick.md 6: frame offsets 38 and 42,
+# i.e. payload offsets 30 and 34 behind the 8-byte frame header).
+_SCAN_PREFIX = b"sSN LMDscandata "
+_SCAN_TIMES = struct.Struct(">II")  # time since start-up (first shot), time of transmission; us
+_SCAN_TIMES_AT = 38 - 8
+_SCAN_HEAD_END = _SCAN_TIMES_AT + _SCAN_TIMES.size
 
 
 class SickLMS4000(Scanner):
@@ -216,11 +226,16 @@ class SickLMS4000(Scanner):
             down = self._down_error()
             if down is not None:
                 raise down
-        return batch
+        scans = [s for s in map(self._decode, batch.scans) if s is not None]
+        return ScanBatch(scans, batch.dropped)
 
     def next_scan(self, timeout_s: float) -> StampedScan:
+        deadline = time.monotonic() + timeout_s
         try:
-            return self._buffer.get(timeout_s)
+            while True:
+                s = self._decode(self._buffer.get(max(0.0, deadline - time.monotonic())))
+                if s is not None:
+                    return s
         except DriverConnectionError as e:
             raise (self._down_error() or DriverConnectionError(f"{self.where}: {e}")) from e
         except DriverTimeout as e:
@@ -475,49 +490,69 @@ class SickLMS4000(Scanner):
     # ------------------------------------------------------------------ reading
 
     def _dispatch(self, rcv: Received) -> list[tuple[Telegram, Received]]:
-        """Deframe one read: stamped scans go to the buffer, other telegrams are returned."""
+        """Deframe one read: scans are stamped and buffered undecoded (the reader keeps up at line
+        rate; a consumer decodes what it takes, :meth:`_decode`), other telegrams are returned."""
         out = []
         before = self._decoder.skipped
         if rcv.waiting > 0:
             self.backlog_reads += 1
         for payload in self._decoder.feed(rcv.data):
+            if payload.startswith(b"sSN "):
+                if payload.startswith(_SCAN_PREFIX) and len(payload) >= _SCAN_HEAD_END:
+                    self.scans_received += 1
+                    self._last_scan_mono = max(self._last_scan_mono, rcv.arrival_mono)
+                    tsu, tx = _SCAN_TIMES.unpack_from(payload, _SCAN_TIMES_AT)
+                    stamp = self._clock_stamp(tsu, tx, rcv)
+                    if stamp is not None:
+                        self._buffer.put((payload, rcv, *stamp))
+                elif payload.startswith(_SCAN_PREFIX):
+                    self.bad_frames += 1  # too short to be a scan
+                continue  # other events are not ours
             try:
                 t = decode_telegram(payload)
-                if t.kind == "sSN":
-                    if t.name == "LMDscandata":
-                        sd = decode_scandata(t.args)
-                        self.scans_received += 1
-                        self._last_scan_mono = max(self._last_scan_mono, rcv.arrival_mono)
-                        stamped = self._stamp(sd, rcv)
-                        if stamped is not None:
-                            self._buffer.put(stamped)
-                    continue  # other events are not ours
-            except (ProtocolError, ValueError):
-                # ValueError: a telegram that parses but cannot be a scan (e.g. a step of 0).
+            except ProtocolError:
                 self.bad_frames += 1
                 continue
             out.append((t, rcv))
         self.bad_frames += self._decoder.skipped - before
         return out
 
+    def _decode(self, item) -> StampedScan | None:
+        """A buffered (payload, arrival, scan_mono, support_age) as a StampedScan; None (counted
+        in ``bad_frames``) if the telegram does not decode as a scan."""
+        payload, rcv, scan_mono, age = item
+        try:
+            return self._stamped(decode_scandata(payload[len(_SCAN_PREFIX):]), scan_mono, rcv, age)
+        except (ProtocolError, ValueError):
+            # ValueError: a telegram that parses but cannot be a scan (e.g. a step of 0).
+            self.bad_frames += 1
+            return None
+
     def _stamp(self, sd: ScanData, rcv: Received) -> StampedScan | None:
-        """The scan with its mapped stamp, or None (counted) if the stamp cannot be trusted."""
+        """The decoded scan with its mapped stamp, or None (counted) if it cannot be trusted."""
+        stamp = self._clock_stamp(sd.time_since_startup_us, sd.time_of_transmission_us, rcv)
+        return None if stamp is None else self._stamped(sd, stamp[0], rcv, stamp[1])
+
+    def _clock_stamp(self, tsu: int, tx: int, rcv: Received) -> tuple[float, float] | None:
+        """(host monotonic s of device stamp ``tsu``, support age s) through the clock map, fed
+        first with (``tx``, arrival) if the arrival is tight; None, counted by reason, if the map
+        cannot give a stamp to trust."""
         with self._clock_lock:
             cm = self._clock
             if rcv.clean:
                 # The transmission stamp is the one closest to the host's receive time.
-                cm.update(sd.time_of_transmission_us, rcv.arrival_mono)
+                cm.update(tx, rcv.arrival_mono)
             if not cm.ready:
                 reason = "clock_not_ready"
             else:
-                age = cm.support_age_s(sd.time_since_startup_us)
-                scan_mono = cm.to_host(sd.time_since_startup_us)
+                age = cm.support_age_s(tsu)
+                scan_mono = cm.to_host(tsu)
                 if age > self.max_support_age_s:
                     reason = "clock_support_stale"
                 elif scan_mono > rcv.arrival_mono:
                     reason = "stamp_after_arrival"  # the device clock ran ahead of the map
                 else:
-                    return self._stamped(sd, scan_mono, rcv, age)
+                    return scan_mono, age
         self.scans_unstamped += 1
         self.unstamped_reasons[reason] = self.unstamped_reasons.get(reason, 0) + 1
         return None
