@@ -118,7 +118,7 @@ class Devices:
             if self._scanner is None:
                 self._scanner = self._scanner_factory(self.settings)
             try:
-                if self._scanner.state == getattr(ScannerState, "RECOVERING", None):
+                if self._scanner.state == ScannerState.RECOVERING:
                     raise DriverConnectionError("the scanner's link is being recovered by its driver")
                 if self._scanner.state == ScannerState.DISCONNECTED:
                     self._scanner.connect()
@@ -187,7 +187,7 @@ class Devices:
         except DriverError as e:
             error = error or f"{type(e).__name__}: {e}"
         connected = state in (ScannerState.CONNECTED, ScannerState.STREAMING) and error is None
-        if state == getattr(ScannerState, "RECOVERING", None):
+        if state == ScannerState.RECOVERING:
             error = error or "the link is lost; the driver is connecting again"
         elif state == ScannerState.STREAMING:
             quiet = self._quiet_s(sc, detail.get("scans_received"))

@@ -1,16 +1,13 @@
-"""Test doubles shared by the service tests: the simulated arm in-process as a Robot, the
-project's SICK driver with the device-clock query the runner needs, and a Devices holder. They
-stand in for a brand driver so the runner and the routes are tested without a controller
-process; the protocol-level runs are in tests/e2e."""
+"""Test doubles shared by the service tests: the simulated arm in-process as a Robot, and a
+Devices holder. They stand in for a brand driver so the runner and the routes are tested
+without a controller process; the protocol-level runs are in tests/e2e."""
 
 import time
 
 
-from cellcal.errors import CalibrationError
 from cellcal.sim import paper_cell
 from drivers.base import Robot, RobotState, StampedPose
-from drivers.errors import DeviceStateError, DriverConnectionError
-from drivers.sick.device import SickLMS4000
+from drivers.errors import DriverConnectionError
 from drivers.limits import MotionLimits
 from drivers.sim.motion import MotionSettings, SimMotion
 
@@ -74,30 +71,6 @@ class ArmDouble(Robot):
         if self.after_move is not None:
             self.after_move(self.moves)
         return self.pose()
-
-
-class Sick(SickLMS4000):
-    """The project's SICK driver; ``device_time_at`` (the Scanner interface, drivers/base.py) is
-    the driver's own where it has one, else the inverse of its clock map here."""
-
-    def device_time_at(self, wall_s: float) -> int:
-        own = getattr(SickLMS4000, "device_time_at", None)
-        if own is not None and not getattr(own, "__isabstractmethod__", False):
-            return own(self, wall_s)
-        host_mono = wall_s - self._wall_minus_mono
-        with self._clock_lock:
-            clock = self.clock
-            try:
-                if hasattr(clock, "to_device"):
-                    return clock.to_device(host_mono)
-                # to_host is a straight line of slope ~1 near the latest sample: two steps of
-                # the secant method are exact to well under a microsecond.
-                u = clock._last_us % (1 << 32)
-                for _ in range(2):
-                    u = int(round(u + (host_mono - clock.to_host(u)) * 1e6)) % (1 << 32)
-                return u
-            except CalibrationError as e:
-                raise DeviceStateError(f"{self.where}: the clock map is not ready: {e}") from e
 
 
 class Devices:

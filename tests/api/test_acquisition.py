@@ -22,9 +22,10 @@ from api.security import KeyRing, Principal, Role, hash_key
 from api.settings import settings_from_dict
 from api.simcell import TRUE_T_TOOL_LIDAR, cell_settings_dict, reference_pose
 from cellcal.geometry import T_to_xyz_quat, rotation_error_deg, translation_error_mm
+from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
 
-from doubles import ArmDouble, Sick
+from doubles import ArmDouble
 
 KEYS = {"read": "k-read", "operate": "k-operate", "admin": "k-admin"}
 H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
@@ -52,7 +53,7 @@ def cell(tmp_path):
             robots.append(r)
             return r
 
-        devices = Devices(settings, robot_factory=make_robot, scanner_factory=lambda s: Sick(*fake.address))
+        devices = Devices(settings, robot_factory=make_robot, scanner_factory=lambda s: SickLMS4000(*fake.address))
         app = create_app(settings, keyring=_keyring(), devices=devices)
         app.state.test_fake = fake  # the tests below make the scanner fail
         with TestClient(app) as client:

@@ -16,9 +16,10 @@ from cellcal.dataset import read_campaign
 from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
 from cellcal.scan import Scan
 from cellcal.sim import sample_tool_poses
+from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
 
-from doubles import CELL, ArmDouble, Devices, Sick
+from doubles import CELL, ArmDouble, Devices
 
 # The plan's CAD mount: the true one off by 1.5 deg and 5 mm (the planner's mount margin).
 CAD_MOUNT = CELL.T_tool_lidar @ make_T(exp_so3(np.radians(1.5) * np.array([0.6, -0.48, 0.64])), [3.0, 4.0, 0.0])
@@ -27,7 +28,7 @@ CAD_MOUNT = CELL.T_tool_lidar @ make_T(exp_so3(np.radians(1.5) * np.array([0.6, 
 def cell(tmp_path):
     targets = sample_tool_poses(CELL, 14, np.random.default_rng(3))
     with FakeLMS4121R(port=0, noise_mm=2.0, variants=4, seed=5) as fake:
-        sick = Sick(*fake.address)
+        sick = SickLMS4000(*fake.address)
         sick.connect()
         sick.start()
         store = Store(tmp_path / "db.sqlite3")
@@ -261,7 +262,7 @@ def test_samples_are_scanned_after_settling_by_the_fakes_own_log(tmp_path):
     log_path = tmp_path / "send.jsonl"
     targets = sample_tool_poses(CELL, 6, np.random.default_rng(3))
     with FakeLMS4121R(port=0, noise_mm=2.0, variants=4, seed=5, send_log=str(log_path)) as fake:
-        sick = Sick(*fake.address)
+        sick = SickLMS4000(*fake.address)
         sick.connect()
         sick.start()
         store = Store(tmp_path / "db.sqlite3")
@@ -293,7 +294,7 @@ def test_a_scan_before_the_settle_time_on_the_device_clock_is_not_used(cell):
 
     fake, sick, store, targets, tmp = cell
 
-    class Late(Sick):
+    class Late(SickLMS4000):
         """The settle time 40 ms later on the device clock than the host stamps say."""
 
         def device_time_at(self, wall_s):
