@@ -517,7 +517,7 @@ class CampaignRunner:
                 why = f"the links did not come back within {job.options.reconnect_s:g} s: {type(e).__name__}: {e}"
             if time.monotonic() >= deadline:
                 return None, why
-            job.abort.wait(0.05)
+            job.abort.wait(0.2)  # a connect attempt may be costly (the UR driver starts a process)
         return None, None
 
     @staticmethod
