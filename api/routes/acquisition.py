@@ -1,6 +1,7 @@
 """Devices, plans and automated campaigns: what makes the robot move.
 
-    GET  /v1/devices                        robot and scanner status (read)
+    GET  /v1/devices                        robot and scanner status (read; a stalled or recovering
+                                            scanner is not connected)
     POST /v1/devices/robot/arm              arm the robot where the controller allows it remotely (admin)
     POST /v1/plans                          generate a plan from the configured cell (operate)
     POST /v1/plans/check                    check an uploaded list of targets; stored if it passes (operate)
@@ -112,7 +113,9 @@ def _runner(request: Request):
     return request.app.state.runner
 
 
-@router.get("/devices", summary="robot and scanner status; ?connect=true tries to connect first")
+@router.get("/devices", summary="robot and scanner status; ?connect=true tries to connect first. The scanner is "
+            "connected only while its link is up and scans arrive (not while recovering or stalled); its detail "
+            "has state, scans_received, scans_unstamped (by reason), link_drops, reconnects, quiet_s")
 async def devices(request: Request, connect: bool = False, _: Principal = Depends(require(Role.read))):
     st = None if connect else _devices(request).cached_status()
     if st is None:  # asks the controller and the scanner: off the event loop
