@@ -474,7 +474,7 @@ class CampaignRunner:
                                    job.prior.get("T_base_corner_nominal"))
         for s in read_campaign(job.directory).samples:
             try:
-                cand = corner_pose_candidates(s.scan, extract_corner(s.scan, job.fixture_kind, scan_id=s.index))
+                cand = corner_pose_candidates(s.scan, extract_corner(s.scan, job.fixture_kind, scan_id=s.index), s.index)
             except CalibrationError:
                 continue  # stored by an older check; cellcal.solve skips it with its reason
             v = check.check(s.T_base_tool, cand)
@@ -605,7 +605,7 @@ class CampaignRunner:
             return
         try:
             feature = extract_corner(scan, job.fixture_kind, scan_id=f"target {i}")
-            candidates = corner_pose_candidates(scan, feature)
+            candidates = corner_pose_candidates(scan, feature, scan_id=f"target {i}")
         except CalibrationError as e:
             self._reject(job, i, scan, str(e))
             job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})

@@ -44,7 +44,7 @@ import numpy as np
 
 from .calibrate import _consensus, _rotation_angles_deg, initial_estimate
 from .corner import corner_readings, reading_parity
-from .errors import CalibrationError
+from .errors import CalibrationError, DegenerateScanError
 from .features import CornerFeature
 from .geometry import is_rigid, rotation_error_deg
 from .labelling import resolve_labelling_arrays
@@ -83,12 +83,10 @@ FITTED_BOUND = Bound(rot_deg=12.0, trans_mm=40.0)
 NOMINAL_BOUND = Bound(rot_deg=12.0, trans_mm=100.0)
 
 
-def corner_pose_candidates(scan: Scan, feature: CornerFeature) -> np.ndarray:
+def corner_pose_candidates(scan: Scan, feature: CornerFeature, scan_id="?") -> np.ndarray:
     """(C, 4, 4) the corner pose T_lidar_corner (lidar frame, mm) of every admissible reading of
     the faces of one scan whose corner ``feature`` (cellcal.features.extract_corner) was found.
-    Raises CalibrationError (DegenerateScanError) when the lines give no pose."""
-    from .errors import DegenerateScanError
-
+    Raises DegenerateScanError (naming ``scan_id``) when the lines give no pose."""
     points = np.array([[l.point_mm for l in feature.lines]], dtype=float)
     dirs = np.array([[l.direction for l in feature.lines]], dtype=float)
     pts = [feature.points(scan, k) for k in range(3)]
@@ -96,7 +94,7 @@ def corner_pose_candidates(scan: Scan, feature: CornerFeature) -> np.ndarray:
     counts = np.array([[len(p) for p in pts]], dtype=float)
     _, T, reasons = corner_readings(points, dirs, sums, counts, feature.kind)
     if reasons[0]:
-        raise DegenerateScanError("sample", reasons[0])
+        raise DegenerateScanError(scan_id, reasons[0])
     return T[0]
 
 
