@@ -132,6 +132,8 @@ def test_link_loss_fails_the_run_and_a_restart_resumes_without_retaking(cell):
     assert [s.extra["target_index"] for s in after] == list(range(10))
     for a, b in zip(before, after[:5]):  # the samples before the failure are untouched
         assert np.array_equal(a.scan.ranges_mm, b.scan.ranges_mm)
+    # the resumed run judged its first new sample against the five stored ones, not afresh
+    assert after[5].extra["consistency"]["basis"] == "CAD mount"
 
 
 def test_pause_resume_abort_and_one_campaign_at_a_time(cell):
