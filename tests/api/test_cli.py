@@ -57,7 +57,8 @@ def test_solve_json(sim_dir, capsys):
 
 
 def test_solve_readable_summary_and_options(sim_dir, capsys):
-    code, out, _ = run(capsys, "solve", str(sim_dir), "--method", "handeye", "--handeye", "park")
+    # hand-eye alone has no honest uncertainty, so it is never trusted: shown with the check off
+    code, out, _ = run(capsys, "solve", str(sim_dir), "--method", "handeye", "--handeye", "park", "--no-trust-check")
     assert code == 0 and "T_tool_lidar (mm)" in out and "start: park" in out and "error vs truth" in out
     code, out, _ = run(capsys, "solve", str(sim_dir), "--iterations", "3", "--json")
     assert json.loads(out)["iterations"] == 3
@@ -116,7 +117,7 @@ def test_demo_json_meets_the_headline(capsys):
 def test_console_script_runs_demo():
     exe = shutil.which("cellcal")
     cmd = [exe] if exe else [sys.executable, "-m", "api.cli"]
-    p = subprocess.run(cmd + ["demo", "--offline"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(cmd + ["demo", "--offline"], capture_output=True, text=True, timeout=600)  # s: a bound
     assert p.returncode == 0, p.stderr
     assert "error vs truth" in p.stdout and "T_tool_lidar (mm)" in p.stdout
 

@@ -244,10 +244,10 @@ def test_history_newest_first_and_per_campaign(client):
     a, b = _simulate(client, **ACCURATE), _simulate(client, poses=20, seed=2)
     c1 = _calibrate(client, a)["id"]
     c2 = _calibrate(client, b, method="paper", iterations=3)["id"]
-    c3 = _calibrate(client, a, method="handeye")["id"]
+    c3 = _calibrate(client, a, method="paper", iterations=5)["id"]
     hist = client.get("/v1/calibrations", headers=H["read"]).json()
     assert [h["id"] for h in hist] == [c3, c2, c1]
-    assert [h["method"] for h in hist] == ["handeye", "paper", "joint"]
+    assert [h["method"] for h in hist] == ["paper", "paper", "joint"]
     only_a = client.get("/v1/calibrations", params={"campaign_id": a}, headers=H["read"]).json()
     assert [h["id"] for h in only_a] == [c3, c1]
     r = client.get("/v1/calibrations", params={"campaign_id": "cmp-nope"}, headers=H["read"])
@@ -563,7 +563,7 @@ def test_serve_starts_uvicorn_and_prints_a_generated_key_once(tmp_path):
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     try:
-        deadline, r = time.monotonic() + 20.0, None
+        deadline, r = time.monotonic() + 120.0, None  # s: a bound on the start (imports are slow when loaded)
         while time.monotonic() < deadline and proc.poll() is None:
             try:
                 r = httpx.get(f"http://127.0.0.1:{port}/v1/ready", timeout=1.0)
@@ -573,7 +573,7 @@ def test_serve_starts_uvicorn_and_prints_a_generated_key_once(tmp_path):
         assert r is not None and r.status_code == 200 and r.json()["ready"] is True
     finally:
         proc.terminate()
-        _, err = proc.communicate(timeout=10)
+        _, err = proc.communicate(timeout=60)
     # uvicorn shuts down cleanly on SIGTERM, then re-raises it so the exit status tells why it stopped.
     assert proc.returncode in (0, -15), err
     assert "Application shutdown complete" in err

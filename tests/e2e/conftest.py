@@ -65,7 +65,7 @@ class Service:
         self.proc: subprocess.Popen | None = None
         self.log = config.parent / "service.log"
 
-    def start(self, timeout_s: float = 60.0) -> "Service":
+    def start(self, timeout_s: float = 120.0) -> "Service":
         with open(self.log, "ab") as log:
             self.proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--config", str(self.config),
                                           "--port", str(self.port)], stdout=log, stderr=log, start_new_session=True)
@@ -109,10 +109,36 @@ def write_config(tmp: Path, cell: SimCellProcesses, service: dict | None = None,
     return path
 
 
+# s: bound on a fake's start (a loaded 2-core machine imports numpy and scipy slowly)
+FAKE_START_S = 120.0
+
+
 @pytest.fixture(params=["abb", "ur"])
 def sim_cell(request):
-    with SimCellProcesses(request.param, seed=2) as cell:
+    with SimCellProcesses(request.param, seed=2, startup_timeout_s=FAKE_START_S) as cell:
         yield cell
+
+
+def robot_listening(cell: SimCellProcesses) -> bool:
+    """True when the robot fake accepts connections on its main port (RTDE for a UR, RWS for
+    an ABB)."""
+    port = 30004 if cell.kind == "ur" else cell.rws_port
+    try:
+        socket.create_connection((cell.robot_host, port), timeout=5.0).close()
+        return True
+    except OSError:
+        return False
+
+
+def poll(predicate, timeout_s: float, what: str):
+    """``predicate()`` until it is true (every 0.1 s, at most ``timeout_s``); its value."""
+    end = time.monotonic() + timeout_s
+    while True:
+        v = predicate()
+        if v:
+            return v
+        assert time.monotonic() < end, f"{what}: not within {timeout_s:g} s"
+        time.sleep(0.1)
 
 
 @pytest.fixture

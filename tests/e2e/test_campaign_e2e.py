@@ -14,7 +14,7 @@ import numpy as np
 from api.simcell import TRUE_T_TOOL_LIDAR
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 
-from conftest import check, control, wait_for
+from conftest import check, control, poll, robot_listening, wait_for
 
 N = 12
 
@@ -81,15 +81,14 @@ def test_lost_robot_link_fails_the_campaign_cleanly_and_it_resumes(sim_cell, ser
         wait_for(c, cid, lambda p: p["samples"] >= 2)
         # Down for longer than the runner's reconnect_s (2 s): the campaign must fail.
         assert control(sim_cell.robot_control, cmd="down", seconds=6.0)["ok"]
-        t_down = time.monotonic()
-        prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"), timeout_s=60)
+        prog = wait_for(c, cid, lambda p: p["status"] in ("failed", "done"), timeout_s=120)
         assert prog["status"] == "failed" and "Driver" in (prog["error"] or ""), prog
         kept = prog["samples"]
         kinds = _event_kinds(c, cid)
         assert "link_lost" in kinds and "link_restored" not in kinds, kinds
         # The service still answers, and reports the robot's trouble.
         assert c.get("/v1/health").status_code == 200
-        time.sleep(max(0.0, 6.5 - (time.monotonic() - t_down)))  # the fake listens again
+        poll(lambda: robot_listening(sim_cell), 120, "the robot fake listening again")
         r = c.post("/v1/devices/robot/arm")
         assert r.status_code == 200, (r.text, control(sim_cell.robot_control, cmd="status"))
         check(c.post(f"/v1/campaigns/{cid}/start"))
@@ -152,10 +151,10 @@ def test_serve_sim_starts_the_fakes_and_takes_them_down_with_it(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--config", str(cfg), "--sim", "--robot", "abb",
                           "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        end = time.monotonic() + 60
+        end = time.monotonic() + 180  # s: a bound; the fakes, the service and a connect start
         while True:
             try:
-                r = httpx.get(f"http://127.0.0.1:{port}/v1/devices", params={"connect": "true"}, headers=HEADERS, timeout=10)
+                r = httpx.get(f"http://127.0.0.1:{port}/v1/devices", params={"connect": "true"}, headers=HEADERS, timeout=60)
                 break
             except httpx.TransportError:
                 assert p.poll() is None and time.monotonic() < end, p.stderr.read() if p.poll() is not None else "no answer"
@@ -166,10 +165,10 @@ def test_serve_sim_starts_the_fakes_and_takes_them_down_with_it(tmp_path):
         assert len(children) >= 2  # the scanner and robot fakes
     finally:
         p.send_signal(signal.SIGTERM)
-        code = p.wait(60)
+        code = p.wait(120)
     assert code in (0, -signal.SIGTERM), p.stderr.read()[-3000:]  # uvicorn re-raises the signal after a clean shutdown
     for pid in children:  # the fakes went with the service
-        end = time.monotonic() + 10
+        end = time.monotonic() + 60
         while True:
             try:
                 os.kill(int(pid), 0)

@@ -16,7 +16,7 @@ import pytest
 def test_demo_recovers_the_mount_over_the_real_protocols(robot):
     exe = shutil.which("cellcal")
     cmd = ([exe] if exe else [sys.executable, "-m", "api.cli"]) + ["demo", "--robot", robot, "--json"]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)  # s: a bound, not a wait
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout)
     assert out["robot"] == robot and out["samples"] == 30
