@@ -45,10 +45,13 @@ def test_egm_receiver_stamps_poses_with_the_mapped_controller_time():
     with EgmReceiver(0, "127.0.0.1") as rx:
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         t0 = time.time()
+        start = time.monotonic()
         for k in range(300):
             m = egm_pb2.EgmRobot()
             m.header.seqno = k + 1
-            m.header.tm = 7_000_000 + 4 * k
+            # the controller's ms clock runs true, however late a loaded host sends (the 4 ms
+            # sleep below only paces; it may take longer)
+            m.header.tm = 7_000_000 + int((time.monotonic() - start) * 1000.0)
             m.header.mtype = egm_pb2.EgmHeader.MSGTYPE_DATA
             c = m.feedBack.cartesian
             c.pos.x, c.pos.y, c.pos.z = 1000.0 + k, 0.0, 500.0
@@ -56,7 +59,7 @@ def test_egm_receiver_stamps_poses_with_the_mapped_controller_time():
             tx.sendto(m.SerializeToString(), ("127.0.0.1", rx.port))
             time.sleep(0.004)
         tx.close()
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 30  # s: a bound, not a wait
         while rx.received < 300 and time.monotonic() < deadline:
             time.sleep(0.01)
         poses = rx.buffer.take().scans
