@@ -577,10 +577,11 @@ class FakeUR:
         self._q_pose, self._q_out = T, out
         return out
 
-    def snapshot(self) -> dict:
-        """Every output value by name (the register ones are looked up separately)."""
+    def snapshot(self, t: float | None = None) -> dict:
+        """Every output value by name (the register ones are looked up separately), at host
+        monotonic time ``t`` (default now; ``timestamp`` is ``t`` on the controller clock)."""
         with self._lock:
-            t = time.monotonic()
+            t = time.monotonic() if t is None else float(t)
             T_flange = self.motion.reported_pose(t)
             v_lin, w = self.motion.tcp_speed(t)
             moving = self.motion.moving(t)
@@ -952,18 +953,25 @@ class _RtdeSession(_Session):
         # "M" text messages and anything else need no answer.
 
     def _stream_loop(self) -> None:
-        next_t = time.monotonic()
-        while not self.closed.is_set() and not self.dev._stop.is_set():
-            period = 1.0 / self.frequency
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                next_t = time.monotonic()  # fell behind: do not burst to catch up
-            if not self.streaming.is_set() or self.dev.stalled:
+        """As a controller: the state is sampled on the control cycle (2 ms on e-Series, 8 ms on
+        CB3) and every n-th cycle (n from the recipe's frequency) is sent, stamped with that
+        cycle's time. A send that is late (a busy host) carries the latest due cycle, sampled at
+        that cycle's time (the arm's state is a function of time); cycles missed meanwhile are
+        skipped, never sent with a made-up stamp."""
+        dev = self.dev
+        cycle = 1.0 / (500.0 if dev.version[0] >= 5 else 125.0)
+        last = -math.inf  # s on the controller clock: the latest cycle handled
+        while not self.closed.is_set() and not dev._stop.is_set():
+            step = cycle * max(1, round(1.0 / (self.frequency * cycle)))
+            now = time.monotonic() - dev.t0
+            due = (now // step) * step
+            if due <= last:
+                time.sleep(due + step - now + 1e-5)
                 continue
-            snap = self.dev.snapshot()
+            last = due
+            if not self.streaming.is_set() or dev.stalled:
+                continue
+            snap = dev.snapshot(dev.t0 + due)
             for rid, (names, types, st) in list(self.outputs.items()):
                 vals = [FakeUR.value(n, t, snap) for n, t in zip(names, types)]
                 body = st.pack(rid, *_flatten(types, vals))
@@ -1016,7 +1024,7 @@ class FakeURProcess:
     command line options. Starts on construction, waits for ``ready`` (``start_timeout_s``);
     :meth:`control` sends one JSON control command; :meth:`stop` terminates it (idempotent)."""
 
-    def __init__(self, host: str, *args: str, start_timeout_s: float = 15.0):
+    def __init__(self, host: str, *args: str, start_timeout_s: float = 60.0):
         import subprocess
 
         self.host = host

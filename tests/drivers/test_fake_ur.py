@@ -1,15 +1,19 @@
 """The fake UR controller (drivers/sim/ur.py) against the REAL ur_rtde 1.6.5 client, plus a raw
 RTDE client for the replies ur_rtde hides (IN_USE, NOT_FOUND, S without outputs).
 
-The fake runs as a subprocess (ur_rtde's constructors hold the GIL, robots.md D.3) on its own
-loopback address from 127.0.0.20-34 (its ports are fixed). Every ur_rtde control interface is
-disconnected before its fake stops: its receive thread reconnects by itself on a lost link.
+The fake runs as a subprocess (ur_rtde's constructors hold the GIL, robots.md D.3) on a loopback
+address of its own (its ports are fixed), reserved with api.simcell.reserve_ur_host so that
+concurrent runs never meet another's fake. Every ur_rtde control interface is disconnected
+before its fake stops: its receive thread reconnects by itself on a lost link. Waits poll a
+condition up to a wide bound; intervals are read on the fake's controller clock, never on the
+host's.
 """
 
 import math
 import socket
 import struct
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -17,8 +21,22 @@ import pytest
 rtde_receive = pytest.importorskip("rtde_receive")
 rtde_control = pytest.importorskip("rtde_control")
 
+from api.simcell import reserve_ur_host
 from cellcal.geometry import T_from_ur_pose, rotation_error_deg
 from drivers.sim.ur import FakeURProcess
+
+WAIT_S = 30.0  # s: bound on every wait; a test fails past it and never sleeps for it
+
+
+@contextmanager
+def ur_fake(*args: str):
+    """The UR fake as a process on a reserved loopback address; ``args``: its extra options."""
+    host, lock = reserve_ur_host(20, 99)
+    try:
+        with FakeURProcess(host, *args, start_timeout_s=WAIT_S) as f:
+            yield f
+    finally:
+        lock.close()
 
 # Standard DH of the UR10e as Universal Robots publishes it (d, a in m; alpha in rad), written out
 # again here so the test does not check the fake's kinematics with the fake's own code.
@@ -50,14 +68,28 @@ def caught_up(fake, recv):
     """Wait until the receive stream carries a sample from after now (the fake's clock): the
     done signal and the receive stream travel on different connections."""
     t = fake.status()["timestamp"]
-    wait_for(lambda: recv.getTimestamp() > t, 2.0, "receive stream caught up")
+    wait_for(lambda: recv.getTimestamp() > t, WAIT_S, "receive stream caught up")
+
+
+def distinct_samples(recv, n: int, after: float, read):
+    """``read()`` of the next ``n`` samples (distinct controller timestamps) newer than ``after``
+    (s, controller clock)."""
+    out, last = [], after
+    deadline = time.monotonic() + WAIT_S
+    while len(out) < n:
+        ts, v = recv.getTimestamp(), read()
+        if ts > last and recv.getTimestamp() == ts:  # value and stamp from one sample
+            out.append(v)
+            last = ts
+        assert time.monotonic() < deadline, f"only {len(out)} of {n} samples within {WAIT_S} s"
+        time.sleep(0.001)
+    return out
 
 
 @pytest.fixture(scope="module")
 def fake():
-    f = FakeURProcess("127.0.0.20")
-    yield f
-    f.stop()
+    with ur_fake() as f:
+        yield f
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +114,7 @@ def test_receive_reads_what_the_fake_reports(fake, recv):
     assert recv.getRobotMode() == st["robot_mode"] == 7  # RUNNING
     assert recv.getSafetyMode() == st["safety_mode"] == 1  # NORMAL
     t1 = recv.getTimestamp()
-    wait_for(lambda: recv.getTimestamp() > t1 + 0.01, 2.0, "timestamp advancing by 10 ms")
+    wait_for(lambda: recv.getTimestamp() > t1 + 0.01, WAIT_S, "timestamp advancing by 10 ms")
     assert recv.getTimestamp() <= fake.status()["timestamp"] + 1e-3  # s since controller start
 
 
@@ -135,19 +167,19 @@ def test_tcp_offset_set_and_read_back(fake, recv, ctrl):
 
 def test_stop_script_stops_the_program(fake, recv, ctrl):
     ctrl.stopScript()
-    wait_for(lambda: not ctrl.isProgramRunning(), 2.0, "program stopped")
-    wait_for(lambda: recv.getRuntimeState() == 1, 1.0, "runtime state STOPPED on the receive stream")
+    wait_for(lambda: not ctrl.isProgramRunning(), WAIT_S, "program stopped")
+    wait_for(lambda: recv.getRuntimeState() == 1, WAIT_S, "runtime state STOPPED on the receive stream")
     assert fake.status()["commands_received"]["stop_script"] >= 1
 
 
 def test_protective_stop_refuses_moveL_and_shows_in_safety_mode():
-    with FakeURProcess("127.0.0.21") as f:
+    with ur_fake() as f:
         r = rtde_receive.RTDEReceiveInterface(f.host)
         c = rtde_control.RTDEControlInterface(f.host)
         try:
             pose = r.getActualTCPPose()
             f.control("protective_stop")
-            wait_for(lambda: r.getSafetyMode() == 3, 2.0, "safety mode PROTECTIVE_STOP")
+            wait_for(lambda: r.getSafetyMode() == 3, WAIT_S, "safety mode PROTECTIVE_STOP")
             assert r.isProtectiveStopped()
             assert r.getSafetyStatusBits() & (1 << 2)
             before = f.status()["moves_started"]
@@ -157,14 +189,14 @@ def test_protective_stop_refuses_moveL_and_shows_in_safety_mode():
                 ok = False
             assert ok is False
             assert f.status()["moves_started"] == before  # nothing moved
-            with socket.create_connection((f.host, 29999), timeout=2.0) as s:
+            with socket.create_connection((f.host, 29999), timeout=WAIT_S) as s:
                 fd = s.makefile("rb")
                 fd.readline()
                 s.sendall(b"safetystatus\n")
                 assert fd.readline().strip() == b"Safetystatus: PROTECTIVE_STOP"
                 s.sendall(b"unlock protective stop\n")
                 assert fd.readline().strip() == b"Protective stop releasing"
-            wait_for(lambda: r.getSafetyMode() == 1, 2.0, "safety mode NORMAL again")
+            wait_for(lambda: r.getSafetyMode() == 1, WAIT_S, "safety mode NORMAL again")
             assert not r.isProtectiveStopped()
         finally:
             c.disconnect()
@@ -172,7 +204,7 @@ def test_protective_stop_refuses_moveL_and_shows_in_safety_mode():
 
 
 def test_refused_move_stops_the_script_like_an_unreachable_target():
-    with FakeURProcess("127.0.0.22") as f:
+    with ur_fake() as f:
         r = rtde_receive.RTDEReceiveInterface(f.host)
         c = rtde_control.RTDEControlInterface(f.host)
         try:
@@ -180,7 +212,7 @@ def test_refused_move_stops_the_script_like_an_unreachable_target():
             pose = r.getActualTCPPose()
             assert c.moveL([pose[0] + 0.02, *pose[1:]], 0.1, 1.0) is False
             # The receive interface has its own stream: it shows STOPPED a cycle later at most.
-            wait_for(lambda: r.getRuntimeState() == 1, 1.0, "runtime state STOPPED")
+            wait_for(lambda: r.getRuntimeState() == 1, WAIT_S, "runtime state STOPPED")
             assert f.status()["moves_started"] == 0
         finally:
             c.disconnect()
@@ -190,42 +222,34 @@ def test_refused_move_stops_the_script_like_an_unreachable_target():
 def test_stall_leaves_ur_rtde_returning_a_stale_pose():
     """The behaviour the driver guards against: once the stream stops, isConnected() turns False
     after ur_rtde's 2.5 s read deadline, and getActualTCPPose() still returns the old value."""
-    with FakeURProcess("127.0.0.23") as f:
+    with ur_fake() as f:
         r = rtde_receive.RTDEReceiveInterface(f.host)
         try:
-            f.control("stall", seconds=5.0)
-            time.sleep(0.05)
-            stamp, pose = r.getTimestamp(), r.getActualTCPPose()
-            time.sleep(0.2)
-            assert r.getTimestamp() == stamp  # no new data...
-            assert r.isConnected()  # ...and for now ur_rtde does not notice
-            wait_for(lambda: not r.isConnected(), 4.0, "isConnected() False after the stall")
-            assert r.getActualTCPPose() == pose  # stale, returned without an error
+            t_stall = f.control("stall", seconds=5.0)["timestamp"]  # s, the fake's clock
+            assert r.isConnected()  # for now ur_rtde does not notice the silence...
+            pose = r.getActualTCPPose()  # the arm is still: every sample has this pose
+            wait_for(lambda: not r.isConnected(), WAIT_S, "isConnected() False after the stall")
+            assert r.getTimestamp() <= t_stall  # s: ...until its read deadline; no data came since
+            assert r.getActualTCPPose() == pose  # ...and the stale pose is returned without an error
         finally:
             r.disconnect()
 
 
 def test_noise_fault_perturbs_reported_poses(fake, recv):
-    fake.control("noise", pose_mm=0.5, pose_deg=0.0)
+    t_on = fake.control("noise", pose_mm=0.5, pose_deg=0.0)["timestamp"]  # s, the fake's clock
     try:
-        time.sleep(0.05)
-        xs = []
-        for _ in range(20):
-            xs.append(recv.getActualTCPPose()[0])
-            time.sleep(0.005)
+        xs = distinct_samples(recv, 20, t_on, lambda: recv.getActualTCPPose()[0])
         assert np.std(xs) * 1000.0 > 0.05  # mm: sd 0.5 mm configured, the arm is still
     finally:
-        fake.control("noise", pose_mm=0.0, pose_deg=0.0)
-    time.sleep(0.05)
-    a = recv.getActualTCPPose()
-    time.sleep(0.01)
-    assert recv.getActualTCPPose() == a  # noise off: a still arm reports one pose
+        t_off = fake.control("noise", pose_mm=0.0, pose_deg=0.0)["timestamp"]
+    poses = distinct_samples(recv, 5, t_off, recv.getActualTCPPose)
+    assert all(p == poses[0] for p in poses)  # noise off: a still arm reports one pose
 
 
 def test_polyscope_x_version_skips_the_dashboard():
     """Reporting 10.7 the fake is PolyScope X to ur_rtde: no dashboard connection, and (below
     10.10) no script upload either, so no control program runs."""
-    with FakeURProcess("127.0.0.24", "--version", "10.7.0") as f:
+    with ur_fake("--version", "10.7.0") as f:
         c = rtde_control.RTDEControlInterface(f.host)
         try:
             st = f.status()
@@ -240,7 +264,7 @@ def test_polyscope_x_version_skips_the_dashboard():
 
 class RawRtde:
     def __init__(self, host, port=30004):
-        self.sock = socket.create_connection((host, port), timeout=2.0)
+        self.sock = socket.create_connection((host, port), timeout=WAIT_S)
         self.buf = b""
 
     def send(self, typ, payload=b""):
@@ -291,21 +315,30 @@ def test_raw_rtde_protocol_replies(fake):
         ok = a.request("O", struct.pack(">d", 500.0) + b"timestamp,actual_TCP_pose,robot_mode,runtime_state,")
         assert ok[0] == 1 and ok[1:] == b"DOUBLE,VECTOR6D,INT32,UINT32"
         assert a.request("S") == b"\x01"
-        stamps = []
-        while len(stamps) < 100:
-            t, body = a.recv()
-            if t == "U":
-                rid, ts, *_rest = struct.unpack(">Bd6diI", body)
-                assert rid == 1
-                stamps.append(ts)
-        dt = np.diff(stamps)
-        assert np.all(dt > 0)  # s, strictly advancing
-        # 500 Hz requested: the median spacing of controller stamps is 2 ms (+-0.5 ms).
-        assert abs(float(np.median(dt)) - 0.002) < 5e-4
+        # b at 125 Hz beside a at 500 Hz: each connection has its own output frequency.
+        assert b.request("O", struct.pack(">d", 125.0) + b"timestamp")[0] == 1
+        assert b.request("S") == b"\x01"
+        # Stamps are the controller clock of the 2 ms control cycle a sample was taken in, so
+        # the rate shows in them however busy the host: a send that comes late skips cycles,
+        # it never moves a stamp off the cycle grid or sends a cycle twice.
+        for conn, fmt, hz in ((a, ">Bd6diI", 500.0), (b, ">Bd", 125.0)):
+            stamps = []
+            while len(stamps) < 200:
+                t, body = conn.recv()
+                if t == "U":
+                    rid, ts, *_rest = struct.unpack(fmt, body)
+                    assert rid == 1
+                    stamps.append(ts)
+            steps = np.diff(stamps) * hz  # in periods of the requested rate
+            assert np.all(np.abs(steps - np.round(steps)) < 1e-6), hz  # on the grid of 1/hz s
+            assert np.all(np.round(steps) >= 1), hz  # strictly advancing, never faster than asked
+            assert np.any(np.round(steps) == 1), hz  # and every period is meant to be sent
         assert a.request("P") == b"\x01"
+        assert b.request("P") == b"\x01"
         # Closing a's connection frees its registers for b.
         a.close()
-        time.sleep(0.3)
+        wait_for(lambda: "input_int_register_30" not in fake.status()["input_claims"], WAIT_S,
+                 "a's registers freed")
         assert b.request("I", b"input_int_register_30")[0] == 1
     finally:
         a.close()
@@ -319,16 +352,16 @@ def test_in_process_fake_with_free_ports_and_down_restores_them():
 
     with FakeUR("127.0.0.25", rtde_port=0, dashboard_port=0, script_port=0, control_port=None) as f:
         addr = f.addresses()["rtde"]
-        a = socket.create_connection(addr, timeout=2.0)
+        a = socket.create_connection(addr, timeout=WAIT_S)
         a.close()
         f.down(1.5)  # long enough that a loaded machine still tries while it is down
         with pytest.raises(ConnectionRefusedError):
-            socket.create_connection(addr, timeout=2.0)
+            socket.create_connection(addr, timeout=WAIT_S)
         assert not f.status()["program_running"]
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + WAIT_S
         while True:  # listening again on the same port
             try:
-                socket.create_connection(addr, timeout=2.0).close()
+                socket.create_connection(addr, timeout=WAIT_S).close()
                 break
             except ConnectionRefusedError:
                 assert time.monotonic() < deadline, "the fake did not listen again"
@@ -341,7 +374,7 @@ def test_in_process_fake_with_free_ports_and_down_restores_them():
 
 
 def test_dashboard_replies(fake):
-    with socket.create_connection((fake.host, 29999), timeout=2.0) as s:
+    with socket.create_connection((fake.host, 29999), timeout=WAIT_S) as s:
         f = s.makefile("rb")
         assert f.readline().startswith(b"Connected: Universal Robots Dashboard Server")
 
