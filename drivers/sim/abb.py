@@ -316,7 +316,9 @@ class FakeIRC5:
     fake's home pose). ``rapid_running``: start with RAPID executing (default: stopped, program
     pointer at main, motors on, AUTO). ``tools`` / ``wobjs``: extra tooldata / wobjdata literals
     by name (module ``user``). ``symbols``: extra test variables {name: (type, literal)} in
-    module ``user``.
+    module ``user``. ``scanner_control``: (host, port) of the scanner fake's control port to
+    tell the arm's trajectory (drivers/sim/motion.py ScannerLink); ``motion_log``: path of the
+    segment log (drivers/sim/motion.py MotionLog).
     """
 
     def __init__(self, host: str = "127.0.0.1", rws_port: int = 8080, *, rws_version: int = 1,
