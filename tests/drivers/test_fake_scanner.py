@@ -1,6 +1,7 @@
 """The fake LMS4121R at the byte level: a raw client built from the codec speaks to it."""
 
 import json
+import math
 import socket
 import time
 from pathlib import Path
@@ -523,3 +524,34 @@ def test_a_client_slow_to_read_falls_behind_but_keeps_its_connection():
             c.close()
         assert fake.connections == 1
     assert (c.scans[-1].scan_counter - before) % 65536 >= 600  # streaming again, 1 s of scans later
+
+
+def test_what_the_robot_did_not_tell_is_never_served():
+    """A reconnecting robot fake tells its current segment: the span between the last horizon
+    and that segment's start is unknown (it may hold a missed move) and is never rendered; a
+    change that arrives for a time already promised is a conflict, counted, its span unknown."""
+    from drivers.sim.motion import Profile, Segment
+
+    T0 = _default_pose()
+    T1 = T0.copy()
+    T1[:3, 3] += [50.0, 0.0, 0.0]
+    with FakeLMS4121R(port=0) as fake:
+        now = time.monotonic()
+        fake.control({"cmd": "trajectory", "segment": Segment(0, T0, T0, None, t_start=now - 1.0).to_dict(),
+                      "until": now + 0.1})
+        assert np.array_equal(fake.pose_at(now), T0)
+        assert fake.pose_at(now + 0.2) is None  # past the horizon: not yet known
+        # the link broke and came back: the current segment is a move from now + 0.5 s on
+        move = Segment(7, T0, T1, Profile(now + 0.5, 0.5, 2.0))
+        fake.control({"cmd": "trajectory", "segment": move.to_dict(), "until": now + 3.0})
+        assert np.array_equal(fake.pose_at(now + 0.05), T0)  # told before the break
+        assert fake.pose_at(now + 0.3) is None  # the gap: unknown, never guessed
+        assert np.array_equal(fake.pose_at(now + 2.8), move.pose_at(now + 2.8)[0])
+        assert fake.view(math.ceil((now + 0.3 - fake.t0) * fake.rate_hz)) == "refused"
+        assert fake.views_refused["unknown"] == 1
+        # a stop for a time already promised (2.0 < 3.0): counted, and that span is unknown
+        move.profile.stop(now + 2.0)
+        fake.control({"cmd": "segment", "segment": move.to_dict()})
+        st = fake.status()["trajectory"]
+        assert st["conflicts"] == 1
+        assert fake.pose_at(now + 2.5) is None
