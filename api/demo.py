@@ -1,7 +1,7 @@
 """`cellcal demo`: the whole system on the simulated cell, over the real protocols.
 
 1. start the simulated cell as processes: the fake SICK LMS4121R (CoLa-B) and a fake ABB
-   (RWS + EGM) or UR (RTDE) controller, the arm pushing its pose to the scanner;
+   (RWS + EGM) or UR (RTDE) controller, the arm telling the scanner each motion segment;
 2. start the service (FastAPI on uvicorn, loopback, a fresh data directory) with the real
    drivers pointed at the fakes;
 3. over REST: generate a 30-pose plan, start the automated stop-and-scan campaign, follow its
