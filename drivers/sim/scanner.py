@@ -90,6 +90,7 @@ STEP = 833  # 1/12 deg rounded to 1/10000 deg, as the device reports it
 FIRST_ANGLE = 550000  # 55 deg in 1/10000 deg (SOPAS angles)
 N_BEAMS = 841
 BEAM_PITCH = 10000.0 / 12.0  # the true step in 1/10000 deg
+TX_DELAY_S = 1.5e-3  # first shot to transmission: the sweep of one scan (1/600 s) and its encoding
 
 # Frame offsets of the per-telegram fields (sick.md section 6).
 _OFF_COUNTERS = 34  # telegram counter u16, scan counter u16, time since start-up u32, transmission u32
@@ -259,6 +260,12 @@ class FakeLMS4121R:
         now = time.monotonic() if now is None else now
         return math.floor((now - self.t0) * self.rate_hz)
 
+    def sendable_index(self, now: float | None = None) -> int:
+        """Index of the latest scan ready to go out by ``now`` (host monotonic s): a scan leaves
+        the device ``TX_DELAY_S`` after its first shot, never before."""
+        now = time.monotonic() if now is None else now
+        return self.scan_index(now - TX_DELAY_S)
+
     def measured_s(self, k: int) -> float:
         """Host wall-clock time (s) at which scan k's first shot was measured."""
         return self.t0 + k / self.rate_hz + self._wall_minus_mono
@@ -274,12 +281,12 @@ class FakeLMS4121R:
 
     def scan_fields(self, k: int, now: float | None = None) -> tuple[int, int, int, int]:
         """(telegram counter, scan counter, time since start-up us, time of transmission us) of
-        scan k sent at ``now`` (host monotonic s; default: on schedule). Transmission is 1.5 ms
-        after the first shot, or when the scan really goes out if that is later: a device that
-        sends late stamps its transmission late too."""
+        scan k sent at ``now`` (host monotonic s; default: on schedule). Transmission is
+        ``TX_DELAY_S`` after the first shot, or when the scan really goes out if that is later: a
+        device that sends late stamps its transmission late too."""
         counter = (self.counter_start + k) % U16
         t_us = self.clock_start_us + round(k * 1e6 / self.rate_hz)
-        tx_us = t_us + 1500
+        tx_us = t_us + round(TX_DELAY_S * 1e6)
         if now is not None:
             tx_us = max(tx_us, self.clock_start_us + round((now - self.t0) * 1e6))
         return counter, counter, t_us % U32, tx_us % U32
@@ -660,7 +667,7 @@ class _Session:
     def _read(self, name: str):
         dev = self.dev
         if name == "LMDscandata":
-            k = dev.scan_index()
+            k = dev.sendable_index()
             known = dev._traj.latest_known_index(dev) if dev._traj is not None else k
             v = dev.view(min(k, known), budget=False)  # a poll is one scan: made however late
             if v is HOLD or v is REFUSED:
@@ -748,13 +755,13 @@ class _Session:
     def _stream_loop(self) -> None:
         dev = self.dev
         period = 1.0 / dev.rate_hz
-        next_k = dev.scan_index() + 1
+        next_k = dev.sendable_index() + 1
         max_batch = max(1, int(dev.rate_hz * 0.5))  # further behind than 0.5 s: the device drops scans
         while self.subscribed.is_set() and not self.closed.is_set():
-            wait = dev.t0 + next_k * period - time.monotonic()
+            wait = dev.t0 + next_k * period + TX_DELAY_S - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-            now_k = dev.scan_index()
+            now_k = dev.sendable_index()
             if dev.stalled or not dev.measuring:
                 next_k = now_k + 1
                 continue

@@ -193,12 +193,12 @@ def test_identity_and_poll(fake, client):
     name, _ = decode_flexstring(client.ask("sRN", "DeviceIdent").args)
     assert name == "LMS4121R-13000"
     assert decode_flexstring(client.ask("sRN", "FirmwareVersion").args)[0] == fake.firmware
-    k_before = fake.scan_index()
+    k_before = fake.sendable_index()
     r = client.ask("sRN", "LMDscandata")
     assert r.kind == "sRA"
     sd = decode_scandata(r.args)
-    k_after = fake.scan_index()
-    # the polled scan is the latest one taken
+    k_after = fake.sendable_index()
+    # the polled scan is the latest one complete (its sweep done) when the poll was answered
     assert any(sd.scan_counter == (fake.counter_start + k) % 65536 for k in range(k_before, k_after + 1))
 
 

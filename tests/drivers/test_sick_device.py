@@ -415,10 +415,10 @@ def test_capture_stamps_stay_true_with_busy_cores_and_the_reader_stopped(tmp_pat
     assert r["delivered"] == 12000 and r["missing"] == 0  # every delivered scan is one the fake sent
     assert r["source"] == "kernel"
     assert r["behind"] > 0  # the stopped reader found seconds of telegrams waiting
-    # Measured here: about -1.5 ms at p50 and p99 alike; the fake writes each telegram when it
-    # measures the scan, 1.5 ms before the transmission time it stamps into it, so a true map is
-    # 1.5 ms early against measured_s. The bound is the 5 ms.
+    # Measured here: p99 0.013 ms, max 0.015 ms at load 5.7; at load 28-45 the spread stayed under
+    # 0.04 ms. The max bound is the 5 ms; the p99 bound allows a far busier host 10x that.
     assert r["max_ms"] < 5.0
+    assert r["p99_ms"] < 0.5
     # Undelivered: the stream's first 2 s (the clock map not yet spanning min_span_s: ~1200 scans)
     # and, on a machine this loaded, a few whose map had no support for 10 s (the fake writing
     # late all that while); never the bulk. A stop may also cost the link (the fake resets a
