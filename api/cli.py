@@ -128,6 +128,8 @@ def _summary(result, truth=None) -> str:
         lines.append("                    translation along tool x y z " + " ".join(f"{v:.3f}" for v in u.sd_trans_mm) + " mm")
         for w in u.warnings:
             lines.append(f"warning: {w}")
+    elif result.uncertainty_note:
+        lines.append(f"uncertainty      not computed: {result.uncertainty_note}")
     angles = result.plane_angles_deg()
     if angles:
         lines.append("fixture angles   " + " ".join(f"{a:.3f}" for a in angles) + " deg")

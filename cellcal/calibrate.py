@@ -21,10 +21,10 @@ from .geometry import T_to_xyz_quat
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .labelling import resolve_labelling_arrays
 from .observations import PlaneObservations
-from .carlson import refine_carlson
-from .joint import fit_planes_tls, range_residuals, solve_joint
-from .quality import Uncertainty, bound, uncertainty
-from .refine import refine_paper
+from .carlson import CarlsonIteration, refine_carlson
+from .joint import fit_planes_tls, jacobian, range_residuals, solve_joint
+from .quality import Uncertainty, fixed_point_uncertainty, uncertainty
+from .refine import PaperIteration, refine_paper
 from .validation import Validation, holdout_indices, validate
 
 __all__ = [
@@ -40,6 +40,23 @@ MIN_SCANS = 3
 # reading the labelling could not settle, a bumped fixture).
 OUTLIER_ROT_DEG = 10.0
 OUTLIER_TRANS_MM = 100.0
+# An iterated estimate this many of its standard deviations (on some axis) short of its
+# iteration's fixed point carries an error from the start that its covariance does not
+# describe; a bias of 1/3 sd lowers the 1-sd coverage of a Gaussian error from 68.3 to 65.6 %,
+# less than the binomial sd (3.3 %) of a 200-campaign coverage check.
+MAX_REMAINDER_SD = 1.0 / 3.0
+# (6,) rad, mm: what double precision resolves of a remainder; noise-free data have sd ~0 too.
+_RESOLUTION = np.r_[np.full(3, 1e-9), np.full(3, 1e-6)]
+# Why the hand-eye-only estimate carries no uncertainty: its error comes from the per-scan
+# corner poses (line fits, the fixture's true angles, errors in the variables of AX = XB), which
+# the range-noise information does not describe; on simulated 30-pose campaigns its error was a
+# median 7-10 times that information's sd on each axis, whatever the start (mean Mahalanobis
+# d^2 1,500-7,700 instead of 6; benchmarks/bench_coverage.py).
+HANDEYE_NOTE = (
+    "the hand-eye-only estimate has no honest uncertainty: its error comes from the corner poses' "
+    "biases, which no range-noise covariance describes (measured 7-10x larger than one); "
+    "use method joint, paper or carlson"
+)
 
 
 @dataclass(frozen=True)
@@ -55,6 +72,9 @@ class CalibrationResult:
     T_tool_lidar: (4, 4) final estimate, mm. T_tool_lidar_initial: the AX = XB estimate the
     refinement started from. planes: (3, 4) fixture planes in the base frame (unit normal,
     distance; n . p = d, mm). history: estimates per refinement iteration (history[0] = initial).
+    uncertainty: the covariance of T_tool_lidar (cellcal.quality.Uncertainty): for joint from
+    its range information, for paper and carlson by the delta method at their iteration's fixed
+    point; None for handeye, with uncertainty_note saying why (such a result is never trusted).
     """
 
     T_tool_lidar: np.ndarray
@@ -72,6 +92,7 @@ class CalibrationResult:
     uncertainty: Uncertainty | None = None
     sigma_hat_mm: float | None = None
     extras: dict = field(default_factory=dict)
+    uncertainty_note: str | None = None
 
     def plane_angles_deg(self) -> list[float] | None:
         """Dihedral angles (deg) between the fitted faces: (floor, x-z), (floor, y-z), (x-z, y-z).
@@ -101,9 +122,13 @@ class CalibrationResult:
         }
         if self.validation is not None:
             out["validation"] = self.validation.to_json()
+        if self.sigma_hat_mm is not None:
+            out["sigma_hat_mm"] = float(self.sigma_hat_mm)
+        if self.uncertainty is None and self.uncertainty_note is not None:
+            out["uncertainty"] = None
+            out["uncertainty_note"] = self.uncertainty_note
         if self.uncertainty is not None:
             u = self.uncertainty
-            out["sigma_hat_mm"] = float(self.sigma_hat_mm)
             out["uncertainty"] = {
                 "sd_rot_deg": u.sd_rot_deg.tolist(),
                 "sd_trans_mm": u.sd_trans_mm.tolist(),
@@ -111,6 +136,11 @@ class CalibrationResult:
                 "correlation": _finite_or_none(u.correlation),
                 "condition_number": float(u.condition_number) if np.isfinite(u.condition_number) else None,
                 "warnings": list(u.warnings),
+                "basis": u.basis,
+                **({} if u.remainder is None else {
+                    "fixed_point_remainder": _finite_or_none(u.remainder[None])[0],
+                    "contraction": float(u.contraction),
+                }),
                 "frame": "rotation about tool x, y, z (rad), translation along tool x, y, z (mm)",
             }
         out.update(self.extras)
@@ -447,8 +477,9 @@ def solve(
     iterations). progress(stage, done, total)
     is called as work proceeds. loss: "linear" or "huber" (joint only: robust to outlier
     points). trust: limits on the result's standard deviations; None returns any result.
-    Every result carries its uncertainty (covariance scaled by the residual variance, with
-    observability warnings) and its validation.
+    Every result carries its validation and, except handeye's, its uncertainty (the covariance of
+    that method's estimator, scaled by the residual variance, with observability warnings);
+    a result without an honest uncertainty is never trusted.
     Raises CalibrationError (a ValueError) when the campaign cannot be calibrated, naming why,
     and UntrustedResultError (a CalibrationError) when the result is not to be trusted.
     """
@@ -486,15 +517,20 @@ def solve(
             refine = refine_carlson if method == "carlson" else refine_paper
             r = refine(obs, X0, iterations=iterations, tol_rot_rad=tol_rot_rad, tol_trans_mm=tol_trans_mm, callback=cb)
             X, planes, n_it, conv, hist = r.T_tool_lidar, r.planes, r.iterations, r.converged, r.history
-        # Covariance of the estimate from the range-residual information at it, scaled by the
-        # residual variance (the optimal estimator's; the alternating methods scatter more).
         res = range_residuals(obs, X, planes)
         sigma = float(np.sqrt(np.sum(res**2) / max(1, res.size - 15)))
-        unc = bound(obs, X, planes, sigma)
+        unc = None
+        if method != "handeye":
+            # The range information's covariance is the joint least squares', not this
+            # iteration's: its own comes from the delta method at its fixed point.
+            J = jacobian(obs, X, planes)
+            step = (CarlsonIteration if method == "carlson" else PaperIteration)(obs)
+            unc = fixed_point_uncertainty(step, step.n_readings, X, J.T @ J, sigma)
     val = validate(ex.obs, ex.sample_index, test, X, planes)
     result = CalibrationResult(
         T_tool_lidar=X, iterations=n_it, converged=conv, planes=planes, rms_mm=_rms(obs, val, used), history=hist,
-        validation=val, uncertainty=unc, sigma_hat_mm=sigma, **common,
+        validation=val, uncertainty=unc, sigma_hat_mm=sigma, uncertainty_note=HANDEYE_NOTE if unc is None else None,
+        **common,
     )
     if trust is not None:
         _check_trust(result, trust)
@@ -504,15 +540,29 @@ def solve(
 def _check_trust(result: CalibrationResult, trust: TrustLimits) -> None:
     u = result.uncertainty
     problems = []
-    if np.any(~np.isfinite(u.sd_rot_deg)) or np.any(~np.isfinite(u.sd_trans_mm)):
+    if u is None:
+        problems.append(f"no uncertainty was computed: {result.uncertainty_note or 'none given'}")
+    elif u.contraction is not None and not u.contraction < 1.0:
+        problems.append(
+            f"the {result.method} iteration does not converge at its result (contraction {u.contraction:.3g} >= 1), "
+            "so its uncertainty cannot be computed"
+        )
+    elif np.any(~np.isfinite(u.sd_rot_deg)) or np.any(~np.isfinite(u.sd_trans_mm)):
         problems.append("the scans do not determine every parameter")
+    elif u.remainder is not None and np.any(np.abs(u.remainder) > MAX_REMAINDER_SD * np.sqrt(np.diag(u.covariance)) + _RESOLUTION):
+        far = float(np.max(np.abs(u.remainder) / np.sqrt(np.diag(u.covariance))))
+        problems.append(
+            f"the {result.method} iteration stopped after {result.iterations} iterations {far:.2g} sd short of its "
+            f"fixed point (more than {MAX_REMAINDER_SD:.2g} sd): the result still depends on the hand-eye start, whose "
+            "error the uncertainty does not cover; allow more iterations or use method joint"
+        )
     else:
         if u.sd_rot_deg.max() > trust.max_sd_rot_deg:
             problems.append(f"rotation sd {u.sd_rot_deg.max():.3f} deg > {trust.max_sd_rot_deg:g} deg")
         if u.sd_trans_mm.max() > trust.max_sd_trans_mm:
             problems.append(f"translation sd {u.sd_trans_mm.max():.3f} mm > {trust.max_sd_trans_mm:g} mm")
     if problems:
-        advice = f" ({u.warnings[0]})" if u.warnings else ""
+        advice = f" ({u.warnings[0]})" if u is not None and u.warnings else ""
         raise UntrustedResultError(
             f"calibration not trusted from {len(result.scans_used)} scans: " + "; ".join(problems) + advice, result
         )

@@ -31,6 +31,7 @@ from cellcal.errors import RefinementError
 from cellcal.geometry import make_T, orthonormalize
 from cellcal.observations import PlaneObservations
 from cellcal.refine import (
+    PaperIteration,
     RefineResult,
     _change,
     _check_face_counts,
@@ -45,7 +46,7 @@ from cellcal.refine import (
     point_plane_residuals,
 )
 
-__all__ = ["fit_planes_pca", "refine_carlson"]
+__all__ = ["CarlsonIteration", "fit_planes_pca", "refine_carlson"]
 
 # A face's second principal spread sqrt(lambda_2) below this fraction of its first leaves the
 # normal's tilt about the points' line undetermined. It is a spread (square root of an
@@ -104,10 +105,7 @@ def refine_carlson(
     k = 0
     while k < n_iter and not converged:
         k += 1
-        normals, d = _stage_pca_planes(obs, groups, moments, X)
-        R = _stage_relaxed_rotation(obs, groups, normals, d)
-        t = _stage_translation(obs, groups, R, normals, d)
-        X_new = make_T(R, t)
+        X_new, normals, d = _iterate_carlson(obs, groups, moments, X)
         d_rot, d_trans = _change(X, X_new)
         X = X_new
         history.append(X.copy())
@@ -155,21 +153,44 @@ def fit_planes_pca(points_base: np.ndarray, face: np.ndarray, n_faces: int) -> n
     return np.column_stack([normals, d])
 
 
+def _iterate_carlson(
+    obs: PlaneObservations, groups: _Groups, moments: _Moments, X: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One iteration: (X' (4, 4) mm, PCA normals (F, 3), offsets (F,) mm)."""
+    normals, d = _stage_pca_planes(obs, groups, moments, X)
+    R = _stage_relaxed_rotation(obs, groups, normals, d)
+    t = _stage_translation(obs, groups, R, normals, d)
+    return make_T(R, t), normals, d
+
+
+class CarlsonIteration(PaperIteration):
+    """refine_carlson's iteration as ``step(X, dr)`` (see cellcal.refine.PaperIteration)."""
+
+    def _reduce(self, xy: np.ndarray):
+        groups = self._groups(xy)
+        return groups, _group_moments(self.obs, groups, xy)
+
+    def _iterate(self, data, X: np.ndarray) -> np.ndarray:
+        return _iterate_carlson(self.obs, *data, X)[0]
+
+
 # --- the steps ---------------------------------------------------------------------------------
 
 
-def _group_moments(obs: PlaneObservations, groups: _Groups) -> _Moments:
-    """Centroid and centred scatter of every group's lidar points (computed once per call)."""
+def _group_moments(obs: PlaneObservations, groups: _Groups, xy: np.ndarray | None = None) -> _Moments:
+    """Centroid and centred scatter of every group's lidar points (computed once per call);
+    xy: (P, 2) the points to use instead of obs.xy_mm (the same readings moved), mm."""
+    xy = obs.xy_mm if xy is None else xy
     F = groups.n_faces
     gid = obs.scan * F + obs.face
     # groups.scan * F + groups.face is sorted and unique, so searchsorted gives each point's row
     row = np.searchsorted(groups.scan * F + groups.face, gid)
     G = groups.scan.size
     count = np.bincount(row, minlength=G).astype(float)
-    mean = np.column_stack([np.bincount(row, weights=obs.xy_mm[:, i], minlength=G) for i in range(2)])
+    mean = np.column_stack([np.bincount(row, weights=xy[:, i], minlength=G) for i in range(2)])
     mean /= count[:, None]
     # centring before squaring keeps the small (noise-sized) eigenvalues accurate at 3 m ranges
-    dev = obs.xy_mm - mean[row]
+    dev = xy - mean[row]
     sxx = np.bincount(row, weights=dev[:, 0] * dev[:, 0], minlength=G)
     sxy = np.bincount(row, weights=dev[:, 0] * dev[:, 1], minlength=G)
     syy = np.bincount(row, weights=dev[:, 1] * dev[:, 1], minlength=G)

@@ -5,6 +5,10 @@ The six parameters are those of cellcal.joint: a rotation dw about the tool axes
 R = exp(dw) R_est, so dw is the rotation error expressed in the tool frame) and a translation
 along the tool axes x, y, z (mm). The fixture planes are nuisance parameters: every covariance
 here is the marginal over them (the Schur complement of their block in the information).
+That covariance, sigma^2 times the inverse range information, is the joint least squares' own
+(cellcal.joint); an estimator that iterates something else (the paper's and Carlson's
+refinements) gets the covariance of its own fixed point from ``fixed_point_uncertainty``
+(the delta method), and an estimate without either has none.
 
 To compare rotations with translations (condition number, weakest direction) a rotation is
 turned into a length by a characteristic lever, ``length_mm`` (default 1000 mm, about the
@@ -16,29 +20,34 @@ near the scanned region), not to the lidar's origin: see the comment before
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cellcal.errors import CalibrationError
+from cellcal.geometry import exp_so3, log_so3
 from cellcal.joint import JointResult, jacobian
 from cellcal.observations import PlaneObservations
 
 __all__ = [
     "CONDITION_LIMIT",
     "CORRELATION_LIMIT",
+    "FIXED_POINT_PROBES",
     "LENGTH_MM",
     "PARAMETER_NAMES",
     "Uncertainty",
     "bound",
     "expected_paper_errors",
+    "fixed_point_uncertainty",
     "marginal_information",
     "observability_warnings",
     "reference_point_mm",
     "scalar_errors",
     "sigma_from_uniform",
     "uncertainty",
+    "uncertainty_from_covariance",
 ]
 
 # The six parameters of every (6, 6) matrix here, in order.
@@ -83,6 +92,14 @@ class Uncertainty:
     warnings:         plain-words observability warnings (see observability_warnings).
     sigma_mm:         the range noise sigma the covariance is scaled by, mm.
     length_mm:        the lever used for the scaling, mm.
+    basis:            how the covariance was computed: "information" (sigma^2 times the inverse
+                      range information: the joint least squares' own covariance) or
+                      "fixed point" (delta method of an iterated estimator, see
+                      fixed_point_uncertainty).
+    remainder:        (6,) for basis "fixed point": the estimated step (rad, mm) still separating
+                      the estimate from its iteration's fixed point; None otherwise.
+    contraction:      for basis "fixed point": spectral radius of the iteration's Jacobian at
+                      the estimate (< 1: it converges there); None otherwise.
     """
 
     covariance: np.ndarray
@@ -94,6 +111,9 @@ class Uncertainty:
     warnings: tuple[str, ...]
     sigma_mm: float
     length_mm: float
+    basis: str = "information"
+    remainder: np.ndarray | None = None
+    contraction: float | None = None
 
 
 # --- information and covariance ---------------------------------------------------------------
@@ -194,12 +214,16 @@ def _covariance(info6: np.ndarray, sigma_mm: float, length_mm: float) -> np.ndar
 
 
 def _from_information(info, sigma_mm: float, length_mm: float, R_tool_lidar=None) -> Uncertainty:
-    sigma_mm = float(sigma_mm)
-    if not (np.isfinite(sigma_mm) and sigma_mm > 0):
-        raise CalibrationError(f"sigma_mm must be a finite number > 0, got {sigma_mm}")
+    sigma_mm = _check_sigma(sigma_mm)
     length_mm = _check_length(length_mm)
+    cov = _covariance(marginal_information(info), sigma_mm, length_mm)
+    return _with_covariance(cov, info, sigma_mm, length_mm, R_tool_lidar)
+
+
+def _with_covariance(cov, info, sigma_mm: float, length_mm: float, R_tool_lidar, **fields) -> Uncertainty:
+    """The Uncertainty of covariance cov (6, 6; rad, mm), with the condition number, reference
+    point and warnings of the pose set taken from the information info ((n, n), X first)."""
     info6 = marginal_information(info)
-    cov = _covariance(info6, sigma_mm, length_mm)
     var = np.diag(cov)
     sd = np.sqrt(var)
     with np.errstate(invalid="ignore"):
@@ -218,7 +242,15 @@ def _from_information(info, sigma_mm: float, length_mm: float, R_tool_lidar=None
         warnings=tuple(observability_warnings(info, length_mm=length_mm, R_tool_lidar=R_tool_lidar)),
         sigma_mm=sigma_mm,
         length_mm=length_mm,
+        **fields,
     )
+
+
+def _check_sigma(sigma_mm) -> float:
+    sigma_mm = float(sigma_mm)
+    if not (np.isfinite(sigma_mm) and sigma_mm > 0):
+        raise CalibrationError(f"sigma_mm must be a finite number > 0, got {sigma_mm}")
+    return sigma_mm
 
 
 def _check_length(length_mm) -> float:
@@ -284,6 +316,118 @@ def sigma_from_uniform(lam_mm: float) -> float:
     if not (np.isfinite(lam_mm) and lam_mm >= 0):
         raise CalibrationError(f"lam_mm must be a finite number >= 0, got {lam_mm}")
     return lam_mm / np.sqrt(3.0)
+
+
+def uncertainty_from_covariance(
+    covariance: np.ndarray,
+    information: np.ndarray,
+    sigma_mm: float,
+    *,
+    length_mm: float = LENGTH_MM,
+    R_tool_lidar: np.ndarray | None = None,
+    basis: str = "fixed point",
+) -> Uncertainty:
+    """An Uncertainty holding a covariance computed elsewhere (covariance (6, 6), rad and mm, in
+    this module's parametrisation), with the pose set's condition number and warnings taken from
+    the range information ((n, n), X first, as JointResult.information): what the poses
+    determine does not depend on which estimator used them."""
+    C = np.asarray(covariance, dtype=float)
+    if C.shape != (6, 6) or not np.all(np.isfinite(C)):
+        raise CalibrationError(f"covariance must be a finite (6, 6) matrix, got shape {C.shape}")
+    return _with_covariance(
+        0.5 * (C + C.T), information, _check_sigma(sigma_mm), _check_length(length_mm), R_tool_lidar, basis=basis
+    )
+
+
+# --- the covariance of an iterated estimator ----------------------------------------------------
+#
+# The paper's and Carlson's refinements are not the least squares the range information
+# describes: each iteration X -> F(X, r) fits planes to the points, then solves a relaxed linear
+# problem for the pose, so their fixed point X* = F(X*, r) is another estimator, with its own
+# (larger) scatter. Differentiating the fixed-point equation gives dX* = (I - M)^-1 G dr, with
+# M = dF/dX (6 x 6) and G = dF/dr (6 x P, P readings): Cov X* = sigma^2 A G G^T A^T, A = (I - M)^-1.
+# M takes 12 evaluations of F (central differences); G G^T = E[(G z)(G z)^T] for random signs z
+# (Rademacher: E[z z^T] = I exactly), so FIXED_POINT_PROBES evaluations of F at readings moved by
+# eps z along their beams (one-sided: F is linear over eps) estimate it with a relative error of about sqrt(2 / probes) per
+# variance (12 % for 128). The same linearisation estimates how far an estimate stopped by its
+# iteration limit still is from X*: (I - M)^-1 (F(X) - X).
+
+FIXED_POINT_PROBES = 128
+# Finite-difference steps: small enough that F is linear over them (it curves on the scale of
+# the plate sizes and degrees), large against its rounding (~1e-11 mm at ~100 mm).
+_H_ROT_RAD = 1e-6
+_H_TRANS_MM = 1e-3
+_EPS_RANGE_MM = 1e-2
+
+
+def _moved(X: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """X (4, 4) moved by d (6,): R = exp(d[:3]) R_X, t = t_X + d[3:] (this module's parameters)."""
+    out = np.array(X, dtype=float)
+    out[:3, :3] = exp_so3(d[:3]) @ out[:3, :3]
+    out[:3, 3] += d[3:]
+    return out
+
+
+def _difference(Xa: np.ndarray, Xb: np.ndarray) -> np.ndarray:
+    """(6,) the d with Xa = _moved(Xb, d): (log(R_a R_b^T) rad, t_a - t_b mm)."""
+    return np.r_[log_so3(Xa[:3, :3] @ Xb[:3, :3].T), Xa[:3, 3] - Xb[:3, 3]]
+
+
+def fixed_point_uncertainty(
+    step: Callable[..., np.ndarray],
+    n_readings: int,
+    T_tool_lidar: np.ndarray,
+    information: np.ndarray,
+    sigma_mm: float,
+    *,
+    probes: int = FIXED_POINT_PROBES,
+    seed: int = 0,
+    length_mm: float = LENGTH_MM,
+) -> Uncertainty:
+    """Covariance of the fixed point of an iteration, by the delta method (see the comment above).
+
+    step(X) -> X': one iteration of the estimator ((4, 4) -> (4, 4), mm) on its observations;
+    step(X, dr) the same with reading i moved by dr[i] mm along its beam (dr (n_readings,)),
+    e.g. cellcal.refine.PaperIteration. T_tool_lidar: (4, 4) the estimate (at or near the fixed
+    point). information: (n, n) range information at the estimate (X first), for the pose set's
+    condition number and warnings only. sigma_mm: range noise sigma (mm); readings are taken as
+    independent with that variance. probes, seed: the random-sign probes of G G^T (a fixed seed:
+    the same data give the same covariance).
+    Returns basis "fixed point" with ``remainder`` (6,), the estimated step (rad, mm) still to the
+    fixed point, and ``contraction``, the spectral radius of dF/dX: the iteration converges at the
+    estimate only if it is < 1; if not, there is no fixed point to describe and the variances
+    are inf (covariances nan).
+    """
+    sigma_mm = _check_sigma(sigma_mm)
+    length_mm = _check_length(length_mm)
+    if int(probes) != probes or probes < 12:
+        raise CalibrationError(f"probes must be a whole number >= 12, got {probes!r}")
+    X = np.asarray(T_tool_lidar, dtype=float)
+    F0 = step(X)
+    h = np.r_[np.full(3, _H_ROT_RAD), np.full(3, _H_TRANS_MM)]
+    M = np.empty((6, 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = h[i]
+        M[:, i] = (_difference(step(_moved(X, d)), F0) - _difference(step(_moved(X, -d)), F0)) / (2 * h[i])
+    rho = float(np.max(np.abs(np.linalg.eigvals(M))))
+    if not rho < 1.0:
+        cov = np.full((6, 6), np.nan)
+        np.fill_diagonal(cov, np.inf)
+        return _with_covariance(
+            cov, information, sigma_mm, length_mm, X, basis="fixed point", remainder=np.full(6, np.nan), contraction=rho
+        )
+    rng = np.random.default_rng(seed)
+    GZ = np.empty((int(probes), 6))
+    for k in range(int(probes)):
+        z = rng.choice((-1.0, 1.0), int(n_readings))
+        GZ[k] = _difference(step(X, _EPS_RANGE_MM * z), F0) / _EPS_RANGE_MM
+    A = np.linalg.inv(np.eye(6) - M)
+    cov = sigma_mm**2 * A @ (GZ.T @ GZ / probes) @ A.T
+    return _with_covariance(
+        0.5 * (cov + cov.T), information, sigma_mm, length_mm, X, basis="fixed point",
+        remainder=A @ _difference(F0, X), contraction=rho,
+    )
 
 
 # --- expected errors ---------------------------------------------------------------------------

@@ -34,7 +34,7 @@ from cellcal.errors import RefinementError
 from cellcal.geometry import is_rigid, log_so3, make_T, orthonormalize
 from cellcal.observations import PlaneObservations
 
-__all__ = ["RefineResult", "refine_paper", "point_plane_residuals", "fit_planes_paper"]
+__all__ = ["PaperIteration", "RefineResult", "refine_paper", "point_plane_residuals", "fit_planes_paper"]
 
 # Condition number (after scaling every column to unit norm) above which a least-squares system
 # counts as rank deficient: beyond it, double precision leaves fewer than ~6 significant digits.
@@ -110,10 +110,7 @@ def refine_paper(
     k = 0
     while k < n_iter and not converged:
         k += 1
-        normals, _ = _stage_planes(obs, groups, X)
-        R, d = _stage_rotation(obs, groups, X, normals)
-        t = _stage_translation(obs, groups, R, normals, d)
-        X_new = make_T(R, t)
+        X_new, normals, d = _iterate_paper(obs, groups, X)
         d_rot, d_trans = _change(X, X_new)
         X = X_new
         history.append(X.copy())
@@ -133,6 +130,55 @@ def refine_paper(
         history=tuple(history),
         rms_mm=float(np.sqrt(np.mean(res**2))),
     )
+
+
+def _iterate_paper(obs: PlaneObservations, groups: _Groups, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One iteration of the three stages: (X' (4, 4) mm, normals (F, 3), distances (F,) mm)."""
+    normals, _ = _stage_planes(obs, groups, X)
+    R, d = _stage_rotation(obs, groups, X, normals)
+    t = _stage_translation(obs, groups, R, normals, d)
+    return make_T(R, t), normals, d
+
+
+class PaperIteration:
+    """refine_paper's iteration as a map X -> X' (4, 4, mm) on fixed observations, and on the same
+    observations with their ranges changed: ``step(X, dr)`` moves reading i by dr[i] mm along
+    its beam first ((P,), obs order). For cellcal.quality.fixed_point_uncertainty, which calls
+    it ~140 times: the groups are reduced from their (x, y, 1) Gram matrices (bincounts) instead
+    of a QR of the points, which gives the same least squares (only R^T R enters it)."""
+
+    def __init__(self, obs: PlaneObservations):
+        _check_observations(obs)
+        self.obs = obs
+        F = obs.n_faces
+        ids, self._row = np.unique(obs.scan * F + obs.face, return_inverse=True)
+        self._scan, self._face, self._n_faces = ids // F, ids % F, F
+        self._base = self._reduce(obs.xy_mm)
+
+    @property
+    def n_readings(self) -> int:
+        return int(self.obs.xy_mm.shape[0])
+
+    def __call__(self, X: np.ndarray, dr: np.ndarray | None = None) -> np.ndarray:
+        if dr is None:
+            return self._iterate(self._base, X)
+        return self._iterate(self._reduce(self.obs.xy_mm + np.asarray(dr, dtype=float)[:, None] * self.obs.ray_xy), X)
+
+    def _groups(self, xy: np.ndarray) -> _Groups:
+        G = self._scan.size
+        x, y = xy[:, 0], xy[:, 1]
+        s = [np.bincount(self._row, w, G) for w in (x * x, x * y, y * y, x, y)]
+        n = np.bincount(self._row, minlength=G).astype(float)
+        gram = np.stack([np.stack([s[0], s[1], s[3]], -1), np.stack([s[1], s[2], s[4]], -1), np.stack([s[3], s[4], n], -1)], 1)
+        lam, V = np.linalg.eigh(gram)
+        R = np.sqrt(np.clip(lam, 0.0, None))[:, :, None] * np.swapaxes(V, 1, 2)  # R^T R = gram
+        return _Groups(scan=self._scan, face=self._face, R=R, n_faces=self._n_faces)
+
+    def _reduce(self, xy: np.ndarray):
+        return self._groups(xy)
+
+    def _iterate(self, data, X: np.ndarray) -> np.ndarray:
+        return _iterate_paper(self.obs, data, X)[0]
 
 
 def point_plane_residuals(obs: PlaneObservations, T_tool_lidar: np.ndarray, planes: np.ndarray) -> np.ndarray:

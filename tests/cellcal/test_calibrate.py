@@ -30,7 +30,7 @@ def errors(T, truth):
 def test_noise_free_recovers_truth_exactly(kind, pe):
     c = campaign(kind, pe, noise_mm=0.0, n=20, seed=3)
     truth = c.truth_T_tool_lidar
-    start = solve(c, method="handeye")
+    start = solve(c, method="handeye", trust=None)  # never trusted: it has no honest uncertainty
     final = solve(c, method="paper", iterations=200)
     if pe == (0, 0, 0):
         # Square fixture: corner poses and AX = XB are exact on their own.
@@ -182,16 +182,21 @@ def test_joint_is_the_default_and_beats_the_paper_method():
     assert Ej[:, 0].mean() < Ep[:, 0].mean() and Ej[:, 1].mean() < Ep[:, 1].mean()
 
 
-def test_every_result_carries_its_uncertainty():
+def test_every_refined_result_carries_its_uncertainty_and_handeye_says_why_not():
     c = campaign(seed=31)
-    for method in ("joint", "paper", "carlson", "handeye"):
-        r = solve(c, method, 10)
+    for method in ("joint", "paper", "carlson"):
+        r = solve(c, method, 200, trust=None)
         u = r.uncertainty
         assert u.sd_rot_deg.shape == (3,) and u.sd_trans_mm.shape == (3,)
         assert np.all(u.sd_rot_deg < 0.01) and np.all(u.sd_trans_mm < 0.2)  # deg, mm at 50 poses
-        assert 1.0 < r.sigma_hat_mm < 1.35 or method == "handeye"  # 2 / sqrt 3 = 1.155 mm
+        assert 1.0 < r.sigma_hat_mm < 1.35  # 2 / sqrt 3 = 1.155 mm
         js = r.to_json()["uncertainty"]
         assert len(js["covariance"]) == 6 and js["warnings"] == []
+        assert js["basis"] == ("information" if method == "joint" else "fixed point")
+    r = solve(c, "handeye", trust=None)
+    assert r.uncertainty is None and "no honest uncertainty" in r.uncertainty_note
+    js = r.to_json()
+    assert js["uncertainty"] is None and js["uncertainty_note"] == r.uncertainty_note
 
 
 def test_an_untrusted_result_is_refused_not_returned():

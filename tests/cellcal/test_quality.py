@@ -12,11 +12,13 @@ from cellcal.errors import CalibrationError
 from cellcal.geometry import euler_sum_error_deg, exp_so3, make_T, rotation_error_deg
 from cellcal.joint import jacobian, solve_joint
 from cellcal.observations import PlaneObservations
+from cellcal import quality
 from cellcal.quality import (
     CONDITION_LIMIT,
     Uncertainty,
     bound,
     expected_paper_errors,
+    fixed_point_uncertainty,
     marginal_information,
     observability_warnings,
     reference_point_mm,
@@ -118,6 +120,59 @@ def test_expected_paper_errors_match_a_monte_carlo_of_the_metrics(R_true):
         # (For the paper's R, a permutation with zero pitch, both frames happen to agree.)
         er_wrong = np.array([euler_sum_error_deg(R_true @ exp_so3(w), R_true) for w in e[:, :3]])
         assert abs(E_R - er_wrong.mean()) > 5 * er.std() / np.sqrt(er.size)
+
+
+# --- the delta method of an iterated estimator ------------------------------------------------
+
+
+def linear_iteration(T_star, rho, B):
+    """A toy estimator's iteration with a known answer: in quality's parameters about T_star,
+    F(X, dr) = T_star + rho (X - T_star) + B dr (exactly linear), so its fixed point moves by
+    (I - rho)^-1 B dr and an estimate X lies -(X - T_star) from it."""
+
+    def step(X, dr=None):
+        d = np.r_[quality._difference(X, T_star)]
+        v = rho @ d + (0.0 if dr is None else B @ dr)
+        return quality._moved(T_star, v)
+
+    return step
+
+
+def test_fixed_point_covariance_and_remainder_of_a_known_linear_iteration():
+    rng = np.random.default_rng(7)
+    T_star = make_T(exp_so3(np.array([0.3, -0.2, 1.0])), np.array([110.0, -160.0, 130.0]))
+    # Mixed within the rotations and within the translations (a rotation fed by millimetres
+    # would not stay small enough for the test's tolerances); contraction 0.9.
+    Q = np.zeros((6, 6))
+    Q[:3, :3], Q[3:, 3:] = (np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(2))
+    rho = Q @ np.diag([0.9, 0.5, 0.2, 0.8, 0.3, 0.1]) @ Q.T
+    B = rng.normal(size=(6, 400)) * np.r_[np.full(3, 1e-5), np.full(3, 1e-2)][:, None]  # rad, mm per mm
+    step = linear_iteration(T_star, rho, B)
+    X = quality._moved(T_star, np.r_[2e-4, -1e-4, 3e-4, 0.5, -0.2, 0.1])
+    info = information(*cell_and_poses())
+    u = fixed_point_uncertainty(step, 400, X, info, 1.5, probes=4000)
+    A = np.linalg.inv(np.eye(6) - rho)
+    want = 1.5**2 * A @ B @ B.T @ A.T
+    # 4000 random-sign probes: each variance to ~2.2 % (sqrt(2 / 4000)); 10 % is 4.5 of those.
+    np.testing.assert_allclose(np.diag(u.covariance), np.diag(want), rtol=0.10)
+    # The toy is linear in the parameters about T_star, the delta method in those about X: 3e-4
+    # rad apart, rotations compose differently by ~1e-4 of a step (hence 1e-4 and 1e-3 here).
+    assert u.basis == "fixed point" and u.contraction == pytest.approx(0.9, abs=1e-4)
+    np.testing.assert_allclose(u.remainder, -quality._difference(X, T_star), rtol=1e-3, atol=1e-9)
+    # Same data, same seed: the same covariance (no hidden random state).
+    again = fixed_point_uncertainty(step, 400, X, info, 1.5, probes=4000)
+    np.testing.assert_array_equal(again.covariance, u.covariance)
+
+
+def test_an_iteration_that_does_not_contract_has_no_covariance():
+    T_star = make_T(np.eye(3), np.array([1.0, 2.0, 3.0]))
+    rho = np.diag([1.2, 0.5, 0.5, 0.5, 0.5, 0.5])
+    step = linear_iteration(T_star, rho, np.ones((6, 50)) * 1e-3)
+    u = fixed_point_uncertainty(step, 50, T_star, information(*cell_and_poses()), 1.0, probes=16)
+    assert u.contraction == pytest.approx(1.2, abs=1e-6)
+    assert np.all(np.isinf(u.sd_rot_deg)) and np.all(np.isinf(u.sd_trans_mm))
+    with pytest.raises(CalibrationError, match="probes must be a whole number >= 12"):
+        fixed_point_uncertainty(step, 50, T_star, information(*cell_and_poses()), 1.0, probes=3)
 
 
 # --- uncertainty and bound --------------------------------------------------------------------
