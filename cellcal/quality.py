@@ -47,7 +47,6 @@ __all__ = [
     "scalar_errors",
     "sigma_from_uniform",
     "uncertainty",
-    "uncertainty_from_covariance",
 ]
 
 # The six parameters of every (6, 6) matrix here, in order.
@@ -316,27 +315,6 @@ def sigma_from_uniform(lam_mm: float) -> float:
     if not (np.isfinite(lam_mm) and lam_mm >= 0):
         raise CalibrationError(f"lam_mm must be a finite number >= 0, got {lam_mm}")
     return lam_mm / np.sqrt(3.0)
-
-
-def uncertainty_from_covariance(
-    covariance: np.ndarray,
-    information: np.ndarray,
-    sigma_mm: float,
-    *,
-    length_mm: float = LENGTH_MM,
-    R_tool_lidar: np.ndarray | None = None,
-    basis: str = "fixed point",
-) -> Uncertainty:
-    """An Uncertainty holding a covariance computed elsewhere (covariance (6, 6), rad and mm, in
-    this module's parametrisation), with the pose set's condition number and warnings taken from
-    the range information ((n, n), X first, as JointResult.information): what the poses
-    determine does not depend on which estimator used them."""
-    C = np.asarray(covariance, dtype=float)
-    if C.shape != (6, 6) or not np.all(np.isfinite(C)):
-        raise CalibrationError(f"covariance must be a finite (6, 6) matrix, got shape {C.shape}")
-    return _with_covariance(
-        0.5 * (C + C.T), information, _check_sigma(sigma_mm), _check_length(length_mm), R_tool_lidar, basis=basis
-    )
 
 
 # --- the covariance of an iterated estimator ----------------------------------------------------
