@@ -53,7 +53,8 @@ def _build_parser() -> argparse.ArgumentParser:
     v.add_argument("--loss", default="linear", help="joint only: linear (default) or huber (robust to outlier points)")
     v.add_argument("--no-trust-check", action="store_true", help="return the result even if its uncertainty is too large")
     v.add_argument("--holdout", type=int, default=0, metavar="K", help="keep K scans out of the solve to validate it")
-    v.add_argument("--iterations", type=int, default=10, help="iteration limit (default 10; joint converges in ~3-5)")
+    v.add_argument("--iterations", type=int, default=None,
+                   help="iteration limit (default per method: joint and paper 10, carlson 200; joint converges in ~3-5)")
     v.add_argument("--handeye", default="shah", help="initial estimate: shah (robot-world AX = ZB, default), or AX = XB by tsai, park, daniilidis")
     v.add_argument("--json", action="store_true", help="print one JSON object")
 

@@ -28,11 +28,15 @@ from .refine import PaperIteration, refine_paper
 from .validation import Validation, holdout_indices, validate
 
 __all__ = [
-    "CalibrationResult", "Extraction", "RejectedScan", "METHODS", "HANDEYE_METHODS", "solve", "extract",
+    "CalibrationResult", "Extraction", "RejectedScan", "METHODS", "DEFAULT_ITERATIONS", "HANDEYE_METHODS", "solve", "extract",
     "start_estimate", "initial_estimate", "fixture_aware_estimate",
 ]
 
 METHODS = ("joint", "paper", "carlson", "handeye")
+# Iteration limit of each method when none is given: joint converges in 3-5; the paper's
+# refinement uses 10 (its own setting) and is within a third of a sd of its fixed point by then;
+# Carlson's alternation contracts by only ~0.85-0.9 per iteration and needs 60-120.
+DEFAULT_ITERATIONS = {"joint": 10, "paper": 10, "carlson": 200, "handeye": 0}
 LOSSES = ("linear", "huber")
 MIN_SCANS = 3
 # A scan whose corner pose, mapped to the base with the AX = XB estimate, is this far from the
@@ -449,7 +453,7 @@ def _consensus(T: np.ndarray) -> np.ndarray:
 def solve(
     source: str | Path | Campaign,
     method: str = "joint",
-    iterations: int = 10,
+    iterations: int | None = None,
     *,
     loss: str = "linear",
     trust: TrustLimits | None = TrustLimits(),
@@ -467,7 +471,7 @@ def solve(
     over T_tool_lidar and the three planes with range residuals, cellcal.joint), "paper"
     (the same start, then the paper's three-stage refinement), "carlson" (the same
     start, then Carlson et al.'s alternation of PCA planes and a relaxed linear pose solve, the
-    paper's comparator) or "handeye" (corner + hand-eye only). iterations: refinement iteration limit; the refinement stops
+    paper's comparator) or "handeye" (corner + hand-eye only). iterations: refinement iteration limit (None: the method's DEFAULT_ITERATIONS); the refinement stops
     earlier once an iteration changes the rotation by less than tol_rot_rad and the translation
     by less than tol_trans_mm. holdout: number of usable scans, spread over the campaign, kept
     out of the solve and used to validate it (result.validation). fixture_aware: redo the start
@@ -485,6 +489,8 @@ def solve(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
+    if iterations is None:
+        iterations = DEFAULT_ITERATIONS[method]
     if not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
     if loss not in LOSSES:

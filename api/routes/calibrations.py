@@ -39,7 +39,8 @@ class CalibrateRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     method: Literal["joint", "paper", "carlson", "handeye"] = "joint"
-    iterations: int = Field(10, ge=0, le=1000, description="refinement iteration limit")
+    iterations: int | None = Field(None, ge=0, le=1000,
+                                   description="refinement iteration limit (default per method: joint and paper 10, carlson 200)")
     holdout: int = Field(0, ge=0, le=10_000, description="scans kept out of the solve to validate it")
     loss: Literal["linear", "huber"] = "linear"
     handeye: Literal["shah", "tsai", "park", "daniilidis"] = "shah"

@@ -6,7 +6,7 @@ import pytest
 import cellcal
 from cellcal.calibrate import HANDEYE_METHODS, solve
 from cellcal.dataset import Campaign
-from cellcal.errors import CalibrationError
+from cellcal.errors import CalibrationError, UntrustedResultError
 from cellcal.geometry import euler_sum_error_deg, rotation_error_deg, translation_error_mm
 from cellcal.scan import Scan
 from cellcal.sim import PAPER_FIXTURE_ERRORS_DEG, BeamModel, SimCell, Fixture, paper_cell, sample_tool_poses, simulate_campaign
@@ -228,3 +228,18 @@ def test_huber_loss_resists_outlier_points():
     assert e_h[1] < 0.6 * e_l[1] and e_h[0] < e_l[0]  # measured 0.09 vs 0.22 mm, 0.003 vs 0.006 deg
     with pytest.raises(ValueError, match="unknown loss"):
         solve(c, loss="cauchy")
+
+
+def test_each_method_gets_its_own_iteration_limit_by_default():
+    # Carlson's alternation contracts slowly: at the paper's 10 iterations it is refused as short
+    # of its fixed point; by default it gets enough to converge and is trusted.
+    from cellcal.calibrate import DEFAULT_ITERATIONS
+    from cellcal.sim import paper_cell, simulate_campaign
+    from cellcal.simdata import sim_to_campaign
+
+    campaign = sim_to_campaign(simulate_campaign(paper_cell(), 30, np.random.default_rng(3), noise_mm=2.0))
+    with pytest.raises(UntrustedResultError, match="short of its fixed point"):
+        solve(campaign, method="carlson", iterations=10)
+    r = solve(campaign, method="carlson")
+    assert r.converged and 10 < r.iterations <= DEFAULT_ITERATIONS["carlson"]
+    assert solve(campaign, method="joint").iterations <= DEFAULT_ITERATIONS["joint"]
