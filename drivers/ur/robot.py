@@ -252,6 +252,7 @@ class UrRobot(Robot):
         self._last_adv_host = 0.0
         self._stream_thread: threading.Thread | None = None
         self._streaming = threading.Event()
+        self._stops = 0  # stop() calls so far: a move stopped before it began still ends
 
     # ------------------------------------------------------------------ link
 
@@ -447,12 +448,14 @@ class UrRobot(Robot):
 
     def stop(self) -> None:
         """stopL at 2 m/s^2 (waits until the controller has stopped)."""
+        self._stops += 1
         self._request("stopL", 2.0, timeout_s=3.0)
 
     def _move_to(self, T_base_tool, speed_mm_s: float, timeout_s: float) -> StampedPose:
         T_target = np.asarray(T_base_tool, dtype=float)
         target = T_to_ur_pose(T_target @ self.T_flange_tcp)
         deadline = time.monotonic() + timeout_s
+        stops = self._stops
         ok = self._request("moveL", target, speed_mm_s / 1000.0, self.accel_mm_s2 / 1000.0,
                            timeout_s=min(max(timeout_s, 0.2), 1.0))
         if not ok:
@@ -481,7 +484,9 @@ class UrRobot(Robot):
                          and np.linalg.norm(T_now[:3, :3] - T_target[:3, :3]) < 1e-6)
             seen_moving |= st.moving
             still = still + 1 if not st.moving else 0
-            if still >= SETTLE_SAMPLES and (seen_moving or at_target):
+            # A still arm has settled once it moved, or is on target, or was stopped (a stop can
+            # come before the controller began the move: then it never moves at all).
+            if still >= SETTLE_SAMPLES and (seen_moving or at_target or self._stops != stops):
                 miss_mm = float(np.linalg.norm(T_now[:3, 3] - T_target[:3, 3]))
                 miss_deg = rotation_error_deg(T_now, T_target)
                 if miss_mm > ARRIVAL_TOL_MM or miss_deg > ARRIVAL_TOL_DEG:

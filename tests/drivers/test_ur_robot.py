@@ -197,7 +197,7 @@ def test_stop_mid_move_stops_the_arm_and_the_move_reports_it(fake, robot):
     T1 = T0.copy()
     T1[0, 3] += 300.0  # mm: ~2 s at 150 mm/s
     before = fake.status()["commands_received"]["stopl"]
-    stopper = When(lambda: moving(fake), robot.stop, "the arm moving")
+    stopper = When(lambda: translation_error_mm(fake_pose(fake), T0) > 1.0, robot.stop, "the arm on its way")
     with pytest.raises(DeviceFault, match="short of its target"):
         robot.move_to(T1, 150.0, timeout_s=WAIT_S)
     stopper.check()
