@@ -53,7 +53,7 @@ class ServiceThread:
         self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, name="cellcal-service", daemon=True)
 
-    def start(self, timeout_s: float = 20.0) -> "ServiceThread":
+    def start(self, timeout_s: float = 60.0) -> "ServiceThread":
         self.thread.start()
         end = time.monotonic() + timeout_s
         while not self.server.started:

@@ -66,7 +66,7 @@ class _Readers:
 
     def __init__(self, url: str, key: str, campaign_id: str, pollers: int, followers: int, max_s: float):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "api.simtruth", "readers", "--url", url, "--key", key, "--campaign", campaign_id,
+            [sys.executable, "-m", "api.simtruth", "readers", "--url", url, f"--key={key}", "--campaign", campaign_id,
              "--pollers", str(pollers), "--followers", str(followers), "--seconds", str(max_s)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

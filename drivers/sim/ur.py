@@ -1026,11 +1026,14 @@ class FakeURProcess:
 
     def __init__(self, host: str, *args: str, start_timeout_s: float = 60.0):
         import subprocess
+        import tempfile
 
         self.host = host
+        # stderr to a file, not a pipe nobody drains: read back only to say why a start failed
+        self._stderr = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "drivers.sim.ur", "--host", host, "--control-port", "0", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            stdout=subprocess.PIPE, stderr=self._stderr, text=True)
         self.control_address: tuple[str, int] | None = None
         deadline = time.monotonic() + start_timeout_s
         lines = []
@@ -1045,7 +1048,11 @@ class FakeURProcess:
                     self.control_address = (m.group(1), int(m.group(2)))
                 if line.strip() == "ready":
                     return
-            raise RuntimeError(f"fake UR on {host} did not get ready: {lines}")
+            self.proc.kill()  # its stderr is complete once it is gone
+            self.proc.wait(timeout=5.0)
+            self._stderr.seek(0)
+            err = self._stderr.read().strip().splitlines()[-3:]
+            raise RuntimeError(f"fake UR on {host} did not get ready: {lines}; stderr: {err}")
         except BaseException:
             self.stop()
             raise
@@ -1070,6 +1077,7 @@ class FakeURProcess:
                 self.proc.wait(timeout=5.0)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
+        self._stderr.close()
 
     def __enter__(self):
         return self

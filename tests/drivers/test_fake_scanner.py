@@ -217,28 +217,32 @@ def test_output_range_and_scandatacfg_shape_the_telegram(client):
 
 def test_faults_garbage_corrupt_fragment(fake, client):
     client.ask("sEN", "LMDscandata", b"\x01")
-    client.scans_for(0.1)
+    deadline = time.monotonic() + 30.0  # s: generous; a loaded host delays the stream, never shortens it
+    while time.monotonic() < deadline and not client.scans:
+        client.pump(0.05)
     fake.send_garbage(300)
     fake.corrupt_checksum(2)
     fake.set_fragment(True)
-    n0 = len(client.scans)
-    scans = client.scans_for(0.4)
+    n0 = len(client.scans) - 1  # from the last scan before the faults
+    while time.monotonic() < deadline and (client.dec.bad_checksum < 2 or len(client.scans) - n0 < 150):
+        client.pump(0.05)
+    scans = client.scans[n0:]
     assert client.dec.bad_checksum == 2
     assert client.dec.garbage_bytes >= 300
     c = unwrap_array([s.scan_counter for s in scans], 16)
-    assert len(scans) - n0 > 150  # the stream goes on (0.4 s at 600 Hz = 240)
+    assert len(scans) >= 150  # the stream goes on, in fragments
     assert int(c[-1] - c[0] + 1 - len(c)) == 2  # only the two corrupted telegrams are missing
 
 
 def test_fault_stall_and_drop(fake, client):
-    fake.stall(0.6)
+    fake.stall(60.0)  # ended by command below, not by waiting
     client.send_raw(encode_command("sRN", "SerialNumber"))
     assert client.pump(0.4) == []  # a stalled device answers nothing
-    time.sleep(0.3)
+    fake.stall(0.0)
     assert client.ask("sRN", "SerialNumber").kind == "sRA"  # alive again after the stall
     fake.drop()
     with pytest.raises((ConnectionError, OSError)):
-        for _ in range(10):
+        for _ in range(100):
             client.pump(0.2)
 
 

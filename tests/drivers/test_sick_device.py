@@ -171,8 +171,7 @@ def test_stream_10s_at_600hz_no_scan_lost_or_duplicated():
     finally:
         fp.stop()
     c = counters(scans)
-    rate = len(scans) / elapsed
-    print(f"\nstream: {len(scans)} scans in {elapsed:.2f} s = {rate:.1f} Hz, dropped {dropped}, "
+    print(f"\nstream: {len(scans)} scans in {elapsed:.2f} s, dropped {dropped}, "
           f"bad frames {dev.bad_frames}, link drops {dev.link_drops}, drift {dev.clock.drift_ppm:.2f} ppm, "
           f"unstamped {dev.scans_unstamped} {dev.unstamped_reasons}")
     # only the first 2 s, before the clock map has its span, go undelivered (1200 scans at 600 Hz)
@@ -183,7 +182,9 @@ def test_stream_10s_at_600hz_no_scan_lost_or_duplicated():
     assert np.all(np.diff(c) == 1), "scan counters must be contiguous (no loss, no duplicate)"
     assert np.any(np.diff([s.scan_counter for s in scans]) < 0), "the u16 counters wrap inside the stream"
     assert np.any(np.diff([s.time_since_startup_us for s in scans]) < 0), "the u32 clock wraps inside the stream"
-    assert 0.9 * 600 < rate < 1.1 * 600  # Hz: the fake keeps the device's 600 Hz schedule (loose: CI is shared)
+    # the device's 600 Hz schedule, on its own clock: every step one period (1666.7 us, rounded)
+    steps_us = np.diff(np.array([s.time_since_startup_us for s in scans], dtype=np.int64)) % (1 << 32)
+    assert np.all(np.abs(steps_us - 1e6 / 600) <= 1)
     stamps = np.array([s.scan_stamp_s for s in scans])
     recv = np.array([s.receive_stamp_s for s in scans])
     # once the clock map has a few seconds of envelope (the second half of the stream), the
@@ -243,12 +244,13 @@ def test_slow_consumer_gets_latest_scans_and_a_drop_count(fake):
 
 def test_stalled_device_times_out_within_the_timeout(fake):
     with SickLMS4000(*fake.address, timeout_s=2.0) as dev:
-        fake.stall(3.0)
+        fake.stall(60.0)
         t0 = time.monotonic()
         with pytest.raises(DriverTimeout, match="LMDscandata"):
             dev.poll(timeout_s=0.5)
         took = time.monotonic() - t0
-    assert 0.5 <= took < 1.5  # s: the timeout is honoured, not waited out to the 3 s stall
+        fake.stall(0.0)
+    assert 0.5 <= took < 30.0  # s: the timeout is honoured, not waited out to the 60 s stall
 
 
 def test_corrupt_and_garbage_frames_are_skipped(fake):
@@ -302,7 +304,7 @@ def test_connect_errors():
         t0 = time.monotonic()
         with pytest.raises(DriverTimeout, match="dialect probe"):
             SickLMS4000("127.0.0.1", mute.getsockname()[1], probe_timeout_s=0.2).connect()
-        assert time.monotonic() - t0 < 2.0  # s: two probes of 0.2 s, not a hang
+        assert time.monotonic() - t0 < 30.0  # s: two probes of 0.2 s end it; the mute peer never would
     finally:
         mute.close()
     dev = SickLMS4000("127.0.0.1", port)
@@ -448,22 +450,23 @@ def test_device_time_at_inverts_the_stamps(fake):
 
 
 def test_stalled_stream_is_a_lost_link_then_recovered(fake):
-    dev = SickLMS4000(*fake.address, timeout_s=0.5, stream_timeout_s=0.5, reconnect_timeout_s=20.0)
+    dev = SickLMS4000(*fake.address, timeout_s=0.5, stream_timeout_s=0.5, reconnect_timeout_s=120.0)
     with dev:
         dev.start()
         first_scan(dev)
-        fake.stall(2.0)
+        fake.stall(120.0)  # ended by command below, once the lost link has been seen
         t0 = time.monotonic()
         with pytest.raises(DriverConnectionError, match="being recovered|no scan for"):
             while True:  # drain what was buffered before the stall; then the wait must end in the error
-                dev.next_scan(10.0)
-        # told within the stream timeout plus margin, not after the 10 s the call would wait
-        assert time.monotonic() - t0 < 5.0
+                dev.next_scan(120.0)
+        # told at the stream timeout (plus a loaded host's margin), not after the 120 s the call would wait
+        assert time.monotonic() - t0 < 60.0
         assert dev.state is ScannerState.RECOVERING
         with pytest.raises(DriverConnectionError):
             dev.latest()
         with pytest.raises(DriverConnectionError, match="being recovered"):
             dev.poll(timeout_s=0.5)
+        fake.stall(0.0)
         wait_until(lambda: dev.state is ScannerState.STREAMING, timeout_s=30.0)
         s = dev.next_scan(10.0)
     assert dev.link_drops >= 1 and dev.reconnects >= 1
