@@ -14,7 +14,7 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from cellcal.calibrate import TrustLimits, solve
+from cellcal.calibrate import DEFAULT_ITERATIONS, TrustLimits, solve
 from cellcal.dataset import read_campaign
 from cellcal.errors import CalibrationError, UntrustedResultError
 from cellcal.geometry import (
@@ -207,6 +207,8 @@ def calibrate_campaign(store: Store, settings: Settings, campaign_id: str, body:
     """Solve a stored campaign and store the result (trusted or not): (calibration record, the
     active calibration it was compared with, or None). Used by the REST route and the PLC."""
     body = body or CalibrateRequest()
+    if body.iterations is None:  # stored with the limit the method really ran with
+        body = body.model_copy(update={"iterations": DEFAULT_ITERATIONS[body.method]})
     rec = store.campaign(campaign_id)
     campaign = read_campaign(rec.directory)
     result, trusted, reason = _solve(campaign, body)
