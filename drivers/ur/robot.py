@@ -502,8 +502,9 @@ class UrRobot(Robot):
                 raise DriverTimeout(f"UR {self.host}: move did not settle within {timeout_s:g} s")
             time.sleep(0.002)
 
-    def _safety_fault_soon(self, window_s: float = 0.1) -> tuple[str, int] | None:
-        """(fault text, safety mode) if a safety fault shows within ``window_s``, else None."""
+    def _safety_fault_soon(self, window_s: float = 0.5) -> tuple[str, int] | None:
+        """(fault text, safety mode) if a safety fault shows within ``window_s`` (generous: it only
+        delays the report of a stopped script, and a busy host delays the sample that shows it)."""
         end = time.monotonic() + window_s
         while True:
             try:
@@ -526,6 +527,10 @@ class UrRobot(Robot):
         if st.fault:
             return DeviceFault(f"UR {self.host}: moveL refused: {st.fault}", code=s["safety_mode"])
         if not s["program_running"]:
+            # A protective stop during the call stops the script too, and may show a sample later.
+            fault = self._safety_fault_soon()
+            if fault is not None:
+                return DeviceFault(f"UR {self.host}: moveL refused: {fault[0]}", code=fault[1])
             return DeviceFault(f"UR {self.host}: moveL failed: the control script is not running "
                                f"(runtime state {s['runtime_state']}; unreachable target?)")
         return DeviceFault(f"UR {self.host}: moveL returned False")
