@@ -6,11 +6,11 @@ processes, is tests/e2e."""
 from __future__ import annotations
 
 import json
-import time
 import warnings
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -86,14 +86,12 @@ def test_device_status_says_what_is_connected(cell):
 
 
 def _wait_status(client, want, deadline_s: float) -> dict:
-    """Poll /v1/devices until want(scanner status) holds; the last status (fails after deadline_s)."""
-    t_end = time.monotonic() + deadline_s
-    while True:
+    """Poll /v1/devices until want(scanner status) holds; that status (fails after deadline_s)."""
+    def status():
         sc = client.get("/v1/devices", headers=H["read"]).json()["scanner"]
-        if want(sc):
-            return sc
-        assert time.monotonic() < t_end, f"scanner status never became as wanted: {sc}"
-        time.sleep(0.05)
+        return sc if want(sc) else None
+
+    return wait_until(status, deadline_s, "scanner status as wanted", poll_s=0.05)
 
 
 def test_device_status_shows_a_stalled_scanner_as_not_connected_and_its_figures(cell):
@@ -200,13 +198,11 @@ def test_plc_runs_calibrates_and_activates_over_modbus(cell):
             if key is not None:
                 plc.write_registers(HR.KEY, [key >> 16, key & 0xFFFF], device_id=1)
             plc.write_registers(HR.COMMAND, [code, seq], device_id=1)
-            end = time.monotonic() + timeout_s
-            while True:
+            def finished():
                 regs = ir()
-                if regs[IR.ACK_SEQ] == seq and done(regs):
-                    return regs
-                assert time.monotonic() < end, f"command {code} seq {seq} not done: {regs[:16]}"
-                time.sleep(0.05)
+                return regs if regs[IR.ACK_SEQ] == seq and done(regs) else None
+
+            return wait_until(finished, timeout_s, f"command {code} seq {seq} done", poll_s=0.05)
 
         regs = command(1, 1)  # start a campaign (the plan is generated: none stored yet)
         assert regs[IR.RESULT] == 0, regs

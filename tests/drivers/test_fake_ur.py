@@ -17,6 +17,7 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 rtde_receive = pytest.importorskip("rtde_receive")
 rtde_control = pytest.importorskip("rtde_control")
@@ -54,21 +55,11 @@ def ur10e_flange_m(q):
     return T
 
 
-def wait_for(pred, timeout_s, what):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.01)
-    pytest.fail(f"{what}: not within {timeout_s} s")
-
-
 def caught_up(fake, recv):
     """Wait until the receive stream carries a sample from after now (the fake's clock): the
     done signal and the receive stream travel on different connections."""
     t = fake.status()["timestamp"]
-    wait_for(lambda: recv.getTimestamp() > t, WAIT_S, "receive stream caught up")
+    wait_until(lambda: recv.getTimestamp() > t, WAIT_S, "receive stream caught up")
 
 
 def distinct_samples(recv, n: int, after: float, read):
@@ -114,7 +105,7 @@ def test_receive_reads_what_the_fake_reports(fake, recv):
     assert recv.getRobotMode() == st["robot_mode"] == 7  # RUNNING
     assert recv.getSafetyMode() == st["safety_mode"] == 1  # NORMAL
     t1 = recv.getTimestamp()
-    wait_for(lambda: recv.getTimestamp() > t1 + 0.01, WAIT_S, "timestamp advancing by 10 ms")
+    wait_until(lambda: recv.getTimestamp() > t1 + 0.01, WAIT_S, "timestamp advancing by 10 ms")
     assert recv.getTimestamp() <= fake.status()["timestamp"] + 1e-3  # s since controller start
 
 
@@ -167,8 +158,8 @@ def test_tcp_offset_set_and_read_back(fake, recv, ctrl):
 
 def test_stop_script_stops_the_program(fake, recv, ctrl):
     ctrl.stopScript()
-    wait_for(lambda: not ctrl.isProgramRunning(), WAIT_S, "program stopped")
-    wait_for(lambda: recv.getRuntimeState() == 1, WAIT_S, "runtime state STOPPED on the receive stream")
+    wait_until(lambda: not ctrl.isProgramRunning(), WAIT_S, "program stopped")
+    wait_until(lambda: recv.getRuntimeState() == 1, WAIT_S, "runtime state STOPPED on the receive stream")
     assert fake.status()["commands_received"]["stop_script"] >= 1
 
 
@@ -179,7 +170,7 @@ def test_protective_stop_refuses_moveL_and_shows_in_safety_mode():
         try:
             pose = r.getActualTCPPose()
             f.control("protective_stop")
-            wait_for(lambda: r.getSafetyMode() == 3, WAIT_S, "safety mode PROTECTIVE_STOP")
+            wait_until(lambda: r.getSafetyMode() == 3, WAIT_S, "safety mode PROTECTIVE_STOP")
             assert r.isProtectiveStopped()
             assert r.getSafetyStatusBits() & (1 << 2)
             before = f.status()["moves_started"]
@@ -196,7 +187,7 @@ def test_protective_stop_refuses_moveL_and_shows_in_safety_mode():
                 assert fd.readline().strip() == b"Safetystatus: PROTECTIVE_STOP"
                 s.sendall(b"unlock protective stop\n")
                 assert fd.readline().strip() == b"Protective stop releasing"
-            wait_for(lambda: r.getSafetyMode() == 1, WAIT_S, "safety mode NORMAL again")
+            wait_until(lambda: r.getSafetyMode() == 1, WAIT_S, "safety mode NORMAL again")
             assert not r.isProtectiveStopped()
         finally:
             c.disconnect()
@@ -212,7 +203,7 @@ def test_refused_move_stops_the_script_like_an_unreachable_target():
             pose = r.getActualTCPPose()
             assert c.moveL([pose[0] + 0.02, *pose[1:]], 0.1, 1.0) is False
             # The receive interface has its own stream: it shows STOPPED a cycle later at most.
-            wait_for(lambda: r.getRuntimeState() == 1, WAIT_S, "runtime state STOPPED")
+            wait_until(lambda: r.getRuntimeState() == 1, WAIT_S, "runtime state STOPPED")
             assert f.status()["moves_started"] == 0
         finally:
             c.disconnect()
@@ -228,7 +219,7 @@ def test_stall_leaves_ur_rtde_returning_a_stale_pose():
             t_stall = f.control("stall", seconds=5.0)["timestamp"]  # s, the fake's clock
             assert r.isConnected()  # for now ur_rtde does not notice the silence...
             pose = r.getActualTCPPose()  # the arm is still: every sample has this pose
-            wait_for(lambda: not r.isConnected(), WAIT_S, "isConnected() False after the stall")
+            wait_until(lambda: not r.isConnected(), WAIT_S, "isConnected() False after the stall")
             assert r.getTimestamp() <= t_stall  # s: ...until its read deadline; no data came since
             assert r.getActualTCPPose() == pose  # ...and the stale pose is returned without an error
         finally:
@@ -337,7 +328,7 @@ def test_raw_rtde_protocol_replies(fake):
         assert b.request("P") == b"\x01"
         # Closing a's connection frees its registers for b.
         a.close()
-        wait_for(lambda: "input_int_register_30" not in fake.status()["input_claims"], WAIT_S,
+        wait_until(lambda: "input_int_register_30" not in fake.status()["input_claims"], WAIT_S,
                  "a's registers freed")
         assert b.request("I", b"input_int_register_30")[0] == 1
     finally:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 from cellcal.sim import paper_cell, simulate_scan
 from drivers.base import ScannerState
@@ -99,14 +100,6 @@ def collect(dev, seconds, poll_s=0.05, downs=None):
 def first_scan(dev):
     """The first delivered scan: the clock map needs 2 s of stream before it stamps (generous deadline)."""
     return dev.next_scan(15.0)
-
-
-def wait_until(pred, timeout_s=15.0, poll_s=0.01):
-    """Poll ``pred`` until true; fail after a generous ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, "condition not met within the deadline"
-        time.sleep(poll_s)
 
 
 def segments(c: np.ndarray) -> list[np.ndarray]:
@@ -231,7 +224,7 @@ def test_slow_consumer_gets_latest_scans_and_a_drop_count(fake):
         first_scan(dev)
         dev.latest()
         put0 = dev._buffer.put_total
-        wait_until(lambda: dev._buffer.put_total >= put0 + 360)  # 0.6 s at 600 Hz, nobody taking
+        wait_until(lambda: dev._buffer.put_total >= put0 + 360, 15.0, "360 scans buffered")  # 0.6 s at 600 Hz, nobody taking
         b = dev.latest()
         newest_index = fake.scan_index()
     assert len(b.scans) == 50
@@ -467,7 +460,7 @@ def test_stalled_stream_is_a_lost_link_then_recovered(fake):
         with pytest.raises(DriverConnectionError, match="being recovered"):
             dev.poll(timeout_s=0.5)
         fake.stall(0.0)
-        wait_until(lambda: dev.state is ScannerState.STREAMING, timeout_s=30.0)
+        wait_until(lambda: dev.state is ScannerState.STREAMING, 30.0, "streaming again")
         s = dev.next_scan(10.0)
     assert dev.link_drops >= 1 and dev.reconnects >= 1
     assert s.scan.n_beams == 841
@@ -486,7 +479,7 @@ def test_dead_scanner_is_a_lost_link_then_disconnected():
             while True:
                 dev.next_scan(10.0)
         assert dev.state in (ScannerState.RECOVERING, ScannerState.DISCONNECTED)  # never "streaming" now
-        wait_until(lambda: dev.state is ScannerState.DISCONNECTED, timeout_s=30.0)
+        wait_until(lambda: dev.state is ScannerState.DISCONNECTED, 30.0, "disconnected")
         with pytest.raises(DriverConnectionError, match="link is down"):
             dev.next_scan(0.1)
         with pytest.raises(DriverConnectionError, match="link is down"):
@@ -508,7 +501,7 @@ def test_read_timed_arrivals_stamp_true_and_a_backlog_does_not_feed_the_map(fake
             put0 = dev._buffer.put_total
             time.sleep(1.0)  # the stall itself, not a synchronisation
             assert dev._buffer.put_total == put0
-        wait_until(lambda: dev.backlog_reads > 0 and dev._buffer.put_total > put0 + 1200, timeout_s=30.0)
+        wait_until(lambda: dev.backlog_reads > 0 and dev._buffer.put_total > put0 + 1200, 30.0, "the backlog read")
         scans += dev.latest().scans
         fed, received = dev.clock.samples, dev.scans_received
     assert all(s.stamp_source == "read" for s in scans)

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+from waiting import wait_until
 from scipy.spatial.transform import Rotation
 
 from cellcal.geometry import make_T, rotation_error_deg
@@ -200,8 +201,6 @@ def test_scanner_link_tells_the_fake_scanner_the_trajectory_and_survives_a_missi
     dead = ScannerLink(*addr, timeout_s=0.5, retry_s=0.05)
     arm = SimMotion(T_A, MotionSettings(), link=dead)
     arm.start_move(T_B, 500)  # the arm moves without its scanner: counted, no raise
-    deadline = time.monotonic() + 10.0
-    while dead.failures == 0 and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: dead.failures > 0, 10.0, "the failed push counted")
     assert dead.failures >= 1 and arm.moving()
     dead.close()

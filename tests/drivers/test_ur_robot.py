@@ -18,6 +18,7 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 pytest.importorskip("rtde_control")
 
@@ -72,11 +73,7 @@ class When(threading.Thread):
 
     def run(self):
         try:
-            deadline = time.monotonic() + WAIT_S
-            while not self.pred():
-                if time.monotonic() > deadline:
-                    raise AssertionError(f"{self.what}: not within {WAIT_S} s")
-                time.sleep(0.005)
+            wait_until(self.pred, WAIT_S, self.what, poll_s=0.005)
             self.action()
         except BaseException as e:  # noqa: BLE001 - handed to the test thread by check()
             self.error = e
@@ -93,16 +90,14 @@ def moving(f) -> bool:
 
 
 def wait_for(pred, timeout_s, what):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    """wait_until for a pred that reads the driver: a DriverError counts as not yet."""
+    def tolerant():
         try:
-            v = pred()
+            return pred()
         except DriverError:
-            v = None
-        if v:
-            return v
-        time.sleep(0.02)
-    pytest.fail(f"{what}: not within {timeout_s} s")
+            return None
+
+    return wait_until(tolerant, timeout_s, what, poll_s=0.02)
 
 
 def fake_pose(f):

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+from waiting import wait_until
 
 from api.security import hash_key
 from api.simcell import SimCellProcesses
@@ -132,13 +133,7 @@ def robot_listening(cell: SimCellProcesses) -> bool:
 
 def poll(predicate, timeout_s: float, what: str):
     """``predicate()`` until it is true (every 0.1 s, at most ``timeout_s``); its value."""
-    end = time.monotonic() + timeout_s
-    while True:
-        v = predicate()
-        if v:
-            return v
-        assert time.monotonic() < end, f"{what}: not within {timeout_s:g} s"
-        time.sleep(0.1)
+    return wait_until(predicate, timeout_s, what, poll_s=0.1)
 
 
 @pytest.fixture
@@ -161,13 +156,11 @@ def check(r: httpx.Response, status: int = 200) -> dict:
 
 
 def wait_for(client: httpx.Client, cid: str, predicate, timeout_s: float = 240.0) -> dict:
-    end = time.monotonic() + timeout_s
-    while True:
+    def progress():
         prog = check(client.get(f"/v1/campaigns/{cid}/progress"))
-        if predicate(prog):
-            return prog
-        assert time.monotonic() < end, f"campaign {cid} stuck: {prog}"
-        time.sleep(0.1)
+        return prog if predicate(prog) else None
+
+    return wait_until(progress, timeout_s, f"campaign {cid} reaching the wanted progress", poll_s=0.1)
 
 
 def control(address: tuple[str, int], **cmd) -> dict:
