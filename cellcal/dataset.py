@@ -1,6 +1,6 @@
 """Campaign datasets, format ``cellcal.campaign/1``: the only file I/O of the core.
 
-A campaign is a directory (shared/DESIGN.md, "Campaign dataset")::
+A campaign is a directory (docs/DESIGN.md, "Campaign dataset")::
 
     campaign.json   {"format": "cellcal.campaign/1", "fixture": {"kind": "inner-corner"},
                      "scanner": {...}, "robot": {...}, ...}
@@ -636,7 +636,7 @@ class CampaignWriter:
         return cls(path, meta, fh, 0, 0, 0)
 
     @classmethod
-    def open(cls, directory) -> "CampaignWriter":
+    def open(cls, directory) -> CampaignWriter:
         """Resume an existing campaign: validate it, drop a truncated last line, append after it.
 
         Only a last line that read_campaign flags as truncated is cut; a complete last sample
@@ -711,7 +711,7 @@ class CampaignWriter:
         if self._fh is None:
             raise ValueError(f"campaign writer for {self.directory}: {what} after close")
 
-    def __enter__(self) -> "CampaignWriter":
+    def __enter__(self) -> CampaignWriter:
         return self
 
     def __exit__(self, *exc) -> None:

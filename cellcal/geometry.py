@@ -1,6 +1,6 @@
 """Rigid transforms and pose conversions.
 
-Conventions (shared/DESIGN.md): ``T_a_b`` is a (4, 4) float64 homogeneous matrix that maps
+Conventions (docs/DESIGN.md, "Conventions"): ``T_a_b`` is a (4, 4) float64 homogeneous matrix that maps
 coordinates in frame b into frame a, ``p_a = T_a_b @ p_b``. Lengths in millimetres, angles in
 radians; degrees only in names ending ``_deg``. Quaternions name their order: ``quat_wxyz``.
 scipy's Rotation uses (x, y, z, w) order, so every conversion here is explicit.

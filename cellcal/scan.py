@@ -1,6 +1,6 @@
 """One 2D scan as the device reports it: ranges on a regular beam fan.
 
-Lidar frame (shared/DESIGN.md): origin at the optical centre, x = the 0 deg beam, y = the 90 deg
+Lidar frame (docs/DESIGN.md, "Conventions"): origin at the optical centre, x = the 0 deg beam, y = the 90 deg
 beam, the scan plane is z = 0. Beam i points at ``start_angle_rad + i * step_rad``. A range of 0
 (or any non-finite or negative value) means no return.
 """

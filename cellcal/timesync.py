@@ -1,4 +1,4 @@
-"""Map a device clock to host time (shared/DESIGN.md, "Time").
+"""Map a device clock to host time (docs/DESIGN.md, "Conventions", Time).
 
 A device such as the SICK LMS4000 stamps each scan with its own clock: microseconds since
 power-on in a uint32 that wraps every 2**32 us = 71.6 min. The host sees each stamp only when

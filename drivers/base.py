@@ -1,4 +1,4 @@
-"""The device interfaces the service uses (shared/DESIGN.md, "Devices"): :class:`Scanner` and
+"""The device interfaces the service uses (docs/DESIGN.md, "Devices"): :class:`Scanner` and
 :class:`Robot` (with :class:`RobotState`, :class:`StampedPose`).
 
 A scanner driver delivers :class:`StampedScan` objects: a cellcal Scan plus its host time stamp

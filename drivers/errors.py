@@ -1,4 +1,4 @@
-"""The drivers' error tree, rooted at DriverError (shared/DESIGN.md, "Errors").
+"""The drivers' error tree, rooted at DriverError (docs/DESIGN.md, "Conventions", Errors).
 
     DriverError
     +-- DriverConnectionError   connect failed, link lost     (also a ConnectionError)

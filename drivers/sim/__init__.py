@@ -1,2 +1,5 @@
-"""Protocol-level fakes of the cell's devices (shared/DESIGN.md, "Devices"): ``scanner``, a fake
-SICK LMS4121R speaking CoLa-B on loopback."""
+"""Protocol-level fakes of the cell's devices (docs/DESIGN.md, "Devices"), all looking at one
+simulated cell: ``scanner`` (a SICK LMS4121R speaking CoLa-B), ``abb`` (an IRC5 or OmniCore
+controller: RWS and EGM) and ``ur`` (a UR e-Series controller: RTDE, dashboard, script), on
+loopback; ``motion``, the one simulated arm they move; ``control``, their JSON-lines control
+port; ``truth``, the cell's own account of a stored campaign."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import socket
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 __all__ = ["serve_control_port"]
 

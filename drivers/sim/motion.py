@@ -115,7 +115,7 @@ class Profile:
         return {"t0": self.t0, "u_speed": self.u_speed, "u_accel": self.a, "stop_at": self.stop_at}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Profile":
+    def from_dict(cls, d: dict) -> Profile:
         p = cls(float(d["t0"]), float(d["u_speed"]), float(d["u_accel"]))
         if d.get("stop_at") is not None:
             p.stop(float(d["stop_at"]))
@@ -176,7 +176,7 @@ class Segment:
                 "profile": None if self.profile is None else self.profile.to_dict()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Segment":
+    def from_dict(cls, d: dict) -> Segment:
         T0 = np.array(d["T0"], dtype=float).reshape(4, 4)
         T1 = np.array(d["T1"], dtype=float).reshape(4, 4)
         if not (np.all(np.isfinite(T0)) and np.all(np.isfinite(T1))):
@@ -197,7 +197,7 @@ class SimMotion:
     """
 
     def __init__(self, T_home: np.ndarray, settings: MotionSettings = MotionSettings(), *,
-                 clock=time.monotonic, on_settled=None, seed: int = 0, link: "ScannerLink | None" = None,
+                 clock=time.monotonic, on_settled=None, seed: int = 0, link: ScannerLink | None = None,
                  motion_log: str | None = None):
         self.settings = settings
         self._clock = clock
