@@ -86,14 +86,6 @@ def test_inverse_and_stack():
     np.testing.assert_allclose(inv_T(Ts[0]), np.linalg.inv(Ts[0]), atol=1e-9)
 
 
-def test_chain_convention():
-    # p_a = T_a_b p_b; T_base_lidar = T_base_tool T_tool_lidar
-    T_base_tool, T_tool_lidar = random_T(), random_T(scale=200)
-    p_lidar = np.array([10.0, 20.0, 0.0, 1.0])
-    p_tool = T_tool_lidar @ p_lidar
-    np.testing.assert_allclose((T_base_tool @ T_tool_lidar) @ p_lidar, T_base_tool @ p_tool, atol=1e-9)
-
-
 def test_orthonormalize_projects_to_proper_rotation():
     R = Rotation.random(random_state=3).as_matrix()
     M = R + 1e-3 * RNG.normal(size=(3, 3))

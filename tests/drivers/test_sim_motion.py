@@ -6,12 +6,13 @@ import time
 
 import numpy as np
 import pytest
-from waiting import wait_until
 from scipy.spatial.transform import Rotation
 
 from cellcal.geometry import make_T, rotation_error_deg
 from drivers.sim.motion import MotionSettings, ScannerLink, Segment, SimMotion
 from drivers.sim.scanner import FakeLMS4121R
+
+from waiting import wait_until
 
 
 class Clock:
