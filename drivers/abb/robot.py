@@ -1,7 +1,7 @@
 """AbbRobot: the Robot interface on an ABB controller, over RWS (commands, state, poses) and EGM
 (the pose stream).
 
-Motion follows THE ABB MOTION CONTRACT (deploy/abb/CellCal.mod, briefs/robots.md): the RAPID
+Motion follows THE ABB MOTION CONTRACT (deploy/abb/CellCal.mod, docs/protocols/robots.md C): the RAPID
 module ``CellCal`` in task ``T_ROB1`` loops ``WaitUntil cc_seq <> cc_done``, then ``MoveL
 cc_target, v, fine, tool\\WObj; WaitRob \\InPos`` and sets ``cc_done := cc_seq`` with
 ``cc_status`` 0 or the RAPID ERRNO of a failed move (``cc_msg`` its text). The driver writes
@@ -38,8 +38,7 @@ import numpy as np
 
 from cellcal.geometry import inv_T, rotation_error_deg, translation_error_mm
 from drivers.abb.egm import EgmReceiver
-from drivers.abb.rws import (
-    RwsClient,
+from drivers.abb.rapid import (
     parse_num,
     parse_robtarget,
     parse_string,
@@ -48,6 +47,7 @@ from drivers.abb.rws import (
     quote_string,
     robtarget_literal,
 )
+from drivers.abb.rws import RwsClient
 from drivers.base import Robot, RobotState, StampedPose
 from drivers.errors import (
     DeviceFault,
@@ -76,7 +76,7 @@ _RWS_POLL_STREAM_S = 0.05
 class AbbRobot(Robot):
     """An ABB robot driven through the CellCal RAPID module.
 
-    ``host``: controller address; ``limits``: drivers.limits.MotionLimits; ``rws_port``,
+    ``host``: controller address; ``limits``: cellcal.limits.MotionLimits; ``rws_port``,
     ``rws_version`` (1: IRC5 HTTP digest, 2: OmniCore HTTPS basic), ``scheme`` (default http for
     1, https for 2); ``username``/``password`` (RWS user); ``tool``/``wobj``: the tooldata and
     wobjdata the moves use (poses in and out stay the flange in base, see the module doc); ``task``/``module`` where CellCal.mod

@@ -1,7 +1,7 @@
 """ABB Robot Web Services client (RWS 1.0 on IRC5 / RobotWare 6, RWS 2.0 on OmniCore / RobotWare 7).
 
 One :class:`RwsClient` speaks either version; the version picks transport, authentication, media
-types and paths (shared/reference/robots.md A.1, A.2):
+types and paths (docs/protocols/robots.md A.1, A.2):
 
 * RWS 1.0: HTTP, digest authentication, ``json=1`` on every request, the session cookies
   (``-http-session-``, ``ABBCX``) kept by the httpx client and sent back, so the controller sees
@@ -16,20 +16,17 @@ within a second: a refused/reset connection raises DriverConnectionError, no ans
 raises DriverTimeout, both naming the URL. A controller error reply raises DeviceFault with the
 controller's own code and message.
 
-The RAPID literal helpers at the end convert between poses and RAPID ``robtarget``/``num``/
-``string`` literals (the values RWS reads and writes).
+The values read and written are RAPID literals: drivers/abb/rapid.py parses and writes them.
 """
 
 from __future__ import annotations
 
-import math
-import re
 from dataclasses import dataclass, field
 
 import httpx
 import numpy as np
 
-from cellcal.geometry import T_from_abb, T_to_abb
+from cellcal.geometry import T_from_abb
 from drivers.errors import (
     DeviceFault,
     DriverConnectionError,
@@ -37,20 +34,7 @@ from drivers.errors import (
     ProtocolError,
 )
 
-__all__ = [
-    "RobTarget",
-    "RwsClient",
-    "parse_num",
-    "parse_robtarget",
-    "parse_string",
-    "parse_tooldata",
-    "parse_wobjdata",
-    "quote_string",
-    "robtarget_literal",
-]
-
-#: Undefined external axis value in a RAPID robtarget.
-EXTAX_UNDEFINED = 9e9
+__all__ = ["RobTarget", "RwsClient"]
 
 _V2_ACCEPT = "application/hal+json;v=2.0"
 _V2_FORM = "application/x-www-form-urlencoded;v=2.0"
@@ -358,109 +342,3 @@ def _status_of(body) -> tuple[int | None, str]:
     except (TypeError, ValueError):
         code = None
     return code, str(st.get("msg", ""))
-
-
-# --- RAPID literals --------------------------------------------------------------------------
-
-_NUM = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-
-
-def _fmt(v: float, decimals: int) -> str:
-    """A RAPID num literal: fixed point (no exponent), trailing zeros dropped."""
-    if not math.isfinite(v):
-        raise ValueError(f"{v} is not a finite number for a RAPID literal")
-    s = f"{v:.{decimals}f}".rstrip("0").rstrip(".")
-    return "0" if s in ("", "-0") else s
-
-
-def robtarget_literal(T: np.ndarray, config=(0, 0, 0, 0), extax=None) -> str:
-    """The RAPID robtarget literal of pose ``T`` ((4, 4), mm): ``[[x,y,z],[q1,q2,q3,q4],
-    [cf1,cf4,cf6,cfx],[eax_a..eax_f]]``, 6 decimals in mm (1 nm), 9 in the quaternion;
-    external axes 9E+09 (none) unless ``extax`` (6,) is given."""
-    trans, q = T_to_abb(np.asarray(T, dtype=float))
-    cfg = [int(c) for c in config]
-    if len(cfg) != 4:
-        raise ValueError(f"robtarget config {config!r} must have 4 integers (cf1, cf4, cf6, cfx)")
-    ext = ["9E+09"] * 6 if extax is None else [_fmt(float(e), 6) if float(e) < 8.9e9 else "9E+09" for e in extax]
-    if len(ext) != 6:
-        raise ValueError(f"robtarget external axes {extax!r} must have 6 values")
-    return (
-        "[[" + ",".join(_fmt(v, 6) for v in trans) + "],"
-        "[" + ",".join(_fmt(v, 9) for v in q) + "],"
-        "[" + ",".join(str(c) for c in cfg) + "],"
-        "[" + ",".join(ext) + "]]"
-    )
-
-
-def parse_robtarget(literal: str) -> tuple[np.ndarray, tuple[int, int, int, int], np.ndarray]:
-    """(T (4, 4) mm, config (cf1, cf4, cf6, cfx), extax (6,)) of a RAPID robtarget literal.
-    ProtocolError if it is not one."""
-    text = str(literal).strip()
-    nums = _NUM.findall(text)
-    if not (text.startswith("[[") and text.endswith("]]")) or len(nums) != 17:
-        raise ProtocolError(f"not a RAPID robtarget literal (17 numbers in [[...]] expected): {literal!r}")
-    v = [float(n) for n in nums]
-    try:
-        T = T_from_abb(v[0:3], v[3:7])
-    except ValueError as exc:
-        raise ProtocolError(f"robtarget literal {literal!r}: {exc}") from exc
-    return T, tuple(int(c) for c in v[7:11]), np.array(v[11:17])
-
-
-def parse_num(literal: str) -> float:
-    """The value of a RAPID num literal, e.g. ``"3"``, ``"-1.5E+02"``. ProtocolError otherwise."""
-    text = str(literal).strip()
-    if not _NUM.fullmatch(text):
-        raise ProtocolError(f"not a RAPID num literal: {literal!r}")
-    return float(text)
-
-
-def quote_string(s: str) -> str:
-    """The RAPID string literal of ``s``: in quotes, ``"`` and ``\\`` doubled."""
-    return '"' + str(s).replace("\\", "\\\\").replace('"', '""') + '"'
-
-
-def parse_string(literal: str) -> str:
-    """The text of a RAPID string literal (inverse of :func:`quote_string`)."""
-    text = str(literal).strip()
-    if len(text) < 2 or text[0] != '"' or text[-1] != '"':
-        raise ProtocolError(f"not a RAPID string literal: {literal!r}")
-    return text[1:-1].replace('""', '"').replace("\\\\", "\\")
-
-
-_STRING = re.compile(r'"(?:[^"]|"")*"')
-_BOOL = re.compile(r"\b(TRUE|FALSE)\b", re.IGNORECASE)
-
-
-def _bools_and_nums(literal: str, what: str) -> tuple[list[bool], list[float]]:
-    text = str(literal).strip()
-    if not (text.startswith("[") and text.endswith("]")):
-        raise ProtocolError(f"not a RAPID {what} literal: {literal!r}")
-    bare = _STRING.sub("", text)  # strings (e.g. a wobj's ufmec "ROB_1") may hold digits
-    bools = [b.upper() == "TRUE" for b in _BOOL.findall(bare)]
-    return bools, [float(n) for n in _NUM.findall(_BOOL.sub("", bare))]
-
-
-def _pose_of(nums: list[float], literal: str, what: str) -> np.ndarray:
-    try:
-        return T_from_abb(nums[0:3], nums[3:7])
-    except ValueError as exc:
-        raise ProtocolError(f"RAPID {what} literal {literal!r}: {exc}") from exc
-
-
-def parse_tooldata(literal: str) -> tuple[bool, np.ndarray]:
-    """(robhold, T_flange_tcp (4, 4) mm) of a RAPID tooldata literal
-    ``[robhold,[[x,y,z],[q1..q4]],[mass,[cog],[aom],ix,iy,iz]]``."""
-    bools, nums = _bools_and_nums(literal, "tooldata")
-    if len(bools) != 1 or len(nums) != 18:
-        raise ProtocolError(f"not a RAPID tooldata literal (1 bool and 18 numbers expected): {literal!r}")
-    return bools[0], _pose_of(nums, literal, "tooldata")
-
-
-def parse_wobjdata(literal: str) -> tuple[bool, np.ndarray]:
-    """(robhold, T_world_wobj (4, 4) mm = uframe @ oframe) of a RAPID wobjdata literal
-    ``[robhold,ufprog,"ufmec",[[uframe]],[[oframe]]]``."""
-    bools, nums = _bools_and_nums(literal, "wobjdata")
-    if len(bools) != 2 or len(nums) != 14:
-        raise ProtocolError(f"not a RAPID wobjdata literal (2 bools, a string, 14 numbers expected): {literal!r}")
-    return bools[0], _pose_of(nums[0:7], literal, "wobjdata") @ _pose_of(nums[7:14], literal, "wobjdata")

@@ -1,4 +1,4 @@
-"""The EGM side of the fake ABB controller (drivers/sim/abb.py): builds ``abb.egm.EgmRobot``
+"""The EGM side of the fake ABB controller (drivers/sim/abb_controller.py): builds ``abb.egm.EgmRobot``
 messages and sends them over UDP, as a controller running ``EGMStreamStart`` does.
 
 The controller initiates: it sends EgmRobot datagrams to the configured sensor address (the
@@ -82,8 +82,10 @@ class EgmSender:
     def address(self) -> tuple[str, int]:
         return self.sock.getsockname()
 
-    def tm_ms(self) -> int:
-        return int((time.monotonic() - self.t0) * 1000.0) % U32
+    def tm_ms(self, t_mono: float | None = None) -> int:
+        """The controller clock (ms, u32) at monotonic ``t_mono`` s (default now)."""
+        t = time.monotonic() if t_mono is None else t_mono
+        return int((t - self.t0) * 1000.0) % U32
 
     def send(self, msg: egm_pb2.EgmRobot) -> None:
         try:

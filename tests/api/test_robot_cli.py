@@ -13,7 +13,7 @@ import pytest
 
 from api.cli import main
 from cellcal.geometry import T_to_xyz_quat
-from drivers.sim.abb import FakeIRC5
+from drivers.sim.abb_controller import FakeIRC5
 
 
 @pytest.fixture

@@ -37,14 +37,14 @@ from cellcal.geometry import (
 from drivers.abb import egm_pb2
 from drivers.abb.egm import EgmPose, EgmReceiver
 from drivers.abb.robot import FAULT_CTRLSTATES, AbbRobot
-from drivers.abb.rws import (
-    RwsClient,
+from drivers.abb.rapid import (
     parse_robtarget,
     parse_string,
     parse_tooldata,
     parse_wobjdata,
     robtarget_literal,
 )
+from drivers.abb.rws import RwsClient
 from drivers.errors import (
     DeviceFault,
     DeviceStateError,
@@ -53,7 +53,7 @@ from drivers.errors import (
     DriverTimeout,
     MotionRefused,
 )
-from drivers.limits import MotionLimits
+from cellcal.limits import MotionLimits
 
 REPO = Path(__file__).resolve().parents[2]
 HAVE_FAKE = (REPO / "drivers" / "sim" / "abb.py").exists()

@@ -1,6 +1,6 @@
 """RwsClient against httpx.MockTransport handlers that implement the RWS facts of
-shared/reference/robots.md A.1/A.2 (digest challenge, session cookies, JSON shapes, errors), and
-the RAPID literal helpers. No network."""
+docs/protocols/robots.md A.1/A.2 (digest challenge, session cookies, JSON shapes, errors). No
+network."""
 
 from __future__ import annotations
 
@@ -14,18 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
-from cellcal.geometry import exp_so3, make_T, rotation_error_deg
-from drivers.abb import rws as rws_mod
-from drivers.abb.rws import (
-    RwsClient,
-    parse_num,
-    parse_robtarget,
-    parse_string,
-    parse_tooldata,
-    parse_wobjdata,
-    quote_string,
-    robtarget_literal,
-)
+from drivers.abb.rws import RwsClient
 from drivers.errors import (
     DeviceFault,
     DriverConnectionError,
@@ -319,60 +308,3 @@ def test_v2_resources_list_and_error_shape():
 def test_bad_version_rejected():
     with pytest.raises(ValueError, match="1 or 2"):
         RwsClient("http://x", version=3)
-
-
-# --- RAPID literals --------------------------------------------------------------------------
-
-
-def test_robtarget_literal_round_trip():
-    rng = np.random.default_rng(11)
-    for _ in range(50):
-        T = make_T(exp_so3(rng.uniform(-3, 3, 3)), rng.uniform(-2000, 2000, 3))
-        cfg = tuple(int(v) for v in rng.integers(-3, 4, 4))
-        lit = robtarget_literal(T, cfg)
-        assert "e" not in lit.lower().replace("9e+09", "")  # fixed point, no exponent
-        T2, cfg2, ext = parse_robtarget(lit)
-        assert cfg2 == cfg
-        np.testing.assert_allclose(T2[:3, 3], T[:3, 3], atol=1e-6)  # mm (6 decimals)
-        assert rotation_error_deg(T2[:3, :3], T[:3, :3]) < 1e-6  # deg (9-decimal quaternion)
-        np.testing.assert_array_equal(ext, np.full(6, 9e9))
-
-
-def test_robtarget_literal_shape_and_parse_controller_style():
-    lit = robtarget_literal(np.eye(4), (0, 0, 0, 1))
-    assert lit == "[[0,0,0],[1,0,0,0],[0,0,0,1],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]"
-    T, cfg, _ = parse_robtarget("[[515,0,712.5],[0.5,-0.5,0.5,0.5],[0,0,0,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]")
-    np.testing.assert_allclose(T[:3, 3], [515, 0, 712.5])
-    assert cfg == (0, 0, 0, 0)
-    with pytest.raises(ProtocolError, match="robtarget"):
-        parse_robtarget("[[1,2,3],[1,0,0,0]]")
-    with pytest.raises(ProtocolError):
-        parse_robtarget("[[1,2,3],[0,0,0,0],[0,0,0,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]")  # zero quaternion
-
-
-def test_num_and_string_literals():
-    assert parse_num("3") == 3.0 and parse_num("-1.5E+02") == -150.0 and parse_num(" 0.25 ") == 0.25
-    with pytest.raises(ProtocolError):
-        parse_num("[1,2]")
-    for s in ["", "plain", 'he said "hi"', "back\\slash", "ERR_ROBLIMIT: 1213"]:
-        assert parse_string(quote_string(s)) == s
-    assert quote_string('a"b') == '"a""b"'
-    with pytest.raises(ProtocolError):
-        parse_string("noquotes")
-    assert rws_mod.EXTAX_UNDEFINED == 9e9
-
-
-def test_tooldata_and_wobjdata_literals():
-    robhold, T = parse_tooldata("[TRUE,[[0,0,100],[0.7071068,0,0,0.7071068]],[1,[0,0,1],[1,0,0,0],0,0,0]]")
-    assert robhold is True
-    np.testing.assert_allclose(T[:3, 3], [0, 0, 100])
-    np.testing.assert_allclose(T[:3, 0], [0, 1, 0], atol=1e-6)  # 90 deg about z
-    robhold, T = parse_wobjdata('[FALSE,TRUE,"ROB_1",[[10,0,0],[1,0,0,0]],[[0,5,0],[0,0,0,1]]]')
-    assert robhold is False
-    # uframe @ oframe: oframe is turned 180 deg about z, then offset (0, 5, 0) in uframe.
-    np.testing.assert_allclose(T[:3, 3], [10, 5, 0])
-    np.testing.assert_allclose(T[:3, 0], [-1, 0, 0], atol=1e-9)
-    with pytest.raises(ProtocolError, match="tooldata"):
-        parse_tooldata("[TRUE,[[0,0,100],[1,0,0,0]]]")
-    with pytest.raises(ProtocolError, match="wobjdata"):
-        parse_wobjdata("[[0,0,0],[1,0,0,0]]")

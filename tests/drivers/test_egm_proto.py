@@ -1,12 +1,14 @@
-"""The EGM messages are protoc's output for drivers/abb/egm.proto, not hand-written."""
+"""The EGM messages are protoc's output for drivers/abb/egm.proto, not hand-written.
 
-import pytest
+grpcio-tools (protoc) is a test dependency: without it this file fails to import, it does not skip.
+"""
+
+import grpc_tools  # noqa: F401 - the compiler gen_egm runs
 
 from drivers.abb import egm_pb2, gen_egm
 
 
 def test_checked_in_module_is_what_protoc_generates_from_the_proto(tmp_path):
-    pytest.importorskip("grpc_tools")
     assert gen_egm.generate(tmp_path).read_bytes() == gen_egm.GENERATED.read_bytes()
 
 

@@ -23,26 +23,17 @@ from abb_robot_client.rws import RWS, ABBException
 
 from cellcal.geometry import (
     T_from_abb,
-    T_to_abb,
     make_T,
     rotation_error_deg,
     translation_error_mm,
 )
-from drivers.sim.abb import (
-    CC_MSG,
-    CELLCAL_SYMBOLS,
-    E_BAD_ARG,
-    E_MASTERSHIP,
-    E_NOT_FOUND,
-    ERRNO_STANDIN,
-    FakeIRC5,
-)
-from drivers.sim.abb_rws import LiteralError, format_literal, parse_literal
+from drivers.abb.rapid import parse_literal, robtarget_literal
+from drivers.sim.abb_controller import CC_MSG, CELLCAL_SYMBOLS, ERRNO_STANDIN, FakeIRC5
+from drivers.sim.abb_rws import E_BAD_ARG, E_MASTERSHIP, E_NOT_FOUND
 from drivers.sim.motion import MotionSettings, pseudo_joints_deg
 
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = ROOT / "deploy" / "abb" / "CellCal.mod"
-EAX = ",".join(["9E+09"] * 6)
 # A fast arm so that the moves of these tests take a few tenths of a second.
 FAST = MotionSettings(max_speed_mm_s=1000.0, accel_mm_s2=4000.0)
 
@@ -90,13 +81,6 @@ def client(fake):
     c = RWS(fake.base_url)
     yield c
     c._session.close()
-
-
-def robtarget_literal(T: np.ndarray) -> str:
-    trans, q = T_to_abb(T)
-    x, y, z = trans
-    q1, q2, q3, q4 = q
-    return f"[[{x:.6f},{y:.6f},{z:.6f}],[{q1:.9f},{q2:.9f},{q3:.9f},{q4:.9f}],[0,0,0,0],[{EAX}]]"
 
 
 # s: bound on every wait for the fake; a test fails past it and never sleeps for it (a loaded
@@ -626,7 +610,7 @@ def test_motors_off_stops_the_program(fake, client):
     assert reply["ok"] is False and "no_such_command" in reply["error"]
 
 
-# ---------------------------------------------------------------------- the RAPID module and literals
+# ---------------------------------------------------------------------- the RAPID module
 
 
 def _module_pers(text: str) -> dict[str, str]:
@@ -659,19 +643,6 @@ def test_cellcal_module_declares_what_the_fake_emulates():
         opened = len(re.findall(rf"^\s*(LOCAL\s+)?{word}\b", code, flags=re.MULTILINE))
         closed = len(re.findall(rf"^\s*END{word}\b", code, flags=re.MULTILINE))
         assert opened == closed, word
-
-
-def test_literal_round_trip_and_errors():
-    lit = f"[[1.5,-2,3E+02],[1,0,0,0],[0,-1,0,1],[{EAX}]]"
-    v = parse_literal("robtarget", lit)
-    assert v[0] == [1.5, -2.0, 300.0] and v[2] == [0.0, -1.0, 0.0, 1.0]
-    assert parse_literal("robtarget", format_literal(v)) == v
-    assert format_literal(parse_literal("string", '"a""b\\\\c"')) == '"a""b\\\\c"'
-    assert parse_literal("bool", "true") is True
-    for rtype, bad in (("num", "1.2.3"), ("num", '"1"'), ("string", '"open'), ("bool", "1"),
-                       ("string", '"' + "x" * 81 + '"'), ("robtarget", "[[1,2,3],[1,0,0,0],[0,0,0,0]]")):
-        with pytest.raises(LiteralError):
-            parse_literal(rtype, bad)
 
 
 # ---------------------------------------------------------------------- the process
