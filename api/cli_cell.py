@@ -53,11 +53,10 @@ def add_robot_parser(sub) -> None:
 
 
 def _limits(a):
-    from drivers.limits import MotionLimits
+    from cellcal.limits import MotionLimits
 
     if getattr(a, "config", None):
-        from api.devices import limits_from_settings
-        from api.settings import load_settings
+        from api.settings import limits_from_settings, load_settings
 
         settings = load_settings(a.config)
         if settings.robot is None:
@@ -105,13 +104,14 @@ def _cmd_robot(a) -> int:
                 out = {**_pose_json(sp), "state": st.__dict__}
             else:
                 from cellcal.geometry import T_from_xyz_quat
+                from drivers.limits import check_move
 
                 q = np.asarray(a.to[3:])
                 n = float(np.linalg.norm(q))
                 if abs(n - 1.0) > 1e-3:
                     raise ValueError(f"--to: the quaternion {q.tolist()} is not a unit quaternion (norm {n:.4g})")
                 T = T_from_xyz_quat(a.to[:3], q / n)
-                robot.limits.check(T, a.speed)  # refused before anything is armed, let alone moved
+                check_move(robot.limits, T, a.speed)  # refused before anything is armed, let alone moved
                 if a.arm:
                     robot.arm()
                 sp = robot.move_to(T, a.speed, a.timeout)

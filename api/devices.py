@@ -19,12 +19,11 @@ import threading
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from drivers.errors import DriverConnectionError, DriverError
-from drivers.limits import MotionLimits
 
-__all__ = ["Devices", "DeviceStatus", "limits_from_settings"]
+from .settings import limits_from_settings
+
+__all__ = ["Devices", "DeviceStatus"]
 
 
 @dataclass(frozen=True)
@@ -41,15 +40,6 @@ class DeviceStatus:
     mode: str | None = None
     error: str | None = None
     detail: dict | None = None
-
-
-def limits_from_settings(settings) -> MotionLimits:
-    """The robot's MotionLimits: the workspace box and speed cap of [robot], the orientation
-    limit about [plan].reference when one is configured."""
-    r = settings.robot
-    ref = settings.plan.reference
-    return MotionLimits(np.array(r.workspace_box_mm.min_mm), np.array(r.workspace_box_mm.max_mm), r.speed_cap_mm_s,
-                        reference_R=None if ref is None else ref.T()[:3, :3], max_rotation_deg=r.max_rotation_deg)
 
 
 def _build_robot(settings):

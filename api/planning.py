@@ -1,13 +1,12 @@
 """From the service's settings to a cellcal.plan.PlanRequest: the configured fixture, taught
-reference pose, CAD mount and the robot's limits (the same ones the driver enforces)."""
+reference pose, CAD mount and the robot's limits (api.settings.limits_from_settings, the same
+ones the driver enforces)."""
 
 from __future__ import annotations
 
-import numpy as np
+from cellcal.plan import PlanRequest
 
-from cellcal.plan import PlanLimits, PlanRequest
-
-from .settings import Settings
+from .settings import Settings, limits_from_settings
 
 __all__ = ["plan_request", "settings_problems"]
 
@@ -32,8 +31,7 @@ def plan_request(settings: Settings, *, n_poses: int | None = None, speed_mm_s: 
     default speed capped by robot.speed_cap_mm_s)."""
     r, f, p = settings.robot, settings.fixture, settings.plan
     ref = p.reference.T()
-    limits = PlanLimits(np.array(r.workspace_box_mm.min_mm), np.array(r.workspace_box_mm.max_mm), r.speed_cap_mm_s,
-                        reference_R=ref[:3, :3], max_rotation_deg=r.max_rotation_deg)
+    limits = limits_from_settings(settings)
     # The configured default is capped quietly; a speed asked for explicitly is checked (and
     # refused above the cap) by the planner.
     speed = min(p.speed_mm_s, r.speed_cap_mm_s) if speed_mm_s is None else speed_mm_s

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from pydantic import (
@@ -26,6 +26,9 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+
+if TYPE_CHECKING:
+    from cellcal.limits import MotionLimits
 
 __all__ = [
     "ConfigError",
@@ -38,6 +41,7 @@ __all__ = [
     "PlanSettings",
     "ModbusSettings",
     "Settings",
+    "limits_from_settings",
     "settings_from_dict",
     "load_settings",
 ]
@@ -225,6 +229,21 @@ class Settings(_Strict):
     def with_data_dir(self, data_dir: Path) -> "Settings":
         """The same settings with another data directory (the --data-dir option)."""
         return self.model_copy(update={"service": self.service.model_copy(update={"data_dir": Path(data_dir)})})
+
+
+def limits_from_settings(settings: Settings) -> MotionLimits:
+    """The robot's motion limits, the one conversion of the config into them (the drivers
+    enforce them; plans are made and checked with them): the workspace box, speed cap and
+    orientation limit of [robot], the orientation limit measured from [plan].reference when
+    one is configured (otherwise none). Raises ConfigError without a [robot] table."""
+    from cellcal.limits import MotionLimits
+
+    r = settings.robot
+    if r is None:
+        raise ConfigError("no [robot] is configured: the workspace box and speed cap come from its table")
+    ref = settings.plan.reference
+    return MotionLimits(np.array(r.workspace_box_mm.min_mm), np.array(r.workspace_box_mm.max_mm), r.speed_cap_mm_s,
+                        reference_R=None if ref is None else ref.T()[:3, :3], max_rotation_deg=r.max_rotation_deg)
 
 
 def _where(loc: tuple) -> str:

@@ -12,8 +12,8 @@ the rest lower the largest standard deviation most. ``cellcal.quality.bound`` of
 scans is the plan's figure of merit. ``check_plan`` says, in plain words, everything wrong with
 a user-supplied or edited plan.
 
-The limits mirror drivers.limits.MotionLimits as plain arrays (``PlanLimits``), because the
-core may not import the drivers; the service converts one into the other.
+The limits are cellcal.limits.MotionLimits, the class the drivers enforce at motion time: one
+check, so a target the plan keeps is a move the driver allows.
 """
 
 from __future__ import annotations
@@ -33,10 +33,10 @@ from .geometry import (
     inv_T,
     is_rigid,
     make_T,
-    rotation_error_deg,
     rotvecs,
 )
 from .joint import jacobian
+from .limits import MotionLimits
 from .observations import PlaneObservations
 from .quality import CONDITION_LIMIT, LENGTH_MM, Uncertainty, bound
 from .sim import LMS4121R, BeamModel, Fixture, SimCell, view_report
@@ -45,7 +45,6 @@ __all__ = [
     "FORMAT",
     "MIN_AXIS_SPREAD_DEG",
     "Plan",
-    "PlanLimits",
     "PlanRequest",
     "TargetProblem",
     "candidate_targets",
@@ -108,112 +107,6 @@ def _count(v, name: str, lo: int, hi: int) -> int:
     return int(v)
 
 
-# --- limits -----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class PlanLimits:
-    """The motion limits of drivers.limits.MotionLimits as plain arrays.
-
-    workspace_min_mm, workspace_max_mm: (3,) corners of the allowed box for the flange origin,
-    base frame, mm. reference_R: (3, 3) orientation the tool may turn away from by at most
-    max_rotation_deg (None: no orientation limit). speed_cap_mm_s: the fastest allowed TCP speed.
-    """
-
-    workspace_min_mm: np.ndarray
-    workspace_max_mm: np.ndarray
-    speed_cap_mm_s: float
-    reference_R: np.ndarray | None = None
-    max_rotation_deg: float = 180.0
-
-    def __post_init__(self):
-        try:
-            lo = np.asarray(self.workspace_min_mm, dtype=float).reshape(3)
-            hi = np.asarray(self.workspace_max_mm, dtype=float).reshape(3)
-        except (TypeError, ValueError):
-            raise _err("limits: workspace_min_mm and workspace_max_mm must be 3 numbers each") from None
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
-            raise _err(f"limits: workspace box min {lo.tolist()} must be below max {hi.tolist()} on every axis")
-        speed = _positive(self.speed_cap_mm_s, "limits: speed_cap_mm_s")
-        rot = float(self.max_rotation_deg)
-        if not 0 < rot <= 180:
-            raise _err(f"limits: max_rotation_deg {self.max_rotation_deg} must be in (0, 180]")
-        object.__setattr__(self, "workspace_min_mm", lo)
-        object.__setattr__(self, "workspace_max_mm", hi)
-        object.__setattr__(self, "speed_cap_mm_s", speed)
-        object.__setattr__(self, "max_rotation_deg", rot)
-        if self.reference_R is not None:
-            R = np.asarray(self.reference_R, dtype=float)
-            if R.shape == (4, 4):
-                R = R[:3, :3]
-            if R.shape != (3, 3) or not is_rigid(make_T(R, np.zeros(3))):
-                raise _err(f"limits: reference_R must be a (3, 3) rotation (shape {R.shape})")
-            object.__setattr__(self, "reference_R", R)
-
-    def pose_problems(self, T_base_tool: np.ndarray) -> list[str]:
-        """Every box and orientation limit the flange pose T_base_tool (4, 4, base, mm) breaks."""
-        T = np.asarray(T_base_tool, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            return [f"target is not a finite 4 x 4 pose (shape {T.shape})"]
-        out = []
-        p = T[:3, 3]
-        for k, axis in enumerate("xyz"):
-            lo, hi = self.workspace_min_mm[k], self.workspace_max_mm[k]
-            if p[k] < lo:
-                out.append(f"{axis} {p[k]:.1f} mm is {lo - p[k]:.1f} mm below the workspace box ({lo:.1f})")
-            elif p[k] > hi:
-                out.append(f"{axis} {p[k]:.1f} mm is {p[k] - hi:.1f} mm above the workspace box ({hi:.1f})")
-        if self.reference_R is not None:
-            ang = rotation_error_deg(T[:3, :3], self.reference_R)
-            if ang > self.max_rotation_deg:
-                out.append(f"orientation {ang:.1f} deg from the reference exceeds the limit of {self.max_rotation_deg:g} deg")
-        return out
-
-    def speed_problems(self, speed_mm_s: float) -> list[str]:
-        """The speed limit broken by moving at speed_mm_s (mm/s), if any."""
-        if not (np.isfinite(speed_mm_s) and speed_mm_s > 0):
-            return [f"speed {speed_mm_s} mm/s must be a positive number"]
-        if speed_mm_s > self.speed_cap_mm_s:
-            return [f"speed {speed_mm_s:g} mm/s exceeds the cap of {self.speed_cap_mm_s:g} mm/s"]
-        return []
-
-    def problems(self, T_base_tool: np.ndarray, speed_mm_s: float) -> list[str]:
-        """Every limit the move would break, in the words of MotionLimits.problems (empty: allowed)."""
-        T = np.asarray(T_base_tool, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            return [f"target is not a finite 4 x 4 pose (shape {T.shape})"]
-        return self.pose_problems(T) + self.speed_problems(speed_mm_s)
-
-    def _inside(self, T_base_tool: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(in box (M,), within the orientation limit (M,)) for a (M, 4, 4) stack."""
-        p = T_base_tool[:, :3, 3]
-        box = np.all((p >= self.workspace_min_mm) & (p <= self.workspace_max_mm), axis=1)
-        if self.reference_R is None:
-            return box, np.ones(len(p), dtype=bool)
-        ang = np.degrees(np.linalg.norm(rotvecs(T_base_tool[:, :3, :3] @ self.reference_R.T), axis=1))
-        # A hair inside the limit, so the drivers' own (scalar) check agrees at the boundary.
-        return box, ang <= self.max_rotation_deg - 1e-6
-
-    def to_json(self) -> dict:
-        return {
-            "workspace_min_mm": self.workspace_min_mm.tolist(),
-            "workspace_max_mm": self.workspace_max_mm.tolist(),
-            "speed_cap_mm_s": self.speed_cap_mm_s,
-            "reference_R": None if self.reference_R is None else self.reference_R.tolist(),
-            "max_rotation_deg": self.max_rotation_deg,
-        }
-
-    @classmethod
-    def from_json(cls, d: dict) -> PlanLimits:
-        return cls(
-            workspace_min_mm=d["workspace_min_mm"],
-            workspace_max_mm=d["workspace_max_mm"],
-            speed_cap_mm_s=d["speed_cap_mm_s"],
-            reference_R=d.get("reference_R"),
-            max_rotation_deg=d.get("max_rotation_deg", 180.0),
-        )
-
-
 # --- request ----------------------------------------------------------------------------------
 
 
@@ -226,7 +119,7 @@ class PlanRequest:
     T_tool_lidar_nominal: (4, 4) CAD mount of the lidar on the flange, mm.
     T_base_tool_ref:      (4, 4) taught reference flange pose (base frame, mm) from which the
                           scanner sees the corner; the targets are found around it.
-    limits:               PlanLimits (workspace box, orientation limit, speed cap).
+    limits:               MotionLimits (workspace box, orientation limit, speed cap).
     n_poses:              number of targets.
     speed_mm_s:           TCP speed of the moves, mm/s (at most the cap).
     plate_mm, base_plate_mm: fixture plate sizes (see cellcal.sim.Fixture), mm.
@@ -247,7 +140,7 @@ class PlanRequest:
     fixture_kind: str
     T_tool_lidar_nominal: np.ndarray
     T_base_tool_ref: np.ndarray
-    limits: PlanLimits
+    limits: MotionLimits
     n_poses: int = 30
     speed_mm_s: float = 100.0
     plate_mm: float = 420.0
@@ -268,8 +161,8 @@ class PlanRequest:
             object.__setattr__(self, name, _pose(getattr(self, name), name))
         if self.fixture_kind not in ("inner", "outer"):
             raise _err(f"fixture_kind {self.fixture_kind!r} must be 'inner' or 'outer'")
-        if not isinstance(self.limits, PlanLimits):
-            raise _err(f"limits must be PlanLimits, got {type(self.limits).__name__}")
+        if not isinstance(self.limits, MotionLimits):
+            raise _err(f"limits must be cellcal.limits.MotionLimits, got {type(self.limits).__name__}")
         if not isinstance(self.beam, BeamModel):
             raise _err(f"beam must be a cellcal.sim.BeamModel, got {type(self.beam).__name__}")
         _count(self.n_poses, "n_poses", 1, 1000)
@@ -347,7 +240,7 @@ class PlanRequest:
             raise _err(f"missing field(s) {', '.join(missing)}")
         kw = dict(d)
         try:
-            kw["limits"] = PlanLimits.from_json(d["limits"])
+            kw["limits"] = MotionLimits.from_json(d["limits"])
             if "beam" in d:
                 kw["beam"] = BeamModel(**d["beam"])
             return cls(**kw)
@@ -575,7 +468,7 @@ def _pool(req: PlanRequest) -> _Pool:
         if r == 0:
             L[0] = L_ref
         T = req.T_base_corner @ L @ X_inv
-        box, orient = req.limits._inside(T)
+        box, orient = req.limits.allowed(T)
         n_box += int((~box).sum())
         n_orient += int((box & ~orient).sum())
         found_L, found_aim = [], []

@@ -282,9 +282,9 @@ class Robot(abc.ABC):
     """A robot as the service uses it, whatever the brand.
 
     ``move_to`` is the only way to move: it refuses, before anything moves, a robot that is not
-    armed and a target outside the configured limits (drivers.limits.MotionLimits), then hands
-    the move to the brand's ``_move_to``. ``close`` is safe to call twice; the robot is a
-    context manager.
+    armed and a target outside the configured limits (cellcal.limits.MotionLimits, through
+    drivers.limits.check_move), then hands the move to the brand's ``_move_to``. ``close`` is
+    safe to call twice; the robot is a context manager.
     """
 
     def __init__(self, limits, stream_capacity: int = 4096):
@@ -339,6 +339,7 @@ class Robot(abc.ABC):
         Raises drivers.errors.MotionRefused (nothing moved) if the robot is not armed or the
         target breaks a limit, DriverTimeout if it does not settle within timeout_s."""
         from drivers.errors import MotionRefused
+        from drivers.limits import check_move
 
         if not (timeout_s and timeout_s > 0):
             raise MotionRefused(f"move refused: timeout {timeout_s!r} s must be a positive number")
@@ -349,7 +350,7 @@ class Robot(abc.ABC):
             )
         if st.fault:
             raise MotionRefused(f"move refused: the controller reports a fault: {st.fault}")
-        self.limits.check(T_base_tool, speed_mm_s)
+        check_move(self.limits, T_base_tool, speed_mm_s)
         return self._move_to(T_base_tool, speed_mm_s, timeout_s)
 
     def __enter__(self):

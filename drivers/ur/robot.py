@@ -218,7 +218,7 @@ def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control
 class UrRobot(Robot):
     """A UR e-Series / CB3 arm over RTDE.
 
-    ``host``: controller address. ``limits``: drivers.limits.MotionLimits. ``tcp_offset_T``:
+    ``host``: controller address. ``limits``: cellcal.limits.MotionLimits. ``tcp_offset_T``:
     (4, 4) flange->TCP, mm, the TCP the controller is configured with (None: read it from the
     controller at connect). ``frequency_hz``: RTDE output rate asked for. ``stale_after_s``: a
     pose whose controller timestamp has not advanced for this long is stale (pose() raises);

@@ -8,7 +8,7 @@ import time
 from cellcal.sim import paper_cell
 from drivers.base import Robot, RobotState, StampedPose
 from drivers.errors import DriverConnectionError
-from drivers.limits import MotionLimits
+from cellcal.limits import MotionLimits
 from drivers.sim.motion import MotionSettings, SimMotion
 
 CELL = paper_cell()

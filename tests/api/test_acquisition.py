@@ -47,7 +47,7 @@ def cell(tmp_path):
 
         def make_robot(s):
             r = ArmDouble(fake, reference_pose())
-            from api.devices import limits_from_settings
+            from api.settings import limits_from_settings
 
             r.limits = limits_from_settings(s)  # the configured limits, as the real drivers get them
             robots.append(r)

@@ -20,8 +20,8 @@ from cellcal.geometry import (
     rotation_error_deg,
     translation_error_mm,
 )
+from cellcal.limits import MotionLimits
 from cellcal.plan import (
-    PlanLimits,
     PlanRequest,
     candidate_targets,
     check_plan,
@@ -31,7 +31,8 @@ from cellcal.plan import (
 )
 from cellcal.quality import bound
 from cellcal.simdata import sim_to_campaign
-from drivers.limits import MotionLimits
+from drivers.errors import MotionRefused
+from drivers.limits import check_move
 
 # Taught reference views (T_corner_lidar, mm) of the paper cell's corners: found once by a
 # search over sample_tool_poses-style views for the one whose faces keep the most beams with
@@ -56,15 +57,10 @@ def _ref_tool(kind: str) -> np.ndarray:
 def _request(kind: str = "inner", **kw) -> PlanRequest:
     cell = sim.paper_cell(kind)
     ref = _ref_tool(kind)
-    limits = kw.pop("limits", None) or PlanLimits(
+    limits = kw.pop("limits", None) or MotionLimits(
         ref[:3, 3] - BOX_HALF_MM, ref[:3, 3] + BOX_HALF_MM, SPEED_CAP_MM_S, ref[:3, :3], MAX_ROTATION_DEG
     )
     return PlanRequest(cell.T_base_corner, kind, cell.T_tool_lidar, ref, limits, **kw)
-
-
-def _motion_limits(req: PlanRequest) -> MotionLimits:
-    lim = req.limits
-    return MotionLimits(lim.workspace_min_mm, lim.workspace_max_mm, lim.speed_cap_mm_s, lim.reference_R, lim.max_rotation_deg)
 
 
 @cache
@@ -103,9 +99,8 @@ def test_generated_plan_passes_check_plan_and_the_drivers_limits(kind):
     req, plan = _plan(kind)
     assert plan.targets.shape == (30, 4, 4)
     assert check_plan(plan.targets, req) == []
-    ml = _motion_limits(req)
-    for k, T in enumerate(plan.targets):
-        assert ml.problems(T, req.speed_mm_s) == [], f"target {k}"
+    for T in plan.targets:  # what the robot driver does before each move: refuses none
+        check_move(req.limits, T, req.speed_mm_s)
     # Spread in rotation: the targets turn by several degrees about all three axes (rms, deg).
     rv = Rotation.from_matrix(plan.targets[:, :3, :3] @ req.T_base_tool_ref[:3, :3].T).as_rotvec()
     sv = np.linalg.svd(rv - rv.mean(axis=0), compute_uv=False) / np.sqrt(len(rv))
@@ -126,16 +121,35 @@ def test_nearest_neighbour_order_is_shorter_than_the_greedy_pick_order():
     assert plan.travel_mm < 0.7 * min(shuffled)
 
 
-def test_plan_limits_say_what_motion_limits_say():
+def test_the_planner_and_the_driver_decide_alike_at_the_orientation_limit():
+    # Poses turned from the reference by the limit itself, +-1e-12..1e-9 deg: where a separate
+    # check of the planner's would disagree with the driver's by rounding. The planner's stack
+    # check (kept or dropped) and the driver's per-move refusal must agree on every one.
     req = _request("inner")
-    ml = _motion_limits(req)
+    lim, ref = req.limits, req.T_base_tool_ref
     rng = np.random.default_rng(2)
-    ref = req.T_base_tool_ref
-    for _ in range(200):
-        R = Rotation.from_rotvec(rng.normal(size=3) * radians(30)).as_matrix() @ ref[:3, :3]
-        T = make_T(R, ref[:3, 3] + rng.uniform(-1200, 1200, 3))
-        speed = float(rng.choice([50.0, 250.0, 400.0, -1.0]))
-        assert req.limits.problems(T, speed) == ml.problems(T, speed)
+    n = 400
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    off = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-12, -9, n)
+    R = Rotation.from_rotvec(axis * np.radians(MAX_ROTATION_DEG + off)[:, None]).as_matrix() @ ref[:3, :3]
+    T = np.tile(ref, (n, 1, 1))
+    T[:, :3, :3] = R
+    box, orient = lim.allowed(T)
+    assert box.all()
+    assert 50 < orient.sum() < n - 50  # both sides of the limit are exercised
+    for k in range(n):
+        if orient[k]:
+            check_move(lim, T[k], req.speed_mm_s)
+        else:
+            with pytest.raises(MotionRefused, match=f"exceeds the limit of {MAX_ROTATION_DEG:g} deg"):
+                check_move(lim, T[k], req.speed_mm_s)
+    # And the box is inclusive on both sides, as the driver's.
+    edge = ref.copy()
+    edge[:3, 3] = lim.workspace_max_mm
+    assert lim.allowed(edge[None])[0][0] and lim.problems(edge, req.speed_mm_s) == []
+    edge[0, 3] = np.nextafter(lim.workspace_max_mm[0], np.inf)
+    assert not lim.allowed(edge[None])[0][0] and "above the workspace box" in lim.problems(edge, req.speed_mm_s)[0]
 
 
 @pytest.mark.parametrize("kind", ["inner", "outer"])
@@ -208,7 +222,7 @@ def test_a_marginal_reference_still_leads_to_a_robust_plan():
     X_cad = cell.T_tool_lidar @ delta
     assert not sim.view_report(cell, inv_T(cell.T_base_corner) @ ref @ X_cad).ok
     c = cell.T_base_corner[:3, 3]
-    limits = PlanLimits(c - 2600.0, c + 2600.0, 1000.0, ref[:3, :3], 75.0)
+    limits = MotionLimits(c - 2600.0, c + 2600.0, 1000.0, ref[:3, :3], 75.0)
     req = PlanRequest(cell.T_base_corner, "inner", X_cad, ref, limits, speed_mm_s=800.0)
     plan = generate_plan(req)
     assert check_plan(plan.targets, req) == []
@@ -220,14 +234,14 @@ def test_a_marginal_reference_still_leads_to_a_robust_plan():
 
 def test_tight_box_and_small_orientation_limit_raise_with_reasons():
     ref = _ref_tool("inner")
-    tight = PlanLimits(ref[:3, 3] - 15.0, ref[:3, 3] + 15.0, SPEED_CAP_MM_S, ref[:3, :3], MAX_ROTATION_DEG)
+    tight = MotionLimits(ref[:3, 3] - 15.0, ref[:3, 3] + 15.0, SPEED_CAP_MM_S, ref[:3, :3], MAX_ROTATION_DEG)
     with pytest.raises(CalibrationError, match=r"found only \d+ of 30 feasible targets") as e:
         generate_plan(_request("inner", limits=tight, n_proposals=400))
     msg = str(e.value)
     n_box = int(msg.split(" outside the workspace box")[0].split()[-1])
     assert n_box > 300  # of 400 proposals, most leave a 30 mm box
     # A small orientation limit leaves feasible targets, but they hardly turn: named as such.
-    small = PlanLimits(ref[:3, 3] - BOX_HALF_MM, ref[:3, 3] + BOX_HALF_MM, SPEED_CAP_MM_S, ref[:3, :3], 0.5)
+    small = MotionLimits(ref[:3, 3] - BOX_HALF_MM, ref[:3, 3] + BOX_HALF_MM, SPEED_CAP_MM_S, ref[:3, :3], 0.5)
     with pytest.raises(CalibrationError, match=r"capped at 0.5 deg by the orientation limit of 0.5 deg") as e:
         generate_plan(_request("inner", limits=small, n_proposals=400))
     assert "ill-conditioned" in str(e.value)
@@ -351,15 +365,15 @@ def test_deterministic_for_a_seed():
 def test_request_validation_names_the_field():
     ref = _ref_tool("inner")
     cell = sim.paper_cell("inner")
-    lim = PlanLimits(ref[:3, 3] - 100, ref[:3, 3] + 100, 100.0)
+    lim = MotionLimits(ref[:3, 3] - 100, ref[:3, 3] + 100, 100.0)
     with pytest.raises(CalibrationError, match="fixture_kind 'middle'"):
         PlanRequest(cell.T_base_corner, "middle", cell.T_tool_lidar, ref, lim)
     with pytest.raises(CalibrationError, match="T_base_tool_ref must be a finite"):
         PlanRequest(cell.T_base_corner, "inner", cell.T_tool_lidar, np.eye(3), lim)
     with pytest.raises(CalibrationError, match="n_poses 0"):
         PlanRequest(cell.T_base_corner, "inner", cell.T_tool_lidar, ref, lim, n_poses=0)
-    with pytest.raises(CalibrationError, match="workspace box min"):
-        PlanLimits(ref[:3, 3] + 100, ref[:3, 3] - 100, 100.0)
+    with pytest.raises(CalibrationError, match="motion limits: workspace box min"):
+        MotionLimits(ref[:3, 3] + 100, ref[:3, 3] - 100, 100.0)
     with pytest.raises(CalibrationError, match="speed_mm_s"):
         PlanRequest(cell.T_base_corner, "inner", cell.T_tool_lidar, ref, lim, speed_mm_s=-5)
 

@@ -4,14 +4,15 @@ import numpy as np
 import pytest
 
 from cellcal.geometry import exp_so3, make_T
+from cellcal.limits import MotionLimits
 from drivers.errors import DriverError, MotionRefused
-from drivers.limits import MotionLimits
+from drivers.limits import check_move
 
 LIM = MotionLimits([0, -500, 0], [1500, 500, 1200], speed_cap_mm_s=250.0, reference_R=np.eye(3), max_rotation_deg=45)
 
 
 def test_inside_everything_is_allowed():
-    LIM.check(make_T(exp_so3([0, 0, np.radians(30)]), [700, 0, 600]), 100.0)
+    check_move(LIM, make_T(exp_so3([0, 0, np.radians(30)]), [700, 0, 600]), 100.0)
     assert LIM.problems(make_T(np.eye(3), [0, -500, 0]), 250.0) == []  # the box and the cap are inclusive
 
 
@@ -28,7 +29,7 @@ def test_inside_everything_is_allowed():
 )
 def test_each_limit_is_named(T, speed, words):
     with pytest.raises(MotionRefused, match="move refused: ") as e:
-        LIM.check(T, speed)
+        check_move(LIM, T, speed)
     assert words in str(e.value)
     assert isinstance(e.value, DriverError)
 

@@ -32,7 +32,7 @@ from drivers.errors import (
     DriverTimeout,
     MotionRefused,
 )
-from drivers.limits import MotionLimits
+from cellcal.limits import MotionLimits
 from drivers.sim.ur import FakeURProcess
 from drivers.ur.robot import IN_USE_RETRY_S, UrRobot, read_controller_version
 
