@@ -19,6 +19,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+from drivers import open_robot, open_scanner
 from drivers.errors import DriverConnectionError, DriverError
 
 from .settings import limits_from_settings
@@ -42,25 +43,27 @@ class DeviceStatus:
     detail: dict | None = None
 
 
+#: The scanner kind the config describes ([scanner]: address and port of a SICK LMS4000).
+SCANNER_KIND = "sick-lms4000"
+
+#: [robot] settings -> the keyword options of that kind's driver (drivers/registry.py).
+_ROBOT_OPTIONS = {
+    "abb": lambda r: dict(rws_port=r.port or (443 if r.rws_version == 2 else 80), rws_version=r.rws_version,
+                          username=r.username, password=r.password, tool=r.tool, wobj=r.work_object,
+                          egm_port=r.egm_port),
+    "ur": lambda r: dict(tcp_offset_T=None if r.tcp_offset is None else r.tcp_offset.T()),
+}
+
+
 def _build_robot(settings):
     r = settings.robot
-    limits = limits_from_settings(settings)
-    if r.kind == "abb":
-        from drivers.abb.robot import AbbRobot
-
-        return AbbRobot(r.address, limits, rws_port=r.port or (443 if r.rws_version == 2 else 80),
-                        rws_version=r.rws_version, username=r.username, password=r.password, tool=r.tool,
-                        wobj=r.work_object, egm_port=r.egm_port)
-    from drivers.ur.robot import UrRobot
-
-    return UrRobot(r.address, limits, tcp_offset_T=None if r.tcp_offset is None else r.tcp_offset.T())
+    options = _ROBOT_OPTIONS.get(r.kind, lambda r: {})(r)
+    return open_robot(r.kind, r.address, limits_from_settings(settings), **options)
 
 
 def _build_scanner(settings):
-    from drivers.sick.device import SickLMS4000
-
     s = settings.scanner
-    return SickLMS4000(s.address, s.port)
+    return open_scanner(SCANNER_KIND, s.address, port=s.port)
 
 
 class Devices:
@@ -167,7 +170,7 @@ class Devices:
         else:
             error = None
         if sc is None:
-            return DeviceStatus(True, False, "sick-lms4000", address, error=error or self.last_error.get("scanner"))
+            return DeviceStatus(True, False, SCANNER_KIND, address, error=error or self.last_error.get("scanner"))
         state = sc.state
         detail = {"state": state.value, **self._scanner_counts(sc)}
         try:
@@ -187,7 +190,7 @@ class Devices:
                 error = error or f"no scan for {quiet:.1f} s while streaming (stalled)"
         elif state == ScannerState.DISCONNECTED:
             error = error or self.last_error.get("scanner")
-        return DeviceStatus(True, connected, "sick-lms4000", address, error=error, detail=detail)
+        return DeviceStatus(True, connected, SCANNER_KIND, address, error=error, detail=detail)
 
     @staticmethod
     def _scanner_counts(sc) -> dict:

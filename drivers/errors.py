@@ -6,7 +6,9 @@
     +-- ProtocolError           malformed bytes, unexpected reply
     +-- DeviceStateError        the device (or driver) is in the wrong state, e.g. not logged in
     +-- DeviceFault             the device itself reports an error (SICK code, robot fault)
-        +-- SopasError          a SICK ``sFA`` reply, with its SOPAS error code
+    |   +-- SopasError          a SICK ``sFA`` reply, with its SOPAS error code
+    +-- UnknownDriverKind       no driver is registered under that kind (also a ValueError)
+    +-- DriverUnavailable       the kind's driver module or a library it needs is missing
 
 Raise them with ``raise ... from exc`` so the cause stays chained; the API maps the tree to
 HTTP/CLI status codes in one place. The stdlib bases let generic code catch a timeout or a lost
@@ -23,6 +25,8 @@ __all__ = [
     "DeviceStateError",
     "DeviceFault",
     "SopasError",
+    "UnknownDriverKind",
+    "DriverUnavailable",
     "SOPAS_ERROR_NAMES",
     "sopas_error_name",
 ]
@@ -108,3 +112,13 @@ class MotionRefused(DriverError):
     """A move was refused before anything moved: outside the workspace box, beyond the
     orientation limit, above the speed cap, or the robot is not armed. The message says which
     limit and by how much."""
+
+
+class UnknownDriverKind(DriverError, ValueError):
+    """``drivers.open_robot`` / ``open_scanner`` was asked for a kind no driver is registered
+    under; the message lists the known kinds."""
+
+
+class DriverUnavailable(DriverError, ImportError):
+    """The driver registered under a kind cannot be imported (its module, or a library it
+    needs such as ur_rtde, is missing); the message names the kind and the import error."""

@@ -10,6 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
+
 from waiting import wait_until
 
 with warnings.catch_warnings():
@@ -25,7 +26,7 @@ from cellcal.geometry import T_to_xyz_quat, rotation_error_deg, translation_erro
 from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
 
-from doubles import ArmDouble
+from doubles import ScriptedRobot
 
 KEYS = {"read": "k-read", "operate": "k-operate", "admin": "k-admin"}
 H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
@@ -46,7 +47,7 @@ def cell(tmp_path):
         robots = []
 
         def make_robot(s):
-            r = ArmDouble(fake, reference_pose())
+            r = ScriptedRobot(fake, reference_pose())
             from api.settings import limits_from_settings
 
             r.limits = limits_from_settings(s)  # the configured limits, as the real drivers get them
@@ -159,12 +160,12 @@ def test_no_motion_without_an_armed_robot_and_controls_need_a_running_campaign(c
     client, app, robots = cell
     plan = _plan(client)
     robot = app.state.devices.robot()
-    robot.armed = False
+    robot.disarm()
     r = client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["operate"])
     assert r.status_code == 409 and r.json()["error"] == "not_armed" and robot.moves == 0
     camp = client.get("/v1/campaigns", headers=H["read"]).json()
     assert camp == []  # nothing was created either
-    robot.armed = True
+    robot.arm()
     cid = client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["operate"]).json()["id"]
     assert client.post("/v1/campaigns/run", json={"plan_id": plan["id"]}, headers=H["operate"]).status_code == 409
     assert client.post(f"/v1/campaigns/{cid}/abort", headers=H["operate"]).status_code == 200

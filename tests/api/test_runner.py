@@ -8,8 +8,16 @@ import time
 import numpy as np
 import pytest
 
-from api.runner import (REJECTED_FILE, CampaignRunner, CampaignState, EventLog, RunnerBusy, RunOptions,
-                        create_campaign, median_scan)
+from api.runner import (
+    REJECTED_FILE,
+    CampaignRunner,
+    CampaignState,
+    EventLog,
+    RunnerBusy,
+    RunOptions,
+    create_campaign,
+    median_scan,
+)
 from api.store import Store
 from cellcal.calibrate import solve
 from cellcal.dataset import read_campaign
@@ -19,7 +27,7 @@ from cellcal.sim import sample_tool_poses
 from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
 
-from doubles import CELL, ArmDouble, Devices
+from doubles import CELL, Devices, ScriptedRobot
 
 # The plan's CAD mount: the true one off by 1.5 deg and 5 mm (the planner's mount margin).
 CAD_MOUNT = CELL.T_tool_lidar @ make_T(exp_so3(np.radians(1.5) * np.array([0.6, -0.48, 0.64])), [3.0, 4.0, 0.0])
@@ -45,7 +53,7 @@ def _campaign(store, tmp_path, targets, mount=CAD_MOUNT, **opt):
 
 def test_runs_a_plan_to_a_campaign_that_calibrates(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0])
+    robot = ScriptedRobot(fake, targets[0])
     events = EventLog()
     runner = CampaignRunner(store, Devices(robot, sick), events)
     cid = _campaign(store, tmp, targets, scans_per_pose=3)
@@ -68,7 +76,7 @@ def test_a_target_without_the_corner_is_kept_aside_and_the_run_goes_on(cell):
     fake, sick, store, targets, tmp = cell
     away = targets.copy()
     away[4] = make_T(np.eye(3), [0.0, 0.0, 2500.0])  # looks at nothing
-    runner = CampaignRunner(store, Devices(ArmDouble(fake, targets[0]), sick))
+    runner = CampaignRunner(store, Devices(ScriptedRobot(fake, targets[0]), sick))
     cid = _campaign(store, tmp, away[:8], scans_per_pose=2)
     runner.start(cid)
     assert runner.wait(120)
@@ -80,7 +88,7 @@ def test_a_target_without_the_corner_is_kept_aside_and_the_run_goes_on(cell):
 
 def test_a_link_back_within_reconnect_s_costs_one_retake_not_the_run(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0], fail_on_move=4)
+    robot = ScriptedRobot(fake, targets[0], fail_on_move=4)
     robot.link_down_s = 0.5  # s, inside reconnect_s
     events = EventLog()
     runner = CampaignRunner(store, Devices(robot, sick), events)
@@ -98,7 +106,7 @@ def test_a_link_back_within_reconnect_s_costs_one_retake_not_the_run(cell):
 
 def test_a_link_that_stays_down_fails_the_run_after_reconnect_s(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0], fail_on_move=3)
+    robot = ScriptedRobot(fake, targets[0], fail_on_move=3)
     robot.link_down_s = 60.0
     runner = CampaignRunner(store, Devices(robot, sick))
     cid = _campaign(store, tmp, targets[:6], scans_per_pose=2, reconnect_s=0.6)
@@ -113,7 +121,7 @@ def test_a_link_that_stays_down_fails_the_run_after_reconnect_s(cell):
 
 def test_link_loss_fails_the_run_and_a_restart_resumes_without_retaking(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0], fail_on_move=6)
+    robot = ScriptedRobot(fake, targets[0], fail_on_move=6)
     runner = CampaignRunner(store, Devices(robot, sick))
     cid = _campaign(store, tmp, targets[:10], scans_per_pose=2, reconnect_s=0.0)
     runner.start(cid)
@@ -138,7 +146,7 @@ def test_link_loss_fails_the_run_and_a_restart_resumes_without_retaking(cell):
 
 def test_pause_resume_abort_and_one_campaign_at_a_time(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0])
+    robot = ScriptedRobot(fake, targets[0])
     events = EventLog()
     runner = CampaignRunner(store, Devices(robot, sick), events)
     cid = _campaign(store, tmp, targets, scans_per_pose=2)
@@ -191,8 +199,8 @@ def test_median_scan_combines_valid_returns_and_checks_the_fan():
 
 def test_a_robot_that_is_not_armed_fails_the_run_at_once_without_moving(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0])
-    robot.armed = False
+    robot = ScriptedRobot(fake, targets[0])
+    robot.disarm()
     runner = CampaignRunner(store, Devices(robot, sick))
     cid = _campaign(store, tmp, targets[:5])
     runner.start(cid)
@@ -204,15 +212,15 @@ def test_a_robot_that_is_not_armed_fails_the_run_at_once_without_moving(cell):
 
 def test_resume_interrupted_starts_the_campaign_only_with_an_armed_robot(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0])
+    robot = ScriptedRobot(fake, targets[0])
     cid = _campaign(store, tmp, targets[:6], scans_per_pose=2)
     store.update_campaign(cid, status=CampaignState.RUNNING)  # left running by a killed service
     runner = CampaignRunner(store, Devices(robot, sick))
     assert runner.recover() == [cid]
-    robot.armed = False
+    robot.disarm()
     assert runner.resume_interrupted() is None and robot.moves == 0
     assert runner.events.since(0, cid)[-1]["type"] == "resume_skipped"
-    robot.armed = True
+    robot.arm()
     assert runner.resume_interrupted() == cid
     assert runner.wait(60) and store.campaign(cid).status == CampaignState.DONE
 
@@ -222,7 +230,7 @@ def test_a_pose_read_that_times_out_once_is_read_again(cell):
 
     fake, sick, store, targets, tmp = cell
 
-    class Flaky(ArmDouble):
+    class Flaky(ScriptedRobot):
         timeouts = 0
         reads = 0
 
@@ -269,7 +277,7 @@ def test_samples_are_scanned_after_settling_by_the_fakes_own_log(tmp_path):
         sick.start()
         store = Store(tmp_path / "db.sqlite3")
         try:
-            runner = CampaignRunner(store, Devices(ArmDouble(fake, targets[0]), sick))
+            runner = CampaignRunner(store, Devices(ScriptedRobot(fake, targets[0]), sick))
             cid = _campaign(store, tmp_path, targets, scans_per_pose=3)
             runner.start(cid)
             assert runner.wait(120)
@@ -306,7 +314,7 @@ def test_a_scan_before_the_settle_time_on_the_device_clock_is_not_used(cell):
     late.connect()
     late.start()
     try:
-        runner = CampaignRunner(store, Devices(ArmDouble(fake, targets[0]), late))
+        runner = CampaignRunner(store, Devices(ScriptedRobot(fake, targets[0]), late))
         cid = _campaign(store, tmp, targets[:4], scans_per_pose=2, min_samples=4)
         runner.start(cid)
         assert runner.wait(120)
@@ -341,7 +349,7 @@ def test_stale_views_are_rejected_with_their_reason_before_they_can_move_the_res
     view = _LaggingView(fake, targets)
     view.serve = {6: 5, 9: 1}  # target 6 shows target 5's view; target 9 shows target 1's (not a recent one)
 
-    class Lagging(ArmDouble):
+    class Lagging(ScriptedRobot):
         def _move_to(self, T, speed, timeout_s):
             view.target = self.moves  # this move takes target self.moves
             return super()._move_to(T, speed, timeout_s)
@@ -376,7 +384,7 @@ def test_a_scanner_that_stalls_and_comes_back_costs_one_retake(cell):
     """A stream that stops for longer than scan_timeout_s (shorter than the driver's own stream
     timeout) is a lost scanner link: link_lost, the target taken again once scans flow."""
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0], after_move=lambda n: fake.stall(2.0) if n == 4 else None)
+    robot = ScriptedRobot(fake, targets[0], after_move=lambda n: fake.stall(2.0) if n == 4 else None)
     events = EventLog()
     runner = CampaignRunner(store, Devices(robot, sick), events)
     cid = _campaign(store, tmp, targets[:7], scans_per_pose=2, scan_timeout_s=1.0, reconnect_s=20.0)
@@ -402,7 +410,7 @@ def test_a_scanner_link_that_drops_and_reconnects_costs_one_retake(cell):
             fake.drop()
             fake.stall(3.0)
 
-    robot = ArmDouble(fake, targets[0], after_move=die)
+    robot = ScriptedRobot(fake, targets[0], after_move=die)
     events = EventLog()
     runner = CampaignRunner(store, Devices(robot, sick), events)
     cid = _campaign(store, tmp, targets[:6], scans_per_pose=2, scan_timeout_s=1.0, reconnect_s=30.0)
@@ -418,7 +426,7 @@ def test_a_scanner_link_that_drops_and_reconnects_costs_one_retake(cell):
 
 def test_a_scanner_that_stays_silent_fails_the_run_after_reconnect_s_naming_it(cell):
     fake, sick, store, targets, tmp = cell
-    robot = ArmDouble(fake, targets[0], after_move=lambda n: fake.stall(60.0) if n == 3 else None)
+    robot = ScriptedRobot(fake, targets[0], after_move=lambda n: fake.stall(60.0) if n == 3 else None)
     events = EventLog()
     runner = CampaignRunner(store, Devices(robot, sick), events)
     cid = _campaign(store, tmp, targets[:6], scans_per_pose=2, scan_timeout_s=1.0, reconnect_s=1.0, min_samples=2)
