@@ -2,13 +2,14 @@
 
 Why the ur_rtde objects live in a child process (:func:`_worker_main`), not in this one:
 
-* their pybind11 constructors hold the GIL while they block (robots.md D.3), and they block
-  forever when a server accepts but never streams: a worker *thread* cannot be timed out,
-  because the waiting thread never gets the GIL back. A child process can be killed.
+* their pybind11 constructors hold the GIL while they block (docs/protocols/robots.md D.3), and
+  they block forever when a server accepts but never streams: a worker *thread* cannot be timed
+  out, because the waiting thread never gets the GIL back. A child process can be killed.
 * RTDEControlInterface's own receive thread calls ``reconnect()`` whenever its link fails. On
-  PolyScope X (major >= 10) that dereferences a null dashboard client and segfaults (robots.md
-  D.3); on 5.x a reset link that comes straight back makes it reconnect twice concurrently,
-  which crashed in our tests too. In the child, such a crash is just a lost link.
+  PolyScope X (major >= 10) that dereferences a null dashboard client and segfaults
+  (docs/protocols/robots.md D.3); on 5.x a reset link that comes straight back makes it
+  reconnect twice concurrently, which crashes too. In the child, such a crash is just a lost
+  link.
 
 So this driver never calls ``reconnect()`` on any version: ``connect()`` reads the controller
 version with a raw RTDE ``v`` request of its own (RTDEReceiveInterface has no version getter),
@@ -29,7 +30,6 @@ from __future__ import annotations
 import math
 import multiprocessing
 import socket
-import struct
 import threading
 import time
 
@@ -46,16 +46,11 @@ from drivers.errors import (
     DriverTimeout,
     ProtocolError,
 )
+from drivers.ur import rtde
+from drivers.ur.rtde import DASHBOARD_PORT, ROBOT_MODE_NAMES, ROBOT_MODE_RUNNING, RTDE_PORT, SAFETY_NORMAL
 
 __all__ = ["UrRobot", "read_controller_version"]
 
-RTDE_PORT = 30004
-ROBOT_MODE_RUNNING = 7
-DASHBOARD_PORT = 29999
-SAFETY_NORMAL = 1
-RUNTIME_PLAYING = 2
-ROBOT_MODE_NAMES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
-                    4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
 SAFETY_FAULTS = {3: "protective stop", 4: "safety recovery mode", 5: "safeguard stop",
                  6: "system emergency stop", 7: "robot emergency stop", 8: "safety violation", 9: "safety fault",
                  12: "automatic mode safeguard stop", 13: "three-position enabling stop"}
@@ -88,35 +83,36 @@ def read_controller_version(host: str, timeout_s: float = 2.0, port: int = RTDE_
     ``v``, on a connection of its own. DriverConnectionError if nothing listens, DriverTimeout
     if it does not answer, ProtocolError for a malformed reply."""
 
+    decoder = rtde.MessageDecoder()
+
     def recv_msg(sock, want: str) -> bytes:
-        buf = b""
+        data = b""  # first the messages already buffered
         while True:
-            while len(buf) < 3 or len(buf) < struct.unpack_from(">H", buf)[0]:
-                data = sock.recv(4096)
-                if not data:
-                    raise DriverConnectionError(f"UR {host}: RTDE server closed the connection")
-                buf += data
-            size, typ = struct.unpack_from(">HB", buf)
-            if size < 3:
-                raise ProtocolError(f"UR {host}: RTDE message size {size} < 3")
-            msg, buf = buf[3:size], buf[size:]
-            if chr(typ) == want:
-                return msg
+            try:
+                for typ, payload in decoder.feed(data):
+                    if typ == want:
+                        return payload
+            except ProtocolError as e:
+                raise ProtocolError(f"UR {host}: {e}") from e
+            data = sock.recv(4096)
+            if not data:
+                raise DriverConnectionError(f"UR {host}: RTDE server closed the connection")
 
     try:
         with socket.create_connection((host, port), timeout=timeout_s) as s:
             s.settimeout(timeout_s)
-            s.sendall(struct.pack(">HBH", 5, ord("V"), 2))
-            recv_msg(s, "V")
-            s.sendall(struct.pack(">HB", 3, ord("v")))
-            body = recv_msg(s, "v")
+            s.sendall(rtde.encode_message(rtde.REQUEST_PROTOCOL_VERSION, rtde.encode_protocol_version(2)))
+            recv_msg(s, rtde.REQUEST_PROTOCOL_VERSION)
+            s.sendall(rtde.encode_message(rtde.GET_URCONTROL_VERSION))
+            body = recv_msg(s, rtde.GET_URCONTROL_VERSION)
     except TimeoutError as e:
         raise DriverTimeout(f"UR {host}: no RTDE version reply within {timeout_s:g} s") from e
     except OSError as e:
         raise DriverConnectionError(f"UR {host}:{port}: cannot reach the RTDE server: {e}") from e
-    if len(body) != 16:
-        raise ProtocolError(f"UR {host}: RTDE version reply has {len(body)} bytes, expected 16")
-    return struct.unpack(">IIII", body)
+    try:
+        return rtde.decode_controller_version(body)
+    except ProtocolError as e:
+        raise ProtocolError(f"UR {host}: {e}") from e
 
 
 # --- the child process ------------------------------------------------------------------------

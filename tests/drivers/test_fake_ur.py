@@ -1,30 +1,32 @@
 """The fake UR controller (drivers/sim/ur.py) against the REAL ur_rtde 1.6.5 client, plus a raw
-RTDE client for the replies ur_rtde hides (IN_USE, NOT_FOUND, S without outputs).
+RTDE client on drivers/ur/rtde.py for the replies ur_rtde hides (IN_USE, NOT_FOUND, S without
+outputs).
 
-The fake runs as a subprocess (ur_rtde's constructors hold the GIL, robots.md D.3) on a loopback
-address of its own (its ports are fixed), reserved with api.simcell.reserve_ur_host so that
-concurrent runs never meet another's fake. Every ur_rtde control interface is disconnected
-before its fake stops: its receive thread reconnects by itself on a lost link. Waits poll a
-condition up to a wide bound; intervals are read on the fake's controller clock, never on the
-host's.
+The fake runs as a subprocess (ur_rtde's constructors hold the GIL, docs/protocols/robots.md
+D.3) on a loopback address of its own (its ports are fixed), reserved with
+api.simcell.reserve_ur_host so that concurrent runs never meet another's fake. Every ur_rtde
+control interface is disconnected before its fake stops: its receive thread reconnects by
+itself on a lost link. Waits poll a condition up to a wide bound; intervals are read on the
+fake's controller clock, never on the host's. What depends on the passing of time (the output
+period, the end of a ``down``) is checked on an in-process fake driven by a manual clock.
 """
 
 import math
 import socket
-import struct
 import time
 from contextlib import contextmanager
 
 import numpy as np
 import pytest
+import rtde_control
+import rtde_receive
 from waiting import wait_until
-
-rtde_receive = pytest.importorskip("rtde_receive")
-rtde_control = pytest.importorskip("rtde_control")
 
 from api.simcell import reserve_ur_host
 from cellcal.geometry import T_from_ur_pose, rotation_error_deg
 from drivers.sim.ur import FakeURProcess
+from drivers.sim.ur_controller import FakeUR
+from drivers.ur import rtde
 
 WAIT_S = 30.0  # s: bound on every wait; a test fails past it and never sleeps for it
 
@@ -180,7 +182,7 @@ def test_protective_stop_refuses_moveL_and_shows_in_safety_mode():
                 ok = False
             assert ok is False
             assert f.status()["moves_started"] == before  # nothing moved
-            with socket.create_connection((f.host, 29999), timeout=WAIT_S) as s:
+            with socket.create_connection((f.host, rtde.DASHBOARD_PORT), timeout=WAIT_S) as s:
                 fd = s.makefile("rb")
                 fd.readline()
                 s.sendall(b"safetystatus\n")
@@ -216,13 +218,15 @@ def test_stall_leaves_ur_rtde_returning_a_stale_pose():
     with ur_fake() as f:
         r = rtde_receive.RTDEReceiveInterface(f.host)
         try:
-            t_stall = f.control("stall", seconds=5.0)["timestamp"]  # s, the fake's clock
-            assert r.isConnected()  # for now ur_rtde does not notice the silence...
+            # Stalled until ended below, longer than any wait: the silence outlasts ur_rtde's
+            # deadline however late this thread runs.
+            t_stall = f.control("stall", seconds=10 * WAIT_S)["timestamp"]  # s, the fake's clock
             pose = r.getActualTCPPose()  # the arm is still: every sample has this pose
             wait_until(lambda: not r.isConnected(), WAIT_S, "isConnected() False after the stall")
-            assert r.getTimestamp() <= t_stall  # s: ...until its read deadline; no data came since
+            assert r.getTimestamp() <= t_stall  # s: until its read deadline no data came...
             assert r.getActualTCPPose() == pose  # ...and the stale pose is returned without an error
         finally:
+            f.control("stall", seconds=0.0)
             r.disconnect()
 
 
@@ -254,24 +258,24 @@ def test_polyscope_x_version_skips_the_dashboard():
 
 
 class RawRtde:
-    def __init__(self, host, port=30004):
+    """A bare RTDE client: messages framed and parsed by drivers/ur/rtde.py."""
+
+    def __init__(self, host, port=rtde.RTDE_PORT):
         self.sock = socket.create_connection((host, port), timeout=WAIT_S)
-        self.buf = b""
+        self.decoder = rtde.MessageDecoder()
+        self.pending = []
 
     def send(self, typ, payload=b""):
-        self.sock.sendall(struct.pack(">HB", len(payload) + 3, ord(typ)) + payload)
+        self.sock.sendall(rtde.encode_message(typ, payload))
 
     def recv(self):
-        while True:
-            if len(self.buf) >= 3:
-                size, typ = struct.unpack_from(">HB", self.buf)
-                if len(self.buf) >= size:
-                    msg, self.buf = self.buf[:size], self.buf[size:]
-                    return chr(typ), msg[3:]
+        """The next message: (type, payload)."""
+        while not self.pending:
             data = self.sock.recv(65536)
             if not data:
                 raise ConnectionError("closed")
-            self.buf += data
+            self.pending.extend(self.decoder.feed(data))
+        return self.pending.pop(0)
 
     def request(self, typ, payload=b""):
         self.send(typ, payload)
@@ -280,6 +284,25 @@ class RawRtde:
             if t == typ:
                 return body
 
+    def setup_outputs(self, hz, names):
+        """(recipe id, types) of an output recipe of ``names`` at ``hz``, names as ur_rtde
+        writes them (with a trailing comma)."""
+        return rtde.decode_setup_reply(self.request(rtde.SETUP_OUTPUTS,
+                                                    rtde.encode_output_setup(hz, names, trailing_comma=True)))
+
+    def setup_inputs(self, names):
+        return rtde.decode_setup_reply(self.request(rtde.SETUP_INPUTS, rtde.encode_input_setup(names)))
+
+    def start(self):
+        return rtde.decode_success(self.request(rtde.START))
+
+    def next_data(self, recipe):
+        """The values of the next ``U`` package, decoded with ``recipe``."""
+        while True:
+            t, body = self.recv()
+            if t == rtde.DATA_PACKAGE:
+                return recipe.unpack(body)
+
     def close(self):
         self.sock.close()
 
@@ -287,85 +310,130 @@ class RawRtde:
 def test_raw_rtde_protocol_replies(fake):
     a, b = RawRtde(fake.host), RawRtde(fake.host)
     try:
-        assert a.request("V", struct.pack(">H", 2)) == b"\x01"
-        major, minor, bugfix, _build = struct.unpack(">IIII", a.request("v"))
+        assert rtde.decode_success(a.request(rtde.REQUEST_PROTOCOL_VERSION, rtde.encode_protocol_version(2)))
+        major, minor, bugfix, _build = rtde.decode_controller_version(a.request(rtde.GET_URCONTROL_VERSION))
         assert (major, minor, bugfix) == (5, 11, 0)
         # S before any output recipe is refused.
-        assert a.request("S") == b"\x00"
+        assert a.start() is False
         # Input recipes count 1, 2, ... per connection; a register held elsewhere is IN_USE.
-        r1 = a.request("I", b"input_int_register_30,input_double_register_30")
-        assert r1[0] == 1 and r1[1:] == b"INT32,DOUBLE"
-        assert a.request("I", b"input_int_register_31")[0] == 2
-        r_b = b.request("I", b"input_double_register_40,input_int_register_30")
-        assert r_b[0] == 0 and r_b[1:].split(b",")[1] == b"IN_USE"
-        bad_in = b.request("I", b"no_such_input")
-        assert bad_in[0] == 0 and b"NOT_FOUND" in bad_in[1:]
-        bad_out = a.request("O", struct.pack(">d", 500.0) + b"timestamp,no_such_output")
-        assert bad_out[0] == 0 and bad_out[1:].split(b",") == [b"DOUBLE", b"NOT_FOUND"]
+        assert a.setup_inputs(["input_int_register_30", "input_double_register_30"]) == (1, ["INT32", "DOUBLE"])
+        assert a.setup_inputs(["input_int_register_31"])[0] == 2
+        rid, types = b.setup_inputs(["input_double_register_40", "input_int_register_30"])
+        assert rid == 0 and types[1] == "IN_USE"
+        rid, types = b.setup_inputs(["no_such_input"])
+        assert rid == 0 and "NOT_FOUND" in types
+        assert a.setup_outputs(500.0, ["timestamp", "no_such_output"]) == (0, ["DOUBLE", "NOT_FOUND"])
         # Output recipe ids start at 1, independent of the input ids; types as ur_rtde decodes.
-        ok = a.request("O", struct.pack(">d", 500.0) + b"timestamp,actual_TCP_pose,robot_mode,runtime_state,")
-        assert ok[0] == 1 and ok[1:] == b"DOUBLE,VECTOR6D,INT32,UINT32"
-        assert a.request("S") == b"\x01"
+        names = ["timestamp", "actual_TCP_pose", "robot_mode", "runtime_state"]
+        rid, types = a.setup_outputs(500.0, names)
+        assert (rid, types) == (1, ["DOUBLE", "VECTOR6D", "INT32", "UINT32"])
+        assert a.start() is True
         # b at 125 Hz beside a at 500 Hz: each connection has its own output frequency.
-        assert b.request("O", struct.pack(">d", 125.0) + b"timestamp")[0] == 1
-        assert b.request("S") == b"\x01"
+        assert b.setup_outputs(125.0, ["timestamp"])[0] == 1
+        assert b.start() is True
         # Stamps are the controller clock of the 2 ms control cycle a sample was taken in, so
         # the rate shows in them however busy the host: a send that comes late skips cycles,
-        # it never moves a stamp off the cycle grid or sends a cycle twice.
-        for conn, fmt, hz in ((a, ">Bd6diI", 500.0), (b, ">Bd", 125.0)):
-            stamps = []
-            while len(stamps) < 200:
-                t, body = conn.recv()
-                if t == "U":
-                    rid, ts, *_rest = struct.unpack(fmt, body)
-                    assert rid == 1
-                    stamps.append(ts)
+        # it never moves a stamp off the cycle grid or sends a cycle twice. (That every period
+        # is sent when the host keeps up is checked on a manual clock, below.)
+        for conn, recipe, hz in ((a, rtde.Recipe(1, names, types), 500.0),
+                                 (b, rtde.Recipe(1, ["timestamp"], ["DOUBLE"]), 125.0)):
+            stamps = [conn.next_data(recipe)[0] for _ in range(200)]
             steps = np.diff(stamps) * hz  # in periods of the requested rate
             assert np.all(np.abs(steps - np.round(steps)) < 1e-6), hz  # on the grid of 1/hz s
             assert np.all(np.round(steps) >= 1), hz  # strictly advancing, never faster than asked
-            assert np.any(np.round(steps) == 1), hz  # and every period is meant to be sent
-        assert a.request("P") == b"\x01"
-        assert b.request("P") == b"\x01"
+        assert rtde.decode_success(a.request(rtde.PAUSE))
+        assert rtde.decode_success(b.request(rtde.PAUSE))
         # Closing a's connection frees its registers for b.
         a.close()
         wait_until(lambda: "input_int_register_30" not in fake.status()["input_claims"], WAIT_S,
-                 "a's registers freed")
-        assert b.request("I", b"input_int_register_30")[0] == 1
+                   "a's registers freed")
+        assert b.setup_inputs(["input_int_register_30"])[0] == 1
     finally:
         a.close()
         b.close()
 
 
+class ManualClock:
+    """A controller clock that moves only when the test says (s)."""
+
+    def __init__(self, t: float = 100.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        self.t += dt
+
+
+def in_process_fake(clock, host="127.0.0.25"):
+    """The fake in this process on free ports (pure-Python clients only), on ``clock``."""
+    return FakeUR(host, rtde_port=0, dashboard_port=0, script_port=0, control_port=None, clock=clock)
+
+
+@pytest.mark.parametrize("version, hz, cycles", [("5.11.0", 500.0, 1), ("5.11.0", 125.0, 4), ("3.15.0", 125.0, 1)])
+def test_output_stream_sends_each_period_on_the_cycle_and_skips_what_a_late_send_missed(version, hz, cycles):
+    """On the controller's clock: every period of the recipe's rate is sent once, stamped with its
+    control cycle (2 ms on e-Series, 8 ms on CB3, s since start); when the clock has moved on by
+    several periods before the stream looks (a busy host), only the latest is sent."""
+    cycle = 0.002 if version.startswith("5") else 0.008
+    step = cycles * cycle  # s: the period asked for, in whole control cycles
+    clock = ManualClock()
+    with in_process_fake(clock) as f:
+        clock.advance(0.5 * cycle)  # mid-cycle: no stamp sits on a rounding edge
+        c = RawRtde(*f.addresses()["rtde"])
+        try:
+            recipe = rtde.Recipe(1, ["timestamp"], ["DOUBLE"])
+            assert c.setup_outputs(hz, ["timestamp"]) == (1, ["DOUBLE"])
+            assert c.start() is True
+            first = c.next_data(recipe)[0]
+            assert abs(first / step - round(first / step)) < 1e-9  # on the grid of the period
+            jumps = [1] * 10 + [3, 1, 7, 1, 1]  # periods the clock moves before the stream looks
+            got = []
+            for periods in jumps:
+                clock.advance(periods * step)
+                got.append(c.next_data(recipe)[0])
+            want = first + np.cumsum(jumps) * step
+            assert np.allclose(got, want, atol=1e-9, rtol=0)  # s: each period once, skipped ones never
+        finally:
+            c.close()
+
+
 def test_in_process_fake_with_free_ports_and_down_restores_them():
     """For pure-Python clients the fake can run in-process on any free ports; ``down`` closes
-    them (connections refused) and listens again on the same ports."""
-    from drivers.sim.ur import FakeUR
-
-    with FakeUR("127.0.0.25", rtde_port=0, dashboard_port=0, script_port=0, control_port=None) as f:
+    them (connections refused) until its time has passed on the controller's clock, then listens
+    again on the same ports."""
+    clock = ManualClock()
+    with in_process_fake(clock) as f:
         addr = f.addresses()["rtde"]
-        a = socket.create_connection(addr, timeout=WAIT_S)
-        a.close()
-        f.down(1.5)  # long enough that a loaded machine still tries while it is down
+        socket.create_connection(addr, timeout=WAIT_S).close()
+        f.down(1.5)
         with pytest.raises(ConnectionRefusedError):
             socket.create_connection(addr, timeout=WAIT_S)
-        assert not f.status()["program_running"]
-        deadline = time.monotonic() + WAIT_S
-        while True:  # listening again on the same port
+        st = f.status()
+        assert st["down"] and not st["program_running"]
+        clock.advance(1.0)  # s: not yet
+        with pytest.raises(ConnectionRefusedError):
+            socket.create_connection(addr, timeout=WAIT_S)
+        clock.advance(0.5)
+
+        def listening():
             try:
                 socket.create_connection(addr, timeout=WAIT_S).close()
-                break
+                return True
             except ConnectionRefusedError:
-                assert time.monotonic() < deadline, "the fake did not listen again"
-                time.sleep(0.05)
+                return False
+
+        wait_until(listening, WAIT_S, "the fake listening again on the same port")
         b = RawRtde(*addr)
         try:
-            assert struct.unpack(">IIII", b.request("v"))[:3] == (5, 11, 0)
+            assert rtde.decode_controller_version(b.request(rtde.GET_URCONTROL_VERSION))[:3] == (5, 11, 0)
         finally:
             b.close()
 
 
 def test_dashboard_replies(fake):
-    with socket.create_connection((fake.host, 29999), timeout=WAIT_S) as s:
+    with socket.create_connection((fake.host, rtde.DASHBOARD_PORT), timeout=WAIT_S) as s:
         f = s.makefile("rb")
         assert f.readline().startswith(b"Connected: Universal Robots Dashboard Server")
 

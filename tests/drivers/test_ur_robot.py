@@ -11,7 +11,6 @@ controller clock."""
 import math
 import multiprocessing
 import socket
-import struct
 import threading
 import time
 from contextlib import contextmanager
@@ -19,8 +18,6 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 from waiting import wait_until
-
-pytest.importorskip("rtde_control")
 
 from api.simcell import reserve_ur_host
 from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
@@ -34,6 +31,7 @@ from drivers.errors import (
 )
 from cellcal.limits import MotionLimits
 from drivers.sim.ur import FakeURProcess
+from drivers.ur import rtde
 from drivers.ur.robot import IN_USE_RETRY_S, UrRobot, read_controller_version
 
 # Two shared cores run several test files at once and the fake is Python: a 0.1 s scheduling gap
@@ -214,7 +212,7 @@ def test_unsafe_moves_are_refused_before_anything_is_sent(fake, robot):
     with pytest.raises(MotionRefused, match="exceeds the cap"):
         robot.move_to(T0, 1000.0, timeout_s=5.0)
     # Not armed: the program stopped from the dashboard (no fault, just no control script).
-    with socket.create_connection((fake.host, 29999), timeout=WAIT_S) as s:
+    with socket.create_connection((fake.host, rtde.DASHBOARD_PORT), timeout=WAIT_S) as s:
         f = s.makefile("rb")
         f.readline()
         s.sendall(b"stop\n")
@@ -305,13 +303,15 @@ def test_link_loss_mid_move_raises_and_reconnect_works(fault):
 
 
 def test_stale_pose_is_refused_not_returned():
-    stall_s = 2.0  # below ur_rtde's own 2.5 s read deadline, so the link itself stays up
+    # The stall is ended by command once pose() refused; 2 s bounds it below ur_rtde's own 2.5 s
+    # read deadline in case this thread is starved, so that the link itself stays up.
+    stall_cap_s = 2.0
     with ur_fake() as f:
         r = UrRobot(f.host, BOX, stale_after_s=0.2, connect_timeout_s=CONNECT_S)
         try:
             r.connect()
             r.pose()
-            t_stall = f.control("stall", seconds=stall_s)["timestamp"]  # s, the fake's clock
+            t_stall = f.control("stall", seconds=stall_cap_s)["timestamp"]  # s, the fake's clock
             # Samples sent before the stall may still arrive (a loaded host delivers them late);
             # each one returned is from before the stall, and then pose() refuses.
             deadline = time.monotonic() + WAIT_S
@@ -323,11 +323,11 @@ def test_stale_pose_is_refused_not_returned():
                     break
                 assert p.controller_stamp_s <= t_stall  # s: no pose made up during the stall
                 assert time.monotonic() < deadline, "pose() never refused during the stall"
-            # ur_rtde itself has not noticed (its deadline is 2.5 s); once the fake streams
-            # again, poses are fresh again.
+            f.control("stall", seconds=0.0)
+            # ur_rtde itself has not noticed; once the fake streams again, poses are fresh again.
             p = wait_for(lambda: r.pose(), WAIT_S, "fresh pose after the stall")
-            # s: no data came during the stall, so one from its second half on is from after it
-            assert p.controller_stamp_s > t_stall + 0.5 * stall_s
+            # s: no sample was taken during the stall, so a stamp after its start is from after its end
+            assert p.controller_stamp_s > t_stall
         finally:
             r.close()
 
@@ -398,7 +398,7 @@ def test_target_the_controller_refuses_is_a_device_fault():
 
 
 def test_polyscope_x_controller_reconnects_without_crashing():
-    """Major >= 10: ur_rtde's own reconnect() segfaults (robots.md D.3); the driver never calls
+    """Major >= 10: ur_rtde's own reconnect() segfaults (docs/protocols/robots.md D.3); the driver never calls
     it and rebuilds its objects in a fresh child process, so this process survives."""
     with ur_fake("--version", "10.11.0") as f:
         r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
@@ -427,13 +427,16 @@ def test_connect_times_out_when_the_server_never_streams():
 def _connect_times_out_when_the_server_never_streams(host):
     srv = socket.socket()
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    srv.bind((host, 30004))
+    srv.bind((host, rtde.RTDE_PORT))
     srv.listen(4)
     srv.settimeout(0.2)
     done = threading.Event()
+    replies = {rtde.REQUEST_PROTOCOL_VERSION: rtde.encode_success(True),
+               rtde.GET_URCONTROL_VERSION: rtde.encode_controller_version((5, 11, 0, 1)),
+               rtde.START: rtde.encode_success(True)}
 
     def answer(conn):
-        buf = b""
+        decoder = rtde.MessageDecoder()
         conn.settimeout(0.2)
         while not done.is_set():
             try:
@@ -444,16 +447,13 @@ def _connect_times_out_when_the_server_never_streams(host):
                 return
             if not data:
                 return
-            buf += data
-            while len(buf) >= 3 and len(buf) >= struct.unpack_from(">H", buf)[0]:
-                size, typ = struct.unpack_from(">HB", buf)
-                body, buf = buf[3:size], buf[size:]
-                reply = {"V": b"\x01", "v": struct.pack(">IIII", 5, 11, 0, 1), "S": b"\x01"}.get(chr(typ))
-                if chr(typ) == "O":
-                    names = [n for n in body[8:].decode().split(",") if n]
-                    reply = b"\x01" + ",".join("DOUBLE" for _ in names).encode()
+            for typ, body in decoder.feed(data):
+                reply = replies.get(typ)
+                if typ == rtde.SETUP_OUTPUTS:
+                    _hz, names = rtde.decode_output_setup(body)
+                    reply = rtde.encode_setup_reply(1, ["DOUBLE"] * len(names))
                 if reply is not None:
-                    conn.sendall(struct.pack(">HB", len(reply) + 3, typ) + reply)
+                    conn.sendall(rtde.encode_message(typ, reply))
 
     def serve():
         while not done.is_set():
@@ -485,7 +485,7 @@ def _connect_times_out_when_the_server_never_streams(host):
 def test_connect_times_out_on_a_server_that_never_answers():
     with reserved_host() as host, socket.socket() as srv:
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        srv.bind((host, 30004))
+        srv.bind((host, rtde.RTDE_PORT))
         srv.listen(4)  # the kernel accepts; nothing ever answers
         r = UrRobot(host, BOX, connect_timeout_s=1.0)
         with pytest.raises(DriverTimeout, match="no RTDE version reply within 1 s"):
@@ -526,13 +526,15 @@ def test_arm_powers_on_restarts_the_script_and_leaves_protective_stops_to_the_op
 def _hold_input_register(host: str, name: str = "input_int_register_0") -> socket.socket:
     """A raw RTDE connection that takes ``name`` in an input recipe (as a fieldbus adapter or a
     connection the controller has not torn down yet would hold it)."""
-    s = socket.create_connection((host, 30004), timeout=WAIT_S)
-    payload = name.encode()
-    s.sendall(struct.pack(">HB", len(payload) + 3, ord("I")) + payload)
-    head = s.recv(3)
-    size, typ = struct.unpack(">HB", head)
-    body = s.recv(size - 3)
-    assert chr(typ) == "I" and body[0] == 1, body  # recipe 1: the register is now held
+    s = socket.create_connection((host, rtde.RTDE_PORT), timeout=WAIT_S)
+    s.sendall(rtde.encode_message(rtde.SETUP_INPUTS, rtde.encode_input_setup([name])))
+    decoder, replies = rtde.MessageDecoder(), []
+    while not replies:
+        data = s.recv(4096)
+        assert data, "the fake closed the connection"
+        replies.extend(decoder.feed(data))
+    typ, body = replies[0]
+    assert typ == rtde.SETUP_INPUTS and rtde.decode_setup_reply(body)[0] == 1, body  # recipe 1: now held
     return s
 
 
