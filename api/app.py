@@ -12,23 +12,23 @@ from __future__ import annotations
 import gc
 import sys
 import threading
+from collections.abc import Callable
 from contextlib import asynccontextmanager
-from typing import Callable
 
 from fastapi import FastAPI
 
+from cellcal import __version__
+
 from .devices import Devices
 from .errors import install_error_handlers
-from .runner import CampaignRunner, EventLog
+from .events import EventLog
 from .routes import include_routes
+from .runner import CampaignRunner
 from .security import API_KEY_HEADER, KeyRing, prepare_keys
 from .settings import Settings
 from .store import Store
 
 __all__ = ["create_app", "announce_key", "start_modbus"]
-
-VERSION = "0.1.0"
-
 
 def announce_key(key: str, settings: Settings) -> None:
     """Print a newly generated admin key, once, to stderr (it is stored only as a hash)."""
@@ -93,7 +93,7 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
 
     app = FastAPI(
         title="cellcal",
-        version=VERSION,
+        version=__version__,
         summary="Hand-eye calibration of a 2D LiDAR on a robot flange, as a service for the cell",
         description="Campaigns, calibrations and the active calibration of one robot cell. "
         f"Send an API key in the `{API_KEY_HEADER}` header (roles: read < operate < admin); "

@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import json
 import socket
 import sys
 import tempfile
@@ -27,7 +26,10 @@ import numpy as np
 
 from cellcal.geometry import euler_sum_error_deg, rotation_error_deg, translation_error_mm
 
+from .events import SampleStored, StateChanged, TargetRejected, event_from_dict
+from .runner import CampaignState
 from .simcell import TRUE_T_TOOL_LIDAR, SimCellProcesses
+from .sse import read_events
 
 __all__ = ["run_demo", "ServiceThread", "DemoError"]
 
@@ -53,7 +55,7 @@ class ServiceThread:
         self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, name="cellcal-service", daemon=True)
 
-    def start(self, timeout_s: float = 60.0) -> "ServiceThread":
+    def start(self, timeout_s: float = 60.0) -> ServiceThread:
         self.thread.start()
         end = time.monotonic() + timeout_s
         while not self.server.started:
@@ -82,34 +84,27 @@ def _check(r: httpx.Response, what: str) -> dict:
     return r.json()
 
 
-_FINAL = ("done", "failed", "aborted", "interrupted")
-
-
 def _follow(client: httpx.Client, campaign_id: str, total: int, progress) -> dict:
-    """Read the campaign's SSE stream until it ends; returns the last state event."""
+    """Read the campaign's SSE stream until it ends; returns the last state event's dict."""
     last = {}
     accepted = rejected = 0
     with client.stream("GET", f"/v1/campaigns/{campaign_id}/events", timeout=httpx.Timeout(30.0, read=120.0)) as r:
         if r.status_code >= 400:
             r.read()
             _check(r, "events")
-        data = None
-        for line in r.iter_lines():
-            if line.startswith("data: "):
-                data = json.loads(line[6:])
-            elif line == "" and data is not None:
-                ev, data = data, None
-                if ev["type"] == "sample":
-                    accepted = ev["samples"]
-                elif ev["type"] == "rejected":
-                    rejected += 1
-                if ev["type"] in ("sample", "rejected"):
-                    progress(f"\r  {_bar(ev['target'] + 1, total)} targets, {accepted} samples"
-                             + (f", {rejected} rejected" if rejected else ""))
-                if ev["type"] == "state":
-                    last = ev
-                    if ev["state"] in ("done", "failed", "aborted", "interrupted"):
-                        break
+        for published in read_events(r):
+            ev = event_from_dict(published)
+            if isinstance(ev, SampleStored):
+                accepted = ev.samples
+            elif isinstance(ev, TargetRejected):
+                rejected += 1
+            if isinstance(ev, (SampleStored, TargetRejected)):
+                progress(f"\r  {_bar(ev.target + 1, total)} targets, {accepted} samples"
+                         + (f", {rejected} rejected" if rejected else ""))
+            if isinstance(ev, StateChanged):
+                last = published
+                if ev.state in CampaignState.ENDED:
+                    break
     progress("\n")
     return last
 
@@ -181,11 +176,11 @@ def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: 
         last = _follow(c, cid, n_poses, progress)
         prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
         end = time.monotonic() + 120.0
-        while prog["status"] not in _FINAL and time.monotonic() < end:  # a stream cut short: ask
+        while prog["status"] not in CampaignState.ENDED and time.monotonic() < end:  # a stream cut short: ask
             time.sleep(0.2)
             prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
         timing["campaign_s"] = time.monotonic() - t0
-        if prog["status"] != "done":
+        if prog["status"] != CampaignState.DONE:
             raise DemoError(f"campaign {cid} ended {prog['status']}: {prog.get('error')}")
         last = {**last, "samples": prog["samples"]}
         say("calibrating (joint estimator) ...")

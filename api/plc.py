@@ -150,10 +150,11 @@ class ServiceControl:
     def calibrate_last(self) -> None:
         """Calibrate the newest campaign that is done."""
         from .routes.calibrations import calibrate_campaign
+        from .routes.campaigns import STATUS_COMPLETE
 
         def go():
             st = self._state
-            done = [c for c in st.store.campaigns() if c.status in (CampaignState.DONE, "complete")]
+            done = [c for c in st.store.campaigns() if c.status in (CampaignState.DONE, STATUS_COMPLETE)]
             if not done:
                 self._fail(ResultCode.NO_CAMPAIGN, "no finished campaign to calibrate")
             cal, _ = calibrate_campaign(st.store, st.settings, done[0].id)

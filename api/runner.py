@@ -24,8 +24,8 @@ for ``scan_timeout_s`` while the scanner streams, is a lost link (event ``link_l
 and scanner get ``reconnect_s`` to come back (the scanner counts as back when a scan arrives that
 was received after the loss), then the target is taken again (``link_restored``), once.
 
-Pause takes effect between poses; abort stops the arm at once. Every step is published as an
-event (:class:`EventLog`) for the SSE endpoint and the Modbus status. A campaign whose service
+Pause takes effect between poses; abort stops the arm at once. Every step is published as a
+typed event (api.events) for the SSE endpoint; the Modbus status reads the job. A campaign whose service
 died is marked ``interrupted`` at the next start and resumes at the first target without a
 stored (or rejected) sample: nothing persisted is taken again or lost.
 """
@@ -53,7 +53,21 @@ from cellcal.geometry import rotation_error_deg
 from cellcal.scan import Scan
 from drivers.errors import DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, MotionRefused
 
-__all__ = ["CampaignState", "EventLog", "RunOptions", "CampaignRunner", "RunnerBusy", "ScannerLinkLost", "median_scan",
+from .events import (
+    CampaignInterrupted,
+    EventLog,
+    LinkLost,
+    LinkRestored,
+    MovedWhileScanning,
+    Moving,
+    ResumeSkipped,
+    RunStarted,
+    SampleStored,
+    StateChanged,
+    TargetRejected,
+)
+
+__all__ = ["CampaignState", "RunOptions", "CampaignRunner", "RunnerBusy", "ScannerLinkLost", "median_scan",
            "device_after", "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
 
 log = logging.getLogger("cellcal.runner")
@@ -86,6 +100,10 @@ class CampaignState:
     ABORTED = "aborted"
     INTERRUPTED = "interrupted"
     ACTIVE = (RUNNING, PAUSED)
+    #: a campaign's event stream ends at these (an interrupted one may be resumed by the service)
+    FINAL = (DONE, FAILED, ABORTED)
+    #: the run is over: a client following it stops at these
+    ENDED = (DONE, FAILED, ABORTED, INTERRUPTED)
     RESUMABLE = (PLANNED, PAUSED, INTERRUPTED, FAILED, ABORTED)
 
 
@@ -134,42 +152,6 @@ class RunOptions:
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
-
-
-class EventLog:
-    """Events of every campaign, in order, each ``{"id": n, "campaign": id, "type": ..., ...}``
-    with ``id`` increasing across the service's life (the SSE ``Last-Event-ID``). Keeps the last
-    ``capacity`` events; :meth:`since` returns those after an id, :meth:`wait` blocks for new ones."""
-
-    def __init__(self, capacity: int = 10000):
-        self._events: list[dict] = []
-        self._next = 1
-        self._cond = threading.Condition()
-        self.capacity = capacity
-
-    def publish(self, campaign_id: str, kind: str, **data) -> dict:
-        with self._cond:
-            ev = {"id": self._next, "campaign": campaign_id, "type": kind, "time_s": time.time(), **data}
-            self._next += 1
-            self._events.append(ev)
-            if len(self._events) > self.capacity:
-                del self._events[: len(self._events) - self.capacity]
-            self._cond.notify_all()
-            return ev
-
-    def since(self, last_id: int = 0, campaign_id: str | None = None) -> list[dict]:
-        with self._cond:
-            return [e for e in self._events if e["id"] > last_id and (campaign_id is None or e["campaign"] == campaign_id)]
-
-    def wait(self, last_id: int, timeout_s: float) -> bool:
-        """True once an event newer than last_id exists, False after timeout_s."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self._next - 1 > last_id, timeout=timeout_s)
-
-    @property
-    def last_id(self) -> int:
-        with self._cond:
-            return self._next - 1
 
 
 def median_scan(scans: list[Scan]) -> Scan:
@@ -289,7 +271,7 @@ class CampaignRunner:
             if rec.status in CampaignState.ACTIVE:
                 n = len(read_campaign(rec.directory).samples)
                 self.store.update_campaign(rec.id, status=CampaignState.INTERRUPTED, sample_count=n)
-                self.events.publish(rec.id, "interrupted", samples=n)
+                self.events.publish(rec.id, CampaignInterrupted(samples=n))
                 out.append(rec.id)
         return out
 
@@ -303,16 +285,16 @@ class CampaignRunner:
         try:
             st = self.devices.robot().state()
         except DriverError as e:
-            self.events.publish(rec.id, "resume_skipped", reason=f"{type(e).__name__}: {e}")
+            self.events.publish(rec.id, ResumeSkipped(reason=f"{type(e).__name__}: {e}"))
             return None
         if not st.armed or st.fault:
-            self.events.publish(rec.id, "resume_skipped", reason=st.fault or "the robot is not armed")
+            self.events.publish(rec.id, ResumeSkipped(reason=st.fault or "the robot is not armed"))
             return None
         try:
             self.start(rec.id)
         except (RunnerBusy, OSError, ValueError, KeyError) as e:  # runs on a thread of its own at start-up
             log.warning("resuming campaign %s failed: %s", rec.id, e)
-            self.events.publish(rec.id, "resume_skipped", reason=f"{type(e).__name__}: {e}")
+            self.events.publish(rec.id, ResumeSkipped(reason=f"{type(e).__name__}: {e}"))
             return None
         return rec.id
 
@@ -389,14 +371,14 @@ class CampaignRunner:
 
     # --- the run ---------------------------------------------------------------------------
 
-    def _set_state(self, job: _Job, state: str, **data) -> None:
+    def _set_state(self, job: _Job, state: str, *, error: str | None = None, target: int | None = None) -> None:
         job.state = state
         if state == CampaignState.FAILED:
-            log.warning("campaign %s failed: %s", job.campaign_id, data.get("error", job.error))
+            log.warning("campaign %s failed: %s", job.campaign_id, error or job.error)
         else:
             log.info("campaign %s: %s (%d samples)", job.campaign_id, state, job.accepted)
         # The event first: a reader that sees the final status in the store finds its event.
-        self.events.publish(job.campaign_id, "state", state=state, samples=job.accepted, **data)
+        self.events.publish(job.campaign_id, StateChanged(state=state, samples=job.accepted, error=error, target=target))
         self.store.update_campaign(job.campaign_id, status=state, sample_count=job.accepted)
 
     @staticmethod
@@ -414,7 +396,7 @@ class CampaignRunner:
     def _run_targets(self, job: _Job) -> None:
         done, job.accepted, job.rejected = _done_targets(job.directory)
         n = len(job.targets)
-        self.events.publish(job.campaign_id, "started", targets=n, already=len(done), samples=job.accepted)
+        self.events.publish(job.campaign_id, RunStarted(targets=n, already=len(done), samples=job.accepted))
         job.consistency = self._consistency(job)
         robot = self.devices.robot()
         scanner = self.devices.scanner()
@@ -487,7 +469,7 @@ class CampaignRunner:
         (None, what did not come back) if the links did not (or the run was aborted meanwhile).
         The scanner is back only when a scan received after the loss arrives."""
         device = "scanner" if getattr(lost, "device", None) == "scanner" else "robot"
-        self.events.publish(job.campaign_id, "link_lost", target=i, device=device, error=f"{type(lost).__name__}: {lost}")
+        self.events.publish(job.campaign_id, LinkLost(target=i, device=device, error=f"{type(lost).__name__}: {lost}"))
         log.warning("campaign %s, target %d: %s; connecting again", job.campaign_id, i, lost)
         t_lost = time.time()
         t0 = time.monotonic()
@@ -505,8 +487,8 @@ class CampaignRunner:
                 except DriverError as e:
                     raise ScannerLinkLost(f"the scanner: {e}") from e
                 if s.receive_stamp_s >= t_lost:
-                    self.events.publish(job.campaign_id, "link_restored", target=i, device=device,
-                                        outage_s=round(time.monotonic() - t0, 3))
+                    self.events.publish(job.campaign_id, LinkRestored(target=i, device=device,
+                                                                     outage_s=round(time.monotonic() - t0, 3)))
                     return (robot, scanner), None
                 # a scan buffered before the loss is no sign of life: read on
                 if time.monotonic() >= deadline:
@@ -552,7 +534,7 @@ class CampaignRunner:
             # every remaining target one by one.
             why = st.fault or "not armed"
             raise DeviceStateError(f"the robot cannot move: {why}")
-        self.events.publish(job.campaign_id, "moving", target=i, of=n)
+        self.events.publish(job.campaign_id, Moving(target=i, of=n))
         settled = robot.move_to(job.targets[i], o.speed_mm_s, o.move_timeout_s)
         t_moved = time.perf_counter()
         scan_s = pose_s = 0.0
@@ -589,8 +571,8 @@ class CampaignRunner:
             moved_deg = rotation_error_deg(after.T_base_tool[:3, :3], settled.T_base_tool[:3, :3])
             if moved_mm <= o.still_mm and moved_deg <= o.still_deg:
                 break
-            self.events.publish(job.campaign_id, "moved_while_scanning", target=i, moved_mm=moved_mm,
-                                moved_deg=moved_deg, attempt=attempt)
+            self.events.publish(job.campaign_id, MovedWhileScanning(target=i, moved_mm=moved_mm, moved_deg=moved_deg,
+                                                                   attempt=attempt))
             settled = after
         else:
             self._reject(job, i, None, f"the robot kept moving while scanning ({moved_mm:.3f} mm, {moved_deg:.4f} deg)")
@@ -630,8 +612,8 @@ class CampaignRunner:
         job.consistency.accept(settled.T_base_tool, candidates, verdict)
         job.accepted += 1
         self.store.update_campaign(job.campaign_id, sample_count=job.accepted)
-        self.events.publish(job.campaign_id, "sample", target=i, of=n, samples=job.accepted,
-                            progress=round(100.0 * (i + 1) / n, 1))
+        self.events.publish(job.campaign_id, SampleStored(target=i, of=n, samples=job.accepted,
+                                                             progress=round(100.0 * (i + 1) / n, 1)))
         job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
 
     @staticmethod
@@ -656,4 +638,4 @@ class CampaignRunner:
             fh.flush()
             os.fsync(fh.fileno())
         job.rejected += 1
-        self.events.publish(job.campaign_id, "rejected", target=i, of=len(job.targets), reason=reason)
+        self.events.publish(job.campaign_id, TargetRejected(target=i, of=len(job.targets), reason=reason))

@@ -32,12 +32,11 @@ import numpy as np
 
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 
+from .runner import CampaignState
 from .simcell import TRUE_T_TOOL_LIDAR, SimCellProcesses
+from .sse import aread_events
 
 __all__ = ["Hogs", "run_campaign_under_load", "main"]
-
-_FINAL = ("done", "failed", "aborted", "interrupted")
-
 
 class Hogs:
     """``n`` busy-loop processes (each ends by itself after ``max_s`` at the latest); stopped
@@ -48,7 +47,7 @@ class Hogs:
         self.max_s = float(max_s)
         self.procs: list[subprocess.Popen] = []
 
-    def __enter__(self) -> "Hogs":
+    def __enter__(self) -> Hogs:
         code = f"import time\nt = time.time() + {self.max_s}\nwhile time.time() < t: pass\n"
         self.procs = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(self.n)]
         return self
@@ -144,7 +143,7 @@ def run_campaign_under_load(robot: str = "abb", *, hogs: int = 4, pollers: int =
                     readers = _Readers(service.url, keys[0], cid, pollers, followers, campaign_timeout_s + 60.0)
                     prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
                     deadline = t0 + campaign_timeout_s
-                    while prog["status"] not in _FINAL and time.monotonic() < deadline:
+                    while prog["status"] not in CampaignState.ENDED and time.monotonic() < deadline:
                         time.sleep(0.5)
                         prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
                     out["campaign_s"] = time.monotonic() - t0
@@ -225,9 +224,8 @@ async def _readers(url: str, key: str, cid: str, pollers: int, followers: int, s
                 try:
                     async with client.stream("GET", f"/v1/campaigns/{cid}/events") as r:
                         counts["streams"] += 1
-                        async for line in r.aiter_lines():
-                            if line.startswith("data: "):
-                                counts["events"] += 1
+                        async for _ in aread_events(r):
+                            counts["events"] += 1
                             if stop.is_set():
                                 return
                 except httpx.HTTPError:
@@ -244,7 +242,7 @@ async def _readers(url: str, key: str, cid: str, pollers: int, followers: int, s
         watcher = asyncio.create_task(watch_stdin())
         try:
             await asyncio.wait_for(stop.wait(), timeout=max(0.0, end - time.monotonic()))
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
         stop.set()
         for t in tasks:

@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 from cellcal.scan import Scan
 from drivers.errors import DriverTimeout
 
-__all__ = ["ScanBatch", "ScanBuffer", "Scanner", "ScannerInfo", "ScannerState", "StampedScan"]
+__all__ = ["ScanBatch", "ScanBuffer", "Scanner", "ScannerInfo", "ScannerState", "StampedScan", "scan_record",
+           "RECORD_DEVICE_FIELDS"]
 
 
 class ScannerState(str, enum.Enum):
@@ -76,31 +77,40 @@ class StampedScan:
     support_age_s: float | None = None
 
     def to_record(self, with_scan: bool = True) -> dict:
-        """The JSON object of one scan as `cellcal scanner capture` writes it (issue 4):
-        {"scan": {start_angle_deg, step_deg, ranges_mm, rssi}, "scan_stamp_s", "receive_stamp_s",
-        "stamp": {"source", "support_age_s"}, "device": {...}}; host stamps on the wall clock, s.
-        ``with_scan=False`` leaves "scan" out (the timing only)."""
+        """The scan's :func:`scan_record` as `cellcal scanner capture` writes it, with the host
+        stamps (wall clock, s) ``scan_stamp_s``, ``receive_stamp_s`` and ``stamp`` {"source",
+        "support_age_s"}; ``with_scan=False`` leaves "scan" out (the timing only)."""
         s = self.scan
-        rec = {
-            "scan": {
-                "start_angle_deg": math.degrees(s.start_angle_rad),
-                "step_deg": math.degrees(s.step_rad),
-                "ranges_mm": s.ranges_mm.tolist(),
-                "rssi": None if s.rssi is None else s.rssi.tolist(),
-            },
-        } if with_scan else {}
-        return rec | {
-            "scan_stamp_s": self.scan_stamp_s,
-            "receive_stamp_s": self.receive_stamp_s,
-            "stamp": {"source": self.stamp_source, "support_age_s": self.support_age_s},
-            "device": {
-                "scan_counter": self.scan_counter,
-                "telegram_counter": self.telegram_counter,
-                "time_since_startup_us": self.time_since_startup_us,
-                "time_of_transmission_us": self.time_of_transmission_us,
-                "serial": self.serial,
-            },
-        }
+        return scan_record(
+            math.degrees(s.start_angle_rad), math.degrees(s.step_rad), s.ranges_mm, s.rssi,
+            {"scan_counter": self.scan_counter, "telegram_counter": self.telegram_counter,
+             "time_since_startup_us": self.time_since_startup_us,
+             "time_of_transmission_us": self.time_of_transmission_us, "serial": self.serial},
+            scan_stamp_s=self.scan_stamp_s, receive_stamp_s=self.receive_stamp_s,
+            stamp={"source": self.stamp_source, "support_age_s": self.support_age_s}, with_scan=with_scan)
+
+
+#: The device values a scan record carries, in its "device" object.
+RECORD_DEVICE_FIELDS = ("scan_counter", "telegram_counter", "time_since_startup_us", "time_of_transmission_us", "serial")
+
+
+def scan_record(start_angle_deg: float, step_deg: float, ranges_mm, rssi, device: dict, *,
+                with_scan: bool = True, **stamps) -> dict:
+    """The JSON object of one scan, as `cellcal scanner capture` and `decode` write it:
+    ``{"scan": {start_angle_deg, step_deg, ranges_mm, rssi}, **stamps, "device": {...}}``.
+
+    Beam i is at start_angle_deg + i * step_deg (deg, the device's own angles); ``ranges_mm``
+    (N,) mm, 0 for no return; ``rssi`` (N,) or None; ``device``: the raw values of
+    :data:`RECORD_DEVICE_FIELDS` (u32 us stamps, u16 counters, serial); ``stamps``: the
+    record's time keys in order (host wall clock, s, or None where unknown).
+    ``with_scan=False`` leaves "scan" out."""
+    rec = {"scan": {
+        "start_angle_deg": start_angle_deg,
+        "step_deg": step_deg,
+        "ranges_mm": ranges_mm.tolist(),
+        "rssi": None if rssi is None else rssi.tolist(),
+    }} if with_scan else {}
+    return rec | stamps | {"device": {k: device[k] for k in RECORD_DEVICE_FIELDS}}
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from cellcal.geometry import T_from_xyz_quat
 
+from .. import sse
 from ..errors import BadRequest, Conflict
+from ..events import StateChanged
 from ..planning import plan_request, settings_problems
 from ..runner import PLAN_FILE, REJECTED_FILE, CampaignState, RunOptions, create_campaign
 from ..security import Principal, Role, require
@@ -282,9 +284,6 @@ async def progress(campaign_id: str, request: Request, store: Store = Depends(ge
     return progress_of(request, campaign_id, store)
 
 
-_FINAL = (CampaignState.DONE, CampaignState.FAILED, CampaignState.ABORTED)
-
-
 @router.get("/campaigns/{campaign_id}/events", summary="the campaign's events as server-sent events (text/event-stream)")
 async def events(campaign_id: str, request: Request, last_event_id: int | None = Header(None),
                  after: int = Query(0, ge=0, description="send events after this id (or the Last-Event-ID header)"),
@@ -296,19 +295,19 @@ async def events(campaign_id: str, request: Request, last_event_id: int | None =
 
     async def stream():
         last = start
-        yield "retry: 2000\n\n"
+        yield sse.RETRY
         while True:
             for ev in log.since(last, campaign_id):
                 last = ev["id"]
-                yield f"id: {ev['id']}\nevent: {ev['type']}\ndata: {json.dumps(ev)}\n\n"
-                if ev["type"] == "state" and ev.get("state") in _FINAL:
+                yield sse.frame(ev)
+                if ev["type"] == StateChanged.kind and ev.get("state") in CampaignState.FINAL:
                     return
             if not follow or await request.is_disconnected():
                 return
-            if store.campaign(campaign_id).status in _FINAL and not log.since(last, campaign_id):
+            if store.campaign(campaign_id).status in CampaignState.FINAL and not log.since(last, campaign_id):
                 return
             if not await asyncio.to_thread(log.wait, log.last_id, 1.0):
-                yield ": keep-alive\n\n"
+                yield sse.KEEP_ALIVE
 
     return StreamingResponse(stream(), media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})

@@ -13,7 +13,6 @@ from drivers.sick.codec import (
     encode_command,
     encode_frame,
     encode_scandata,
-    scan_record,
 )
 
 __all__ = [
@@ -29,5 +28,4 @@ __all__ = [
     "encode_command",
     "encode_frame",
     "encode_scandata",
-    "scan_record",
 ]

@@ -29,6 +29,7 @@ from datetime import datetime
 import numpy as np
 
 from cellcal.scan import Scan
+from drivers.base import scan_record
 from drivers.errors import DeviceFault, ProtocolError, SopasError
 
 __all__ = [
@@ -60,7 +61,6 @@ __all__ = [
     "unwrap",
     "unwrap_array",
     "decode_stream",
-    "scan_record",
     "decode_records",
     "encode_flexstring",
     "decode_flexstring",
@@ -626,6 +626,18 @@ class ScanData:
         }
         return Scan(self.ranges_mm(), math.radians(ch.start_angle_deg), math.radians(step_deg), self.rssi(), meta)
 
+    def to_record(self, scan_stamp_s: float | None = None, exact_step: bool = True) -> dict:
+        """The scan's drivers.base.scan_record, as `cellcal scanner decode --jsonl` prints it, with
+        its ``scan_stamp_s`` (host wall clock, s; None: a raw stream has no host time). Angles
+        are the telegram's degrees, ``step_deg`` as :meth:`to_scan` takes it (``exact_step``)."""
+        ch = self.dist()
+        return scan_record(
+            ch.start_angle_deg, nominal_step_deg(ch.step) if exact_step else ch.step_deg, self.ranges_mm(), self.rssi(),
+            {"scan_counter": self.scan_counter, "telegram_counter": self.telegram_counter,
+             "time_since_startup_us": self.time_since_startup_us,
+             "time_of_transmission_us": self.time_of_transmission_us, "serial": self.serial_number},
+            scan_stamp_s=scan_stamp_s)
+
 
 def nominal_step_deg(step: int) -> float:
     """The beam step meant by a telegram step of ``step`` (1/10000 deg), deg.
@@ -867,32 +879,8 @@ def _decode_item(payload: bytes, index: int) -> Telegram | ScanData:
         raise ProtocolError(f"frame {index}: {e}") from e
 
 
-def scan_record(sd: ScanData, scan_stamp_s: float | None = None, exact_step: bool = True) -> dict:
-    """The JSON object of one scan, as `cellcal scanner capture/decode` print it:
-    {"scan": {start_angle_deg, step_deg, ranges_mm, rssi}, "scan_stamp_s", "device": {...}}.
-    ``step_deg`` follows :meth:`ScanData.to_scan` (``exact_step``)."""
-    ch = sd.dist()
-    rssi = sd.rssi()
-    return {
-        "scan": {
-            "start_angle_deg": ch.start_angle_deg,
-            "step_deg": nominal_step_deg(ch.step) if exact_step else ch.step_deg,
-            "ranges_mm": sd.ranges_mm().tolist(),
-            "rssi": None if rssi is None else rssi.tolist(),
-        },
-        "scan_stamp_s": scan_stamp_s,
-        "device": {
-            "scan_counter": sd.scan_counter,
-            "telegram_counter": sd.telegram_counter,
-            "time_since_startup_us": sd.time_since_startup_us,
-            "time_of_transmission_us": sd.time_of_transmission_us,
-            "serial": sd.serial_number,
-        },
-    }
-
-
 def decode_records(chunks: Iterable[bytes], decoder: FrameDecoder | None = None) -> Iterator[dict]:
-    """:func:`scan_record` for every LMDscandata telegram in a raw CoLa-B byte stream (what
+    """:meth:`ScanData.to_record` for every LMDscandata telegram in a raw CoLa-B byte stream (what
     ``nc host 2112 > FILE`` saves). Other telegrams are skipped (they are replies and events,
     not scans). Raises ProtocolError if the stream holds no CoLa-B frame at all, saying so when
     it looks like CoLa-A (ASCII, port 2111)."""
@@ -910,7 +898,7 @@ def decode_records(chunks: Iterable[bytes], decoder: FrameDecoder | None = None)
 
     for item in decode_stream(counted(), dec):
         if isinstance(item, ScanData):
-            yield scan_record(item)
+            yield item.to_record()
     if dec.frames == 0:
         hint = ""
         if bytes(seen[:2]) == b"\x02s":

@@ -5,7 +5,6 @@ processes, is tests/e2e."""
 
 from __future__ import annotations
 
-import json
 import warnings
 
 import numpy as np
@@ -19,9 +18,12 @@ with warnings.catch_warnings():
 
 from api.app import create_app
 from api.devices import Devices
+from api.events import SampleStored, StateChanged
+from api.runner import CampaignState
 from api.security import KeyRing, Principal, Role, hash_key
 from api.settings import settings_from_dict
 from api.simcell import TRUE_T_TOOL_LIDAR, cell_settings_dict, reference_pose
+from api.sse import read_events
 from cellcal.geometry import T_to_xyz_quat, rotation_error_deg, translation_error_mm
 from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
@@ -71,9 +73,7 @@ def _events(client, cid) -> list[dict]:
     out = []
     with client.stream("GET", f"/v1/campaigns/{cid}/events", headers=H["read"]) as r:
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
-        for line in r.iter_lines():
-            if line.startswith("data: "):
-                out.append(json.loads(line[6:]))
+        out.extend(read_events(r))
     return out
 
 
@@ -123,12 +123,12 @@ def test_plan_preview_then_run_then_calibrate_over_rest(cell):
     assert r.status_code == 201, r.text
     cid = r.json()["id"]
     events = _events(client, cid)
-    samples = [e for e in events if e["type"] == "sample"]
+    samples = [e for e in events if e["type"] == SampleStored.kind]
     assert [e["samples"] for e in samples] == list(range(1, N_POSES + 1))
-    assert events[-1]["type"] == "state" and events[-1]["state"] == "done"
+    assert events[-1]["type"] == StateChanged.kind and events[-1]["state"] == CampaignState.DONE
     # A late reader resumes after an event id and gets only what followed.
     later = client.get(f"/v1/campaigns/{cid}/events", params={"after": samples[-2]["id"], "follow": "false"}, headers=H["read"])
-    ids = [json.loads(x[6:])["id"] for x in later.text.splitlines() if x.startswith("data: ")]
+    ids = [e["id"] for e in read_events(later)]
     assert min(ids) == samples[-2]["id"] + 1 and samples[-1]["id"] in ids
     prog = client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()
     assert prog["status"] == "done" and prog["samples"] == N_POSES and prog["progress_percent"] == 100.0

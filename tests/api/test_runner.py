@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
+from api.events import EventLog, LinkLost, LinkRestored, ResumeSkipped, SampleStored, StateChanged
 from api.runner import (
     REJECTED_FILE,
     CampaignRunner,
     CampaignState,
-    EventLog,
     RunnerBusy,
     RunOptions,
     create_campaign,
@@ -66,7 +66,7 @@ def test_runs_a_plan_to_a_campaign_that_calibrates(cell):
     assert all(s.extra["scans_combined"] == 3 for s in camp.samples)
     assert all(s.scan_stamp_s >= s.robot_stamp_s for s in camp.samples)  # scanned after settling
     kinds = [e["type"] for e in events.since(0, cid)]
-    assert kinds.count("sample") == len(targets) and kinds[-1] == "state"
+    assert kinds.count(SampleStored.kind) == len(targets) and kinds[-1] == StateChanged.kind
     res = solve(camp, method="joint")
     assert rotation_error_deg(res.T_tool_lidar[:3, :3], CELL.T_tool_lidar[:3, :3]) < 0.05  # deg
     assert translation_error_mm(res.T_tool_lidar, CELL.T_tool_lidar) < 0.5  # mm
@@ -98,8 +98,8 @@ def test_a_link_back_within_reconnect_s_costs_one_retake_not_the_run(cell):
     rec = store.campaign(cid)
     assert rec.status == CampaignState.DONE and rec.sample_count == 8
     assert [s.extra["target_index"] for s in read_campaign(rec.directory).samples] == list(range(8))
-    ev = [e for e in events.since(0, cid) if e["type"] in ("link_lost", "link_restored")]
-    assert [(e["type"], e["target"]) for e in ev] == [("link_lost", 3), ("link_restored", 3)]
+    ev = [e for e in events.since(0, cid) if e["type"] in (LinkLost.kind, LinkRestored.kind)]
+    assert [(e["type"], e["target"]) for e in ev] == [(LinkLost.kind, 3), (LinkRestored.kind, 3)]
     assert robot.connects >= 2  # refused while down, then connected
     assert robot.moves == 9  # target 3 was moved to twice
 
@@ -219,7 +219,7 @@ def test_resume_interrupted_starts_the_campaign_only_with_an_armed_robot(cell):
     assert runner.recover() == [cid]
     robot.disarm()
     assert runner.resume_interrupted() is None and robot.moves == 0
-    assert runner.events.since(0, cid)[-1]["type"] == "resume_skipped"
+    assert runner.events.since(0, cid)[-1]["type"] == ResumeSkipped.kind
     robot.arm()
     assert runner.resume_interrupted() == cid
     assert runner.wait(60) and store.campaign(cid).status == CampaignState.DONE
@@ -377,7 +377,7 @@ def test_stale_views_are_rejected_with_their_reason_before_they_can_move_the_res
 
 def _link_events(events, cid):
     return [(e["type"], e["target"], e.get("device")) for e in events.since(0, cid)
-            if e["type"] in ("link_lost", "link_restored")]
+            if e["type"] in (LinkLost.kind, LinkRestored.kind)]
 
 
 def test_a_scanner_that_stalls_and_comes_back_costs_one_retake(cell):
@@ -393,8 +393,8 @@ def test_a_scanner_that_stalls_and_comes_back_costs_one_retake(cell):
     rec = store.campaign(cid)
     assert rec.status == CampaignState.DONE and rec.sample_count == 7, runner.job.error
     ev = _link_events(events, cid)
-    assert ("link_lost", 3, "scanner") in ev and ev[ev.index(("link_lost", 3, "scanner")) + 1] == ("link_restored", 3, "scanner")
-    assert all(b[0] == "link_restored" for a, b in zip(ev[::2], ev[1::2])) and len(ev) % 2 == 0  # each loss came back
+    assert (LinkLost.kind, 3, "scanner") in ev and ev[ev.index((LinkLost.kind, 3, "scanner")) + 1] == (LinkRestored.kind, 3, "scanner")
+    assert all(b[0] == LinkRestored.kind for a, b in zip(ev[::2], ev[1::2])) and len(ev) % 2 == 0  # each loss came back
     assert robot.moves >= 8  # target 3 was moved to again
     assert [s.extra["target_index"] for s in read_campaign(rec.directory).samples] == list(range(7))
 
@@ -419,7 +419,7 @@ def test_a_scanner_link_that_drops_and_reconnects_costs_one_retake(cell):
     rec = store.campaign(cid)
     assert rec.status == CampaignState.DONE and rec.sample_count == 6, runner.job.error
     ev = _link_events(events, cid)
-    assert ("link_lost", 2, "scanner") in ev and ev[ev.index(("link_lost", 2, "scanner")) + 1] == ("link_restored", 2, "scanner")
+    assert (LinkLost.kind, 2, "scanner") in ev and ev[ev.index((LinkLost.kind, 2, "scanner")) + 1] == (LinkRestored.kind, 2, "scanner")
     assert sick.link_drops >= 1 and sick.reconnects >= 1
     assert [s.extra["target_index"] for s in read_campaign(rec.directory).samples] == list(range(6))
 
@@ -436,5 +436,5 @@ def test_a_scanner_that_stays_silent_fails_the_run_after_reconnect_s_naming_it(c
     assert rec.status == CampaignState.FAILED and rec.sample_count == 2
     err = runner.job.error
     assert err.startswith("target 2: ScannerLinkLost") and "the scanner" in err and "did not come back within 1 s" in err
-    assert _link_events(events, cid) == [("link_lost", 2, "scanner")]
+    assert _link_events(events, cid) == [(LinkLost.kind, 2, "scanner")]
     fake.stall(0.0)  # let the fixture close the driver promptly

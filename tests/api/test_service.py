@@ -3,10 +3,13 @@ drift, error mapping (never a 500 for bad input), settings and key files, restar
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import logging
+import tomllib
 import warnings
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +20,7 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette's note about httpx vs httpx2; irrelevant here
     from fastapi.testclient import TestClient
 
+import cellcal
 from api import export
 from api.app import create_app
 from api.security import KeyRing, Principal, Role, hash_key, load_key_file, prepare_keys
@@ -25,6 +29,7 @@ from cellcal.geometry import T_from_xyz_quat
 from cellcal.sim import paper_cell, simulate_campaign
 from cellcal.simdata import write_sim_campaign
 
+ROOT = Path(__file__).resolve().parents[2]
 KEYS = {"read": "key-read", "operate": "key-operate", "admin": "key-admin"}
 H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
 # The simulated campaign that the core recovers well: 20 poses, lambda = 2 mm (uniform).
@@ -119,6 +124,12 @@ def test_openapi_docs_list_the_versioned_paths(client):
         assert p in paths
 
 
+def test_the_service_reports_the_version_pyproject_toml_declares(client):
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert cellcal.__version__ == importlib.metadata.version("cellcal") == declared
+    assert client.get("/openapi.json").json()["info"]["version"] == declared
+
+
 # --------------------------------------------------------------------------- keys and roles
 
 
@@ -161,7 +172,7 @@ def test_key_files_json_and_toml(tmp_path):
 
 @pytest.mark.parametrize("content, message", [
     ('{"keys": {"plainkey": {"role": "admin", "name": "x"}}}', "not a SHA-256 hex digest"),
-    ('{"keys": {"%s": {"role": "root", "name": "x"}}}' % hash_key("k"), "role 'root' is not one of read, operate, admin"),
+    ('{"keys": {"' + hash_key("k") + '": {"role": "root", "name": "x"}}}', "role 'root' is not one of read, operate, admin"),
     ('{"keys": {}}', "holds no keys"),
     ("{not json", "not valid JSON"),
 ])
@@ -175,9 +186,7 @@ def test_bad_key_file_names_the_key_and_why(tmp_path, content, message):
 
 
 def test_example_config_loads(tmp_path):
-    from pathlib import Path
-
-    s = load_settings(Path(__file__).parents[2] / "deploy" / "cell.example.toml")
+    s = load_settings(ROOT / "deploy" / "cell.example.toml")
     assert s.robot.kind == "abb" and s.scanner.port == 2112 and s.fixture.kind == "inner-corner"
     assert s.service.database_path == s.service.data_dir / "cellcal.sqlite3"
 

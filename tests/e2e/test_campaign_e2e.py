@@ -11,7 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from api.events import CampaignInterrupted, LinkLost, LinkRestored, RunStarted
 from api.simcell import TRUE_T_TOOL_LIDAR
+from api.sse import read_events
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 
 from conftest import check, control, poll, robot_listening, wait_for
@@ -52,9 +54,8 @@ def test_killed_service_resumes_the_campaign_without_losing_a_sample(sim_cell, s
         # resume_interrupted: the new service found the campaign interrupted and, the robot
         # being armed, resumed it by itself.
         prog = wait_for(c, cid, lambda p: p["status"] in ("done", "failed"))
-        ev = c.get(f"/v1/campaigns/{cid}/events", params={"follow": "false"}).text
-        kinds = [_json.loads(x[6:])["type"] for x in ev.splitlines() if x.startswith("data: ")]
-        assert kinds[:2] == ["interrupted", "started"], kinds
+        kinds = _event_kinds(c, cid)
+        assert kinds[:2] == [CampaignInterrupted.kind, RunStarted.kind], kinds
         assert prog["status"] == "done", prog
         after = path.read_bytes()
         assert after.startswith(before)  # every sample stored before the kill is there, unchanged
@@ -85,7 +86,7 @@ def test_lost_robot_link_fails_the_campaign_cleanly_and_it_resumes(sim_cell, ser
         assert prog["status"] == "failed" and "Driver" in (prog["error"] or ""), prog
         kept = prog["samples"]
         kinds = _event_kinds(c, cid)
-        assert "link_lost" in kinds and "link_restored" not in kinds, kinds
+        assert LinkLost.kind in kinds and LinkRestored.kind not in kinds, kinds
         # The service still answers, and reports the robot's trouble.
         assert c.get("/v1/health").status_code == 200
         poll(lambda: robot_listening(sim_cell), 120, "the robot fake listening again")
@@ -107,13 +108,15 @@ def test_short_robot_link_loss_is_ridden_out_and_the_campaign_completes(sim_cell
         assert prog["status"] == "done", prog
         assert prog["samples"] + prog["rejected"] == N, prog
         kinds = _event_kinds(c, cid)
-        i_lost = kinds.index("link_lost")
-        assert "link_restored" in kinds[i_lost:], kinds
+        i_lost = kinds.index(LinkLost.kind)
+        assert LinkRestored.kind in kinds[i_lost:], kinds
 
 
 def _event_kinds(client, cid) -> list[str]:
-    ev = client.get(f"/v1/campaigns/{cid}/events", params={"follow": "false"}).text
-    return [_json.loads(x[6:])["type"] for x in ev.splitlines() if x.startswith("data: ")]
+    """The kinds of the campaign's events so far, in order (its SSE stream, not followed)."""
+    r = client.get(f"/v1/campaigns/{cid}/events", params={"follow": "false"})
+    assert r.status_code == 200, r.text
+    return [e["type"] for e in read_events(r)]
 
 
 def test_unsafe_targets_never_reach_the_controller(sim_cell, service_factory):
