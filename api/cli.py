@@ -215,7 +215,7 @@ def _cmd_demo(a) -> int:
 
 
 def _cmd_reproduce(a) -> int:
-    from api.reproduce import run
+    from api.paper.run import run
 
     if a.workers < 1:
         raise UsageError(f"--workers {a.workers}: must be >= 1")

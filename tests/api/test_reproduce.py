@@ -1,4 +1,4 @@
-"""Tests of api.reproduce and `cellcal reproduce`: files written, numbers independent of the
+"""Tests of api.paper.run and `cellcal reproduce`: files written, numbers independent of the
 number of worker processes. Settings are tiny: the statistics are not under test here."""
 
 from __future__ import annotations
@@ -11,11 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from api import reproduce
 from api.cli import main
-from cellcal import experiments as ex
+from api.paper import experiments as ex
+from api.paper.plots import FIGURES
+from api.paper.report import format_number
+from api.paper.run import TIMING_KEYS, run
+from api.paper.settings import FULL, QUICK, ReproduceSettings
 
-TINY = reproduce.Settings(
+TINY = ReproduceSettings(
     seed=7,
     fig6_lambdas_mm=(0.0, 2.0),
     fig6_draws=2,
@@ -30,7 +33,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 @cache
 def tiny_run(workers: int, root: str) -> tuple[dict, list[str]]:
     lines: list[str] = []
-    paths = reproduce.run(Path(root) / f"w{workers}", workers=workers, progress=lines.append, settings=TINY)
+    paths = run(Path(root) / f"w{workers}", workers=workers, progress=lines.append, settings=TINY)
     return paths, lines
 
 
@@ -41,7 +44,7 @@ def out_root(tmp_path_factory) -> str:
 
 def _without_timing(x):
     if isinstance(x, dict):
-        return {k: _without_timing(v) for k, v in x.items() if k not in reproduce.TIMING_KEYS and k != "workers"}
+        return {k: _without_timing(v) for k, v in x.items() if k not in TIMING_KEYS and k != "workers"}
     if isinstance(x, list):
         return [_without_timing(v) for v in x]
     return x
@@ -49,8 +52,8 @@ def _without_timing(x):
 
 def test_run_writes_the_report_the_numbers_and_the_plots(out_root):
     paths, lines = tiny_run(1, out_root)
-    assert set(paths) == {"report", "results", *reproduce.FIGURES}
-    for key, name in reproduce.FIGURES.items():
+    assert set(paths) == {"report", "results", *FIGURES}
+    for key, name in FIGURES.items():
         data = paths[key].read_bytes()
         assert paths[key].name == name and len(data) > 1000 and data.startswith(PNG_SIGNATURE)
 
@@ -70,8 +73,8 @@ def test_run_writes_the_report_the_numbers_and_the_plots(out_root):
     for published in ("0.049", "0.117", "1.509", "4.314", "0.265", "0.097", "0.0088", "0.253", "0.0071", "0.18", "| 76 |", "| 58 |"):
         assert published in report
     row = results["table1"]["rows"][0]
-    assert reproduce._f(row["paper_mean_E_R_deg"]) in report  # the table shows the computed numbers
-    for name in reproduce.FIGURES.values():
+    assert format_number(row["paper_mean_E_R_deg"]) in report  # the table shows the computed numbers
+    for name in FIGURES.values():
         assert f"]({name})" in report
 
     assert any(line.startswith("fig6: ") for line in lines)
@@ -87,7 +90,7 @@ def test_results_do_not_depend_on_the_number_of_workers(out_root):
 
 
 def test_quick_settings_cut_the_draws_only():
-    q, f = reproduce.QUICK, reproduce.FULL
+    q, f = QUICK, FULL
     assert (q.fig6_draws, q.table1_draws, q.table2_runs) == (20, 100, 10)
     assert (f.fig6_draws, f.table1_draws, f.table2_runs, f.table2_iterations) == (100, 1000, 100, 1000)
     assert q.table1_poses == f.table1_poses == ex.TABLE1_POSES and q.table2_iterations == f.table2_iterations
@@ -95,12 +98,12 @@ def test_quick_settings_cut_the_draws_only():
 
 def test_bad_workers_are_refused(tmp_path, capsys):
     with pytest.raises(ValueError, match="workers 0"):
-        reproduce.run(tmp_path, workers=0, settings=TINY)
+        run(tmp_path, workers=0, settings=TINY)
     assert main(["reproduce", "--workers", "0", "--out", str(tmp_path)]) == 2
     assert "--workers 0" in capsys.readouterr().err
 
 
 def test_matplotlib_is_imported_only_to_plot():
-    code = "import sys, api.reproduce, api.cli; print('matplotlib' in sys.modules)"
+    code = "import sys, api.paper.run, api.cli; print('matplotlib' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

@@ -1,4 +1,5 @@
-"""Tests of cellcal.experiments: the seed paper's simulation experiments (section 5.1).
+"""Tests of api.paper.draw and api.paper.experiments: the seed paper's simulation experiments
+(section 5.1).
 
 Draw counts are tiny (the statistics themselves are the job of `cellcal reproduce`); what is
 tested is that a draw is the paper's simulation and the project's pipeline, that the experiment
@@ -13,7 +14,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cellcal import experiments as ex
+from api.paper import draw as dr
+from api.paper import experiments as ex
 from cellcal.corner import CornerLines, corner_candidates_many
 from cellcal.errors import CalibrationError
 from cellcal.geometry import euler_sum_error_deg, make_T, translation_error_mm
@@ -21,8 +23,8 @@ from cellcal.sim import lidar_corner_pose, simulate_campaign
 
 
 @cache
-def scene() -> ex.Scene:
-    return ex.make_scene(np.random.default_rng(11))
+def scene() -> dr.Scene:
+    return dr.make_scene(np.random.default_rng(11))
 
 
 # --- the simulation and the pipeline pieces ----------------------------------------------------
@@ -30,7 +32,7 @@ def scene() -> ex.Scene:
 
 def test_scene_holds_the_papers_truth_and_noise_free_scans():
     s = scene()
-    assert s.n_poses == ex.N_POSES
+    assert s.n_poses == dr.N_POSES
     np.testing.assert_array_equal(s.truth[:3, :3], [[0, 0, 1], [1, 0, 0], [0, 1, 0]])  # eq. 20
     np.testing.assert_array_equal(s.truth[:3, 3], [110.0, -160.0, 130.0])  # mm
     assert s.true_ranges_mm.shape == s.face.shape == (50, s.cell.beam.n_beams)
@@ -38,7 +40,7 @@ def test_scene_holds_the_papers_truth_and_noise_free_scans():
     for k in range(s.n_poses):
         assert set(np.unique(s.face[k])) >= {0, 1, 2}
     # noise-free points lie on their true planes (base frame), to 1e-9 mm
-    obs = ex.observations(s, 0.0, None)
+    obs = dr.observations(s, 0.0, None)
     P = obs.points_base(s.truth)
     dist = np.einsum("pi,pi->p", s.planes[obs.face, :3], P) - s.planes[obs.face, 3]
     assert np.abs(dist).max() < 1e-9
@@ -47,7 +49,7 @@ def test_scene_holds_the_papers_truth_and_noise_free_scans():
 @pytest.mark.parametrize("poses", [None, np.array([2, 7, 8, 30, 41])], ids=["all", "subset"])
 def test_draw_points_are_those_of_the_simulated_campaign(poses):
     s = scene()
-    fast = ex.observations(s, 2.0, np.random.default_rng(5), poses)
+    fast = dr.observations(s, 2.0, np.random.default_rng(5), poses)
     T = s.T_base_tool if poses is None else s.T_base_tool[poses]
     slow = simulate_campaign(s.cell, len(T), np.random.default_rng(5), noise_mm=2.0, T_base_tool=T).observations()
     for name in ("T_base_tool", "scan", "face", "xy_mm", "ray_xy"):
@@ -61,15 +63,15 @@ def test_paper_errors_match_the_geometry_metrics():
     R = Rotation.random(20, random_state=4).as_matrix()
     T = np.array([make_T(r, truth[:3, 3] + rng.normal(0, 5, 3)) for r in R])
     T[0, :3, :3] = Rotation.from_euler("xyz", [179.999, 0.0, -179.999], degrees=True).as_matrix()
-    got = ex.paper_errors(T, truth)
+    got = dr.paper_errors(T, truth)
     want = np.array([[euler_sum_error_deg(t, truth), translation_error_mm(t, truth)] for t in T])
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)  # deg, mm
 
 
 def test_corner_poses_are_the_identity_reading_of_the_closed_form():
     s = scene()
-    obs = ex.observations(s, 2.0, np.random.default_rng(6), np.arange(8))
-    T, lines = ex.corner_poses_true_labels(obs)
+    obs = dr.observations(s, 2.0, np.random.default_rng(6), np.arange(8))
+    T, lines = dr.corner_poses_true_labels(obs)
     assert T.shape == (8, 4, 4) and lines.shape == (8, 3, 2, 2)
     cands = corner_candidates_many(
         [
@@ -84,15 +86,15 @@ def test_corner_poses_are_the_identity_reading_of_the_closed_form():
 
 def test_noise_free_corner_poses_are_the_true_ones():
     s = scene()
-    obs = ex.observations(s, 0.0, None)
-    T, _ = ex.corner_poses_true_labels(obs)
+    obs = dr.observations(s, 0.0, None)
+    T, _ = dr.corner_poses_true_labels(obs)
     true = np.array([lidar_corner_pose(s.cell, Tb) for Tb in s.T_base_tool])
     np.testing.assert_allclose(T[:, :3, :3], true[:, :3, :3], atol=1e-9)
     np.testing.assert_allclose(T[:, :3, 3], true[:, :3, 3], atol=1e-6)  # mm
 
 
 def test_a_noise_free_draw_has_zero_error_for_every_method():
-    r = ex.draw(scene(), 0.0, None, paper_iterations=10, carlson_iterations=3)
+    r = dr.draw(scene(), 0.0, None, paper_iterations=10, carlson_iterations=3)
     assert not r.errors
     assert r.paper.shape == (11, 2) and r.carlson.shape == (4, 2)
     for e in (r.handeye[None], r.paper, r.carlson, r.joint):
@@ -103,8 +105,8 @@ def test_a_draw_whose_start_fails_reports_why_and_skips_the_refinements():
     s = scene()
     # one pose seen five times: no robot motion, so no hand-eye start
     same = np.zeros(5, dtype=int)
-    still = ex.Scene(s.cell, s.T_base_tool[same], s.true_ranges_mm[same], s.face[same], s.directions, s.planes)
-    r = ex.draw(still, 2.0, np.random.default_rng(0), paper_iterations=3)
+    still = dr.Scene(s.cell, s.T_base_tool[same], s.true_ranges_mm[same], s.face[same], s.directions, s.planes)
+    r = dr.draw(still, 2.0, np.random.default_rng(0), paper_iterations=3)
     assert set(r.errors) == {"start"} and r.errors["start"]
     assert r.paper.shape == (4, 2) and np.isnan(r.paper).all() and np.isnan(r.joint).all()
     assert not r.refused
@@ -115,12 +117,12 @@ def test_refused_and_wild():
         "poses": np.arange(3), "handeye": np.zeros(2), "paper": np.zeros((1, 2)), "carlson": np.zeros((0, 2)),
         "joint": np.zeros((1, 2)), "bound": np.zeros(2),
     }
-    ok = ex.DrawResult(joint_sd=np.array([0.001, 0.1]), joint_warnings=(), **base)
+    ok = dr.DrawResult(joint_sd=np.array([0.001, 0.1]), joint_warnings=(), **base)
     assert not ok.refused
-    assert ex.DrawResult(joint_sd=np.array([2 * ex.REFUSE_SD_ROT_DEG, 0.1]), joint_warnings=(), **base).refused
-    assert ex.DrawResult(joint_sd=np.array([0.001, 2 * ex.REFUSE_SD_TRANS_MM]), joint_warnings=(), **base).refused
-    assert ex.DrawResult(joint_sd=np.array([0.001, 0.1]), joint_warnings=("correlated",), **base).refused
-    raised = ex.DrawResult(joint_sd=np.full(2, np.nan), joint_warnings=(), errors={"joint": "singular"}, **base)
+    assert dr.DrawResult(joint_sd=np.array([2 * dr.REFUSE_SD_ROT_DEG, 0.1]), joint_warnings=(), **base).refused
+    assert dr.DrawResult(joint_sd=np.array([0.001, 2 * dr.REFUSE_SD_TRANS_MM]), joint_warnings=(), **base).refused
+    assert dr.DrawResult(joint_sd=np.array([0.001, 0.1]), joint_warnings=("correlated",), **base).refused
+    raised = dr.DrawResult(joint_sd=np.full(2, np.nan), joint_warnings=(), errors={"joint": "singular"}, **base)
     assert not raised.refused  # counted as raised, not refused
 
     e = np.array([[[0.5, 1.0], [1.5, 1.0], [0.5, 11.0], [np.nan, np.nan]]])
@@ -248,11 +250,11 @@ def test_bad_arguments_are_refused():
     with pytest.raises(CalibrationError, match="N 2"):
         ex.table1_plan(rng, Ns=(2,), draws=1)
     with pytest.raises(CalibrationError, match="n_poses 60"):
-        ex.draw(s, 2.0, rng, n_poses=60)
+        dr.draw(s, 2.0, rng, n_poses=60)
     with pytest.raises(CalibrationError, match="Generator"):
         ex.fig6_plan(0, draws=1)
     plan = ex.table2_plan(rng, runs=1, iterations=1)
     with pytest.raises(CalibrationError, match="table2 plan given to collect_table1"):
         ex.collect_table1(plan, [None])
     with pytest.raises(CalibrationError, match="noise needs"):
-        ex.observations(s, 1.0, None)
+        dr.observations(s, 1.0, None)
