@@ -51,9 +51,10 @@ __all__ = ["FakeURProcess", "add_arguments", "build_arg_parser", "main", "serve"
 
 class FakeURProcess:
     """The fake in its own process (``python -m drivers.sim.ur``), for tests with ur_rtde, whose
-    constructors hold the GIL (robots.md D.3): an in-process fake would deadlock. ``args``: extra
-    command line options. Starts on construction, waits for ``ready`` (``start_timeout_s``);
-    :meth:`control` sends one JSON control command; :meth:`stop` terminates it (idempotent)."""
+    constructors hold the GIL (docs/protocols/robots.md D.3): an in-process fake would deadlock.
+    ``args``: extra command line options. Starts on construction, waits for ``ready``
+    (``start_timeout_s``); :meth:`control` sends one JSON control command; :meth:`stop`
+    terminates it (idempotent)."""
 
     def __init__(self, host: str, *args: str, start_timeout_s: float = 60.0):
         import subprocess

@@ -78,7 +78,8 @@ class _Session:
         self.dev = dev
         self.conn = conn
         try:
-            self.peer = "%s:%d" % conn.getpeername()[:2]
+            host, port = conn.getpeername()[:2]
+            self.peer = f"{host}:{port}"
         except OSError:
             self.peer = "?"
         self.closed = threading.Event()

@@ -67,7 +67,7 @@ REQUEST_TIMEOUT_S = 0.5
 # Bound on connect() (s). A connect is the raw version request, a process spawn that imports
 # ur_rtde, numpy and this package (0.3 s on an idle PC, 2-6 s on a loaded 2-core one), ur_rtde's
 # receive and control setup and the control script's upload and start (1-2 s on a real
-# controller): 5 s failed on a busy cell PC. An unreachable controller is still reported at
+# controller): 5 s is too short on a busy cell PC. An unreachable controller is still reported at
 # once (refused) or after VERSION_TIMEOUT_S (no answer): the version request comes first.
 CONNECT_TIMEOUT_S = 20.0
 # Bound on the raw RTDE version request that opens every connect (s).
@@ -219,7 +219,7 @@ class UrRobot(Robot):
     controller at connect). ``frequency_hz``: RTDE output rate asked for. ``stale_after_s``: a
     pose whose controller timestamp has not advanced for this long is stale (pose() raises);
     0.5 s keeps a lost link inside the 1 s bound without failing a campaign over a scheduling
-    pause of the cell PC (0.1 s did, on a loaded 2-core machine).
+    pause of the cell PC (0.1 s does, on a loaded 2-core machine).
     ``connect_timeout_s``: bound on connect(), s (see CONNECT_TIMEOUT_S). ``accel_mm_s2``:
     moveL acceleration.
     """

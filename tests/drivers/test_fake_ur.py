@@ -20,13 +20,14 @@ import numpy as np
 import pytest
 import rtde_control
 import rtde_receive
-from waiting import wait_until
 
 from api.simcell import reserve_ur_host
 from cellcal.geometry import T_from_ur_pose, rotation_error_deg
 from drivers.sim.ur import FakeURProcess
 from drivers.sim.ur_controller import FakeUR
 from drivers.ur import rtde
+
+from waiting import wait_until
 
 WAIT_S = 30.0  # s: bound on every wait; a test fails past it and never sleeps for it
 
@@ -214,7 +215,7 @@ def test_refused_move_stops_the_script_like_an_unreachable_target():
 
 def test_stall_leaves_ur_rtde_returning_a_stale_pose():
     """The behaviour the driver guards against: once the stream stops, isConnected() turns False
-    after ur_rtde's 2.5 s read deadline, and getActualTCPPose() still returns the old value."""
+    after ur_rtde's 2.5 s read deadline, and getActualTCPPose() still returns the last value."""
     with ur_fake() as f:
         r = rtde_receive.RTDEReceiveInterface(f.host)
         try:

@@ -17,22 +17,23 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from waiting import wait_until
 
 from api.simcell import reserve_ur_host
 from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
+from cellcal.limits import MotionLimits
 from drivers.errors import (
-    DeviceStateError,
     DeviceFault,
+    DeviceStateError,
     DriverConnectionError,
     DriverError,
     DriverTimeout,
     MotionRefused,
 )
-from cellcal.limits import MotionLimits
 from drivers.sim.ur import FakeURProcess
 from drivers.ur import rtde
 from drivers.ur.robot import IN_USE_RETRY_S, UrRobot, read_controller_version
+
+from waiting import wait_until
 
 # Two shared cores run several test files at once and the fake is Python: a 0.1 s scheduling gap
 # is possible, so tests not about staleness allow 0.3 s (still well inside the 1 s link-loss bound).
