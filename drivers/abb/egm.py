@@ -78,14 +78,17 @@ class EgmReceiver:
     ``received`` (valid EgmRobot datagrams), ``malformed``, ``gaps`` (sequence discontinuities),
     ``missed`` (datagrams missing in those gaps). ``reply=True`` answers each datagram with an
     EgmSensor MSGTYPE_CORRECTION holding the feedback pose (off by default: do not steer).
+    ``clock``: the host's monotonic clock, s (receipt times and :meth:`last_age_s`; tests pass
+    their own).
     """
 
     def __init__(self, port: int, host: str = "0.0.0.0", *, buffer: ScanBuffer | None = None,
-                 capacity: int = 4096, reply: bool = False):
+                 capacity: int = 4096, reply: bool = False, clock=time.monotonic):
         self.host = host
         self.port = int(port)
         self.buffer = buffer if buffer is not None else ScanBuffer(capacity)
         self.reply = bool(reply)
+        self._now = clock
         self.received = 0
         self.malformed = 0
         self.gaps = 0
@@ -159,7 +162,7 @@ class EgmReceiver:
     def last_age_s(self) -> float:
         """Seconds since the last valid datagram (inf before the first): silence detection."""
         with self._lock:
-            return float("inf") if self._last_mono is None else time.monotonic() - self._last_mono
+            return float("inf") if self._last_mono is None else self._now() - self._last_mono
 
     def _run(self) -> None:
         sock = self._sock
@@ -176,7 +179,7 @@ class EgmReceiver:
             self._handle(data, addr)
 
     def _handle(self, data: bytes, addr) -> None:
-        recv_mono = time.monotonic()
+        recv_mono = self._now()
         try:
             pose = parse_egm_robot(data, time.time())
         except ProtocolError as exc:
@@ -198,7 +201,7 @@ class EgmReceiver:
                 pose = dataclasses.replace(pose, measured_stamp_s=self._clock.update(tm, recv_mono))
             self.received += 1
             self._latest = pose
-            self._last_mono = time.monotonic()
+            self._last_mono = self._now()
             self.peer = addr
         self.buffer.put(pose)
         self._got_first.set()

@@ -34,9 +34,9 @@ from cellcal.geometry import (
     rotation_error_deg,
     translation_error_mm,
 )
+from cellcal.limits import MotionLimits
 from drivers.abb import egm_pb2
 from drivers.abb.egm import EgmPose, EgmReceiver
-from drivers.abb.robot import FAULT_CTRLSTATES, AbbRobot
 from drivers.abb.rapid import (
     parse_robtarget,
     parse_string,
@@ -44,6 +44,7 @@ from drivers.abb.rapid import (
     parse_wobjdata,
     robtarget_literal,
 )
+from drivers.abb.robot import FAULT_CTRLSTATES, AbbRobot
 from drivers.abb.rws import RwsClient
 from drivers.errors import (
     DeviceFault,
@@ -53,14 +54,14 @@ from drivers.errors import (
     DriverTimeout,
     MotionRefused,
 )
-from cellcal.limits import MotionLimits
+
+from waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
-HAVE_FAKE = (REPO / "drivers" / "sim" / "abb.py").exists()
 # Bounds (s) on waits, joins and moves that are expected to end: a test fails past them and never
-# sleeps for them (a loaded 2-core machine can be seconds late). Detection latencies are not
-# timed here: a fault that surfaces as the right error while the fake is still faulty was seen
-# in time, since after the fault the move would have ended otherwise.
+# sleeps for them (a loaded 2-core machine can be seconds late). A fault (down, stall) lasts until
+# the test ends it by command, so a starved move cannot outwait it; how soon the driver sees it is
+# measured in benchmarks/bench_abb_links.py, not here.
 WAIT_S = 30.0
 MOVE_S = 60.0
 
@@ -84,16 +85,6 @@ def _egm_robot(seq: int, tm: int, xyz, quat_wxyz) -> bytes:
     return m.SerializeToString()
 
 
-def _wait(pred, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-
 # === Part 1a: EGM receiver ====================================================================
 
 
@@ -106,7 +97,7 @@ def test_egm_receiver_parses_counts_malformed_and_gaps():
         for seq, tm in zip([10, 11, 13, 14], tms):
             tx.sendto(_egm_robot(seq, tm, (100.0 + seq, -5.0, 700.25), q), ("127.0.0.1", rx.port))
         tx.sendto(b"\x0a\xff\xff garbage", ("127.0.0.1", rx.port))
-        _wait(lambda: rx.received == 4 and rx.malformed == 1, WAIT_S, "4 poses and 1 malformed datagram")
+        wait_until(lambda: rx.received == 4 and rx.malformed == 1, WAIT_S, "4 poses and 1 malformed datagram")
         items = rx.buffer.take().scans
         assert [p.seqno for p in items] == [10, 11, 13, 14]
         assert all(isinstance(p, EgmPose) for p in items)
@@ -126,7 +117,8 @@ def test_egm_receiver_parses_counts_malformed_and_gaps():
 
 
 def test_egm_receiver_reply_holds_pose_when_asked_and_silence_is_visible():
-    rx = EgmReceiver(0, "127.0.0.1", reply=True).start()
+    now = [1000.0]  # s, the receiver's monotonic clock, advanced by hand
+    rx = EgmReceiver(0, "127.0.0.1", reply=True, clock=lambda: now[0]).start()
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.settimeout(WAIT_S)
     try:
@@ -139,8 +131,10 @@ def test_egm_receiver_reply_holds_pose_when_asked_and_silence_is_visible():
         s.ParseFromString(data)
         assert s.header.mtype == egm_pb2.EgmHeader.MSGTYPE_CORRECTION and s.header.seqno == 1
         assert (s.planned.cartesian.pos.x, s.planned.cartesian.pos.y, s.planned.cartesian.pos.z) == (1.0, 2.0, 3.0)
-        time.sleep(0.15)
-        assert rx.last_age_s() >= 0.15  # s, silence grows when nothing arrives
+        wait_until(lambda: rx.received == 1, WAIT_S, "the datagram counted")
+        assert rx.last_age_s() == 0.0
+        now[0] += 0.15
+        assert rx.last_age_s() == pytest.approx(0.15, abs=1e-9)  # s: silence grows when nothing arrives
     finally:
         tx.close()
         rx.stop()
@@ -371,9 +365,6 @@ def test_emu_missing_tooldata_is_state_error():
 
 # === Part 2: against the ABB controller fake =================================================
 
-needs_fake = pytest.mark.skipif(not HAVE_FAKE, reason="drivers/sim/abb.py (the ABB fake) is not in the tree")
-
-
 class Fake:
     def __init__(self, proc, rws_url, control, egm_port, version):
         self.proc, self.rws_url, self.control, self.egm_port, self.version = proc, rws_url, control, egm_port, version
@@ -438,8 +429,6 @@ WOBJ_LIT = '[FALSE,TRUE,"",[[300,-100,20],[0.9961947,0,0,0.0871557]],[[5,5,0],[1
 
 @pytest.fixture(scope="module")
 def fake():
-    if not HAVE_FAKE:
-        pytest.skip("drivers/sim/abb.py (the ABB fake) is not in the tree")
     # The extra tool and work object serve test_fake_tool_and_wobj_converted_flange_lands; every
     # other robot connects with tool0 / wobj0 (connect writes cc_tool / cc_wobj back).
     with abb_fake(extra=["--tooldata", f"tLidar={TOOL_LIT}", "--wobjdata", f"wCell={WOBJ_LIT}"]) as f:
@@ -460,7 +449,6 @@ def _targets(home, n, rng, reach_mm=60.0, turn_rad=0.08):
             for _ in range(n)]
 
 
-@needs_fake
 def test_fake_pose_and_rws_round_trip(robot, fake):
     st = robot.state()
     assert st.connected and st.armed and st.mode == "AUTO" and st.fault is None
@@ -469,18 +457,14 @@ def test_fake_pose_and_rws_round_trip(robot, fake):
     assert translation_error_mm(p.T_base_tool, T_fake) < 0.01  # mm, fake noise 0
     assert robot.joints_deg().shape == (6,)
     before = fake.cmd(cmd="status")
-    n = 30
-    t0 = time.perf_counter()
-    for _ in range(n):
+    for _ in range(30):
         robot.rws.execution_state()
-    print(f"\nRWS 1.0 round trip: {(time.perf_counter() - t0) / n * 1000:.2f} ms per request")
     after = fake.cmd(cmd="status")
     assert after["auth_challenges"] == before["auth_challenges"]  # the session cookie is reused
     assert after["sessions"] == before["sessions"]
     assert {"-http-session-", "ABBCX"} <= set(robot.rws.cookies)
 
 
-@needs_fake
 def test_fake_connect_is_one_session_and_close_logs_out(fake):
     before = fake.cmd(cmd="status")
     r = _robot_for(fake)
@@ -495,7 +479,6 @@ def test_fake_connect_is_one_session_and_close_logs_out(fake):
         r.pose()
 
 
-@needs_fake
 def test_fake_mastership_and_symbol_round_trip(robot, fake):
     robot.rws.request_mastership()
     try:
@@ -510,17 +493,16 @@ def test_fake_mastership_and_symbol_round_trip(robot, fake):
     assert ei.value.code is not None
 
 
-@needs_fake
 def test_fake_stop_mid_move_and_timeout_stop_rapid(robot, fake):
     home = robot.pose().T_base_tool
     far = make_T(home[:3, :3], home[:3, 3] + [250.0, 0, 0])
     th, out = _move_in_thread(robot, far, 100.0, MOVE_S)
-    _wait(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
+    wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
     robot.stop()
     th.join(WAIT_S)
     assert not th.is_alive() and isinstance(out.get("exc"), DeviceStateError), out
     assert "RAPID execution is stopped" in str(out["exc"])
-    _wait(lambda: not fake.cmd(cmd="status")["moving"], WAIT_S, "the arm to stand still")
+    wait_until(lambda: not fake.cmd(cmd="status")["moving"], WAIT_S, "the arm to stand still")
     assert not robot.state().armed
     _recover(robot)  # arm() resets the program pointer: the interrupted move is dropped
     with pytest.raises(DriverTimeout, match="did not settle within 0.3 s"):
@@ -531,7 +513,6 @@ def test_fake_stop_mid_move_and_timeout_stop_rapid(robot, fake):
     robot.move_to(home, 300.0, MOVE_S)
 
 
-@needs_fake
 def test_fake_drop_mid_move_never_hangs_or_lies(fake):
     """A reset of the TCP connections: a request in flight fails (DriverConnectionError), an
     idle keep-alive connection is replaced transparently; either way no hang, no wrong pose."""
@@ -540,13 +521,13 @@ def test_fake_drop_mid_move_never_hangs_or_lies(fake):
         home = r.pose().T_base_tool
         T = make_T(home[:3, :3], home[:3, 3] + [0, 120.0, 0])
         th, out = _move_in_thread(r, T, 150.0, MOVE_S)
-        _wait(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
+        wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
         fake.cmd(cmd="drop")
         th.join(WAIT_S)
         assert not th.is_alive()
         if "exc" in out:
             assert isinstance(out["exc"], DriverConnectionError), out
-            _wait(lambda: _try_connect(r), WAIT_S, "reconnect after the drop")
+            wait_until(lambda: _try_connect(r), WAIT_S, "reconnect after the drop", poll_s=0.1)
             _recover(r)
         else:
             assert translation_error_mm(out["pose"].T_base_tool, T) < 0.01  # mm
@@ -555,7 +536,6 @@ def test_fake_drop_mid_move_never_hangs_or_lies(fake):
         r.close()
 
 
-@needs_fake
 def test_fake_ten_target_stop_and_go_lands(robot, fake):
     rng = np.random.default_rng(5)
     home = robot.pose().T_base_tool
@@ -568,21 +548,16 @@ def test_fake_ten_target_stop_and_go_lands(robot, fake):
     robot.move_to(home, 300.0, MOVE_S)
 
 
-@needs_fake
 def test_fake_egm_stream_shows_motion(robot):
     home = robot.pose().T_base_tool
     T = make_T(home[:3, :3], home[:3, 3] + [150.0, 0.0, 0.0])
     robot.start_stream(timeout_s=WAIT_S)
     robot.poses.take()
-    t0 = time.perf_counter()
-    n0 = robot.egm.received
     robot.move_to(T, 200.0, MOVE_S)
-    rate = (robot.egm.received - n0) / (time.perf_counter() - t0)
     items = robot.poses.take().scans
-    gaps, malformed = robot.egm.gaps, robot.egm.malformed
+    malformed = robot.egm.malformed
     robot.move_to(home, 300.0, MOVE_S)
     robot.stop_stream()
-    print(f"\nEGM received {rate:.0f} Hz during a move; seqno gaps {gaps}, malformed {malformed}")
     assert malformed == 0
     xs = np.array([p.T_base_tool[0, 3] for p in items])
     middle = (xs > home[0, 3] + 10.0) & (xs < home[0, 3] + 140.0)  # strictly between start and target, mm
@@ -592,7 +567,6 @@ def test_fake_egm_stream_shows_motion(robot):
     assert len(stamps) == len(items) and stamps[-1] > stamps[0]
 
 
-@needs_fake
 def test_fake_rws_polled_stream_during_a_move(fake):
     """No EGM port: the stream polls the robtarget over RWS (~20 Hz) from its own thread while
     the move polls cc_done from the caller's: one session shared by both."""
@@ -616,7 +590,6 @@ def _write_counts(status: dict) -> dict:
     return {"moves_started": status["moves_started"], **status.get("commands_received", {})}
 
 
-@needs_fake
 def test_fake_unsafe_moves_refused_before_anything_reaches_it(robot, fake):
     home = robot.pose().T_base_tool
     before = _write_counts(fake.cmd(cmd="status"))
@@ -638,7 +611,6 @@ def test_fake_unsafe_moves_refused_before_anything_reaches_it(robot, fake):
         assert after.get(k, 0) == before.get(k, 0), (k, before, after)
 
 
-@needs_fake
 def test_fake_refuse_moves_gives_errno(robot, fake):
     home = robot.pose().T_base_tool
     fake.cmd(cmd="refuse_moves", on=True)
@@ -663,18 +635,16 @@ def _move_in_thread(robot, T, speed, timeout):
             out["pose"] = robot.move_to(T, speed, timeout)
         except BaseException as exc:  # noqa: BLE001 (reported to the test)
             out["exc"] = exc
-        out["t"] = time.monotonic()
 
     th = threading.Thread(target=run, daemon=True)
     th.start()
     return th, out
 
 
-@needs_fake
 def test_fake_protective_stop_during_move(robot, fake):
     home = robot.pose().T_base_tool
     th, out = _move_in_thread(robot, make_T(home[:3, :3], home[:3, 3] + [300.0, 0, 0]), 100.0, MOVE_S)
-    _wait(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
+    wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
     fake.cmd(cmd="protective_stop")
     th.join(WAIT_S)
     assert not th.is_alive()
@@ -689,16 +659,15 @@ def test_fake_protective_stop_during_move(robot, fake):
 def _recover(robot, timeout_s=WAIT_S):
     """After a fault: wait for the controller to leave the fault state, acknowledge a failed
     move, arm again, and let an interrupted command finish or be dropped."""
-    _wait(lambda: robot.rws.controller_state() not in FAULT_CTRLSTATES, timeout_s, "the fault state to clear")
+    wait_until(lambda: robot.rws.controller_state() not in FAULT_CTRLSTATES, timeout_s, "the fault state to clear")
     if robot.state().fault:
         robot.clear_fault()
     robot.arm()
-    _wait(lambda: not robot.pending(), timeout_s, "no pending RAPID command")
+    wait_until(lambda: not robot.pending(), timeout_s, "no pending RAPID command")
     st = robot.state()
     assert st.armed and st.fault is None, robot.not_armed_reasons
 
 
-@needs_fake
 def test_fake_tool_and_wobj_converted_flange_lands(fake):
     """With a real tool and work object configured, poses in and out stay the flange in base:
     the target written is the TCP in the wobj, and the fake (which resolves both itself) ends
@@ -727,7 +696,6 @@ def test_fake_tool_and_wobj_converted_flange_lands(fake):
 
 
 # The link-loss tests get their own fake: "down" takes the whole controller away.
-@needs_fake
 def test_fake_link_loss_mid_move_then_reconnect():
     with abb_fake(extra=["--session-limit", "2"]) as f:
         r = _robot_for(f)
@@ -746,21 +714,19 @@ def test_fake_link_loss_mid_move_then_reconnect():
             third.close()
             home = r.pose().T_base_tool
             th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [150.0, 0, 0]), 100.0, MOVE_S)
-            _wait(lambda: f.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
-            t_down = time.monotonic()  # before the command: the latency below is an upper bound
-            f.cmd(cmd="down", seconds=1.0)
+            wait_until(lambda: f.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
+            f.cmd(cmd="down", seconds=3600.0)  # until ended below: the move cannot outwait it
             th.join(WAIT_S)
             assert not th.is_alive()
             assert isinstance(out.get("exc"), DriverError), out
-            latency = out["t"] - t_down
-            print(f"\nlink loss surfaced after {latency * 1000:.0f} ms as {type(out['exc']).__name__}")
             with pytest.raises(DriverError):
                 r.pose()
             st = r.state()
             assert not st.connected and "link lost" in st.fault
             with pytest.raises(MotionRefused, match="not connected"):
                 r.move_to(home, 100.0, MOVE_S)
-            _wait(lambda: _try_connect(r), WAIT_S, "reconnect after the fake came back")
+            f.cmd(cmd="down", seconds=0.0)  # the controller comes back now
+            wait_until(lambda: _try_connect(r), WAIT_S, "reconnect after the fake came back", poll_s=0.1)
             _recover(r)
             back = r.move_to(home, 300.0, MOVE_S).T_base_tool
             assert translation_error_mm(back, home) < 0.01  # mm
@@ -769,34 +735,33 @@ def test_fake_link_loss_mid_move_then_reconnect():
 
 
 def _try_connect(r) -> bool:
+    """One connect attempt (for wait_until, which paces the attempts)."""
     try:
         r.connect(timeout_s=WAIT_S)
         return True
     except DriverError:
-        time.sleep(0.1)
         return False
 
 
-@needs_fake
 def test_fake_stall_mid_move_surfaces_as_driver_error(fake):
     r = _robot_for(fake)
     try:
         home = r.pose().T_base_tool
         th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [120.0, 0, 0]), 100.0, MOVE_S)
-        _wait(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
-        t_stall = time.monotonic()
-        fake.cmd(cmd="stall", seconds=1.0)
-        th.join(WAIT_S)
+        wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
+        fake.cmd(cmd="stall", seconds=3600.0)  # until ended below: the move cannot outwait it
+        try:
+            th.join(WAIT_S)
+        finally:
+            fake.cmd(cmd="stall", seconds=0.0)  # the shared fake answers again
         assert not th.is_alive() and isinstance(out.get("exc"), DriverConnectionError), out
-        print(f"\nstall surfaced after {(out['t'] - t_stall) * 1000:.0f} ms as {type(out['exc']).__name__}")
-        _wait(lambda: _try_connect(r), WAIT_S, "reconnect after the stall")
+        wait_until(lambda: _try_connect(r), WAIT_S, "reconnect after the stall", poll_s=0.1)
         _recover(r)
         r.move_to(home, 300.0, MOVE_S)
     finally:
         r.close()
 
 
-@needs_fake
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make a self-signed certificate")
 def test_fake_rws2_https_pose_move_and_polled_stream(tmp_path):
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
@@ -814,7 +779,7 @@ def test_fake_rws2_https_pose_move_and_polled_stream(tmp_path):
             assert rotation_error_deg(got[:3, :3], T[:3, :3]) < 0.001  # deg
             assert f.cmd(cmd="status")["auth_challenges"] == 0  # basic auth sent up front
             r.start_stream()  # no EGM port: RWS polling at ~20 Hz
-            _wait(lambda: len(r.poses) >= 3, WAIT_S, "3 polled poses")
+            wait_until(lambda: len(r.poses) >= 3, WAIT_S, "3 polled poses")
             r.stop_stream()
             p = r.poses.take().scans[-1]
             assert p.controller_stamp_s is None and translation_error_mm(p.T_base_tool, T) < 0.01  # mm

@@ -7,7 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-import time
+import threading
 from urllib.parse import parse_qs
 
 import httpx
@@ -239,10 +239,19 @@ def test_real_socket_timeout_surfaces_as_the_configured_bound():
     srv.listen(4)
     try:
         c = RwsClient(f"http://127.0.0.1:{srv.getsockname()[1]}", timeout_s=0.3)
-        t0 = time.monotonic()
-        with pytest.raises(DriverTimeout, match=r"no answer within 0.3 s"):
-            c.execution_state()
-        assert time.monotonic() - t0 < 30.0  # s: a hang guard, 100x the bound
+        out = {}
+
+        def call():
+            try:
+                c.execution_state()
+            except BaseException as exc:  # noqa: BLE001 - reported to the test
+                out["exc"] = exc
+
+        th = threading.Thread(target=call, daemon=True)
+        th.start()
+        th.join(30.0)  # s: a hang guard (100x the bound), not a measurement
+        assert not th.is_alive(), "the request hung past its timeout"
+        assert isinstance(out.get("exc"), DriverTimeout) and "no answer within 0.3 s" in str(out["exc"]), out
         c.close()
     finally:
         srv.close()

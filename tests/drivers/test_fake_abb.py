@@ -32,6 +32,8 @@ from drivers.sim.abb_controller import CC_MSG, CELLCAL_SYMBOLS, ERRNO_STANDIN, F
 from drivers.sim.abb_rws import E_BAD_ARG, E_MASTERSHIP, E_NOT_FOUND
 from drivers.sim.motion import MotionSettings, pseudo_joints_deg
 
+from waiting import wait_until
+
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = ROOT / "deploy" / "abb" / "CellCal.mod"
 # A fast arm so that the moves of these tests take a few tenths of a second.
@@ -92,16 +94,6 @@ WAIT_S = 30.0
 def on_its_way(fake, T_start: np.ndarray, mm: float = 5.0) -> bool:
     """True once the fake's arm is more than ``mm`` from ``T_start`` (mid-move)."""
     return float(np.linalg.norm(fake.motion.pose()[:3, 3] - T_start[:3, 3])) > mm
-
-
-def wait_for(pred, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def command_move(c: RWS, T_target: np.ndarray, speed_mm_s: float) -> int:
@@ -185,9 +177,9 @@ def test_cellcal_handshake_by_hand_reaches_the_target(fake, client, T_home):
     target = offset(T_home, 60.0, -40.0, 25.0)
     seq = command_move(client, target, 200.0)
     # While the move runs the reported pose changes (finite speed: ~80 mm at 200 mm/s).
-    seen = wait_for(lambda: np.linalg.norm(client.get_robtarget().trans - T_home[:3, 3]) > 1.0, WAIT_S, "motion")
+    seen = wait_until(lambda: np.linalg.norm(client.get_robtarget().trans - T_home[:3, 3]) > 1.0, WAIT_S, "motion")
     assert seen
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done == cc_seq")
+    wait_until(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done == cc_seq")
     assert float(client.get_rapid_variable("cc_status")) == 0
     rt = client.get_robtarget()
     assert np.linalg.norm(rt.trans - target[:3, 3]) < 0.01  # mm
@@ -207,7 +199,7 @@ def test_handshake_with_a_tool_and_wobj_moves_the_tcp_onto_the_target(make_fake,
     T_wobj = make_T(np.eye(3), np.array([100.0, -200.0, 50.0]))
     target_tcp_in_wobj = np.linalg.inv(T_wobj) @ offset(T_home, 40.0) @ T_tool
     seq = command_move(c, target_tcp_in_wobj, 300.0)
-    wait_for(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
+    wait_until(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
     assert float(c.get_rapid_variable("cc_status")) == 0
     assert translation_error_mm(fake.motion.pose(), offset(T_home, 40.0)) < 0.01  # the flange, mm
     rt = c.get_robtarget(tool="tProbe", wobj="wFix", coordinate="Wobj")
@@ -248,14 +240,14 @@ def test_stopping_rapid_mid_move_stops_the_arm_and_start_finishes_the_move(fake,
     client.start()
     target = offset(T_home, 300.0)
     seq = command_move(client, target, 200.0)  # 1.5 s: stopped on its way, well short of the target
-    wait_for(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
+    wait_until(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
     client.stop()
-    wait_for(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
+    wait_until(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
     stopped_at = client.get_robtarget().trans
     assert np.linalg.norm(stopped_at - target[:3, 3]) > 10.0  # mm: it stopped on the way
     assert int(float(client.get_rapid_variable("cc_done"))) == seq - 1
     client.start()
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the resumed move")
+    wait_until(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the resumed move")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) < 0.01
 
 
@@ -263,7 +255,7 @@ def test_refused_move_reports_errno_and_never_moves(fake, client, T_home):
     client.start()
     assert control(fake, {"cmd": "refuse_moves", "on": True})["ok"]
     seq = command_move(client, offset(T_home, 100.0), 200.0)
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
+    wait_until(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
     assert float(client.get_rapid_variable("cc_status")) == ERRNO_STANDIN["ERR_ROBLIMIT"]
     assert client.get_rapid_variable("cc_msg") == f'"{CC_MSG["ERR_ROBLIMIT"]}"'
     st = control(fake, {"cmd": "status"})
@@ -273,7 +265,7 @@ def test_refused_move_reports_errno_and_never_moves(fake, client, T_home):
     control(fake, {"cmd": "refuse_moves", "on": False})
     client.set_rapid_variable("cc_tool", '"tNone"')
     seq = command_move(client, offset(T_home, 100.0), 200.0)
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
+    wait_until(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
     assert float(client.get_rapid_variable("cc_status")) == ERRNO_STANDIN["ERR_SYM_ACCESS"]
     assert fake.status()["moves_started"] == 0
 
@@ -508,17 +500,18 @@ def test_egm_goes_silent_during_a_stall(make_fake):
 
 def test_down_refuses_connections_then_comes_back(fake, client):
     assert client.get_controller_state() == "motoron"
-    control(fake, {"cmd": "down", "seconds": 1.5})  # long enough for a loaded machine to try while down
+    control(fake, {"cmd": "down", "seconds": 3600.0})  # until ended below, however late this thread runs
     with pytest.raises(requests.ConnectionError):
         client.get_controller_state()
-    deadline = time.monotonic() + 10.0
-    while True:
+    control(fake, {"cmd": "down", "seconds": 0.0})  # back now
+
+    def answers() -> bool:
         try:
-            assert client.get_controller_state() == "motoron"
-            break
+            return client.get_controller_state() == "motoron"
         except requests.ConnectionError:
-            assert time.monotonic() < deadline, "the fake did not come back"
-            time.sleep(0.05)
+            return False
+
+    wait_until(answers, WAIT_S, "the fake back after the down", poll_s=0.05)
     assert fake.status()["auth_challenges"] >= 1
 
 
@@ -556,11 +549,11 @@ def test_protective_stop_stops_motion_and_shows_in_ctrlstate(fake, client, T_hom
     client.start()
     target = offset(T_home, 0.0, 0.0, 250.0)
     seq = command_move(client, target, 200.0)  # 1.3 s: stopped on its way
-    wait_for(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
+    wait_until(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
     assert control(fake, {"cmd": "protective_stop"})["ok"]
     assert client.get_controller_state() == "guardstop"
     assert client.get_execution_state().ctrlexecstate == "stopped"
-    wait_for(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
+    wait_until(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) > 10.0  # mm short of the target
     with pytest.raises(ABBException):
         client.set_controller_state("motoron")
@@ -571,7 +564,7 @@ def test_protective_stop_stops_motion_and_shows_in_ctrlstate(fake, client, T_hom
     assert client.get_controller_state() == "motoroff"
     client.set_controller_state("motoron")
     client.start()
-    wait_for(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the move after the reset")
+    wait_until(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the move after the reset")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) < 0.01
 
 
@@ -592,11 +585,11 @@ def test_scanner_fake_sees_the_settled_pose(make_fake, T_home):
         c = RWS(fake.base_url)
         target = offset(T_home, -30.0, 20.0, 10.0)
         seq = command_move(c, target, 300.0)
-        wait_for(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
+        wait_until(lambda: int(float(c.get_rapid_variable("cc_done"))) == seq, WAIT_S, "cc_done")
         # "settled": the scanner fake, told the move's segment before it began, casts scans
         # measured now from the target (once the robot's horizon has passed now).
         now = time.monotonic()
-        wait_for(lambda: scanner.pose_at(now) is not None, WAIT_S, "the scanner's horizon")
+        wait_until(lambda: scanner.pose_at(now) is not None, WAIT_S, "the scanner's horizon")
         assert translation_error_mm(scanner.pose_at(now), target) < 0.01  # mm
         assert fake._scanner.acknowledged >= 2  # the initial trajectory and the move's segment
 
