@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from cellcal.geometry import T_to_xyz_quat
 from cellcal.sim import PAPER_T_BASE_CORNER, PAPER_T_TOOL_LIDAR, paper_cell, sample_tool_poses
+from drivers.ur.rtde import DASHBOARD_PORT, RTDE_PORT, SCRIPT_PORT
 
 __all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "reference_pose", "reserve_ur_host"]
 
@@ -81,7 +82,7 @@ def reserve_ur_host(first: int = 100, last: int = 250) -> tuple[str, IO]:
         except BlockingIOError:
             fh.close()
             continue
-        if all(_port_free(host, p) for p in (30004, 29999, 30003)):
+        if all(_port_free(host, p) for p in (RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT)):
             return host, fh
         fh.close()  # taken by something that is not a cell of ours
     raise SimCellError(f"no free 127.0.0.{first}-{last} address for the UR fake's fixed ports")
