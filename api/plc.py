@@ -13,16 +13,15 @@ from cellcal.errors import CalibrationError
 from drivers.errors import DriverError
 
 from .errors import ApiError
-from .modbus import CampaignState as MbCampaign
-from .modbus import CellCommandError, CellStatus, ResultCode, ServiceState
+from .modbus import CampaignCode, CellCommandError, CellStatus, ResultCode, ServiceState
 from .runner import CampaignState, RunnerBusy
 
 __all__ = ["ServiceControl"]
 
 _CAMPAIGN = {
-    CampaignState.RUNNING: MbCampaign.RUNNING, CampaignState.PAUSED: MbCampaign.PAUSED,
-    CampaignState.DONE: MbCampaign.DONE, CampaignState.FAILED: MbCampaign.FAILED,
-    CampaignState.ABORTED: MbCampaign.ABORTED, CampaignState.INTERRUPTED: MbCampaign.ABORTED,
+    CampaignState.RUNNING: CampaignCode.RUNNING, CampaignState.PAUSED: CampaignCode.PAUSED,
+    CampaignState.DONE: CampaignCode.DONE, CampaignState.FAILED: CampaignCode.FAILED,
+    CampaignState.ABORTED: CampaignCode.ABORTED, CampaignState.INTERRUPTED: CampaignCode.ABORTED,
 }
 
 
@@ -55,9 +54,9 @@ class ServiceControl:
         store, settings, runner = st.store, st.settings, st.runner
         service = self._service_state()
         job = runner.job
-        campaign_state, taken, planned, pct = MbCampaign.IDLE, 0, 0, 0.0
+        campaign_state, taken, planned, pct = CampaignCode.IDLE, 0, 0, 0.0
         if job is not None:
-            campaign_state = _CAMPAIGN.get(job.state, MbCampaign.IDLE)
+            campaign_state = _CAMPAIGN.get(job.state, CampaignCode.IDLE)
             taken, planned = job.accepted, len(job.targets)
             pct = 100.0 * (job.accepted + job.rejected) / planned if planned else 0.0
         active = store.active(settings.service.cell)

@@ -10,7 +10,6 @@ import math
 import socket
 import struct
 import threading
-import time
 from collections import Counter
 
 import numpy as np
@@ -21,9 +20,8 @@ from pymodbus.exceptions import ModbusException
 from api.modbus import (
     HR,
     IR,
-    CampaignState,
+    CampaignCode,
     CellCommandError,
-    CellControl,
     CellStatus,
     Command,
     Flag,
@@ -33,6 +31,8 @@ from api.modbus import (
     ServiceState,
     encode_status,
 )
+
+from waiting import wait_until
 
 UNIT = 1
 WAIT_S = 30.0  # bound on every wait for the server; a test fails past it, it never sleeps for it
@@ -71,7 +71,7 @@ def example_T() -> np.ndarray:
 def example_status(**changes) -> CellStatus:
     fields = {
         "service_state": ServiceState.ARMED,
-        "campaign_state": CampaignState.RUNNING,
+        "campaign_state": CampaignCode.RUNNING,
         "samples_taken": 17,
         "samples_planned": 30,
         "progress_pct": 56.6667,
@@ -186,20 +186,19 @@ def send(client, command: int, seq: int, key: int | None = None):
     return r
 
 
-def wait_until(read, predicate, what: str):
-    deadline = time.monotonic() + WAIT_S
-    while True:
+def read_until(read, predicate, what: str):
+    """The first value of read() that satisfies predicate; fails the test after WAIT_S s."""
+
+    def hit():
         value = read()
-        if predicate(value):
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"no {what} within {WAIT_S} s; last read {value}")
-        time.sleep(0.01)
+        return [value] if predicate(value) else None
+
+    return wait_until(hit, WAIT_S, what)[0]
 
 
 def wait_ack(client, seq: int) -> list[int]:
     """Input registers once the server acknowledged ``seq`` and has nothing pending."""
-    return wait_until(lambda: read_ir(client),
+    return read_until(lambda: read_ir(client),
                       lambda r: r[IR.ACK_SEQ] == seq and r[IR.PENDING] == 0 and not flag(r, Flag.COMMAND_BUSY),
                       f"acknowledgement of sequence {seq}")
 
@@ -211,16 +210,12 @@ def command(client, cmd: int, seq: int, key: int | None = None) -> list[int]:
 
 
 # -- status ----------------------------------------------------------------------------------
-def test_fake_satisfies_the_protocol(fake):
-    assert isinstance(fake, CellControl)
-
-
 def test_status_registers_decode_to_the_fake_values(client, fake):
     regs = read_ir(client)
     st = fake.current
     assert regs[IR.MAP_VERSION] == 1
     assert regs[IR.SERVICE_STATE] == ServiceState.ARMED == 4
-    assert regs[IR.CAMPAIGN_STATE] == CampaignState.RUNNING == 1
+    assert regs[IR.CAMPAIGN_STATE] == CampaignCode.RUNNING == 1
     assert regs[IR.SAMPLES_TAKEN] == 17 and regs[IR.SAMPLES_PLANNED] == 30
     assert regs[IR.LAST_ERROR] == ResultCode.DEVICE_ERROR == 10
     assert f32(regs, IR.PROGRESS_PCT) == pytest.approx(st.progress_pct, abs=F32_TOL)
@@ -260,8 +255,8 @@ def test_flags_and_discrete_inputs_agree(client):
 
 def test_no_active_calibration_reads_nan_and_clears_its_flag(fake, client):
     fake.current = example_status(T_tool_lidar=None, active_number=0, sd_rot_deg=math.nan,
-                                  campaign_state=CampaignState.IDLE)
-    regs = wait_until(lambda: read_ir(client), lambda r: r[IR.CAMPAIGN_STATE] == CampaignState.IDLE, "refresh")
+                                  campaign_state=CampaignCode.IDLE)
+    regs = read_until(lambda: read_ir(client), lambda r: r[IR.CAMPAIGN_STATE] == CampaignCode.IDLE, "refresh")
     assert all(math.isnan(f32(regs, IR.XYZ_MM + 2 * i)) for i in range(10))
     assert math.isnan(f32(regs, IR.SD_ROT_DEG))
     assert u32(regs, IR.ACTIVE_NUMBER) == 0
@@ -270,15 +265,15 @@ def test_no_active_calibration_reads_nan_and_clears_its_flag(fake, client):
 
 def test_heartbeat_advances(client):
     first = read_ir(client)[IR.HEARTBEAT]
-    wait_until(lambda: read_ir(client)[IR.HEARTBEAT], lambda hb: hb != first, "heartbeat change")
+    read_until(lambda: read_ir(client)[IR.HEARTBEAT], lambda hb: hb != first, "heartbeat change")
 
 
 def test_failing_status_marks_the_registers_stale_and_the_server_keeps_answering(fake, client):
     fake.fail["status"] = RuntimeError("store locked")
-    regs = wait_until(lambda: read_ir(client), lambda r: flag(r, Flag.STATUS_STALE), "stale flag")
+    regs = read_until(lambda: read_ir(client), lambda r: flag(r, Flag.STATUS_STALE), "stale flag")
     assert regs[IR.SAMPLES_TAKEN] == 17  # the last good status stays readable
     del fake.fail["status"]
-    wait_until(lambda: read_ir(client), lambda r: not flag(r, Flag.STATUS_STALE), "stale flag cleared")
+    read_until(lambda: read_ir(client), lambda r: not flag(r, Flag.STATUS_STALE), "stale flag cleared")
 
 
 # -- commands ------------------------------------------------------------------------------
@@ -530,6 +525,6 @@ def test_counts_saturate_instead_of_wrapping():
 
 def test_a_malformed_status_marks_the_registers_stale(fake, client):
     fake.current = example_status(T_tool_lidar=np.eye(3))
-    wait_until(lambda: read_ir(client), lambda r: flag(r, Flag.STATUS_STALE), "stale flag")
+    read_until(lambda: read_ir(client), lambda r: flag(r, Flag.STATUS_STALE), "stale flag")
     fake.current = example_status()
-    wait_until(lambda: read_ir(client), lambda r: not flag(r, Flag.STATUS_STALE), "stale flag cleared")
+    read_until(lambda: read_ir(client), lambda r: not flag(r, Flag.STATUS_STALE), "stale flag cleared")
