@@ -36,7 +36,19 @@ _RE_JOINT = re.compile(r"^/rw/motionsystem/mechunits/([^/]+)/jointtarget$")
 _RE_SIG = re.compile(r"^/rw/iosystem/signals/(.+?)$")
 
 
-def _common_get(fake, path: str, query: dict, fmt: str):
+def _common_get(fake, path: str, query: dict, fmt: str, session: Session):
+    """The GET resources both versions spell alike: (status, items, headers), None if not one."""
+    if path == "/logout":
+        fake.op_logout(session)
+        return 204, None, {}
+    m = _RE_SIG.match(path)
+    if m:
+        return 200, fake.op_signal(m.group(1)), {}
+    items = _common_items(fake, path, query, fmt)
+    return None if items is None else (200, items, {})
+
+
+def _common_items(fake, path: str, query: dict, fmt: str):
     m = _RE_ROBT.match(path)
     if m:
         return fake.op_robtarget(m.group(1), query, fmt)
@@ -62,9 +74,6 @@ def route_v1(fake, method: str, path: str, query: dict, form: dict, session: Ses
     """RWS 1.0: actions as ``?action=...`` (docs/protocols/robots.md A.1)."""
     action = field(query, "action")
     if method == "GET":
-        if path == "/logout":
-            fake.op_logout(session)
-            return 204, None, {}
         if path == "/rw/panel/ctrlstate":
             return 200, fake.op_ctrlstate(), {}
         if path.startswith("/rw/rapid/symbol/data/RAPID/"):
@@ -74,12 +83,9 @@ def route_v1(fake, method: str, path: str, query: dict, form: dict, session: Ses
             return 200, fake.op_task_robtarget(m.group(1), query, fmt), {}
         if path == "/users/rmmp/poll":
             return 200, fake.op_rmmp_poll(session), {}
-        m = _RE_SIG.match(path)
-        if m:
-            return 200, fake.op_signal(m.group(1)), {}
-        items = _common_get(fake, path, query, fmt)
-        if items is not None:
-            return 200, items, {}
+        reply = _common_get(fake, path, query, fmt, session)
+        if reply is not None:
+            return reply
     elif method == "POST":
         if path.startswith("/rw/rapid/symbol/data/RAPID/") and action == "set":
             fake.op_symbol_set(path[len("/rw/rapid/symbol/data/RAPID/"):], form, session)
@@ -121,11 +127,8 @@ def route_v1(fake, method: str, path: str, query: dict, form: dict, session: Ses
 
 
 def route_v2(fake, method: str, path: str, query: dict, form: dict, session: Session, fmt: str):
-    """RWS 2.0: actions are path segments (robots.md A.2)."""
+    """RWS 2.0: actions are path segments (docs/protocols/robots.md A.2)."""
     if method == "GET":
-        if path == "/logout":
-            fake.op_logout(session)
-            return 204, None, {}
         if path == "/rw/panel/ctrl-state":
             return 200, fake.op_ctrlstate(), {}
         m = re.match(r"^/rw/rapid/symbol/RAPID/(.+)/data$", path)
@@ -133,12 +136,9 @@ def route_v2(fake, method: str, path: str, query: dict, form: dict, session: Ses
             return 200, fake.op_symbol_get(m.group(1)), {}
         if path == "/users/rmmp":
             return 200, fake.op_rmmp_poll(session), {}
-        m = _RE_SIG.match(path)
-        if m:
-            return 200, fake.op_signal(m.group(1)), {}
-        items = _common_get(fake, path, query, fmt)
-        if items is not None:
-            return 200, items, {}
+        reply = _common_get(fake, path, query, fmt, session)
+        if reply is not None:
+            return reply
     elif method == "POST":
         m = re.match(r"^/rw/rapid/symbol/RAPID/(.+)/data$", path)
         if m:
