@@ -37,7 +37,7 @@ from cellcal.refine import refine_paper
 from cellcal.sim import SimCell, paper_cell, sample_tool_poses, simulate_campaign
 
 __all__ = [
-    "JOINT_MAX_ITERATIONS",
+    "JOINT_ITERATIONS",
     "N_POSES",
     "PAPER_ITERATIONS",
     "REFUSE_SD_ROT_DEG",
@@ -54,10 +54,11 @@ __all__ = [
     "project_start",
 ]
 
-# The paper's simulation: M = 50 flange poses, 10 iterations of its refinement.
+# The paper's simulation: M = 50 flange poses, 10 iterations of its refinement; the joint
+# estimate runs to convergence, at most JOINT_ITERATIONS.
 N_POSES = 50
 PAPER_ITERATIONS = 10
-JOINT_MAX_ITERATIONS = 50
+JOINT_ITERATIONS = 50
 # The joint estimate is reported as untrustworthy ("refused") when its own predicted standard
 # deviation (norm over the three axes) exceeds the accuracy the paper claims at lambda = 2 mm
 # (0.01 deg, 1 mm) by more than ~3x, i.e. when it cannot vouch for that accuracy, or when the
@@ -315,18 +316,18 @@ def draw(
     n_poses: int | None = None,
     paper_iterations: int = PAPER_ITERATIONS,
     carlson_iterations: int = 0,
-    joint_max_iterations: int = JOINT_MAX_ITERATIONS,
+    joint_iterations: int = JOINT_ITERATIONS,
     with_bound: bool = False,
     timer: Callable[[], float] | None = None,
 ) -> DrawResult:
     """One draw: n_poses scans drawn at random from the scene's (all of them, in order, if None),
     fresh U[-lam_mm, lam_mm] noise, the project's start, then the paper's refinement
     (paper_iterations, run in full), Carlson's (carlson_iterations, in full, if > 0) and the
-    joint estimate (to convergence, at most joint_max_iterations), all from that start.
+    joint estimate (to convergence, at most joint_iterations), all from that start.
 
     A method that raises a ValueError (every cellcal error is one) is recorded in
     DrawResult.errors with its message; the others still run. timer: a clock in seconds (e.g.
-    time.perf_counter) to measure each method's time per iteration; the core keeps none.
+    time.perf_counter) to measure each method's time per iteration; the draw keeps none.
     """
     M = scene.n_poses
     if n_poses is None or n_poses == M:
@@ -370,7 +371,7 @@ def draw(
     if X0 is not None:
         t = clock()
         try:
-            r = solve_joint(obs, X0, iterations=joint_max_iterations)
+            r = solve_joint(obs, X0, iterations=joint_iterations)
             ms["joint"] = 1e3 * (clock() - t) / max(r.iterations, 1)
             joint = paper_errors(np.array(r.history), truth)
             u = uncertainty(r)

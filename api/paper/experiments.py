@@ -517,6 +517,6 @@ def table2(
     lam_mm: float = TABLE2_LAMBDA_MM,
 ) -> Table2Result:
     """Table 2 in this process; timer (a clock in seconds, e.g. time.perf_counter) times each
-    method's iterations (the core has no clock of its own)."""
+    method's iterations (the experiments have no clock of their own)."""
     plan = table2_plan(rng, runs, iterations, lam_mm)
     return collect_table2(scene, plan, run_plan(scene, plan, timer))
