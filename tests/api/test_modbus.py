@@ -11,6 +11,7 @@ import socket
 import struct
 import threading
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from pymodbus.exceptions import ModbusException
 from api.modbus import (
     HR,
     IR,
+    MAP_VERSION,
     CampaignCode,
     CellCommandError,
     CellStatus,
@@ -207,6 +209,54 @@ def command(client, cmd: int, seq: int, key: int | None = None) -> list[int]:
     r = send(client, cmd, seq, key)
     assert not r.isError(), r
     return wait_ack(client, seq)
+
+
+# -- the map is the one docs/modbus.md publishes ---------------------------------------------
+MAP_DOC = Path(__file__).resolve().parents[2] / "docs" / "modbus.md"
+
+
+def doc_table(heading: str) -> list[list[str]]:
+    """The body rows (cells stripped) of the first Markdown table under ``heading``."""
+    lines = MAP_DOC.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("#") and heading in line)
+    rows = []
+    for line in lines[start + 1 :]:
+        if line.startswith("#"):
+            break
+        if line.startswith("|"):
+            rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+        elif rows:
+            break
+    return rows[2:]  # after the header and the |---| row
+
+
+def doc_codes(heading: str) -> dict[int, str]:
+    """{code: name} of a code table; "IDLE (no campaign yet)" counts as IDLE, "11-15 | -" is skipped."""
+    return {int(r[0]): r[1].split()[0] for r in doc_table(heading) if r[0].isdigit()}
+
+
+@pytest.mark.parametrize("heading, enum", [
+    ("Service state (IR 2)", ServiceState),
+    ("Campaign state (IR 3)", CampaignCode),
+    ("Flags (IR 9", Flag),
+    ("Commands (HR 0)", Command),
+    ("Result codes (IR 11", ResultCode),
+], ids=lambda x: x if isinstance(x, str) else x.__name__)
+def test_codes_are_those_of_the_published_map(heading, enum):
+    assert doc_codes(heading) == {m.value: m.name for m in enum}
+
+
+def test_register_blocks_are_those_of_the_published_map():
+    def addresses(heading):
+        out = []
+        for r in doc_table(heading):
+            lo, _, hi = r[0].partition("-")
+            out.extend(range(int(lo), int(hi or lo) + 1))
+        return out
+
+    assert addresses("Input registers") == list(range(IR.COUNT))  # 0..77, no gap, no overlap
+    assert addresses("Holding registers") == list(range(HR.COUNT))
+    assert MAP_VERSION == 1 and "version 1" in MAP_DOC.read_text().splitlines()[0]
 
 
 # -- status ----------------------------------------------------------------------------------
