@@ -188,7 +188,8 @@ class FakeIRC5:
     by name (module ``user``). ``symbols``: extra test variables {name: (type, literal)} in
     module ``user``. ``scanner_control``: (host, port) of the scanner fake's control port to
     tell the arm's trajectory (drivers/sim/motion.py ScannerLink); ``motion_log``: path of the
-    segment log (drivers/sim/motion.py MotionLog).
+    segment log (drivers/sim/motion.py MotionLog). ``clock``: the arm's clock (s, SimMotion's;
+    tests pass one they advance by hand, so a move is exactly as far along as they say).
     """
 
     def __init__(self, host: str = "127.0.0.1", rws_port: int = 8080, *, rws_version: int = 1,
@@ -199,7 +200,7 @@ class FakeIRC5:
                  settings: MotionSettings | None = None, rapid_running: bool = False,
                  tools: dict[str, str] | None = None, wobjs: dict[str, str] | None = None,
                  symbols: dict[str, tuple[str, str]] | None = None, rmmp_auto_grant: bool = True,
-                 seed: int = 0, motion_log: str | None = None):
+                 seed: int = 0, motion_log: str | None = None, clock=time.monotonic):
         if rws_version not in (1, 2):
             raise ValueError(f"fake ABB: rws_version {rws_version} must be 1 or 2")
         if not (math.isfinite(egm_rate_hz) and 0 < egm_rate_hz <= 1000):
@@ -221,8 +222,8 @@ class FakeIRC5:
 
             T_home = sample_tool_poses(paper_cell(), 1, np.random.default_rng(7))[0]
         self._scanner = None if scanner_control is None else ScannerLink(*scanner_control)
-        self.motion = SimMotion(np.asarray(T_home, dtype=float), settings or MotionSettings(), seed=seed,
-                                link=self._scanner, motion_log=motion_log)
+        self.motion = SimMotion(np.asarray(T_home, dtype=float), settings or MotionSettings(), clock=clock,
+                                seed=seed, link=self._scanner, motion_log=motion_log)
 
         self._lock = threading.RLock()
         self.symbols: dict[str, Symbol] = {}

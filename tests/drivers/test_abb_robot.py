@@ -3,9 +3,10 @@
 Part 1 needs no fake process: the EGM receiver against a local UDP "controller", and AbbRobot's
 motion contract against an httpx.MockTransport emulation of the CellCal RAPID module.
 Part 2 runs AbbRobot against the ABB controller fake (``python -m drivers.sim.abb``) as a
-subprocess on free loopback ports: poses, a 10-target stop-and-go sequence, the EGM stream,
-refused unsafe moves (the fake's counters prove nothing reached it), link loss, protective stop,
-refused moves, reconnect, RWS 2.0.
+subprocess on free loopback ports: RWS sessions and symbols, stop and timeout, a dropped or
+stalled link, refused moves, tool and work object, link loss with the session limit, RWS 2.0.
+What every robot does (landing, refused unsafe moves, the pose stream, stop, protective stop,
+lost link, stale pose) is tested once for all of them in tests/contract.
 """
 
 from __future__ import annotations
@@ -64,6 +65,9 @@ REPO = Path(__file__).resolve().parents[2]
 # measured in benchmarks/bench_abb_links.py, not here.
 WAIT_S = 30.0
 MOVE_S = 60.0
+# mm/s of a move a fault is to interrupt: 120-300 mm take 12-30 s, so the fault, sent once the
+# fake moves, lands mid-move however late a loaded machine runs this test's threads.
+SLOW = 10.0
 
 
 def _free_udp_port() -> int:
@@ -444,11 +448,6 @@ def robot(fake):
     r.close()
 
 
-def _targets(home, n, rng, reach_mm=60.0, turn_rad=0.08):
-    return [make_T(home[:3, :3] @ exp_so3(rng.uniform(-turn_rad, turn_rad, 3)), home[:3, 3] + rng.uniform(-reach_mm, reach_mm, 3))
-            for _ in range(n)]
-
-
 def test_fake_pose_and_rws_round_trip(robot, fake):
     st = robot.state()
     assert st.connected and st.armed and st.mode == "AUTO" and st.fault is None
@@ -496,7 +495,7 @@ def test_fake_mastership_and_symbol_round_trip(robot, fake):
 def test_fake_stop_mid_move_and_timeout_stop_rapid(robot, fake):
     home = robot.pose().T_base_tool
     far = make_T(home[:3, :3], home[:3, 3] + [250.0, 0, 0])
-    th, out = _move_in_thread(robot, far, 100.0, MOVE_S)
+    th, out = _move_in_thread(robot, far, SLOW, MOVE_S)
     wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
     robot.stop()
     th.join(WAIT_S)
@@ -536,37 +535,6 @@ def test_fake_drop_mid_move_never_hangs_or_lies(fake):
         r.close()
 
 
-def test_fake_ten_target_stop_and_go_lands(robot, fake):
-    rng = np.random.default_rng(5)
-    home = robot.pose().T_base_tool
-    for k, T in enumerate(_targets(home, 10, rng)):
-        got = robot.move_to(T, 500.0, MOVE_S).T_base_tool
-        assert translation_error_mm(got, T) < 0.01, k  # mm
-        assert rotation_error_deg(got[:3, :3], T[:3, :3]) < 0.001, k  # deg
-        T_fake = np.array(fake.cmd(cmd="status")["pose"])
-        assert translation_error_mm(T_fake, T) < 0.01, k  # mm, the fake's own arm
-    robot.move_to(home, 300.0, MOVE_S)
-
-
-def test_fake_egm_stream_shows_motion(robot):
-    home = robot.pose().T_base_tool
-    T = make_T(home[:3, :3], home[:3, 3] + [150.0, 0.0, 0.0])
-    robot.start_stream(timeout_s=WAIT_S)
-    robot.poses.take()
-    robot.move_to(T, 200.0, MOVE_S)
-    items = robot.poses.take().scans
-    malformed = robot.egm.malformed
-    robot.move_to(home, 300.0, MOVE_S)
-    robot.stop_stream()
-    assert malformed == 0
-    xs = np.array([p.T_base_tool[0, 3] for p in items])
-    middle = (xs > home[0, 3] + 10.0) & (xs < home[0, 3] + 140.0)  # strictly between start and target, mm
-    assert middle.sum() >= 5
-    assert np.all(np.diff(xs) >= -1e-6)  # mm, monotone along +x
-    stamps = [p.controller_stamp_s for p in items if p.controller_stamp_s is not None]
-    assert len(stamps) == len(items) and stamps[-1] > stamps[0]
-
-
 def test_fake_rws_polled_stream_during_a_move(fake):
     """No EGM port: the stream polls the robtarget over RWS (~20 Hz) from its own thread while
     the move polls cc_done from the caller's: one session shared by both."""
@@ -584,31 +552,6 @@ def test_fake_rws_polled_stream_during_a_move(fake):
         r.move_to(home, 300.0, MOVE_S)
     finally:
         r.close()
-
-
-def _write_counts(status: dict) -> dict:
-    return {"moves_started": status["moves_started"], **status.get("commands_received", {})}
-
-
-def test_fake_unsafe_moves_refused_before_anything_reaches_it(robot, fake):
-    home = robot.pose().T_base_tool
-    before = _write_counts(fake.cmd(cmd="status"))
-    far = make_T(home[:3, :3], home[:3, 3] + [600.0, 0, 0])
-    with pytest.raises(MotionRefused, match="workspace box"):
-        robot.move_to(far, 100.0, MOVE_S)
-    with pytest.raises(MotionRefused, match="cap"):
-        robot.move_to(home, 900.0, MOVE_S)
-    robot.rws.set_motors(False)
-    try:
-        with pytest.raises(MotionRefused, match="not armed"):
-            robot.move_to(home, 100.0, MOVE_S)
-        after = _write_counts(fake.cmd(cmd="status"))
-    finally:
-        robot.arm()
-    watched = [k for k in set(before) | set(after) if k == "moves_started" or "write" in k or "move" in k]
-    assert "symbol_write" in watched and "moves_started" in watched
-    for k in watched:
-        assert after.get(k, 0) == before.get(k, 0), (k, before, after)
 
 
 def test_fake_refuse_moves_gives_errno(robot, fake):
@@ -639,21 +582,6 @@ def _move_in_thread(robot, T, speed, timeout):
     th = threading.Thread(target=run, daemon=True)
     th.start()
     return th, out
-
-
-def test_fake_protective_stop_during_move(robot, fake):
-    home = robot.pose().T_base_tool
-    th, out = _move_in_thread(robot, make_T(home[:3, :3], home[:3, 3] + [300.0, 0, 0]), 100.0, MOVE_S)
-    wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
-    fake.cmd(cmd="protective_stop")
-    th.join(WAIT_S)
-    assert not th.is_alive()
-    assert isinstance(out.get("exc"), DriverError), out
-    st = robot.state()
-    assert not st.armed and st.fault and ("guard" in st.fault or "protective" in st.fault)
-    fake.cmd(cmd="clear_protective_stop")
-    _recover(robot)
-    robot.move_to(home, 300.0, MOVE_S)
 
 
 def _recover(robot, timeout_s=WAIT_S):
@@ -713,7 +641,7 @@ def test_fake_link_loss_mid_move_then_reconnect():
             second.close()
             third.close()
             home = r.pose().T_base_tool
-            th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [150.0, 0, 0]), 100.0, MOVE_S)
+            th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [150.0, 0, 0]), SLOW, MOVE_S)
             wait_until(lambda: f.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
             f.cmd(cmd="down", seconds=3600.0)  # until ended below: the move cannot outwait it
             th.join(WAIT_S)
@@ -747,7 +675,7 @@ def test_fake_stall_mid_move_surfaces_as_driver_error(fake):
     r = _robot_for(fake)
     try:
         home = r.pose().T_base_tool
-        th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [120.0, 0, 0]), 100.0, MOVE_S)
+        th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [120.0, 0, 0]), SLOW, MOVE_S)
         wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
         fake.cmd(cmd="stall", seconds=3600.0)  # until ended below: the move cannot outwait it
         try:

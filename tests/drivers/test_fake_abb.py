@@ -86,9 +86,40 @@ def client(fake):
 
 
 # s: bound on every wait for the fake; a test fails past it and never sleeps for it (a loaded
-# 2-core machine can be seconds late). Faults are injected on conditions (the arm on its way,
-# a request inside the stall) and stalls are ended by command, so no test races a timer.
+# 2-core machine can be seconds late). Faults are injected on conditions (a request inside the
+# stall), stalls and downs are ended by command, and a move to be interrupted runs on a clock the
+# test advances (ArmClock), so no test races a timer.
 WAIT_S = 30.0
+
+
+class ArmClock:
+    """The fake arm's clock (s), advanced only by the test: a move is as far along as the test
+    made it, however late the machine runs the test's threads."""
+
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, s: float) -> bool:
+        self.t += s
+        return True
+
+
+@pytest.fixture
+def arm(make_fake):
+    """(fake with a hand-advanced arm clock and a control port, its ArmClock, an RWS client)."""
+    clock = ArmClock()
+    fake = make_fake(control_port=0, clock=clock)
+    c = RWS(fake.base_url)
+    yield fake, clock, c
+    c._session.close()
+
+
+def advance_until(clock: ArmClock, pred, what: str, step_s: float = 0.5):
+    """Advance the arm ``step_s`` at a time until ``pred()`` holds (the fake's loop acts between)."""
+    return wait_until(lambda: clock.advance(step_s) and pred(), WAIT_S, what)
 
 
 def on_its_way(fake, T_start: np.ndarray, mm: float = 5.0) -> bool:
@@ -236,18 +267,21 @@ def test_execution_start_stop_resetpp_and_panel_state(fake, client):
     assert r.status_code == 400
 
 
-def test_stopping_rapid_mid_move_stops_the_arm_and_start_finishes_the_move(fake, client, T_home):
+def test_stopping_rapid_mid_move_stops_the_arm_and_start_finishes_the_move(arm, T_home):
+    fake, clock, client = arm
     client.start()
     target = offset(T_home, 300.0)
-    seq = command_move(client, target, 200.0)  # 1.5 s: stopped on its way, well short of the target
-    wait_until(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
+    seq = command_move(client, target, 200.0)  # 1.5 s of the arm's clock
+    wait_until(fake.motion.moving, WAIT_S, "the RAPID loop to start the move")
+    clock.advance(0.5)  # ~95 mm of 300 (FAST ramps in 0.05 s)
+    assert on_its_way(fake, T_home)
     client.stop()
-    wait_until(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
+    advance_until(clock, lambda: not fake.motion.moving(), "the arm to stand still", step_s=0.01)
     stopped_at = client.get_robtarget().trans
-    assert np.linalg.norm(stopped_at - target[:3, 3]) > 10.0  # mm: it stopped on the way
+    assert np.linalg.norm(stopped_at - target[:3, 3]) > 100.0  # mm: it stopped on the way (~200 short)
     assert int(float(client.get_rapid_variable("cc_done"))) == seq - 1
     client.start()
-    wait_until(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the resumed move")
+    advance_until(clock, lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, "the resumed move")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) < 0.01
 
 
@@ -545,16 +579,19 @@ def test_drop_fails_the_call_in_flight_then_works(fake, client):
     assert client.get_controller_state() == "motoron"
 
 
-def test_protective_stop_stops_motion_and_shows_in_ctrlstate(fake, client, T_home):
+def test_protective_stop_stops_motion_and_shows_in_ctrlstate(arm, T_home):
+    fake, clock, client = arm
     client.start()
     target = offset(T_home, 0.0, 0.0, 250.0)
-    seq = command_move(client, target, 200.0)  # 1.3 s: stopped on its way
-    wait_until(lambda: on_its_way(fake, T_home), WAIT_S, "the arm on its way")
+    seq = command_move(client, target, 200.0)  # 1.3 s of the arm's clock
+    wait_until(fake.motion.moving, WAIT_S, "the RAPID loop to start the move")
+    clock.advance(0.5)  # ~95 mm of 250
+    assert on_its_way(fake, T_home)
     assert control(fake, {"cmd": "protective_stop"})["ok"]
     assert client.get_controller_state() == "guardstop"
     assert client.get_execution_state().ctrlexecstate == "stopped"
-    wait_until(lambda: not fake.motion.moving(), WAIT_S, "the arm to stand still")
-    assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) > 10.0  # mm short of the target
+    advance_until(clock, lambda: not fake.motion.moving(), "the arm to stand still", step_s=0.01)
+    assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) > 100.0  # mm short of the target (~150)
     with pytest.raises(ABBException):
         client.set_controller_state("motoron")
     with pytest.raises(ABBException):
@@ -564,7 +601,7 @@ def test_protective_stop_stops_motion_and_shows_in_ctrlstate(fake, client, T_hom
     assert client.get_controller_state() == "motoroff"
     client.set_controller_state("motoron")
     client.start()
-    wait_until(lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, WAIT_S, "the move after the reset")
+    advance_until(clock, lambda: int(float(client.get_rapid_variable("cc_done"))) == seq, "the move after the reset")
     assert np.linalg.norm(client.get_robtarget().trans - target[:3, 3]) < 0.01
 
 
