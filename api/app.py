@@ -81,7 +81,7 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
             # Connecting can take seconds: not in the way of the service answering.
             threading.Thread(target=runner.resume_interrupted, name="resume-interrupted", daemon=True).start()
         # Everything imported and built so far lives as long as the service: out of the
-        # collector's sight, a full collection no longer stalls every request in flight.
+        # collector's sight, a full collection does not stall every request in flight.
         gc.freeze()
         yield
         if modbus is not None:

@@ -458,7 +458,7 @@ class CampaignRunner:
             try:
                 cand = corner_pose_candidates(s.scan, extract_corner(s.scan, job.fixture_kind, scan_id=s.index), s.index)
             except CalibrationError:
-                continue  # stored by an older check; cellcal.solve skips it with its reason
+                continue  # a stored sample whose corner is not found: cellcal.solve skips it with its reason
             v = check.check(s.T_base_tool, cand)
             if v.ok:
                 check.accept(s.T_base_tool, cand, v)

@@ -38,7 +38,7 @@ def run(capsys, *argv):
 
 
 def _expected(frame: bytes) -> dict:
-    """Counters, stamps and ranges read from the frame at sick.md's offsets (no encoders, DIST1)."""
+    """Counters, stamps and ranges read from the frame at the offsets of docs/protocols/sick.md (no encoders, DIST1)."""
     n = struct.unpack_from(">H", frame, 83)[0]
     return {
         "telegram_counter": struct.unpack_from(">H", frame, 34)[0],
