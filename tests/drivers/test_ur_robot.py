@@ -6,20 +6,20 @@ another's fake. Fake noise is zero throughout.
 Nothing here races the host's clock: faults are injected when the fake reports the arm moving
 (not after a timer), waits poll a condition up to a bound with a wide margin (a loaded 2-core
 machine can take seconds to spawn the ur_rtde child), and intervals are read on the fake's own
-controller clock."""
+controller clock. What every robot does (landing, refused unsafe moves, the pose stream, stop,
+protective stop, lost link, stale pose) is tested once for all of them in tests/contract."""
 
 import math
 import multiprocessing
 import socket
 import threading
-import time
 from contextlib import contextmanager
 
 import numpy as np
 import pytest
 
 from api.simcell import reserve_ur_host
-from cellcal.geometry import exp_so3, make_T, rotation_error_deg, translation_error_mm
+from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.limits import MotionLimits
 from drivers.errors import (
     DeviceFault,
@@ -27,7 +27,7 @@ from drivers.errors import (
     DriverConnectionError,
     DriverError,
     DriverTimeout,
-    MotionRefused,
+    ProtocolError,
 )
 from drivers.sim.ur import FakeURProcess
 from drivers.ur import rtde
@@ -130,102 +130,6 @@ def test_version_and_pose_read(fake, robot):
     assert st.connected and st.armed and not st.moving and st.fault is None and st.mode == "RUNNING"
 
 
-def _targets(T0, n, rng):
-    out = []
-    for _ in range(n):
-        dp = rng.uniform(-40.0, 40.0, 3)  # mm
-        dR = exp_so3(rng.normal(0.0, math.radians(2.0), 3))
-        out.append(make_T(T0[:3, :3] @ dR, T0[:3, 3] + dp))
-    return out
-
-
-def test_ten_target_stop_and_go_lands_on_each_target(fake, robot):
-    T0 = robot.pose().T_base_tool
-    before = fake.status()["commands_received"]["movel"]
-    for k, T in enumerate(_targets(T0, 10, np.random.default_rng(5))):
-        settled = robot.move_to(T, 300.0, timeout_s=WAIT_S)
-        assert translation_error_mm(settled.T_base_tool, T) < 0.01, f"target {k}"  # mm
-        assert rotation_error_deg(settled.T_base_tool, T) < 0.001, f"target {k}"  # deg
-        T_true = fake_pose(fake)  # the fake's own arm agrees with what the driver reports
-        assert translation_error_mm(T_true, T) < 0.01 and rotation_error_deg(T_true, T) < 0.001
-        assert not robot.state().moving
-    assert fake.status()["commands_received"]["movel"] == before + 10
-
-
-def test_pose_stream_shows_motion_during_a_move(fake, robot):
-    T0 = robot.pose().T_base_tool
-    T1 = T0.copy()
-    T1[:3, 3] += [60.0, -40.0, 30.0]
-    robot.poses.clear()
-    robot.start_stream()
-    try:
-        settled = robot.move_to(T1, 100.0, timeout_s=WAIT_S)  # ~0.9 s on the way
-
-        def caught_up():  # the stream runs on its own pipe: until it carried the settled sample
-            poses.extend(robot.poses.take().scans)
-            return poses and poses[-1].controller_stamp_s >= settled.controller_stamp_s
-
-        poses = []
-        wait_for(caught_up, WAIT_S, "the stream caught up with the settled pose")
-    finally:
-        robot.stop_stream()
-    poses += robot.poses.take().scans
-    stamps = np.array([p.controller_stamp_s for p in poses])
-    # The child reads ur_rtde's latest values: a starved child skips samples (32 in a 0.4 s
-    # move at load 12 on 2 cores), so the counts asked for here are small.
-    assert len(poses) >= 20 and np.all(np.diff(stamps) > 0)  # s: only advancing samples are kept
-    measured = np.array([p.measured_stamp_s for p in poses])  # RTDE time mapped onto the host clock
-    assert np.all(np.diff(measured) > 0)
-    assert np.all(measured <= np.array([p.host_stamp_s for p in poses]) + 1e-3)  # s: not after receipt
-    d_start = np.array([translation_error_mm(p.T_base_tool, T0) for p in poses])
-    d_end = np.array([translation_error_mm(p.T_base_tool, T1) for p in poses])
-    between = (d_start > 1.0) & (d_end > 1.0)  # mm from both ends: the arm was on its way
-    assert between.sum() >= 5
-    L = translation_error_mm(T0, T1)
-    assert np.all(np.abs(d_start[between] + d_end[between] - L) < 1e-3)  # mm: on the straight line
-    assert translation_error_mm(poses[-1].T_base_tool, T1) < 0.01
-
-
-def test_stop_mid_move_stops_the_arm_and_the_move_reports_it(fake, robot):
-    T0 = robot.pose().T_base_tool
-    T1 = T0.copy()
-    T1[0, 3] += 300.0  # mm: ~2 s at 150 mm/s
-    before = fake.status()["commands_received"]["stopl"]
-    stopper = When(lambda: translation_error_mm(fake_pose(fake), T0) > 1.0, robot.stop, "the arm on its way")
-    with pytest.raises(DeviceFault, match="short of its target"):
-        robot.move_to(T1, 150.0, timeout_s=WAIT_S)
-    stopper.check()
-    st = fake.status()
-    assert st["commands_received"]["stopl"] == before + 1 and not st["moving"]
-    T_stop = np.array(st["pose"])
-    assert 1.0 < translation_error_mm(T_stop, T0) < 299.0  # mm: it stopped on the way
-    back = robot.move_to(T0, 300.0, timeout_s=WAIT_S)  # still armed and usable
-    assert translation_error_mm(back.T_base_tool, T0) < 0.01
-
-
-def test_unsafe_moves_are_refused_before_anything_is_sent(fake, robot):
-    T0 = robot.pose().T_base_tool
-    before = fake.status()
-    outside = T0.copy()
-    outside[0, 3] = BOX.workspace_max_mm[0] + 50.0
-    with pytest.raises(MotionRefused, match="above the workspace box"):
-        robot.move_to(outside, 100.0, timeout_s=5.0)
-    with pytest.raises(MotionRefused, match="exceeds the cap"):
-        robot.move_to(T0, 1000.0, timeout_s=5.0)
-    # Not armed: the program stopped from the dashboard (no fault, just no control script).
-    with socket.create_connection((fake.host, rtde.DASHBOARD_PORT), timeout=WAIT_S) as s:
-        f = s.makefile("rb")
-        f.readline()
-        s.sendall(b"stop\n")
-        assert f.readline().strip() == b"Stopped"
-    wait_for(lambda: not robot.state().armed, WAIT_S, "robot not armed")
-    with pytest.raises(MotionRefused, match="not armed"):
-        robot.move_to(T0, 100.0, timeout_s=5.0)
-    after = fake.status()
-    assert after["motion_commands"] == before["motion_commands"]  # no motion command arrived
-    assert after["moves_started"] == before["moves_started"]
-
-
 def test_scanner_link_receives_the_settled_flange_pose():
     """--scanner-control: the fake tells a scanner fake's control port the arm's trajectory; a
     stand-in JSON server here records the segments (and acks, as drivers/sim/scanner.py does)."""
@@ -303,36 +207,6 @@ def test_link_loss_mid_move_raises_and_reconnect_works(fault):
             r.close()
 
 
-def test_stale_pose_is_refused_not_returned():
-    # The stall is ended by command once pose() refused; 2 s bounds it below ur_rtde's own 2.5 s
-    # read deadline in case this thread is starved, so that the link itself stays up.
-    stall_cap_s = 2.0
-    with ur_fake() as f:
-        r = UrRobot(f.host, BOX, stale_after_s=0.2, connect_timeout_s=CONNECT_S)
-        try:
-            r.connect()
-            r.pose()
-            t_stall = f.control("stall", seconds=stall_cap_s)["timestamp"]  # s, the fake's clock
-            # Samples sent before the stall may still arrive (a loaded host delivers them late);
-            # each one returned is from before the stall, and then pose() refuses.
-            deadline = time.monotonic() + WAIT_S
-            while True:
-                try:
-                    p = r.pose()
-                except DriverTimeout as e:
-                    assert "has not advanced" in str(e)
-                    break
-                assert p.controller_stamp_s <= t_stall  # s: no pose made up during the stall
-                assert time.monotonic() < deadline, "pose() never refused during the stall"
-            f.control("stall", seconds=0.0)
-            # ur_rtde itself has not noticed; once the fake streams again, poses are fresh again.
-            p = wait_for(lambda: r.pose(), WAIT_S, "fresh pose after the stall")
-            # s: no sample was taken during the stall, so a stamp after its start is from after its end
-            assert p.controller_stamp_s > t_stall
-        finally:
-            r.close()
-
-
 def test_tcp_offset_read_from_controller_and_flange_returned():
     # The controller's TCP: 100 mm along flange z, turned 30 deg about z (m, rotation vector).
     with ur_fake("--tcp-offset", f"0.01,0,0.1,0,0,{math.radians(30)}") as f:
@@ -358,27 +232,6 @@ def test_tcp_offset_read_from_controller_and_flange_returned():
             assert translation_error_mm(r2.pose().T_base_tool, fake_pose(f)) < 1e-6
         finally:
             r2.close()
-
-
-def test_protective_stop_mid_move_is_a_device_fault():
-    with ur_fake() as f:
-        r = UrRobot(f.host, BOX, stale_after_s=STALE_S, connect_timeout_s=CONNECT_S)
-        try:
-            r.connect()
-            T1 = r.pose().T_base_tool.copy()
-            T1[2, 3] -= 200.0  # mm: ~2 s at 100 mm/s
-            stop = When(lambda: moving(f), lambda: f.control("protective_stop"), "the arm moving")
-            with pytest.raises(DeviceFault, match="protective stop"):
-                r.move_to(T1, 100.0, timeout_s=WAIT_S)
-            stop.check()
-            st = r.state()
-            assert st.connected and not st.armed and st.fault == "protective stop"
-            before = f.status()["motion_commands"]
-            with pytest.raises(MotionRefused, match="not armed"):
-                r.move_to(T1, 100.0, timeout_s=WAIT_S)
-            assert f.status()["motion_commands"] == before
-        finally:
-            r.close()
 
 
 def test_target_the_controller_refuses_is_a_device_fault():
@@ -494,6 +347,31 @@ def test_connect_times_out_on_a_server_that_never_answers():
         r.close()
         assert not r.state().connected
         assert not [p for p in multiprocessing.active_children() if p.name == f"ur-rtde-{host}"]
+
+
+@pytest.mark.parametrize("replies, error", [
+    ([b"\x00\x02V"], "UR 127.0.0.1: RTDE message size 2 < 3"),
+    ([b"\x00\x04V\x01", b"\x00\x12v" + bytes(15)], "UR 127.0.0.1: RTDE version reply has 15 bytes, expected 16"),
+])
+def test_a_malformed_version_reply_is_a_protocol_error_naming_the_controller(replies, error):
+    """A server on RTDE's framing that answers V / v with bytes the protocol does not allow."""
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+
+        def answer():
+            conn, _ = srv.accept()
+            with conn:
+                for reply in replies:  # one reply per request
+                    conn.recv(64)
+                    conn.sendall(reply)
+                conn.recv(64)  # until the client closes
+
+        th = threading.Thread(target=answer, daemon=True)
+        th.start()
+        with pytest.raises(ProtocolError, match=error):
+            read_controller_version("127.0.0.1", timeout_s=WAIT_S, port=srv.getsockname()[1])
+        th.join(WAIT_S)
 
 
 def test_connect_to_a_controller_that_is_not_there_fails_at_once_naming_it():
