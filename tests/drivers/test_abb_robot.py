@@ -93,7 +93,7 @@ def _egm_robot(seq: int, tm: int, xyz, quat_wxyz) -> bytes:
 
 
 def test_egm_receiver_parses_counts_malformed_and_gaps():
-    rx = EgmReceiver(0, "127.0.0.1").start()
+    rx = EgmReceiver(0, "127.0.0.1", clock=lambda: 500.0).start()  # s: a clock that stands still
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         q = np.array([0.5, 0.5, -0.5, 0.5])
@@ -111,7 +111,7 @@ def test_egm_receiver_parses_counts_malformed_and_gaps():
         _, qq = T_to_xyz_quat(items[-1].T_base_tool)
         np.testing.assert_allclose(qq, q, atol=1e-12)
         assert items[-1].motors_on is True and items[-1].rapid_running is True
-        assert rx.latest() is items[-1] and rx.last_age_s() < 5.0
+        assert rx.latest() is items[-1] and rx.last_age_s() == 0.0  # s, on the standing clock
         assert "EgmRobot" in str(rx.last_error) or "cartesian" in str(rx.last_error)
         assert rx.replies_sent == 0  # reply=False by default: never steer
     finally:
@@ -545,7 +545,7 @@ def test_fake_rws_polled_stream_during_a_move(fake):
         home = r.pose().T_base_tool
         T = make_T(home[:3, :3], home[:3, 3] + [0.0, 0.0, 100.0])
         r.start_stream()
-        r.move_to(T, 100.0, MOVE_S)
+        r.move_to(T, 25.0, MOVE_S)  # 4 s on the way: even a starved poller sees it
         r.stop_stream()
         zs = np.array([p.T_base_tool[2, 3] for p in r.poses.take().scans])
         assert ((zs > home[2, 3] + 5.0) & (zs < home[2, 3] + 95.0)).sum() >= 3  # mm, poses on the way

@@ -478,9 +478,9 @@ def test_egm_streams_poses_that_follow_a_move(make_fake, T_home):
         assert rotation_error_deg(T_from_abb(pos, quat), T_home) < 1e-6
         assert egm.send_to_robot(st.joint_angles)  # the client answers the controller's socket
         target = offset(T_home, 0.0, 120.0)
-        # 100 mm/s, ~1.2 s on the way: a starved fake sends fewer datagrams (load 29 on 2 cores
-        # left fewer than 5 of a 0.4 s move), and a datagram is only as frequent as the fake's loop
-        seq = command_move(c, target, 100.0)
+        # 30 mm/s, 4 s on the way: a starved fake sends fewer datagrams (load 29 on 2 cores left
+        # fewer than 5 of a 0.4 s move), and a datagram is only as frequent as the fake's loop
+        seq = command_move(c, target, 30.0)
         seqnos, ys, tms = [], [], []
         deadline = time.monotonic() + WAIT_S
         while time.monotonic() < deadline:
