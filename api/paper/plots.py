@@ -34,6 +34,22 @@ def _positive(y, floor: float = 1e-12):
     return np.maximum(np.asarray(y, dtype=float), floor)
 
 
+def _finish_axes(ax, xlabel: str, ylabel: str, title: str, **legend) -> None:
+    """Log y, labels, title, a light grid on both tick levels and a small legend."""
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, **legend)
+
+
+def _save(plt, fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_fig6(fig6: Fig6Result, rotation_png: Path, translation_png: Path) -> None:
     """Fig. 6: mean error against iteration per lambda (log y), the joint estimate's iterations
     dotted, the bound dashed; lambda = 0 (zero error) is left off the log axis and noted."""
@@ -53,17 +69,11 @@ def plot_fig6(fig6: Fig6Result, rotation_png: Path, translation_png: Path) -> No
             ax.plot(np.arange(p.size), _positive(p), "-o", color=c, ms=3, label=f"paper, lambda = {lv['lambda_mm']:g} mm")
             ax.plot(np.arange(j.size), _positive(j), ":", color=c, label=f"joint, lambda = {lv['lambda_mm']:g} mm")
             ax.axhline(max(fig6.bound[i, col], 1e-12), color=c, ls="--", lw=1, label=f"bound, lambda = {lv['lambda_mm']:g} mm")
-        ax.set_yscale("log")
-        ax.set_xlabel("iteration (0 = start)")
-        ax.set_ylabel(f"mean {name} ({unit})")
-        ax.set_title(f"Fig. 6: mean {name} against iteration ({fig6.paper.shape[1]} draws, M = 50)")
         if note:
             ax.text(0.02, 0.02, "; ".join(note), transform=ax.transAxes, fontsize=8)
-        ax.legend(fontsize=7, ncol=3)
-        ax.grid(True, which="both", alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        _finish_axes(ax, "iteration (0 = start)", f"mean {name} ({unit})",
+                     f"Fig. 6: mean {name} against iteration ({fig6.paper.shape[1]} draws, M = 50)", ncol=3)
+        _save(plt, fig, path)
 
 
 def plot_table1(t1: Table1Result, path: Path) -> None:
@@ -81,15 +91,8 @@ def plot_table1(t1: Table1Result, path: Path) -> None:
         pub = [(r["N"], r["published"][f"mean_{key}"]) for r in rows if r["published"]]
         if pub:
             ax.plot(*zip(*pub), "x", color="C3", ms=8, label="published mean")
-        ax.set_yscale("log")
-        ax.set_xlabel("poses N")
-        ax.set_ylabel(f"{name} ({unit})")
-        ax.set_title(f"Table 1: {name} against N (lambda = {t1.lam_mm:g} mm)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        _finish_axes(ax, "poses N", f"{name} ({unit})", f"Table 1: {name} against N (lambda = {t1.lam_mm:g} mm)")
+    _save(plt, fig, path)
 
 
 def plot_table2(t2: Table2Result, path: Path) -> None:
@@ -106,12 +109,6 @@ def plot_table2(t2: Table2Result, path: Path) -> None:
         # log beyond 1, linear below it, so that iteration 0 (the common start) shows too
         ax.set_xscale("symlog", linthresh=1.0)
         ax.set_xlim(0, t2.iterations)
-        ax.set_yscale("log")
-        ax.set_xlabel("iteration (0 = the common start)")
-        ax.set_ylabel(f"mean {name} ({unit})")
-        ax.set_title(f"Table 2: {t2.paper.shape[0]} runs, lambda = {t2.lam_mm:g} mm")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        _finish_axes(ax, "iteration (0 = the common start)", f"mean {name} ({unit})",
+                     f"Table 2: {t2.paper.shape[0]} runs, lambda = {t2.lam_mm:g} mm")
+    _save(plt, fig, path)
