@@ -226,7 +226,7 @@ class Settings(_Strict):
     plan: PlanSettings = PlanSettings()
     modbus: ModbusSettings = ModbusSettings()
 
-    def with_data_dir(self, data_dir: Path) -> "Settings":
+    def with_data_dir(self, data_dir: Path) -> Settings:
         """The same settings with another data directory (the --data-dir option)."""
         return self.model_copy(update={"service": self.service.model_copy(update={"data_dir": Path(data_dir)})})
 

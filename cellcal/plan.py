@@ -39,7 +39,8 @@ from .joint import jacobian
 from .limits import MotionLimits
 from .observations import PlaneObservations
 from .quality import CONDITION_LIMIT, LENGTH_MM, Uncertainty, bound
-from .sim import LMS4121R, BeamModel, Fixture, SimCell, view_report
+from .scanner_model import LMS4121R, BeamModel
+from .sim import Fixture, SimCell, view_report
 
 __all__ = [
     "FORMAT",
@@ -164,7 +165,7 @@ class PlanRequest:
         if not isinstance(self.limits, MotionLimits):
             raise _err(f"limits must be cellcal.limits.MotionLimits, got {type(self.limits).__name__}")
         if not isinstance(self.beam, BeamModel):
-            raise _err(f"beam must be a cellcal.sim.BeamModel, got {type(self.beam).__name__}")
+            raise _err(f"beam must be a cellcal.scanner_model.BeamModel, got {type(self.beam).__name__}")
         _count(self.n_poses, "n_poses", 1, 1000)
         _count(self.min_points_per_face, "min_points_per_face", 2, int(self.beam.n_beams))
         _count(self.n_proposals, "n_proposals", 1, 1_000_000)

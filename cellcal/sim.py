@@ -21,14 +21,13 @@ from .errors import CalibrationError
 from .geometry import inv_T, is_rigid, make_T
 from .observations import PlaneObservations
 from .scan import Scan
+from .scanner_model import LMS4121R, BeamModel
 
 __all__ = [
-    "LMS4121R",
     "OUTER_T_BASE_CORNER",
     "PAPER_FIXTURE_ERRORS_DEG",
     "PAPER_T_BASE_CORNER",
     "PAPER_T_TOOL_LIDAR",
-    "BeamModel",
     "Fixture",
     "SimCampaign",
     "SimCell",
@@ -71,48 +70,6 @@ EDGE_JUMP_MM = 50.0
 
 _PLATE_EPS = 1e-9  # oblique plate coordinates are in [0, 1]; tolerance for hits on an edge
 _MIN_T_MM = 1e-6  # a hit must lie in front of the optical centre
-
-
-@dataclass(frozen=True)
-class BeamModel:
-    """A 2D scanner's beam fan: beam i at ``start_angle_rad + i * step_rad`` in the lidar's
-    scan plane (direction (cos a, sin a, 0) in the lidar frame). Returns outside
-    [min_range_mm, max_range_mm] read as 0 (no return)."""
-
-    start_angle_rad: float
-    step_rad: float
-    n_beams: int
-    min_range_mm: float = 700.0
-    max_range_mm: float = 3000.0
-
-    def __post_init__(self):
-        if not (np.isfinite(self.start_angle_rad) and np.isfinite(self.step_rad) and self.step_rad != 0):
-            raise CalibrationError(
-                f"beam model: start {self.start_angle_rad} rad, step {self.step_rad} rad is not a fan"
-            )
-        if int(self.n_beams) != self.n_beams or self.n_beams < 2:
-            raise CalibrationError(f"beam model: n_beams {self.n_beams} must be an integer >= 2")
-        if not 0.0 <= self.min_range_mm < self.max_range_mm:
-            raise CalibrationError(f"beam model: range window [{self.min_range_mm}, {self.max_range_mm}] mm is empty")
-
-    def angles_rad(self) -> np.ndarray:
-        """(n_beams,) beam angles in the scan plane, rad (the same formula as Scan.angles_rad)."""
-        return self.start_angle_rad + self.step_rad * np.arange(int(self.n_beams))
-
-    @property
-    def centre_angle_rad(self) -> float:
-        """Angle (rad) of the middle of the fan."""
-        return float(self.start_angle_rad + 0.5 * (int(self.n_beams) - 1) * self.step_rad)
-
-    def directions(self) -> np.ndarray:
-        """(n_beams, 3) unit beam directions in the lidar frame (z = 0)."""
-        a = self.angles_rad()
-        return np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
-
-
-# SICK LMS4121R-13000 as it reports itself: 841 beams from 55 deg in 1/12 deg steps (to 125 deg),
-# a 70 deg fan centred on the lidar's +y axis.
-LMS4121R = BeamModel(radians(55.0), radians(1.0 / 12.0), 841)
 
 
 def _cross(a, b) -> np.ndarray:

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import Campaign, CampaignWriter, Sample
+from .scanner_model import LMS4121R
 from .sim import SimCampaign
 
 __all__ = ["write_sim_campaign", "sim_meta", "sim_to_campaign"]
@@ -23,7 +24,7 @@ def sim_meta(sim: SimCampaign, **extra) -> dict:
             "plane_error_deg": list(cell.fixture.plane_error_deg),
         },
         "scanner": {
-            "model": "simulated LMS4121R-13000" if b.n_beams == 841 else "simulated 2D lidar",
+            "model": "simulated LMS4121R-13000" if b.n_beams == LMS4121R.n_beams else "simulated 2D lidar",
             "n_beams": b.n_beams,
             "start_angle_deg": float(np.degrees(b.start_angle_rad)),
             "step_deg": float(np.degrees(b.step_rad)),

@@ -1,6 +1,6 @@
 """SICK CoLa-B codec: bytes in, dataclasses out (no sockets, no clocks).
 
-Facts and sources: shared/reference/sick.md (section numbers below refer to it).
+Facts and sources: docs/protocols/sick.md (section numbers below refer to it).
 
 * Framing (section 1): ``02 02 02 02``, payload length as big-endian u32, payload, one checksum
   byte = XOR of the payload. :func:`encode_frame`, :class:`FrameDecoder` (any fragmentation,
@@ -10,7 +10,8 @@ Facts and sources: shared/reference/sick.md (section numbers below refer to it).
   :class:`Telegram`, :func:`decode_telegram`, :func:`encode_command`, :func:`check_reply`.
 * The binary LMDscandata telegram, every field (section 6): :func:`decode_scandata` ->
   :class:`ScanData`, and :func:`encode_scandata` (exact inverse, for the fake scanner).
-* Wrapping device counters (section 7): :func:`unwrap`, :func:`unwrap_array`.
+* Wrapping device counters (section 7): :func:`unwrap_array` (a series; one reading at a time
+  is cellcal.timesync.unwrap_counter, by the same rule).
 * The parameter layouts of the startup dialogue (section 5.1): flex strings, SetAccessMode,
   LMPoutputRange, LMDscandatacfg.
 
@@ -58,7 +59,6 @@ __all__ = [
     "decode_scandata",
     "encode_scandata",
     "nominal_step_deg",
-    "unwrap",
     "unwrap_array",
     "decode_stream",
     "decode_records",
@@ -77,7 +77,7 @@ __all__ = [
 
 STX = b"\x02\x02\x02\x02"
 FRAME_OVERHEAD = 9  # STX (4) + length (4) + checksum (1)
-# An LMS4000 frame with every channel on is about 6 kB (sick.md section 6); 64 KiB leaves a wide
+# An LMS4000 frame with every channel on is about 6 kB (docs/protocols/sick.md section 6); 64 KiB leaves a wide
 # margin and bounds how long a false frame start found in garbage can hold back the stream.
 MAX_PAYLOAD = 64 * 1024
 MAX_PAYLOAD_LIMIT = 0xFFFFFF  # keeps a length's first byte 0, which the resync relies on
@@ -221,7 +221,7 @@ COMMAND_KINDS = {"sRN": "sRA", "sWN": "sWA", "sMN": "sAN", "sEN": "sEA"}
 REPLY_KINDS = frozenset({"sRA", "sWA", "sAN", "sEA", "sSN", "sFA"})
 _KINDS = frozenset(COMMAND_KINDS) | REPLY_KINDS
 
-# Methods whose sAN carries a status byte with a command-specific success value (sick.md 5.2):
+# Methods whose sAN carries a status byte with a command-specific success value (docs/protocols/sick.md 5.2):
 # (success value, what another value means).
 SUCCESS_STATUS: dict[str, tuple[int, str]] = {
     "SetAccessMode": (1, "login refused: wrong user level or password"),
@@ -330,7 +330,7 @@ def encode_command(kind: str, name: str, args: bytes = b"") -> bytes:
 
 def encode_sfa(code: int, *, space: bool = False) -> bytes:
     """The whole frame of an sFA reply; ``space=True`` gives the "sFA <code>" variant that the
-    2024 operating instructions print (sick.md section 2)."""
+    2024 operating instructions print (docs/protocols/sick.md section 2)."""
     t = Telegram.sfa(code)
     return encode_frame(b"sFA" + (b" " if space else b"") + t.args)
 
@@ -515,15 +515,15 @@ class Event:
 
 
 # First raw distance that is a measurement; 0 = no return, 1-15 reserved (dazzled, ...), per
-# the LMS4400 OI (sick.md section 6). Below every SICK scanner's minimum range in any unit.
+# the LMS4400 OI (docs/protocols/sick.md section 6). Below every SICK scanner's minimum range in any unit.
 FIRST_VALID_RAW = 16
 
 
 @dataclass(frozen=True, eq=False)
 class ScanData:
-    """Every field of one binary LMDscandata telegram (sick.md section 6), raw as sent.
+    """Every field of one binary LMDscandata telegram (docs/protocols/sick.md section 6), raw as sent.
 
-    Counters are u16 (``telegram_counter``, ``scan_counter``: they wrap, see :func:`unwrap`),
+    Counters are u16 (``telegram_counter``, ``scan_counter``: they wrap, see :func:`unwrap_array`),
     device times u32 microseconds since power-on (``time_since_startup_us`` at the first shot,
     ``time_of_transmission_us``; they wrap every 71.6 min). ``device_status``, ``inputs`` and
     ``outputs`` are the two status bytes each, read as a big-endian u16 (0 = OK; real LMS1xx
@@ -820,22 +820,12 @@ def _pack_encoder(e: Encoder) -> bytes:
 # Wrapping counters
 
 
-def unwrap(prev: int, cur: int, bits: int) -> int:
-    """Unwrap a ``bits``-wide device counter: ``prev`` is the previous unwrapped value, ``cur``
-    the new raw reading in [0, 2**bits). Returns the unwrapped value nearest after ``prev``:
-    a modular step of less than half the range forward counts as forward, a larger one as a
-    small step back (so jitter never adds a whole wrap). bits = 32 for the us clocks (wrap every
-    71.6 min), 16 for the telegram and scan counters (~109 s at 600 Hz)."""
-    m = 1 << bits
-    d = (int(cur) - int(prev)) % m
-    if d >= m >> 1:
-        d -= m
-    return int(prev) + d
-
-
 def unwrap_array(raw, bits: int) -> np.ndarray:
     """(n,) int64 unwrapped counter values from (n,) raw ``bits``-wide readings (first kept as
-    is), with the same rule as :func:`unwrap` between neighbours."""
+    is), with cellcal.timesync.unwrap_counter's rule between neighbours: a modular step of less
+    than half the range forward counts as forward, a larger one as a small step back (so jitter
+    never adds a whole wrap). bits = 32 for the us clocks (wrap every 71.6 min), 16 for the
+    telegram and scan counters (~109 s at 600 Hz)."""
     v = np.asarray(raw, dtype=np.int64).reshape(-1)
     if v.size == 0:
         return v.copy()
@@ -907,7 +897,7 @@ def decode_records(chunks: Iterable[bytes], decoder: FrameDecoder | None = None)
 
 
 # --------------------------------------------------------------------------------------------
-# Parameters of the startup dialogue (sick.md sections 2 and 5.1)
+# Parameters of the startup dialogue (docs/protocols/sick.md sections 2 and 5.1)
 
 
 def encode_flexstring(s: str) -> bytes:
@@ -977,7 +967,7 @@ def decode_output_range(args: bytes) -> tuple[OutputRange, ...]:
 
 @dataclass(frozen=True)
 class ScanDataConfig:
-    """The 13 bytes of LMDscandatacfg (sick_scan_xd's packing, sick.md section 5.1).
+    """The 13 bytes of LMDscandatacfg (sick_scan_xd's packing, docs/protocols/sick.md section 5.1).
 
     ``output_channel`` (bytes 0-1, little-endian per sick_scan_xd: 1 = first echo);
     ``remission`` (byte 2: 1 = RSSI/REFL on; amiga reads it as a mask, 2 ANGL, 4 QLTY);

@@ -1,6 +1,6 @@
 """The SICK LMS4000 family (LMS4121R) over TCP and CoLa-B: the Scanner the service uses.
 
-Dialogue (shared/reference/sick.md 5.1): probe the dialect with ``sRN SCdevicestate``; if only
+Dialogue (docs/protocols/sick.md 5.1): probe the dialect with ``sRN SCdevicestate``; if only
 CoLa-A (ASCII) answers, log in and send ``sWN EIHstCola 1`` in ASCII, then reconnect in CoLa-B
 (or fail clearly with ``switch_dialect=False``); log in (``sMN SetAccessMode`` level 3); read
 ``FirmwareVersion``, ``DeviceIdent`` and ``SerialNumber``. :meth:`SickLMS4000.start` writes
@@ -39,6 +39,7 @@ import struct
 import threading
 import time
 
+from cellcal.scanner_model import LMS4121R_FAN
 from cellcal.timesync import ClockMap
 from drivers.base import (
     ScanBatch,
@@ -75,10 +76,11 @@ from drivers.sick.transport import Received, Transport
 
 __all__ = ["DEFAULT_OUTPUT_RANGE", "SickLMS4000"]
 
-DEFAULT_OUTPUT_RANGE = OutputRange(833, 550000, 1250000)  # the whole 55..125 deg fan at 1/12 deg
+# The whole 55..125 deg fan at 1/12 deg (cellcal/scanner_model.py).
+DEFAULT_OUTPUT_RANGE = OutputRange(LMS4121R_FAN.step, LMS4121R_FAN.start_angle, LMS4121R_FAN.stop_angle)
 
 _ASCII_PROBE = b"\x02sRN SCdevicestate\x03"
-# The stamps of a scan telegram, read without decoding it (sick.md 6: frame offsets 38 and 42,
+# The stamps of a scan telegram, read without decoding it (docs/protocols/sick.md 6: frame offsets 38 and 42,
 # i.e. payload offsets 30 and 34 behind the 8-byte frame header).
 _SCAN_PREFIX = b"sSN LMDscandata "
 _SCAN_TIMES = struct.Struct(">II")  # time since start-up (first shot), time of transmission; us
@@ -399,7 +401,7 @@ class SickLMS4000(Scanner):
         return got
 
     def _switch_to_binary(self) -> None:
-        """Log in and send ``sWN EIHstCola 1`` in CoLa-A (sick.md 4, "Dialect switch")."""
+        """Log in and send ``sWN EIHstCola 1`` in CoLa-A (docs/protocols/sick.md 4, "Dialect switch")."""
         level, pw = self._login_args[0], self._login_args[1:].hex().upper()
         for text, expect in ((f"sMN SetAccessMode {level} {pw}", b"sAN SetAccessMode 1"),
                              ("sWN EIHstCola 1", b"sWA EIHstCola")):

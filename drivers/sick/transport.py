@@ -1,4 +1,4 @@
-"""A TCP link with deadlines: every call takes a finite timeout (shared/DESIGN.md, "Devices").
+"""A TCP link with deadlines: every call takes a finite timeout (docs/DESIGN.md, "Devices").
 
 The socket keeps one short internal timeout (``tick_s``) so that one thread may block in
 :meth:`Transport.recv` while another sends, each with its own deadline, and so that

@@ -1,6 +1,6 @@
 """A fake SICK LMS4121R on loopback: a TCP server that speaks the device's CoLa-B dialogue.
 
-It answers everything sick_scan_xd's LMS4xxx startup sequence sends (shared/reference/sick.md
+It answers everything sick_scan_xd's LMS4xxx startup sequence sends (docs/protocols/sick.md
 5.1), login (``sMN SetAccessMode`` with the level's password hash; a write or method at the
 wrong access level gets ``sFA 1``), identity (``DeviceIdent``), ``FirmwareVersion``,
 ``SerialNumber``, the scan output configuration (``LMPoutputRange``, ``LMDscandatacfg``),
@@ -20,10 +20,11 @@ with seed 7). A scan measured past the horizon the robot promised is held until 
 passes it; a view that cannot be made in time (held longer than ``hold_limit_s``, a moving view
 still unmade ``view_budget_s`` after its measuring time, or a time the trajectory is not known
 for) is not sent but counted (status ``views_refused``, by reason): never sent stale. DIST1 in
-tenths of a millimetre (scale 0.1), 841 beams from 55 deg (550000) in steps of 833, RSSI1 and the
-time block. The device clock and counters run from the server's start: scan k is taken at
-``t0 + k / rate_hz``; its scan and telegram counters are u16 and its microsecond stamps u32,
-starting close to their wrap so that tests see them wrap. Telegrams at rest are encoded once
+tenths of a millimetre (scale 0.1), 841 beams from 55 deg (550000) in steps of 833
+(cellcal.scanner_model.LMS4121R_FAN), RSSI1 and the time block. The device clock and counters
+run from the server's start: scan k is taken at ``t0 + k / rate_hz``; its scan and telegram
+counters are u16 and its microsecond stamps u32, starting close to their wrap so that tests
+see them wrap. Telegrams at rest are encoded once
 per pose and configuration and only counters, stamps and checksum are patched per telegram;
 while the arm moves every scan is ray-cast on its own (about 1 ms).
 
@@ -61,8 +62,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from drivers.sim.control import run_until_signalled, serve_control_port
-from drivers.sim.motion import Segment
+from cellcal.scanner_model import LMS4121R_FAN
 from drivers.errors import ProtocolError
 from drivers.sick.codec import (
     PASSWORD_HASH,
@@ -81,24 +81,25 @@ from drivers.sick.codec import (
     encode_output_range,
     encode_scandata,
 )
+from drivers.sim.control import run_until_signalled, serve_control_port
+from drivers.sim.motion import Segment
 
 __all__ = ["FakeLMS4121R", "main"]
 
 U32 = 1 << 32
 U16 = 1 << 16
-STEP = 833  # 1/12 deg rounded to 1/10000 deg, as the device reports it
-FIRST_ANGLE = 550000  # 55 deg in 1/10000 deg (SOPAS angles)
-N_BEAMS = 841
-BEAM_PITCH = 10000.0 / 12.0  # the true step in 1/10000 deg
+# The fan it sends, in the device's units: the LMS4121R's, whose BeamModel (cellcal/scanner_model.py)
+# is the beam of the simulated cell it ray-casts.
+FAN = LMS4121R_FAN
 TX_DELAY_S = 1.5e-3  # first shot to transmission: the sweep of one scan (1/600 s) and its encoding
 
-# Frame offsets of the per-telegram fields (sick.md section 6).
+# Frame offsets of the per-telegram fields (docs/protocols/sick.md section 6).
 _OFF_COUNTERS = 34  # telegram counter u16, scan counter u16, time since start-up u32, transmission u32
 _PATCH = struct.Struct(">HHII")
 _PATCH_END = _OFF_COUNTERS + _PATCH.size
 
 # Variables a client may write and read back without the fake doing anything with them
-# (the filters and NTP settings of the startup sequences in sick.md 5.1 and 5.2).
+# (the filters and NTP settings of the startup sequences in docs/protocols/sick.md 5.1 and 5.2).
 _PLAIN_VARIABLES = {
     "EIHstCola": b"\x01", "LFPmeanfilter": b"\x00\x00\x02\x00", "LFPmedianfilter": b"\x00\x00\x03",
     "LFPfrontendEdgefilter": b"\x00\x01", "LFPedgefilter": b"\x00", "LFPcubicareafilter": b"\x00",
@@ -163,6 +164,10 @@ class FakeLMS4121R:
 
         self.rate_hz = float(rate_hz)
         self.cell = cell if cell is not None else paper_cell()
+        b, fan = self.cell.beam, FAN.beam_model()
+        if (b.start_angle_rad, b.step_rad, b.n_beams) != (fan.start_angle_rad, fan.step_rad, fan.n_beams):
+            # Its telegrams give every beam the LMS4121R's angle: another fan would be sent mislabelled.
+            raise ValueError(f"fake scanner: the cell's beam fan {b} is not the LMS4121R's {fan}")
         self.serial = serial
         self.firmware = firmware
         self.device_type = device_type
@@ -175,7 +180,7 @@ class FakeLMS4121R:
         if T_base_tool is None:
             T_base_tool = sample_tool_poses(self.cell, 1, np.random.default_rng(7))[0]
         self._pose = np.array(T_base_tool, dtype=float)
-        self.output_range = OutputRange(STEP, FIRST_ANGLE, 1250000)
+        self.output_range = OutputRange(FAN.step, FAN.start_angle, FAN.stop_angle)
         self.scan_config = ScanDataConfig()
         self.variables = dict(_PLAIN_VARIABLES)
         self.measuring = True
@@ -385,8 +390,8 @@ class FakeLMS4121R:
 
     def _beam_slice(self) -> slice:
         r = self.output_range
-        i0 = max(0, math.ceil((r.start_angle - FIRST_ANGLE) / BEAM_PITCH - 1e-6))
-        i1 = min(N_BEAMS - 1, math.floor((r.stop_angle - FIRST_ANGLE) / BEAM_PITCH + 1e-6))
+        i0 = max(0, math.ceil((r.start_angle - FAN.start_angle) / FAN.pitch - 1e-6))
+        i1 = min(FAN.n_beams - 1, math.floor((r.stop_angle - FAN.start_angle) / FAN.pitch + 1e-6))
         return slice(i0, i1 + 1)
 
     def _encode_telegrams(self) -> _Telegrams:
@@ -399,16 +404,16 @@ class FakeLMS4121R:
         from cellcal.sim import simulate_scan
 
         sl = self._beam_slice()
-        start = round(FIRST_ANGLE + sl.start * BEAM_PITCH)
+        start = round(FAN.start_angle + sl.start * FAN.pitch)
         cfg = self.scan_config
         sim = simulate_scan(self.cell, T_base_tool, rng, noise_mm=self.noise_mm if rng is not None else 0.0)
         ranges = sim.scan.ranges_mm[sl]
-        dist = Channel("DIST1", 0.1, 0.0, start, STEP, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
+        dist = Channel("DIST1", 0.1, 0.0, start, FAN.step, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
         channels = [dist]
         if cfg.remission:
             cos = np.nan_to_num(sim.cos_incidence[sl], nan=0.0)
             rssi = np.where(ranges > 0, 300.0 + 700.0 * np.abs(cos), 0.0)
-            channels.append(Channel("RSSI1", 1.0, 0.0, start, STEP, np.rint(rssi).astype(np.uint16)))
+            channels.append(Channel("RSSI1", 1.0, 0.0, start, FAN.step, np.rint(rssi).astype(np.uint16)))
         sd = ScanData(
             version=1, device_number=1, serial_number=int(self.serial) if self.serial.isdigit() else 0,
             scan_frequency=round(self.rate_hz * 100), measurement_frequency=8640, channels16=tuple(channels),
@@ -686,7 +691,8 @@ class _Session:
             "ODpwrc": lambda: struct.pack(">I", 42),
             "LMPoutputRange": lambda: encode_output_range([dev.output_range]),
             "LMDscandatacfg": lambda: dev.scan_config.encode(),
-            "LMPscancfg": lambda: struct.pack(">IHIii", round(dev.rate_hz * 100), 1, STEP, FIRST_ANGLE, 1250000),
+            "LMPscancfg": lambda: struct.pack(">IHIii", round(dev.rate_hz * 100), 1, FAN.step, FAN.start_angle,
+                                                   FAN.stop_angle),
         }
         if name in values:
             return Telegram("sRA", name, values[name]())
@@ -706,7 +712,7 @@ class _Session:
                 if len(sectors) != 1:
                     return Telegram.sfa(4)
                 r = sectors[0]
-                if r.resolution != STEP or not FIRST_ANGLE <= r.start_angle < r.stop_angle <= 1250000:
+                if r.resolution != FAN.step or not FAN.start_angle <= r.start_angle < r.stop_angle <= FAN.stop_angle:
                     return Telegram.sfa(4)
                 with dev._lock:
                     dev.output_range = r
@@ -886,7 +892,7 @@ class _Trajectory:
         T, _ = seg.pose_at(t)
         return T, seg.moving_at(t)
 
-    def latest_known_index(self, dev: "FakeLMS4121R") -> int:
+    def latest_known_index(self, dev: FakeLMS4121R) -> int:
         return math.floor((self.known_until - dev.t0) * dev.rate_hz)
 
     def status(self) -> dict:

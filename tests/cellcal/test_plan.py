@@ -116,7 +116,10 @@ def test_generated_plan_passes_check_plan_and_the_drivers_limits(kind):
 def test_nearest_neighbour_order_is_shorter_than_the_greedy_pick_order():
     req, plan = _plan("inner")
     rng = np.random.default_rng(5)
-    path = lambda T: np.linalg.norm(np.diff(np.concatenate([req.T_base_tool_ref[None, :3, 3], T[:, :3, 3]]), axis=0), axis=1).sum()
+
+    def path(T):
+        return np.linalg.norm(np.diff(np.concatenate([req.T_base_tool_ref[None, :3, 3], T[:, :3, 3]]), axis=0), axis=1).sum()
+
     shuffled = [path(plan.targets[rng.permutation(len(plan.targets))]) for _ in range(10)]
     assert plan.travel_mm < 0.7 * min(shuffled)
 

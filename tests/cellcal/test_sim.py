@@ -9,12 +9,11 @@ import pytest
 
 from cellcal.errors import CalibrationError
 from cellcal.geometry import inv_T, log_so3
+from cellcal.scanner_model import LMS4121R, BeamModel
 from cellcal.sim import (
-    LMS4121R,
     PAPER_FIXTURE_ERRORS_DEG,
     PAPER_T_BASE_CORNER,
     PAPER_T_TOOL_LIDAR,
-    BeamModel,
     Fixture,
     SimCell,
     lidar_corner_pose,

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellcal.sim import paper_cell, simulate_scan
+from cellcal.scanner_model import LMS4121R, BeamModel
+from cellcal.sim import SimCell, paper_cell, simulate_scan
 from drivers.errors import SopasError
 from drivers.sick.codec import (
     FrameDecoder,
@@ -127,7 +128,7 @@ def test_scan_telegram_layout(client):
     client.ask("sEN", "LMDscandata", b"\x01")
     client.scans_for(0.1)
     payload = next(p for p in client.frames if p.startswith(b"sSN LMDscandata "))
-    assert len(payload) == 0x0D9D  # 3485 bytes: DIST1 + RSSI1, 841 points, time block (sick.md 6)
+    assert len(payload) == 0x0D9D  # 3485 bytes: DIST1 + RSSI1, 841 points, time block (docs/protocols/sick.md 6)
     sd = client.scans[0]
     dist = sd.dist()
     assert (dist.name, dist.start_angle, dist.step, dist.data.size) == ("DIST1", 550000, 833, 841)
@@ -137,6 +138,16 @@ def test_scan_telegram_layout(client):
     # ranges are the ray-cast cell, in tenths of a millimetre
     fake_pose_scan = simulate_scan(paper_cell(), _default_pose(), None).scan.ranges_mm
     assert np.max(np.abs(sd.ranges_mm() - fake_pose_scan)) <= 0.05 + 1e-9
+    # and each beam at the angle the simulated cell cast it at: one fan (cellcal.scanner_model)
+    np.testing.assert_array_equal(sd.to_scan().angles_rad(), LMS4121R.angles_rad())
+
+
+def test_a_cell_with_another_beam_fan_is_refused():
+    # The telegrams label every beam with the LMS4121R's angles: a cell scanned with another fan
+    # would go out mislabelled, so the fake refuses it.
+    other = SimCell(beam=BeamModel(math.radians(-45.0), math.radians(0.5), 541))
+    with pytest.raises(ValueError, match="is not the LMS4121R's"):
+        FakeLMS4121R(port=0, cell=other)
 
 
 def _default_pose():
@@ -506,8 +517,8 @@ def test_truth_cli_exit_status_and_json(tmp_path, capsys):
 
 def test_a_client_slow_to_read_falls_behind_but_keeps_its_connection():
     """A busy host that reads nothing for a while fills the socket: the device falls behind and
-    drops what is too old, it does not close the connection (the fake once did once a send had
-    blocked for 0.2 s)."""
+    drops what is too old, it does not close the connection (not even once a send has blocked
+    for far longer than 0.2 s)."""
     with FakeLMS4121R(port=0) as fake:
         c = RawClient(fake.address)
         try:

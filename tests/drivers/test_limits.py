@@ -1,5 +1,7 @@
 """Motion limits: refused before anything moves, with the limit and the excess named."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -46,6 +48,28 @@ def test_bad_limits_are_refused():
         MotionLimits([0, 0, 0], [1, 1, 1], 0)
     with pytest.raises(ValueError, match="max_rotation_deg"):
         MotionLimits([0, 0, 0], [1, 1, 1], 10, max_rotation_deg=0)
+
+
+def test_limits_round_trip_through_json_and_refuse_a_reference_that_is_not_a_rotation():
+    back = MotionLimits.from_json(json.loads(json.dumps(LIM.to_json())))
+    T = make_T(exp_so3([0, np.radians(50), 0]), [1600, 0, 600])
+    assert back.problems(T, 300.0) == LIM.problems(T, 300.0) and len(back.problems(T, 300.0)) == 3
+    with pytest.raises(ValueError, match="reference_R must be a \\(3, 3\\) rotation"):
+        MotionLimits([0, 0, 0], [1, 1, 1], 10, reference_R=2 * np.eye(3))
+    with pytest.raises(ValueError, match="missing field 'speed_cap_mm_s'"):
+        MotionLimits.from_json({"workspace_min_mm": [0, 0, 0], "workspace_max_mm": [1, 1, 1]})
+    # a speed that is not a number is a broken limit, not a crash
+    assert LIM.problems(make_T(np.eye(3), [700, 0, 600]), "fast") == ["speed 'fast' mm/s must be a positive number"]
+
+
+def test_a_stack_is_judged_pose_by_pose_as_the_driver_judges_one():
+    rng = np.random.default_rng(4)
+    T = np.array([make_T(exp_so3(rng.normal(size=3) * np.radians(30)), rng.uniform([-200, -700, -200], [1700, 700, 1400]))
+                  for _ in range(300)])
+    box, orient = LIM.allowed(T)
+    assert 30 < (box & orient).sum() < 270  # both kinds of pose are present
+    for k in range(len(T)):
+        assert (LIM.pose_problems(T[k]) == []) == (box[k] and orient[k])
 
 
 def _robot(armed=True, connected=True, fault=None):

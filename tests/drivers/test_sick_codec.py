@@ -1,5 +1,5 @@
 """SICK CoLa-B codec against a real LMS111 session, sick_scan_xd's LMS4xxx startup dialogue and
-the reference telegrams of shared/reference/sick.md (sections 2, 3, 5.1, 6)."""
+the reference telegrams of docs/protocols/sick.md (sections 2, 3, 5.1, 6)."""
 
 import itertools
 import json
@@ -11,6 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from cellcal.timesync import unwrap_counter
 from drivers.errors import DeviceFault, DriverError, ProtocolError, SopasError
 from drivers.sick.codec import (
     MAX_PAYLOAD,
@@ -41,7 +42,6 @@ from drivers.sick.codec import (
     encode_telegram,
     is_reply_to,
     nominal_step_deg,
-    unwrap,
     unwrap_array,
 )
 
@@ -111,9 +111,14 @@ def test_every_recorded_scan_decodes_and_round_trips_byte_exact(scan_frames):
 
 
 def _fields_by_offset(f: bytes) -> dict:
-    """Fields read straight from the frame at the offsets of sick.md section 6 (0 encoders)."""
-    u16 = lambda o: struct.unpack_from(">H", f, o)[0]
-    u32 = lambda o: struct.unpack_from(">I", f, o)[0]
+    """Fields read straight from the frame at the offsets of docs/protocols/sick.md section 6 (0 encoders)."""
+
+    def u16(o):
+        return struct.unpack_from(">H", f, o)[0]
+
+    def u32(o):
+        return struct.unpack_from(">I", f, o)[0]
+
     n = u16(83)
     return {
         "version": u16(24), "device_number": u16(26), "serial_number": u32(28), "device_status": f[32:34],
@@ -140,7 +145,7 @@ def test_recorded_scan_fields_match_the_bytes_at_the_documented_offsets(scan_fra
         assert ref["offset"] == bytes(4) and ch.offset == 0.0
         assert (ch.start_angle, ch.step) == (ref["start"], ref["step"])
         assert ch.data.size == ref["count"] and np.array_equal(ch.data, ref["data"])
-        # 8-bit channels 0, position 0, name 0, comment 0, time 1 + 11 bytes, event 0 (sick.md table)
+        # 8-bit channels 0, position 0, name 0, comment 0, time 1 + 11 bytes, event 0 (docs/protocols/sick.md table)
         assert ref["tail"][:10] == bytes.fromhex("0000 0000 0000 0000 0001") and ref["tail"][-2:] == b"\x00\x00"
         assert len(ref["tail"]) == 10 + 11 + 2
         t = ref["tail"][10:21]
@@ -151,7 +156,7 @@ def test_recorded_scan_fields_match_the_bytes_at_the_documented_offsets(scan_fra
 def test_recorded_scans_match_the_values_sick_md_lists(scan_frames):
     sds = [decode_scandata(f[24:-1]) for f in scan_frames]
     s0 = sds[0]
-    # sick.md section 10: DIST1 only, 541 points from -45 deg (FFF92230) in 0.5 deg (1388), 50 Hz,
+    # docs/protocols/sick.md section 10: DIST1 only, 541 points from -45 deg (FFF92230) in 0.5 deg (1388), 50 Hz,
     # measurement frequency 00000168, version 1, time block on, telegram counter from 63336.
     assert all(s.version == 1 and s.dist().data.size == 541 for s in sds)
     assert all(s.dist().start_angle == -450000 and s.dist().step == 5000 for s in sds)
@@ -170,7 +175,7 @@ def test_recorded_counters_are_contiguous_and_stamps_increase(scan_frames, recor
     tc = unwrap_array([s.telegram_counter for s in sds], 16)
     tick = unwrap_array([s.time_since_startup_us for s in sds], 32)
     tx = unwrap_array([s.time_of_transmission_us for s in sds], 32)
-    # sick.md: 3 back-to-back duplicates (same counters, tick delta 0); dedupe by (counter, tick)
+    # docs/protocols/sick.md: 3 back-to-back duplicates (same counters, tick delta 0); dedupe by (counter, tick)
     dup = np.flatnonzero(np.diff(sc) == 0) + 1
     assert dup.size == 3
     for i in dup:
@@ -178,7 +183,7 @@ def test_recorded_counters_are_contiguous_and_stamps_increase(scan_frames, recor
     keep = np.setdiff1d(np.arange(len(sds)), dup)
     assert np.array_equal(np.diff(sc[keep]), np.ones(keep.size - 1)) and np.array_equal(np.diff(tc[keep]), np.ones(keep.size - 1))
     dt = np.diff(tick[keep])
-    assert dt.min() >= 19832 and dt.max() <= 20177  # us, sick.md: period 19832-20177 (nominal 20000)
+    assert dt.min() >= 19832 and dt.max() <= 20177  # us, docs/protocols/sick.md: period 19832-20177 (nominal 20000)
     lag = tx - tick
     assert lag.min() > 0 and lag.max() < 4000  # us, transmission ~3.1 ms after the first shot
     # the host receive times increase too
@@ -324,9 +329,9 @@ def test_hypothesis_a_good_frame_after_garbage_is_never_lost(g1, g2, payload):
 
 
 # ---------------------------------------------------------------------------------------------
-# Commands: golden bytes (sick.md section 3), the startup dialogue, sFA, check_reply
+# Commands: golden bytes (docs/protocols/sick.md section 3), the startup dialogue, sFA, check_reply
 
-# (kind, name, params hex, payload length hex, XOR hex): the rows of sick.md section 3.
+# (kind, name, params hex, payload length hex, XOR hex): the rows of docs/protocols/sick.md section 3.
 REFERENCE_TELEGRAMS = [
     ("sRN", "SCdevicestate", "", "11", "30"),
     ("sRA", "SCdevicestate", "01", "13", "1E"),
@@ -386,7 +391,7 @@ def test_golden_bytes_of_the_reference_telegrams(kind, name, params, length, xor
 
 
 def test_golden_sfa_frames_with_and_without_a_space():
-    # sick.md section 2: real devices send "sFA" + u16 with no space.
+    # docs/protocols/sick.md section 2: real devices send "sFA" + u16 with no space.
     for code, xor in ((3, 0x77), (4, 0x70), (15, 0x7B)):
         frame = STX + b"\x00\x00\x00\x05sFA\x00" + bytes((code, xor))
         assert encode_sfa(code) == frame
@@ -404,7 +409,7 @@ def test_golden_sfa_frames_with_and_without_a_space():
             decode_telegram(bad)
 
 
-# sick.md section 5.1: what sick_scan_xd 3.9.0 sends to an LMS4xxx, in order.
+# docs/protocols/sick.md section 5.1: what sick_scan_xd 3.9.0 sends to an LMS4xxx, in order.
 STARTUP = [
     ("sRN", "SCdevicestate", ""),
     ("sMN", "SetAccessMode", "03 F4724744"),
@@ -512,11 +517,12 @@ def test_malformed_telegrams_raise_protocol_errors():
 
 
 def test_parameter_helpers():
-    assert encode_flexstring("not defined") == b"\x00\x0bnot defined"  # LMS111 LocationName (sick.md section 2)
+    # LMS111 LocationName (docs/protocols/sick.md section 2)
+    assert encode_flexstring("not defined") == b"\x00\x0bnot defined"
     assert decode_flexstring(b"\x00\x09V1.80.2  ") == ("V1.80.2  ", 11)
     with pytest.raises(ProtocolError, match="runs past"):
         decode_flexstring(b"\x00\x09V1.8")
-    # LMS111 answer "0001 00001388 FFF92233 0022550D" (sick.md 5.2): 0.5 deg, -44.9997 .. 224.9997 deg
+    # LMS111 answer "0001 00001388 FFF92233 0022550D" (docs/protocols/sick.md 5.2): 0.5 deg, -44.9997 .. 224.9997 deg
     assert decode_output_range(bytes.fromhex("0001 00001388 FFF92233 0022550D")) == (OutputRange(5000, -449997, 2249997),)
     with pytest.raises(ProtocolError, match="1 sectors need 14 bytes"):
         decode_output_range(bytes.fromhex("0001 00001388"))
@@ -531,11 +537,11 @@ def test_parameter_helpers():
 
 
 # ---------------------------------------------------------------------------------------------
-# The LMS4000 telegram (sick.md section 6), built by hand
+# The LMS4000 telegram (docs/protocols/sick.md section 6), built by hand
 
 
 def _lms4000_args(ranges_raw, rssi_raw, scan_counter=7, t_us=123_456_789) -> bytes:
-    """An LMS4000 sSN LMDscandata argument block assembled field by field from sick.md's table."""
+    """An LMS4000 sSN LMDscandata argument block assembled field by field from docs/protocols/sick.md's table."""
     n = len(ranges_raw)
     b = struct.pack(">HHI", 1, 1, 21230017) + b"\x00\x00" + struct.pack(">HHII", 9, scan_counter, t_us, t_us + 1500)
     b += b"\x00\x00" + b"\x00\x00" + b"\x00\x00" + bytes.fromhex("0000EA60") + bytes.fromhex("000021C0") + b"\x00\x00"
@@ -676,14 +682,16 @@ def test_channel_from_values_and_encode_errors():
 
 
 # ---------------------------------------------------------------------------------------------
-# Wrapping counters (sick.md section 7)
+# Wrapping counters (docs/protocols/sick.md section 7)
 
 
-def test_unwrap_counters():
-    assert unwrap(65535, 0, 16) == 65536 and unwrap(65536 * 3 + 65530, 4, 16) == 65536 * 4 + 4
-    assert unwrap(100, 99, 16) == 99  # a small step back stays a step back
-    assert unwrap(2**32 - 10, 5, 32) == 2**32 + 5
-    assert unwrap(4294666537, 19_000, 32) == 2**32 + 19_000  # the tick of sick_scan_xd #524 after the wrap
+def test_device_counters_unwrap_one_way_for_a_reading_and_a_series():
+    # u16 telegram/scan counters and u32 us clocks: cellcal.timesync.unwrap_counter per reading,
+    # unwrap_array for a series, one rule.
+    assert unwrap_counter(65535, 0, 16) == 65536 and unwrap_counter(65536 * 3 + 65530, 4, 16) == 65536 * 4 + 4
+    assert unwrap_counter(100, 99, 16) == 99  # a small step back stays a step back
+    assert unwrap_counter(2**32 - 10, 5, 32) == 2**32 + 5
+    assert unwrap_counter(4294666537, 19_000, 32) == 2**32 + 19_000  # the tick of sick_scan_xd #524 after the wrap
     rng = np.random.default_rng(11)
     truth = np.cumsum(rng.integers(-3, 1700, 5000)) + 2**32 - 100_000  # us, crosses a 32-bit wrap
     raw = truth % 2**32
@@ -691,6 +699,6 @@ def test_unwrap_counters():
     assert np.array_equal(got - got[0], truth - truth[0])
     seq = [int(raw[0])]
     for v in raw[1:]:
-        seq.append(unwrap(seq[-1], int(v), 32))
+        seq.append(unwrap_counter(seq[-1], int(v), 32))
     assert np.array_equal(np.array(seq), got)
     assert unwrap_array([], 16).size == 0

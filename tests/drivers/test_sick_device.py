@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from waiting import wait_until
 
 from cellcal.sim import paper_cell, simulate_scan
 from drivers.base import ScannerState
@@ -30,6 +29,8 @@ from drivers.errors import (
 from drivers.sick.codec import unwrap_array
 from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
+
+from waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 
