@@ -2,6 +2,8 @@
 
 A loaded host makes everything later, never earlier, so a test waits for what it needs to see
 (with a deadline far beyond the normal time) instead of sleeping for a time it hopes is enough.
+Where the outcome depends on how far time has run (a move half done), the test hands the fake a
+:class:`ManualClock` and advances it itself.
 """
 
 from __future__ import annotations
@@ -21,3 +23,17 @@ def wait_until(pred, timeout_s: float, what: str, poll_s: float = 0.01):
         if time.monotonic() > deadline:
             pytest.fail(f"{what}: not within {timeout_s:g} s")
         time.sleep(poll_s)
+
+
+class ManualClock:
+    """A clock (s) that moves only when the test advances it: pass it where a fake or a driver
+    takes ``clock=``, and what depends on time is exactly as far along as the test says."""
+
+    def __init__(self, t: float = 1000.0):
+        self.t = float(t)
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt_s: float) -> None:
+        self.t += dt_s

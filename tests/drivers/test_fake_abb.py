@@ -32,7 +32,7 @@ from drivers.sim.abb_controller import CC_MSG, CELLCAL_SYMBOLS, ERRNO_STANDIN, F
 from drivers.sim.abb_rws import E_BAD_ARG, E_MASTERSHIP, E_NOT_FOUND
 from drivers.sim.motion import MotionSettings, pseudo_joints_deg
 
-from waiting import wait_until
+from waiting import ManualClock, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = ROOT / "deploy" / "abb" / "CellCal.mod"
@@ -88,38 +88,28 @@ def client(fake):
 # s: bound on every wait for the fake; a test fails past it and never sleeps for it (a loaded
 # 2-core machine can be seconds late). Faults are injected on conditions (a request inside the
 # stall), stalls and downs are ended by command, and a move to be interrupted runs on a clock the
-# test advances (ArmClock), so no test races a timer.
+# test advances (ManualClock), so no test races a timer.
 WAIT_S = 30.0
-
-
-class ArmClock:
-    """The fake arm's clock (s), advanced only by the test: a move is as far along as the test
-    made it, however late the machine runs the test's threads."""
-
-    def __init__(self, t: float = 1000.0):
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-    def advance(self, s: float) -> bool:
-        self.t += s
-        return True
 
 
 @pytest.fixture
 def arm(make_fake):
-    """(fake with a hand-advanced arm clock and a control port, its ArmClock, an RWS client)."""
-    clock = ArmClock()
+    """(fake with a hand-advanced arm clock and a control port, that ManualClock, an RWS client)."""
+    clock = ManualClock()
     fake = make_fake(control_port=0, clock=clock)
     c = RWS(fake.base_url)
     yield fake, clock, c
     c._session.close()
 
 
-def advance_until(clock: ArmClock, pred, what: str, step_s: float = 0.5):
+def advance_until(clock: ManualClock, pred, what: str, step_s: float = 0.5):
     """Advance the arm ``step_s`` at a time until ``pred()`` holds (the fake's loop acts between)."""
-    return wait_until(lambda: clock.advance(step_s) and pred(), WAIT_S, what)
+
+    def step():
+        clock.advance(step_s)
+        return pred()
+
+    return wait_until(step, WAIT_S, what)
 
 
 def on_its_way(fake, T_start: np.ndarray, mm: float = 5.0) -> bool:
