@@ -65,6 +65,9 @@ REPO = Path(__file__).resolve().parents[2]
 # measured in benchmarks/bench_abb_links.py, not here.
 WAIT_S = 30.0
 MOVE_S = 60.0
+# mm/s of a move a fault is to interrupt: 120-300 mm take 12-30 s, so the fault, sent once the
+# fake moves, lands mid-move however late a loaded machine runs this test's threads.
+SLOW = 10.0
 
 
 def _free_udp_port() -> int:
@@ -90,7 +93,7 @@ def _egm_robot(seq: int, tm: int, xyz, quat_wxyz) -> bytes:
 
 
 def test_egm_receiver_parses_counts_malformed_and_gaps():
-    rx = EgmReceiver(0, "127.0.0.1").start()
+    rx = EgmReceiver(0, "127.0.0.1", clock=lambda: 500.0).start()  # s: a clock that stands still
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         q = np.array([0.5, 0.5, -0.5, 0.5])
@@ -108,7 +111,7 @@ def test_egm_receiver_parses_counts_malformed_and_gaps():
         _, qq = T_to_xyz_quat(items[-1].T_base_tool)
         np.testing.assert_allclose(qq, q, atol=1e-12)
         assert items[-1].motors_on is True and items[-1].rapid_running is True
-        assert rx.latest() is items[-1] and rx.last_age_s() < 5.0
+        assert rx.latest() is items[-1] and rx.last_age_s() == 0.0  # s, on the standing clock
         assert "EgmRobot" in str(rx.last_error) or "cartesian" in str(rx.last_error)
         assert rx.replies_sent == 0  # reply=False by default: never steer
     finally:
@@ -492,7 +495,7 @@ def test_fake_mastership_and_symbol_round_trip(robot, fake):
 def test_fake_stop_mid_move_and_timeout_stop_rapid(robot, fake):
     home = robot.pose().T_base_tool
     far = make_T(home[:3, :3], home[:3, 3] + [250.0, 0, 0])
-    th, out = _move_in_thread(robot, far, 100.0, MOVE_S)
+    th, out = _move_in_thread(robot, far, SLOW, MOVE_S)
     wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
     robot.stop()
     th.join(WAIT_S)
@@ -542,7 +545,7 @@ def test_fake_rws_polled_stream_during_a_move(fake):
         home = r.pose().T_base_tool
         T = make_T(home[:3, :3], home[:3, 3] + [0.0, 0.0, 100.0])
         r.start_stream()
-        r.move_to(T, 100.0, MOVE_S)
+        r.move_to(T, 25.0, MOVE_S)  # 4 s on the way: even a starved poller sees it
         r.stop_stream()
         zs = np.array([p.T_base_tool[2, 3] for p in r.poses.take().scans])
         assert ((zs > home[2, 3] + 5.0) & (zs < home[2, 3] + 95.0)).sum() >= 3  # mm, poses on the way
@@ -638,7 +641,7 @@ def test_fake_link_loss_mid_move_then_reconnect():
             second.close()
             third.close()
             home = r.pose().T_base_tool
-            th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [150.0, 0, 0]), 100.0, MOVE_S)
+            th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [150.0, 0, 0]), SLOW, MOVE_S)
             wait_until(lambda: f.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
             f.cmd(cmd="down", seconds=3600.0)  # until ended below: the move cannot outwait it
             th.join(WAIT_S)
@@ -672,7 +675,7 @@ def test_fake_stall_mid_move_surfaces_as_driver_error(fake):
     r = _robot_for(fake)
     try:
         home = r.pose().T_base_tool
-        th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [120.0, 0, 0]), 100.0, MOVE_S)
+        th, out = _move_in_thread(r, make_T(home[:3, :3], home[:3, 3] + [120.0, 0, 0]), SLOW, MOVE_S)
         wait_until(lambda: fake.cmd(cmd="status")["moving"], WAIT_S, "the fake to start moving")
         fake.cmd(cmd="stall", seconds=3600.0)  # until ended below: the move cannot outwait it
         try:

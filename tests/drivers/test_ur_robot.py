@@ -27,6 +27,7 @@ from drivers.errors import (
     DriverConnectionError,
     DriverError,
     DriverTimeout,
+    ProtocolError,
 )
 from drivers.sim.ur import FakeURProcess
 from drivers.ur import rtde
@@ -346,6 +347,31 @@ def test_connect_times_out_on_a_server_that_never_answers():
         r.close()
         assert not r.state().connected
         assert not [p for p in multiprocessing.active_children() if p.name == f"ur-rtde-{host}"]
+
+
+@pytest.mark.parametrize("replies, error", [
+    ([b"\x00\x02V"], "UR 127.0.0.1: RTDE message size 2 < 3"),
+    ([b"\x00\x04V\x01", b"\x00\x12v" + bytes(15)], "UR 127.0.0.1: RTDE version reply has 15 bytes, expected 16"),
+])
+def test_a_malformed_version_reply_is_a_protocol_error_naming_the_controller(replies, error):
+    """A server on RTDE's framing that answers V / v with bytes the protocol does not allow."""
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+
+        def answer():
+            conn, _ = srv.accept()
+            with conn:
+                for reply in replies:  # one reply per request
+                    conn.recv(64)
+                    conn.sendall(reply)
+                conn.recv(64)  # until the client closes
+
+        th = threading.Thread(target=answer, daemon=True)
+        th.start()
+        with pytest.raises(ProtocolError, match=error):
+            read_controller_version("127.0.0.1", timeout_s=WAIT_S, port=srv.getsockname()[1])
+        th.join(WAIT_S)
 
 
 def test_connect_to_a_controller_that_is_not_there_fails_at_once_naming_it():
