@@ -80,8 +80,8 @@ class MotionLimits:
         reference_R (zeros without one).
 
         R @ reference_R.T is summed element by element rather than by a matrix product, whose
-        rounding may depend on the stack's size: one pose gets the same angle alone as in a
-        stack of thousands."""
+        rounding may depend on the array's memory layout (numpy hands some layouts to BLAS):
+        one pose gets the same angle, to the last bit, alone or in a stack of any layout."""
         T = np.asarray(T_base_tool, dtype=float)
         if self.reference_R is None:
             return np.zeros(len(T))

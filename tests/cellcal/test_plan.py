@@ -125,16 +125,17 @@ def test_nearest_neighbour_order_is_shorter_than_the_greedy_pick_order():
 
 
 def test_the_planner_and_the_driver_decide_alike_at_the_orientation_limit():
-    # Poses turned from the reference by the limit itself, +-1e-12..1e-9 deg: where a separate
-    # check of the planner's would disagree with the driver's by rounding. The planner's stack
-    # check (kept or dropped) and the driver's per-move refusal must agree on every one.
+    # Poses turned from the reference by the limit itself, +-1e-14..1e-11 deg (1e-14 deg is the
+    # rounding of an angle near 40 deg): where two formulas for the angle (a rotation vector's
+    # norm, a matrix logarithm's) disagree. The planner's stack check (kept or dropped) and the
+    # driver's per-move refusal must agree on every one.
     req = _request("inner")
     lim, ref = req.limits, req.T_base_tool_ref
     rng = np.random.default_rng(2)
     n = 400
     axis = rng.normal(size=(n, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    off = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-12, -9, n)
+    off = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-14, -11, n)
     R = Rotation.from_rotvec(axis * np.radians(MAX_ROTATION_DEG + off)[:, None]).as_matrix() @ ref[:3, :3]
     T = np.tile(ref, (n, 1, 1))
     T[:, :3, :3] = R
