@@ -71,17 +71,15 @@ def _limits(a):
 
 
 def robot_from_args(a):
-    """The project's driver for ``--robot`` at ``--host`` (not yet connected)."""
-    limits = _limits(a)
+    """The project's driver for ``--robot`` at ``--host`` (not yet connected), opened by kind
+    (drivers/registry.py)."""
+    from drivers import open_robot
+
+    options = {}
     if a.robot == "abb":
-        from drivers.abb.robot import AbbRobot
-
-        port = a.port or (443 if a.rws_version == 2 else 80)
-        return AbbRobot(a.host, limits, rws_port=port, rws_version=a.rws_version, username=a.user,
-                        password=a.password, tool=a.tool, wobj=a.wobj)
-    from drivers.ur.robot import UrRobot
-
-    return UrRobot(a.host, limits)
+        options = dict(rws_port=a.port or (443 if a.rws_version == 2 else 80), rws_version=a.rws_version,
+                       username=a.user, password=a.password, tool=a.tool, wobj=a.wobj)
+    return open_robot(a.robot, a.host, _limits(a), **options)
 
 
 def _pose_json(sp) -> dict:

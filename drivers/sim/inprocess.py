@@ -118,12 +118,14 @@ class _Faults:
 
     def __init__(self, clock):
         self.clock = clock
-        self.down_until = -math.inf
-        self.stall_from = -math.inf
-        self.stall_until = -math.inf
+        self.down_from = self.down_until = -math.inf
+        self.stall_from = self.stall_until = -math.inf
 
     def lose_link(self, seconds: float) -> None:
-        self.down_until = self.clock() + float(seconds)
+        now = self.clock()
+        if now >= self.down_until:
+            self.down_from = now
+        self.down_until = now + float(seconds)
 
     def stall(self, seconds: float) -> None:
         now = self.clock()
@@ -136,6 +138,10 @@ class _Faults:
 
     def stalled(self, now: float) -> bool:
         return now < self.stall_until
+
+    def quiet_at(self, t: float) -> bool:
+        """Whether world time ``t`` fell in the last stall or link loss."""
+        return self.stall_from <= t < self.stall_until or self.down_from <= t < self.down_until
 
 
 # --- the robot -------------------------------------------------------------------------------
@@ -525,19 +531,18 @@ class SimScanner(Scanner):
                 elif self._state == ScannerState.STREAMING and quiet and now - last_sent > self.stream_timeout_s:
                     self._drop_link(f"no scan for {now - last_sent:.2f} s while streaming")
             now_k = self._index(now)
-            if quiet:
-                self.scans_missed += max(0, now_k - next_k + 1)
-                next_k = max(next_k, now_k + 1)
-            else:
-                if (now_k - next_k) * period > MAX_LAG_S:  # a busy host: skip, and say so
-                    skip = now_k - next_k - int(MAX_LAG_S * self.rate_hz)
-                    self.scans_missed += skip
-                    next_k += skip
-                while next_k <= now_k and not self._stop_producer.is_set():
+            if (now_k - next_k) * period > MAX_LAG_S:  # a busy host: skip, and say so
+                skip = now_k - next_k - int(MAX_LAG_S * self.rate_hz)
+                self.scans_missed += skip
+                next_k += skip
+            while next_k <= now_k and not self._stop_producer.is_set():
+                if self.faults.quiet_at(self._t0 + next_k * period):
+                    self.scans_missed += 1  # measured in a stall or while the link was down: never sent
+                else:
                     self._buffer.put(self._scan(next_k))
                     self.scans_received += 1
-                    next_k += 1
                     last_sent = self.clock()
+                next_k += 1
             wait = self._t0 + next_k * period - self.clock()
             self._stop_producer.wait(min(max(wait, 1e-4), 0.05))
 
