@@ -8,6 +8,7 @@ Where the outcome depends on how far time has run (a move half done), the test h
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -37,3 +38,27 @@ class ManualClock:
 
     def advance(self, dt_s: float) -> None:
         self.t += dt_s
+
+
+class When(threading.Thread):
+    """Runs ``action()`` on a thread of its own as soon as ``pred()`` holds (polled every 5 ms,
+    at most ``timeout_s``): a fault injected when the device reports the moment, not after a
+    timer. :meth:`check` joins and re-raises what went wrong in the thread."""
+
+    def __init__(self, pred, action, what: str, timeout_s: float = 30.0):
+        super().__init__(daemon=True)
+        self.pred, self.action, self.what, self.timeout_s, self.error = pred, action, what, timeout_s, None
+        self.start()
+
+    def run(self):
+        try:
+            wait_until(self.pred, self.timeout_s, self.what, poll_s=0.005)
+            self.action()
+        except BaseException as e:  # noqa: BLE001 - handed to the test thread by check()
+            self.error = e
+
+    def check(self):
+        self.join(self.timeout_s + 10.0)
+        assert not self.is_alive(), f"{self.what}: the action did not finish"
+        if self.error is not None:
+            raise self.error

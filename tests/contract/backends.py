@@ -14,7 +14,6 @@ controller did (``status``: moving, true flange pose, moves started) and the fau
 from __future__ import annotations
 
 import socket
-import threading
 
 import numpy as np
 
@@ -195,29 +194,6 @@ class FakeBackend(RobotBackend):
             self.control(cmd="motors", on=False)
         else:
             assert robot.dashboard("stop").strip() == "Stopped"
-
-
-class When(threading.Thread):
-    """Runs ``action()`` as soon as ``pred()`` holds (polled every 5 ms, at most WAIT_S);
-    :meth:`check` joins and re-raises what went wrong in the thread."""
-
-    def __init__(self, pred, action, what: str):
-        super().__init__(daemon=True)
-        self.pred, self.action, self.what, self.error = pred, action, what, None
-        self.start()
-
-    def run(self):
-        try:
-            wait_until(self.pred, WAIT_S, self.what, poll_s=0.005)
-            self.action()
-        except BaseException as e:  # noqa: BLE001 - handed to the test thread by check()
-            self.error = e
-
-    def check(self):
-        self.join(WAIT_S + 10.0)
-        assert not self.is_alive(), f"{self.what}: the action did not finish"
-        if self.error is not None:
-            raise self.error
 
 
 # --- scanners --------------------------------------------------------------------------------

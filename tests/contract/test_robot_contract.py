@@ -35,8 +35,8 @@ from drivers.errors import (
     MotionRefused,
 )
 
-from backends import MOVE_S, WAIT_S, When, attempt
-from waiting import wait_until
+from backends import MOVE_S, WAIT_S, attempt
+from waiting import When, wait_until
 
 # mm / deg: the fakes' and the sim's arms land exactly (pose noise off); the drivers' arrival
 # checks are 0.5 mm (UR), 1 mm (ABB), 0.01 mm (sim), so this is the landing, not that check.

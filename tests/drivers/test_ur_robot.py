@@ -33,7 +33,7 @@ from drivers.sim.ur import FakeURProcess
 from drivers.ur import rtde
 from drivers.ur.robot import IN_USE_RETRY_S, UrRobot, read_controller_version
 
-from waiting import wait_until
+from waiting import When, wait_until
 
 # Two shared cores run several test files at once and the fake is Python: a 0.1 s scheduling gap
 # is possible, so tests not about staleness allow 0.3 s (still well inside the 1 s link-loss bound).
@@ -59,29 +59,6 @@ def ur_fake(*args: str):
     """The UR fake as a process on a reserved address; ``args``: its extra options."""
     with reserved_host() as host, FakeURProcess(host, *args, start_timeout_s=WAIT_S) as f:
         yield f
-
-
-class When(threading.Thread):
-    """Runs ``action()`` as soon as ``pred()`` holds (polled every 5 ms, at most WAIT_S);
-    :meth:`check` joins and re-raises what went wrong in the thread."""
-
-    def __init__(self, pred, action, what: str):
-        super().__init__(daemon=True)
-        self.pred, self.action, self.what, self.error = pred, action, what, None
-        self.start()
-
-    def run(self):
-        try:
-            wait_until(self.pred, WAIT_S, self.what, poll_s=0.005)
-            self.action()
-        except BaseException as e:  # noqa: BLE001 - handed to the test thread by check()
-            self.error = e
-
-    def check(self):
-        self.join(WAIT_S + 10.0)
-        assert not self.is_alive(), f"{self.what}: the action did not finish"
-        if self.error is not None:
-            raise self.error
 
 
 def moving(f) -> bool:
