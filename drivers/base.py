@@ -59,7 +59,8 @@ class StampedScan:
     (u32 device clock at the first shot), ``time_of_transmission_us`` (u32), ``scan_counter`` and
     ``telegram_counter`` (u16, they wrap), ``serial`` (device serial number), ``device_status``.
     ``stamp_source``: how the arrival was timed: ``"kernel"`` (the socket's kernel receive stamp),
-    ``"read"`` (when the driver read the bytes), ``""`` unknown. ``support_age_s``: device time
+    ``"read"`` (when the driver read the bytes), ``"sim"`` (a simulated device, stamped exactly:
+    drivers/sim/inprocess.py), ``""`` unknown. ``support_age_s``: device time
     between this scan and the latest arrival that supported the clock map (s): a stamp is off by
     at most the drift bound times twice this, beyond the smallest transport delay.
     """
