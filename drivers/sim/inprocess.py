@@ -20,6 +20,20 @@ wall offset read when the world was made. A simulated stamp is exact, so nothing
 unstamped (``scans_unstamped`` stays 0); scans the device measured but did not send (a stall, or
 the producer thread more than ``MAX_LAG_S`` behind on a busy host) are counted in
 ``scans_missed``, so the scan counters' gaps always add up.
+
+In a notebook::
+
+    from cellcal.limits import MotionLimits
+    from drivers import open_robot, open_scanner
+
+    robot = open_robot("sim", "bench", MotionLimits([-3000] * 3, [3000] * 3, 1000.0))
+    scanner = open_scanner("sim", "bench", noise_mm=2.0)
+    with robot, scanner:
+        scanner.start()
+        T = robot.pose().T_base_tool.copy()
+        T[0, 3] += 50.0
+        robot.move_to(T, 500.0, timeout_s=10.0)
+        scan = scanner.next_scan(1.0).scan  # the corner seen from the new pose
 """
 
 from __future__ import annotations
@@ -158,11 +172,9 @@ class SimRobot(Robot):
     refused by it), ``connects`` (connect calls); ``link_lost_at``: world time (s) at which the
     driver noticed the last lost link."""
 
-    def __init__(self, address: str = "", limits=None, *, T_home=None, motion: MotionSettings | None = None,
+    def __init__(self, address: str, limits, *, T_home=None, motion: MotionSettings | None = None,
                  cell: SimCell | None = None, clock=None, on_settled=None, stale_after_s: float = 0.5,
                  stream_hz: float = 250.0, poll_s: float = 0.005, stream_capacity: int = 4096):
-        if limits is None:
-            raise ValueError("SimRobot: limits (cellcal.limits.MotionLimits) are required")
         super().__init__(limits, stream_capacity)
         self.address = address
         self.world = sim_world(address, T_home=T_home, motion=motion, cell=cell, clock=clock)
@@ -371,7 +383,7 @@ class SimScanner(Scanner):
     back); ``counter_start`` / ``clock_start_us``: the u16 counters and the u32 device clock (us)
     at world time 0 of the scanner. Monitoring counters as drivers/sick/device.py has them."""
 
-    def __init__(self, address: str = "", *, cell: SimCell | None = None, T_home=None, clock=None,
+    def __init__(self, address: str, *, cell: SimCell | None = None, T_home=None, clock=None,
                  rate_hz: float = 100.0, noise_mm: float = 0.0, variants: int = 4, seed: int = 0,
                  buffer_size: int = 1024, stream_timeout_s: float = 2.0, serial: str = "0",
                  counter_start: int = 0, clock_start_us: int = 0):
