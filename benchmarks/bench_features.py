@@ -14,9 +14,10 @@ figures show the algorithm rather than the other processes sharing the machine),
 scans gave a feature (ok) or a FeatureError (rej), and how many the fast pass answered
 (fast) or left to the careful pass (fallbk).
 
---module FILE times another copy of features.py on the same scans, e.g. the committed one:
-    git show HEAD:cellcal/features.py > /tmp/features_head.py
-    python benchmarks/bench_features.py --module /tmp/features_head.py
+--module FILE times a single-file features.py on the same scans, e.g. one from a revision
+where cellcal.features was one module (the package cellcal/features/ splits it by pass):
+    git show REV:cellcal/features.py > /tmp/features_rev.py
+    python benchmarks/bench_features.py --module /tmp/features_rev.py
 (its path columns read "-" when it has no fast pass).
 """
 
@@ -34,6 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellcal import features as features_mod
 from cellcal.errors import FeatureError
+from cellcal.features.fast import fast_extract
+from cellcal.fixture import FixtureKind
 from cellcal.sim import paper_cell, simulate_campaign
 
 SCENES = {
@@ -72,7 +75,10 @@ def time_scene(mod, scans, kind: str, repeat: int):
             best = min(best, time.perf_counter() - t0)
         times[i] = best
         ok += good
-    fast_pass = getattr(mod, "_fast_extract", None)
+    if mod is features_mod:
+        fast_pass = lambda scan, kind, p: fast_extract(scan, FixtureKind.parse(kind), p)  # noqa: E731
+    else:  # a single-file features.py keeps its fast pass beside extract_corner
+        fast_pass = getattr(mod, "_fast_extract", None)
     if fast_pass is None:
         return times, ok, len(scans) - ok, None
     fast = sum(fast_pass(scan, kind, mod.FeatureParams()) is not None for scan in scans)

@@ -66,7 +66,7 @@ def main() -> None:
         many = timed(lambda: fn(n + 1), a.repeats)[0]
         return (many - one) / n
 
-    rows.append(("one iteration, joint", per_iteration(lambda k: solve_joint(obs, X0, max_iterations=k, tol=1e-300)), None))
+    rows.append(("one iteration, joint", per_iteration(lambda k: solve_joint(obs, X0, iterations=k, tol=1e-300)), None))
     rows.append(("one iteration, paper", per_iteration(lambda k: refine_paper(obs, X0, iterations=k, tol_rot_rad=0, tol_trans_mm=0)), None))
     rows.append(("one iteration, carlson", per_iteration(lambda k: refine_carlson(obs, X0, iterations=k, tol_rot_rad=0, tol_trans_mm=0)), None))
 

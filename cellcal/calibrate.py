@@ -17,14 +17,14 @@ from .corner import FLOOR, WALL_XZ, WALL_YZ, corner_poses_planes, corner_reading
 from .dataset import Campaign, read_campaign
 from .errors import CalibrationError, FeatureError, UntrustedResultError
 from .features import CornerFeature, FeatureParams, extract_corner
-from .geometry import T_to_xyz_quat
+from .geometry import T_to_xyz_quat, consensus_pose, rotation_angles_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .labelling import resolve_labelling_arrays
 from .observations import PlaneObservations
 from .carlson import CarlsonIteration, refine_carlson
 from .joint import fit_planes_tls, jacobian, range_residuals, solve_joint
 from .quality import Uncertainty, fixed_point_uncertainty, uncertainty
-from .refine import PaperIteration, refine_paper
+from .refine import PaperIteration, check_iterations, refine_paper
 from .validation import Validation, holdout_indices, validate
 
 __all__ = [
@@ -165,10 +165,6 @@ class TrustLimits:
     max_sd_trans_mm: float = 0.5
 
 
-def _feature_kind(campaign: Campaign) -> str:
-    return "outer" if campaign.fixture_kind == "outer-corner" else "inner"
-
-
 @dataclass(frozen=True, eq=False)
 class Extraction:
     """Everything the scans of a campaign give before any fitting of T_tool_lidar.
@@ -198,7 +194,7 @@ def extract(
 ) -> Extraction:
     """Features, per-scan corner poses, one consistent face reading, and the consistency check
     (every scan must see the fixture at one place in the base frame)."""
-    kind = _feature_kind(campaign)
+    kind = campaign.fixture_kind
     rejected: list[RejectedScan] = []
     kept: list[int] = []
     feats: list[CornerFeature] = []
@@ -320,8 +316,8 @@ def _consistent_scans(T_base_tool, T_lidar_corner, handeye_method) -> _Consisten
     for _ in range(3):
         X = initial_estimate(T_base_tool[good], T_lidar_corner[good], handeye_method)
         T_base_corner = T_base_tool @ X @ T_lidar_corner
-        ref = _consensus(T_base_corner[good])
-        d_rot = _rotation_angles_deg(ref[:3, :3].T @ T_base_corner[:, :3, :3])
+        ref = consensus_pose(T_base_corner[good])
+        d_rot = rotation_angles_deg(ref[:3, :3].T @ T_base_corner[:, :3, :3])
         d_t = np.linalg.norm(T_base_corner[:, :3, 3] - ref[:3, 3], axis=1)
         new_good = (d_rot < OUTLIER_ROT_DEG) & (d_t < OUTLIER_TRANS_MM)
         if new_good.sum() < MIN_SCANS:
@@ -336,12 +332,6 @@ def _consistent_scans(T_base_tool, T_lidar_corner, handeye_method) -> _Consisten
     if X is None:
         X = initial_estimate(T_base_tool[good], T_lidar_corner[good], handeye_method)
     return _Consistency(good, d_rot, d_t, X)
-
-
-def _rotation_angles_deg(R: np.ndarray) -> np.ndarray:
-    """(M,) geometry.rotation_angle_deg of each of a (M, 3, 3) stack of rotations."""
-    c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def start_estimate(ex: Extraction, scans=None, handeye_method: str = "shah", fixture_aware: bool = True) -> np.ndarray:
@@ -410,7 +400,7 @@ def fixture_aware_estimate(
     ids = list(range(len(T_lidar_corner))) if scan_ids is None else scan_ids
     T_lc = np.asarray(T_lidar_corner, dtype=float)
     for _ in range(passes):
-        T_base_corner = _consensus(T_base_tool @ X @ T_lc)
+        T_base_corner = consensus_pose(T_base_tool @ X @ T_lc)
         m = fixture_normals_corner(obs, X, T_base_corner)
         T_lc = corner_poses_planes(lines_by_face, m, T_lc, scans=ids)
         # The same poses' motion was checked by the first estimate.
@@ -436,18 +426,6 @@ def initial_estimate(
     if method in AXXB_METHODS:
         return solve_axxb(T_base_tool, T_lidar_corner, method=method)
     raise ValueError(f"unknown hand-eye method {method!r}: choose one of {', '.join(HANDEYE_METHODS)}")
-
-
-def _consensus(T: np.ndarray) -> np.ndarray:
-    """A robust mean pose of a (M, 4, 4) stack: chordal mean rotation of the scans nearest the
-    median translation, and that median translation."""
-    t = np.median(T[:, :3, 3], axis=0)
-    near = np.argsort(np.linalg.norm(T[:, :3, 3] - t, axis=1))[: max(3, len(T) // 2)]
-    U, _, Vt = np.linalg.svd(T[near, :3, :3].sum(axis=0))
-    R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = R, t
-    return out
 
 
 def solve(
@@ -491,8 +469,7 @@ def solve(
         raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
     if iterations is None:
         iterations = DEFAULT_ITERATIONS[method]
-    if not isinstance(iterations, (int, np.integer)) or iterations < 0:
-        raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
+    iterations = check_iterations(iterations)
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}: choose one of {', '.join(LOSSES)}")
     if handeye_method not in HANDEYE_METHODS:
@@ -513,7 +490,7 @@ def solve(
     obs = _subset(ex.obs, train)
     cb = (lambda k, T: progress("refine", k, iterations)) if progress else None
     if method == "joint":
-        j = solve_joint(obs, X0, loss=loss, max_iterations=iterations, callback=cb)
+        j = solve_joint(obs, X0, loss=loss, iterations=iterations, callback=cb)
         X, planes, n_it, conv, hist = j.T_tool_lidar, j.planes, j.iterations, j.converged, j.history
         unc, sigma = uncertainty(j), j.sigma_hat_mm
     else:

@@ -35,7 +35,6 @@ from cellcal.refine import (
     RefineResult,
     _change,
     _check_face_counts,
-    _check_iterations,
     _check_start,
     _Groups,
     _lstsq,
@@ -43,6 +42,7 @@ from cellcal.refine import (
     _reduce_groups,
     _stacked,
     _stage_translation,
+    check_iterations,
     point_plane_residuals,
 )
 
@@ -95,7 +95,7 @@ def refine_carlson(
     points do not span a plane, or a rank-deficient solve (the message names the stage and the
     condition number).
     """
-    n_iter = _check_iterations(iterations)
+    n_iter = check_iterations(iterations)
     X = _check_start(T_tool_lidar0)
     groups = _reduce_groups(obs)
     moments = _group_moments(obs, groups)

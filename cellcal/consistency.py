@@ -42,11 +42,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .calibrate import _consensus, _rotation_angles_deg, initial_estimate
-from .corner import corner_readings, reading_parity
+from .calibrate import initial_estimate
+from .corner import corner_readings, labellings, reading_parity
 from .errors import CalibrationError, DegenerateScanError
 from .features import CornerFeature
-from .geometry import is_rigid, rotation_error_deg
+from .fixture import FixtureKind
+from .geometry import consensus_pose, is_rigid, rotation_angles_deg, rotation_error_deg
 from .labelling import resolve_labelling_arrays
 from .scan import Scan
 
@@ -135,18 +136,18 @@ def _rigid(T, name: str) -> np.ndarray | None:
 class FixtureConsistency:
     """The per-sample check of one campaign (module docstring).
 
-    kind: "inner" or "outer". T_tool_lidar_mount: the CAD mount (4, 4, mm) or None.
+    kind: the FixtureKind (or its name, FixtureKind.parse). T_tool_lidar_mount: the CAD mount (4, 4, mm) or None.
     T_base_corner_nominal: the configured fixture pose (4, 4, base frame, mm) or None.
     min_reference: accepted samples before their consensus is the campaign's fixture pose.
     min_fit: accepted samples before the mount is fitted by hand-eye (needs >= 3).
     """
 
-    def __init__(self, kind: str, T_tool_lidar_mount=None, T_base_corner_nominal=None, *,
+    def __init__(self, kind: FixtureKind | str, T_tool_lidar_mount=None, T_base_corner_nominal=None, *,
                  min_reference: int = 3, min_fit: int = 12, cad_bound: Bound = CAD_BOUND,
                  fitted_bound: Bound = FITTED_BOUND, nominal_bound: Bound = NOMINAL_BOUND):
         if int(min_reference) < 1 or int(min_fit) < 3:
             raise ValueError(f"consistency: min_reference {min_reference} must be >= 1 and min_fit {min_fit} >= 3")
-        self.kind = kind
+        self.kind = FixtureKind.parse(kind)
         self.mount = _rigid(T_tool_lidar_mount, "the CAD mount T_tool_lidar")
         self.nominal = _rigid(T_base_corner_nominal, "the nominal fixture pose T_base_corner")
         self.min_reference = int(min_reference)
@@ -184,7 +185,7 @@ class FixtureConsistency:
         else:
             return Verdict(True, "unchecked", None, None, None, self._nearest_first(T, cand))
         implied = T @ self.X @ cand  # (C, 4, 4)
-        d_rot = _rotation_angles_deg(ref[:3, :3].T @ implied[:, :3, :3])
+        d_rot = rotation_angles_deg(ref[:3, :3].T @ implied[:, :3, :3])
         d_t = np.linalg.norm(implied[:, :3, 3] - ref[:3, 3], axis=1)
         # One reading is the right one; judge by the one nearest the campaign's pose, each
         # distance in units of its bound.
@@ -203,7 +204,7 @@ class FixtureConsistency:
             return 0
         first = self._poses[0] @ self.X @ self._candidates[0][self._reading[0] or 0]
         implied = T @ self.X @ cand
-        d_rot = _rotation_angles_deg(first[:3, :3].T @ implied[:, :3, :3])
+        d_rot = rotation_angles_deg(first[:3, :3].T @ implied[:, :3, :3])
         d_t = np.linalg.norm(implied[:, :3, 3] - first[:3, 3], axis=1)
         return int(np.argmin(d_rot / self.cad_bound.rot_deg + d_t / self.cad_bound.trans_mm))
 
@@ -225,7 +226,7 @@ class FixtureConsistency:
             self._fit()
         if self.X is not None and n >= self.min_reference:
             T_lc = np.array([c[r] for c, r in zip(self._candidates, self._reading)])
-            self._reference = _consensus(np.array(self._poses) @ self.X @ T_lc)
+            self._reference = consensus_pose(np.array(self._poses) @ self.X @ T_lc)
 
     def _fit(self) -> None:
         """The hand-eye mount of the accepted samples (readings settled first if there was no
@@ -244,12 +245,10 @@ class FixtureConsistency:
                 self._reading = [None] * len(poses)
 
 
-def _readings(kind: str, n: int) -> list[tuple[int, int, int]]:
-    from .corner import _BASE_READINGS, labellings
-
-    out = list(_BASE_READINGS) if kind in ("outer", "outer-corner") else labellings(kind)
+def _readings(kind: FixtureKind, n: int) -> list[tuple[int, int, int]]:
+    out = labellings(kind)
     if len(out) != n:
-        raise ValueError(f"consistency: {n} corner pose candidates for a {kind} corner with {len(out)} readings")
+        raise ValueError(f"consistency: {n} corner pose candidates for a {kind.short} corner with {len(out)} readings")
     return out
 
 

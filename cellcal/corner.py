@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import DegenerateScanError
+from .fixture import FixtureKind
 from .geometry import inv_T
 
 __all__ = [
@@ -223,21 +224,19 @@ def corner_pose(
     return T[0]
 
 
-def labellings(kind: str) -> list[tuple[int, int, int]]:
+def labellings(kind: FixtureKind | str) -> list[tuple[int, int, int]]:
     """Admissible face assignments of the extractor's lines 0, 1, 2.
 
-    inner: all 6 permutations (lines come in beam order; any face can be any line);
-    outer: line 0 is the floor (its two pieces are collinear), the walls are lines 1 and 2 in
-    either order.
+    kind (FixtureKind.parse reads it): INNER, all 6 permutations (lines come in beam order;
+    any face can be any line); OUTER, line 0 is the floor (its two pieces are collinear), the
+    walls are lines 1 and 2 in either order (the two base readings).
     """
-    if kind in ("inner", "inner-corner"):
+    if FixtureKind.parse(kind) is FixtureKind.INNER:
         return list(permutations(range(3)))
-    if kind in ("outer", "outer-corner"):
-        return [(FLOOR, WALL_XZ, WALL_YZ), (FLOOR, WALL_YZ, WALL_XZ)]
-    raise ValueError(f"unknown fixture kind {kind!r} (expected inner or outer)")
+    return list(_BASE_READINGS)
 
 
-def corner_candidates(lines: CornerLines, kind: str, scan="?") -> list[CornerCandidate]:
+def corner_candidates(lines: CornerLines, kind: FixtureKind | str, scan="?") -> list[CornerCandidate]:
     """All admissible readings of one scan, each with its corner pose.
 
     Raises DegenerateScanError when the geometry gives no pose (it does not depend on the
@@ -249,7 +248,7 @@ def corner_candidates(lines: CornerLines, kind: str, scan="?") -> list[CornerCan
     return out
 
 
-def corner_candidates_many(lines: list[CornerLines], kind: str, scans=None) -> list:
+def corner_candidates_many(lines: list[CornerLines], kind: FixtureKind | str, scans=None) -> list:
     """corner_candidates for many scans in one batched closed-form solve.
 
     Only two closed-form solves per scan are needed: an even relabelling (a 120 deg turn about
@@ -287,7 +286,7 @@ def _reading_columns(faces: tuple[int, int, int]) -> tuple[int, np.ndarray]:
 
 
 def corner_readings(
-    points: np.ndarray, directions: np.ndarray, line_sums: np.ndarray, line_counts: np.ndarray, kind: str
+    points: np.ndarray, directions: np.ndarray, line_sums: np.ndarray, line_counts: np.ndarray, kind: FixtureKind | str
 ) -> tuple[list[tuple[int, int, int]], np.ndarray, list[str | None]]:
     """Every admissible reading of n scans as arrays: corner_candidates_arrays without the
     CornerCandidate objects.
@@ -306,7 +305,7 @@ def corner_readings(
     T, why = corner_poses(pts.reshape(-1, 3, 2), dirs.reshape(-1, 3, 2), sums.reshape(-1, 2, 2), counts.reshape(-1, 2))
     T = T.reshape(n, 2, 4, 4)
     reasons = [why[2 * k] or why[2 * k + 1] for k in range(n)]
-    if kind in ("outer", "outer-corner"):
+    if FixtureKind.parse(kind) is FixtureKind.OUTER:
         return list(_BASE_READINGS), T, reasons
     readings = [tuple(int(f) for f in faces) for faces in labellings(kind)]
     out = np.empty((n, len(readings), 4, 4))
@@ -317,7 +316,7 @@ def corner_readings(
 
 
 def corner_candidates_arrays(
-    points: np.ndarray, directions: np.ndarray, line_sums: np.ndarray, line_counts: np.ndarray, kind: str, scans=None
+    points: np.ndarray, directions: np.ndarray, line_sums: np.ndarray, line_counts: np.ndarray, kind: FixtureKind | str, scans=None
 ) -> list:
     """corner_candidates_many from arrays: per scan and extractor line (not yet a face),
     points (n, 3, 2) a point on the line and directions (n, 3, 2) its unit direction, lidar
@@ -338,7 +337,7 @@ def corner_pose_planes(
     normals_corner: np.ndarray,
     T_lidar_corner0: np.ndarray,
     scan="?",
-    max_iterations: int = 20,
+    iterations: int = 20,
     tol: float = 1e-12,
 ) -> np.ndarray:
     """T_lidar_corner (4, 4, mm) for a corner whose faces are not exactly perpendicular.
@@ -347,6 +346,8 @@ def corner_pose_planes(
     (2,)] of its scan line in the lidar frame, mm. normals_corner: (3, 3) unit normals of the
     three faces in the corner frame; all three planes pass through the vertex (the origin).
     T_lidar_corner0: a nearby pose (the orthogonal closed form) to start Gauss-Newton from.
+    iterations, tol: at most ``iterations`` Gauss-Newton steps, fewer once every scan's step
+    (rad and mm together) is shorter than tol.
 
     Each line lying in its plane gives two equations (its point and its direction), six in all
     for the six pose parameters: with the fixture's true angles the pose is exact again, where
@@ -355,7 +356,7 @@ def corner_pose_planes(
     """
     return corner_poses_planes(
         np.asarray(lines_by_face, dtype=float)[None], normals_corner, np.asarray(T_lidar_corner0)[None],
-        scans=[scan], max_iterations=max_iterations, tol=tol,
+        scans=[scan], iterations=iterations, tol=tol,
     )[0]
 
 
@@ -364,7 +365,7 @@ def corner_poses_planes(
     normals_corner: np.ndarray,
     T_lidar_corner0: np.ndarray,
     scans=None,
-    max_iterations: int = 20,
+    iterations: int = 20,
     tol: float = 1e-12,
 ) -> np.ndarray:
     """(N, 4, 4) T_lidar_corner of N scans at once: corner_pose_planes, batched.
@@ -380,7 +381,7 @@ def corner_poses_planes(
     d3 = np.concatenate([L[:, :, 1], zeros], axis=2)
     T = inv_T(np.asarray(T_lidar_corner0, dtype=float))  # T_corner_lidar
     mm = np.broadcast_to(m, (N, 3, 3))
-    for it in range(max_iterations):
+    for it in range(iterations):
         R, t = T[:, :3, :3], T[:, :3, 3]
         q = np.einsum("nab,nfb->nfa", R, p3) + t[:, None, :]  # line points in the corner frame
         v = np.einsum("nab,nfb->nfa", R, d3)

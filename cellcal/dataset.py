@@ -31,12 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cellcal.errors import DatasetError
+from cellcal.fixture import FixtureKind
 from cellcal.geometry import T_from_xyz_quat, T_to_xyz_quat
 from cellcal.scan import Scan
 
 __all__ = [
     "FORMAT",
-    "FIXTURE_KINDS",
     "Sample",
     "Campaign",
     "CampaignWriter",
@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 FORMAT = "cellcal.campaign/1"
-FIXTURE_KINDS = ("inner-corner", "outer-corner")
+_KIND_VALUES = tuple(k.value for k in FixtureKind)  # the spellings campaign.json holds
 
 CAMPAIGN_FILE = "campaign.json"
 SAMPLES_FILE = "samples.jsonl"
@@ -107,9 +107,9 @@ class Campaign:
     truncated_tail: bool = False
 
     @property
-    def fixture_kind(self) -> str:
-        """"inner-corner" or "outer-corner"."""
-        return self.meta["fixture"]["kind"]
+    def fixture_kind(self) -> FixtureKind:
+        """The fixture kind of campaign.json (FixtureKind.INNER or .OUTER)."""
+        return FixtureKind(self.meta["fixture"]["kind"])
 
     @property
     def T_base_tool(self) -> np.ndarray:
@@ -474,10 +474,10 @@ def _validate_meta(meta, file) -> dict:
     fixture = meta.get("fixture")
     if not isinstance(fixture, dict):
         what = "missing" if fixture is None else f"needs an object, got {_type_name(fixture)}"
-        raise DatasetError(file, None, "fixture", f"{what} (with kind one of {', '.join(FIXTURE_KINDS)})")
-    if fixture.get("kind") not in FIXTURE_KINDS:
+        raise DatasetError(file, None, "fixture", f"{what} (with kind one of {', '.join(_KIND_VALUES)})")
+    if not isinstance(fixture.get("kind"), str) or fixture["kind"] not in _KIND_VALUES:
         what = "missing" if "kind" not in fixture else f"is {_show(fixture['kind'])}"
-        raise DatasetError(file, None, "fixture.kind", f"{what}; allowed: {', '.join(FIXTURE_KINDS)}")
+        raise DatasetError(file, None, "fixture.kind", f"{what}; allowed: {', '.join(_KIND_VALUES)}")
     _check_json_value(meta, file, None, None)
     return meta
 
@@ -607,7 +607,7 @@ class CampaignWriter:
     def create(cls, directory, meta: dict, *, exist_ok: bool = False) -> "CampaignWriter":
         """Start a new campaign in directory (made if needed) with campaign.json from meta.
 
-        meta must hold fixture.kind in FIXTURE_KINDS; "format" is filled in. A directory already
+        meta must hold fixture.kind, a FixtureKind value; "format" is filled in. A directory already
         holding a campaign is refused unless exist_ok, which starts it over (its samples and
         truth are discarded).
         """

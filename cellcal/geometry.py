@@ -26,6 +26,8 @@ __all__ = [
     "T_from_abb",
     "T_to_abb",
     "rotation_angle_deg",
+    "rotation_angles_deg",
+    "consensus_pose",
     "rotation_error_deg",
     "euler_sum_error_deg",
     "translation_error_mm",
@@ -145,8 +147,25 @@ def T_to_abb(T: np.ndarray) -> tuple[list[float], list[float]]:
 
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Rotation angle (deg, in [0, 180]) of a (3, 3) rotation matrix."""
-    c = (np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return float(rotation_angles_deg(np.asarray(R)[None, :3, :3])[0])
+
+
+def rotation_angles_deg(R: np.ndarray) -> np.ndarray:
+    """(M,) rotation angle (deg, in [0, 180]) of each of a (M, 3, 3) stack of rotations."""
+    c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def consensus_pose(T: np.ndarray) -> np.ndarray:
+    """A robust mean (4, 4) of a (M, 4, 4) stack of poses (mm): the median translation, and the
+    chordal mean rotation of the poses nearest it (at least 3, else the nearer half)."""
+    t = np.median(T[:, :3, 3], axis=0)
+    near = np.argsort(np.linalg.norm(T[:, :3, 3] - t, axis=1))[: max(3, len(T) // 2)]
+    U, _, Vt = np.linalg.svd(T[near, :3, :3].sum(axis=0))
+    R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, t
+    return out
 
 
 def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:

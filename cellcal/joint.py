@@ -31,15 +31,16 @@ and the damping rejects its last steps).
 
 from __future__ import annotations
 
-import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import median_abs_deviation
 
 from cellcal.errors import RefinementError
 from cellcal.geometry import exp_so3, is_rigid
 from cellcal.observations import PlaneObservations
+from cellcal.refine import check_iterations
 
 __all__ = ["LOSSES", "N_PARAMS", "JointResult", "fit_planes_tls", "jacobian", "range_residuals", "solve_joint", "tangent_basis"]
 
@@ -56,8 +57,6 @@ STEP_LENGTH_MM = 1000.0
 MAX_CONDITION = 1e12
 # A beam this close to parallel to its plane gives no usable range residual.
 MIN_ABS_COS = 1e-9
-# MAD of a normal distribution is 0.6745 sigma.
-_MAD_TO_SIGMA = 1.4826
 _LAMBDA0 = 1e-6
 _LAMBDA_MAX = 1e10
 _LAMBDA_MIN = 1e-12
@@ -441,9 +440,14 @@ def _scale(r: np.ndarray, sigma_mm: float | None, loss: str) -> float:
         return sigma_mm
     if loss == "linear":
         return 1.0  # least squares does not depend on it
-    mad = _MAD_TO_SIGMA * float(np.median(np.abs(r)))
+    mad = float(median_abs_deviation(r, center=_zero_centre, scale="normal"))
     # A fit so good that half the residuals vanish would make every other point an outlier.
     return mad if mad > 0 else max(float(np.sqrt(np.mean(r * r))), 1e-12)
+
+
+def _zero_centre(r: np.ndarray, axis) -> float:
+    """The centre median_abs_deviation measures residuals from: zero, where a fit puts them."""
+    return 0.0
 
 
 def _retract(X: np.ndarray, planes: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -478,7 +482,7 @@ def _scaled_condition(H: np.ndarray) -> float:
     return float(ev[-1] / ev[0]) if ev[0] > 0 else np.inf
 
 
-def _check_options(sigma_mm, loss, huber_k, max_iterations, tol) -> tuple[float | None, int]:
+def _check_options(sigma_mm, loss, huber_k, iterations, tol) -> tuple[float | None, int]:
     if loss not in LOSSES:
         raise RefinementError(f"loss {loss!r} is not one of {', '.join(LOSSES)}")
     if sigma_mm is not None:
@@ -487,12 +491,7 @@ def _check_options(sigma_mm, loss, huber_k, max_iterations, tol) -> tuple[float 
             raise RefinementError(f"sigma_mm must be a finite number > 0 (or None to estimate it), got {sigma_mm}")
     if not (np.isfinite(huber_k) and huber_k > 0):
         raise RefinementError(f"huber_k must be a finite number > 0, got {huber_k}")
-    try:
-        n_iter = operator.index(max_iterations)
-    except TypeError:
-        raise RefinementError(f"max_iterations must be an integer >= 0, got {max_iterations!r}") from None
-    if n_iter < 0:
-        raise RefinementError(f"max_iterations must be >= 0, got {n_iter}")
+    n_iter = check_iterations(iterations)
     if not (np.isfinite(tol) and tol > 0):
         raise RefinementError(f"tol must be a finite number > 0, got {tol}")
     return sigma_mm, n_iter
@@ -506,7 +505,7 @@ def solve_joint(
     sigma_mm: float | None = None,
     loss: str = "linear",
     huber_k: float = 1.345,
-    max_iterations: int = 20,
+    iterations: int = 20,
     tol: float = 1e-10,
     callback: Callable[[int, np.ndarray], object] | None = None,
 ) -> JointResult:
@@ -517,10 +516,11 @@ def solve_joint(
     planes0:       (3, 4) start planes (n, d), base frame, mm; None: a TLS fit of each face's
                    points mapped with T_tool_lidar0 (``fit_planes_tls``).
     sigma_mm:      range noise sigma (mm) the residuals are whitened by; None: estimated
-                   (Huber then scales its threshold by 1.4826 MAD of each iteration's residuals).
+                   (Huber then scales its threshold by the normal-consistent MAD of each iteration's
+                   residuals about zero).
     loss:          "linear" (least squares) or "huber" (IRLS weights min(1, k / |r / sigma|)).
     huber_k:       Huber threshold in units of sigma.
-    max_iterations, tol: stop after max_iterations, or once an accepted step lowers the
+    iterations, tol: stop after ``iterations`` (the limit, >= 0; 0 returns the start), or once an accepted step lowers the
                    objective by less than tol relative to it, or the step is shorter than
                    sqrt(tol) mm-equivalents (angles times STEP_LENGTH_MM = 1000 mm).
     callback:      called as callback(k, T_tool_lidar_k) after iteration k = 1, 2, ...
@@ -530,7 +530,7 @@ def solve_joint(
     Raises RefinementError on too few points or scans per face, non-finite input, or normal
     equations too ill-conditioned to determine all 15 parameters (condition number named).
     """
-    sigma_mm, n_iter = _check_options(sigma_mm, loss, huber_k, max_iterations, tol)
+    sigma_mm, n_iter = _check_options(sigma_mm, loss, huber_k, iterations, tol)
     prob = _prepare(obs)
     X = _check_transform(T_tool_lidar0, "T_tool_lidar0")
     planes = _fit_planes_tls(prob, X) if planes0 is None else _check_planes(planes0, "planes0")

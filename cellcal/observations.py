@@ -55,10 +55,6 @@ class PlaneObservations:
     def n_faces(self) -> int:
         return int(self.face.max()) + 1 if self.face.size else 0
 
-    def points_lidar(self) -> np.ndarray:
-        """(P, 3) homogeneous-free points in the lidar frame (z = 0), mm."""
-        return np.column_stack([self.xy_mm, np.zeros(self.xy_mm.shape[0])])
-
     def points_base(self, T_tool_lidar: np.ndarray) -> np.ndarray:
         """(P, 3) points mapped into the base frame with a given T_tool_lidar (4, 4), mm."""
         T_base_lidar = self.T_base_tool @ T_tool_lidar

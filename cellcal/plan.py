@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import CalibrationError
+from .fixture import FixtureKind
 from .geometry import (
     T_to_xyz_quat,
     inv_T,
@@ -116,7 +117,8 @@ class PlanRequest:
     """What a plan is built from.
 
     T_base_corner:        (4, 4) nominal fixture pose, base frame, mm.
-    fixture_kind:         "inner" or "outer" corner.
+    fixture_kind:         the FixtureKind (or its name, FixtureKind.parse; to_json writes the
+                          short one, "inner" or "outer").
     T_tool_lidar_nominal: (4, 4) CAD mount of the lidar on the flange, mm.
     T_base_tool_ref:      (4, 4) taught reference flange pose (base frame, mm) from which the
                           scanner sees the corner; the targets are found around it.
@@ -138,7 +140,7 @@ class PlanRequest:
     """
 
     T_base_corner: np.ndarray
-    fixture_kind: str
+    fixture_kind: FixtureKind
     T_tool_lidar_nominal: np.ndarray
     T_base_tool_ref: np.ndarray
     limits: MotionLimits
@@ -160,8 +162,10 @@ class PlanRequest:
     def __post_init__(self):
         for name in ("T_base_corner", "T_tool_lidar_nominal", "T_base_tool_ref"):
             object.__setattr__(self, name, _pose(getattr(self, name), name))
-        if self.fixture_kind not in ("inner", "outer"):
-            raise _err(f"fixture_kind {self.fixture_kind!r} must be 'inner' or 'outer'")
+        try:
+            object.__setattr__(self, "fixture_kind", FixtureKind.parse(self.fixture_kind, "fixture_kind"))
+        except ValueError as e:
+            raise _err(str(e)) from None
         if not isinstance(self.limits, MotionLimits):
             raise _err(f"limits must be cellcal.limits.MotionLimits, got {type(self.limits).__name__}")
         if not isinstance(self.beam, BeamModel):
@@ -187,7 +191,7 @@ class PlanRequest:
             )
         if self.max_turn_deg > 180.0:
             raise _err(f"max_turn_deg {self.max_turn_deg} must be at most 180")
-        if self.fixture_kind == "outer" and not self.base_plate_mm > self.plate_mm:
+        if self.fixture_kind is FixtureKind.OUTER and not self.base_plate_mm > self.plate_mm:
             raise _err(f"base_plate_mm {self.base_plate_mm} must exceed plate_mm {self.plate_mm} for an outer corner")
 
     def cell(self, T_tool_lidar: np.ndarray | None = None) -> SimCell:
@@ -205,7 +209,7 @@ class PlanRequest:
         b = self.beam
         return {
             "T_base_corner": self.T_base_corner.tolist(),
-            "fixture_kind": self.fixture_kind,
+            "fixture_kind": self.fixture_kind.short,
             "T_tool_lidar_nominal": self.T_tool_lidar_nominal.tolist(),
             "T_base_tool_ref": self.T_base_tool_ref.tolist(),
             "limits": self.limits.to_json(),

@@ -34,7 +34,7 @@ from cellcal.errors import RefinementError
 from cellcal.geometry import is_rigid, log_so3, make_T, orthonormalize
 from cellcal.observations import PlaneObservations
 
-__all__ = ["PaperIteration", "RefineResult", "refine_paper", "point_plane_residuals", "fit_planes_paper"]
+__all__ = ["PaperIteration", "RefineResult", "check_iterations", "refine_paper", "point_plane_residuals", "fit_planes_paper"]
 
 # Condition number (after scaling every column to unit norm) above which a least-squares system
 # counts as rank deficient: beyond it, double precision leaves fewer than ~6 significant digits.
@@ -101,7 +101,7 @@ def refine_paper(
     Raises RefinementError on too few points or scans, non-finite input, or a rank-deficient
     stage (the message names the stage and the condition number).
     """
-    n_iter = _check_iterations(iterations)
+    n_iter = check_iterations(iterations)
     X = _check_start(T_tool_lidar0)
     groups = _reduce_groups(obs)
 
@@ -219,7 +219,9 @@ def fit_planes_paper(points_base: np.ndarray, face: np.ndarray, n_faces: int) ->
 # --- input checks ---------------------------------------------------------------------------
 
 
-def _check_iterations(iterations) -> int:
+def check_iterations(iterations) -> int:
+    """The iteration limit of an estimator (refine_paper, refine_carlson, solve_joint) as an
+    int; RefinementError naming ``iterations`` unless it is an integer >= 0."""
     try:
         n = operator.index(iterations)
     except TypeError:

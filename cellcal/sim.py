@@ -18,6 +18,7 @@ from math import radians
 import numpy as np
 
 from .errors import CalibrationError
+from .fixture import FixtureKind
 from .geometry import inv_T, is_rigid, make_T
 from .observations import PlaneObservations
 from .scan import Scan
@@ -107,22 +108,25 @@ class Fixture:
     tilt by the errors). Each plate is a parallelogram whose two edges from the vertex run along
     its intersection lines with the other two planes, each plate_mm long.
 
-    kind "inner": three plate_mm plates seen from inside the octant x, y, z > 0.
-    kind "outer": two plate_mm uprights (pi2, pi3) standing on a base plate that spans
+    kind (a FixtureKind, or its name as FixtureKind.parse reads it):
+    INNER: three plate_mm plates seen from inside the octant x, y, z > 0.
+    OUTER: two plate_mm uprights (pi2, pi3) standing on a base plate that spans
     [-(base_plate_mm - plate_mm), plate_mm] along both floor edges minus the quadrant under the
     block; seen from the side x < 0, y < 0, z > 0.
     For square fixtures, points on pi2 have x > 0, z > 0 and points on pi3 y > 0, z > 0; with
     errors this holds except within plate_mm * sin|e| of the vertical edge.
     """
 
-    kind: str = "inner"
+    kind: FixtureKind = FixtureKind.INNER
     plate_mm: float = 420.0
     plane_error_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     base_plate_mm: float = 900.0
 
     def __post_init__(self):
-        if self.kind not in ("inner", "outer"):
-            raise CalibrationError(f"fixture: kind {self.kind!r} is not 'inner' or 'outer'")
+        try:
+            object.__setattr__(self, "kind", FixtureKind.parse(self.kind))
+        except ValueError as e:
+            raise CalibrationError(f"fixture: {e}") from None
         if not self.plate_mm > 0:
             raise CalibrationError(f"fixture: plate_mm {self.plate_mm} must be > 0")
         e = tuple(float(v) for v in self.plane_error_deg)
@@ -131,7 +135,7 @@ class Fixture:
                 f"fixture: plane_error_deg {self.plane_error_deg} must be 3 finite values under 20 deg"
             )
         object.__setattr__(self, "plane_error_deg", e)
-        if self.kind == "outer" and not self.base_plate_mm > self.plate_mm:
+        if self.kind is FixtureKind.OUTER and not self.base_plate_mm > self.plate_mm:
             raise CalibrationError(
                 f"fixture: base_plate_mm {self.base_plate_mm} must exceed plate_mm {self.plate_mm} for an outer corner"
             )
@@ -139,7 +143,7 @@ class Fixture:
     @property
     def _side(self) -> float:
         # The walls' front normals point to +y / +x inside the inner corner, -y / -x outside the outer one.
-        return 1.0 if self.kind == "inner" else -1.0
+        return 1.0 if self.kind is FixtureKind.INNER else -1.0
 
     def normals(self) -> np.ndarray:
         """(3, 3) unit front normals of faces 0, 1, 2 (rows), corner frame."""
@@ -176,7 +180,7 @@ def _plates_of(fixture: Fixture) -> _Plates:
     ux, uy, uz = fixture.edges()
     zero = np.zeros(3)
     rows = [(zero, L * ux, L * uy, 0), (zero, L * ux, L * uz, 1), (zero, L * uy, L * uz, 2)]
-    if fixture.kind == "outer":
+    if fixture.kind is FixtureKind.OUTER:
         D = float(fixture.base_plate_mm - fixture.plate_mm)
         # The base plate is [-D, L]^2 in floor coordinates along (ux, uy) minus (0, L]^2,
         # split into three parallelograms.
@@ -214,11 +218,13 @@ class SimCell:
             object.__setattr__(self, name, _ro(T))
 
 
-def paper_cell(kind: str = "inner", plane_error_deg=(0.0, 0.0, 0.0), clutter: bool = False) -> SimCell:
+def paper_cell(
+    kind: FixtureKind | str = FixtureKind.INNER, plane_error_deg=(0.0, 0.0, 0.0), clutter: bool = False
+) -> SimCell:
     """The paper's simulated cell (LMS4121R, 420 mm plates, eqs. 20-21). The outer corner uses
     OUTER_T_BASE_CORNER so that its viewing side faces the robot."""
     fixture = Fixture(kind=kind, plane_error_deg=tuple(plane_error_deg))
-    T_base_corner = PAPER_T_BASE_CORNER if kind == "inner" else OUTER_T_BASE_CORNER
+    T_base_corner = PAPER_T_BASE_CORNER if fixture.kind is FixtureKind.INNER else OUTER_T_BASE_CORNER
     return SimCell(fixture=fixture, T_base_corner=T_base_corner.copy(), clutter=clutter)
 
 
@@ -251,7 +257,7 @@ def _background(fixture: Fixture) -> _Background:
     L = float(fixture.plate_mm)
     a, b = POST_OFFSET_MM
     h = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
-    if fixture.kind == "inner":
+    if fixture.kind is FixtureKind.INNER:
         # Viewed from +x+y: the wall stands on the -x-y side; posts stand on the far side of the
         # walls' planes (y < 0, x < 0), which no sight line into the octant crosses.
         wall = (h, -BACK_WALL_GAP_MM)
@@ -477,8 +483,8 @@ def _segments(face: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(labels[starts].tolist(), counts.tolist()))
 
 
-def _expected_pattern(kind: str, faces: tuple[int, ...]) -> bool:
-    if kind == "inner":
+def _expected_pattern(kind: FixtureKind, faces: tuple[int, ...]) -> bool:
+    if kind is FixtureKind.INNER:
         return sorted(faces) == [0, 1, 2]
     return len(faces) == 4 and faces[0] == 0 and faces[3] == 0 and sorted(faces[1:3]) == [1, 2]
 
@@ -595,7 +601,7 @@ def _propose_lidar_pose(
     +-yaw_rad, so the fixture is seen off the fan's centre: the scan plane stays, the beam
     directions in the base frame change, which is what decouples the rotation about the centre
     beam from the plane tilts in the refinement."""
-    propose = _propose_inner if cell.fixture.kind == "inner" else _propose_outer
+    propose = _propose_inner if cell.fixture.kind is FixtureKind.INNER else _propose_outer
     T = propose(cell, rng, standoff_mm, cone_half_angle_rad)
     if yaw_rad > 0.0:
         a = rng.uniform(-yaw_rad, yaw_rad)
@@ -651,7 +657,7 @@ def sample_tool_poses(
     if len(out) < n:
         raise CalibrationError(
             f"sample_tool_poses: found only {len(out)} of {n} poses in {max_tries} tries that show all three "
-            f"faces with >= {min_points_per_face} beams each for a {cell.fixture.kind} corner and a "
+            f"faces with >= {min_points_per_face} beams each for a {cell.fixture.kind.short} corner and a "
             f"{cell.beam.n_beams}-beam scanner; lower min_points_per_face or widen the stand-off"
         )
     return np.array(out).reshape(n, 4, 4)
@@ -798,7 +804,7 @@ def view_report(
             + ")"
         )
     elif not _expected_pattern(cell.fixture.kind, tuple(f for f, _ in segs)):
-        want = "one run per face" if cell.fixture.kind == "inner" else "floor, wall, wall, floor"
+        want = "one run per face" if cell.fixture.kind is FixtureKind.INNER else "floor, wall, wall, floor"
         order = [f for f, _ in segs]
         shown = ", ".join(map(str, order[:8])) + (", ..." if len(order) > 8 else "")
         problems.append(f"the faces appear in beam order as {len(order)} runs ({shown}), need {want}")

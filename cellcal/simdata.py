@@ -19,7 +19,7 @@ def sim_meta(sim: SimCampaign, **extra) -> dict:
     b = cell.beam
     return {
         "fixture": {
-            "kind": "outer-corner" if cell.fixture.kind == "outer" else "inner-corner",
+            "kind": cell.fixture.kind.value,
             "plate_mm": cell.fixture.plate_mm,
             "plane_error_deg": list(cell.fixture.plane_error_deg),
         },

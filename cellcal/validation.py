@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import median_abs_deviation
 
 from .observations import PlaneObservations
 
@@ -124,7 +125,7 @@ def flag_outlier_scans(rms: np.ndarray) -> np.ndarray:
     if ok.sum() < 3:
         return np.zeros(rms.shape, dtype=bool)
     med = np.median(rms[ok])
-    mad = 1.4826 * np.median(np.abs(rms[ok] - med))
+    mad = median_abs_deviation(rms[ok], scale="normal")
     limit = max(med + OUTLIER_MAD_K * mad, OUTLIER_MIN_RATIO * med)
     return ok & (rms > limit)
 

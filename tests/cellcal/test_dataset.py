@@ -11,7 +11,6 @@ import pytest
 
 from cellcal import dataset as ds
 from cellcal.dataset import (
-    FIXTURE_KINDS,
     FORMAT,
     Campaign,
     CampaignWriter,
@@ -23,6 +22,7 @@ from cellcal.dataset import (
     sample_to_json,
 )
 from cellcal.errors import DatasetError
+from cellcal.fixture import FixtureKind
 from cellcal.geometry import exp_so3, make_T
 from cellcal.scan import Scan
 
@@ -95,7 +95,7 @@ def test_round_trip_every_field(tmp_path):
     c = read_campaign(tmp_path / "c")
     assert isinstance(c, Campaign) and c.path == tmp_path / "c"
     assert c.meta == dict(meta, format=FORMAT)
-    assert c.fixture_kind == "inner-corner"
+    assert c.fixture_kind is FixtureKind.INNER
     assert not c.truncated_tail
     assert len(c.samples) == 3
     for a, b in zip(samples, c.samples):
@@ -606,8 +606,8 @@ def test_malformed_campaign_and_truth_files_are_rejected(tmp_path, case):
     assert e.value.file == str(d / file) and e.value.field == fld and reason in e.value.reason, str(e.value)
 
 
-def test_fixture_kinds_are_the_two_corners():
-    assert FIXTURE_KINDS == ("inner-corner", "outer-corner") and FORMAT == "cellcal.campaign/1"
+def test_campaign_json_spells_the_two_corners_as_the_fixture_kind_values():
+    assert [k.value for k in FixtureKind] == ["inner-corner", "outer-corner"] and FORMAT == "cellcal.campaign/1"
 
 
 def test_missing_directory_and_missing_samples_file(tmp_path):

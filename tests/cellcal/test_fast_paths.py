@@ -21,7 +21,8 @@ from cellcal.corner import (
     reading_parity,
 )
 from cellcal.errors import CalibrationError
-from cellcal.features import _grow_down, _grow_up, extract_corner
+from cellcal.features import extract_corner
+from cellcal.features.fast import _grow_down, _grow_up
 from cellcal.geometry import inv_T
 from cellcal.handeye import screw_invariants
 from cellcal.labelling import (

@@ -15,20 +15,25 @@ import numpy as np
 import pytest
 
 from cellcal.errors import DegenerateScanError, FeatureError
-from cellcal.features import (
-    CornerFeature,
-    FeatureParams,
-    Line2D,
-    _careful_extract,
-    _fast_extract,
-    _median,
-    extract_corner,
-    fit_line_tls,
-)
+from cellcal.features import CornerFeature, FeatureParams, Line2D, extract_corner, fit_line_tls
+from cellcal.features.careful import careful_extract
+from cellcal.features.fast import fast_extract
+from cellcal.features.returns import median
+from cellcal.fixture import FixtureKind
 from cellcal.scan import Scan
 
 FAN_FINE = (841, 55.0, 1.0 / 12.0)  # beams, start deg, step deg (LMS4121R)
 FAN_COARSE = (541, -45.0, 0.5)
+
+
+def _fast_extract(scan, kind: str, p):
+    """The fast pass alone, for the kind named as extract_corner takes it."""
+    return fast_extract(scan, FixtureKind.parse(kind), p)
+
+
+def _careful_extract(scan, kind: str, sid, p):
+    """The careful pass alone, for the kind named as extract_corner takes it."""
+    return careful_extract(scan, FixtureKind.parse(kind), sid, p)
 
 # (tag, normal axis, offset, (u axis, lo, hi), (v axis, lo, hi)), corner frame, mm
 INNER = [
@@ -297,7 +302,7 @@ def test_noise_free_inner_corner_labels_and_lines_are_exact(T):
     # switches, so noise-free every beam is right, even the ones beside a joint.
     assert np.array_equal(feat.labels, mapped_truth(tr["truth"], order))
     assert_lines(feat, T, order, (1e-6, 1e-6))  # mm, deg
-    assert feat.kind == "inner" and [s[2] for s in feat.segments] == [0, 1, 2]
+    assert feat.kind is FixtureKind.INNER and [s[2] for s in feat.segments] == [0, 1, 2]
     for first, last, k in feat.segments:
         beams = np.flatnonzero(feat.labels == k)
         assert (first, last) == (beams[0], beams[-1])
@@ -695,4 +700,4 @@ def test_fast_pass_defers_when_a_neighbouring_segment_meets_the_chain():
 @pytest.mark.parametrize("n", [1, 2, 5, 6, 101, 840])
 def test_median_is_numpys(n):
     a = np.random.default_rng(n).integers(0, 7, n).astype(float)  # ties on purpose
-    assert _median(a) == np.median(a)
+    assert median(a) == np.median(a)

@@ -203,7 +203,7 @@ def test_zero_iterations_returns_the_start_with_tls_planes():
     cell, poses = cell_and_poses()
     obs = observations(cell, poses, np.random.default_rng(7), noise_mm=LAMBDA_MM)
     start = np.array(cell.T_tool_lidar)
-    r = solve_joint(obs, start, max_iterations=0)
+    r = solve_joint(obs, start, iterations=0)
     assert r.iterations == 0 and not r.converged and len(r.history) == 1
     np.testing.assert_array_equal(r.T_tool_lidar, start)
     np.testing.assert_allclose(r.planes, fit_planes_tls(obs, start), atol=1e-12)
@@ -305,7 +305,7 @@ def test_huber_resists_wild_outliers_where_least_squares_does_not():
     start = perturbed(truth, 0.1, 1.0, rng)
     lin = solve_joint(bad, start)
     for sigma in (None, SIGMA_MM):
-        hub = solve_joint(bad, start, loss="huber", sigma_mm=sigma, max_iterations=50)
+        hub = solve_joint(bad, start, loss="huber", sigma_mm=sigma, iterations=50)
         assert hub.converged
         assert rotation_error_deg(hub.T_tool_lidar, truth) < 4 * rot_b  # deg
         assert translation_error_mm(hub.T_tool_lidar, truth) < 4 * trans_b  # mm
@@ -374,8 +374,8 @@ def test_bad_start_planes_and_options_raise_clear_errors(small):
         ({"sigma_mm": 0.0}, r"sigma_mm must be a finite number > 0"),
         ({"sigma_mm": np.nan}, r"sigma_mm must be a finite number > 0"),
         ({"huber_k": -1.0}, r"huber_k must be a finite number > 0"),
-        ({"max_iterations": -1}, r"max_iterations must be >= 0"),
-        ({"max_iterations": 2.5}, r"max_iterations must be an integer"),
+        ({"iterations": -1}, r"iterations must be >= 0"),
+        ({"iterations": 2.5}, r"iterations must be an integer"),
         ({"tol": 0.0}, r"tol must be a finite number > 0"),
     ]
     for kw, msg in cases:

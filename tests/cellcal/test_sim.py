@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from cellcal.errors import CalibrationError
+from cellcal.fixture import FixtureKind
 from cellcal.geometry import inv_T, log_so3
 from cellcal.scanner_model import LMS4121R, BeamModel
 from cellcal.sim import (
@@ -308,7 +309,7 @@ def test_sampled_inner_poses_cut_the_corner_every_way(inner_poses):
         crossed.append("xyz"[negative[0]])
     counts = {a: crossed.count(a) for a in "xyz"}
     assert all(c >= 5 for c in counts.values()), counts
-    assert cell.fixture.kind == "inner"
+    assert cell.fixture.kind is FixtureKind.INNER
 
 
 def test_sampled_poses_turn_about_several_axes(inner_poses):

@@ -171,8 +171,8 @@ def _stamps(cm, dev, host):
 
 def test_sustained_delay_cannot_become_offset():
     """10 s of normal delays, then 50 s (longer than the 30 s window) in which every sample is
-    0.5 s late, as from a reader that has fallen behind for good. Before, the map took the 0.5 s
-    as offset once the good bins left the window; now it may rise only at the drift bound."""
+    0.5 s late, as from a reader that has fallen behind for good. A map that let the window's
+    good bins expire would take the 0.5 s as offset; this one may rise only at the drift bound."""
     rng = np.random.default_rng(11)
     dev, host, truth = synthetic(rng, seconds=60.0, drift_ppm=20.0)
     dev_s = np.arange(dev.size) / 600.0
@@ -184,7 +184,7 @@ def test_sustained_delay_cannot_become_offset():
     assert np.max(np.abs(err[~late][dev_s[~late] > 3.0])) < 0.2e-3  # s: right while delays are normal
     # while late: never more than the drift bound lets it rise since the last good sample (+0.2 ms)
     assert np.all(err[late] < D * (dev_s[late] - 10.0) + 0.2e-3), np.max(err[late] - D * (dev_s[late] - 10.0))
-    assert np.max(err) < 5.2e-3  # s, after 50 s; it was 0.5 s
+    assert np.max(err) < 5.2e-3  # s, after 50 s (taken as offset, the delay would give 0.5 s)
     # and the map knows its evidence is old: no sample has touched the line for ~50 s
     assert cm.support_age_s(int(dev[-1])) > 49.0
     assert abs(cm.drift_ppm) <= 100.0
