@@ -67,8 +67,9 @@ def _build_scanner(settings):
 
 
 class Devices:
-    """The robot and scanner of the configured cell. ``robot_factory`` / ``scanner_factory``
-    (settings -> driver) replace the built-in ones (tests, other brands)."""
+    """The robot and scanner of the configured cell, opened by kind through drivers.open_robot /
+    open_scanner (drivers/registry.py). ``robot_factory`` / ``scanner_factory`` (settings ->
+    driver) replace the built-in ones (tests)."""
 
     def __init__(self, settings, *, robot_factory=_build_robot, scanner_factory=_build_scanner):
         self.settings = settings

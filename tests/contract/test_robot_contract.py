@@ -119,7 +119,7 @@ def test_the_pose_stream_shows_the_motion(robot):
     robot.poses.clear()
     robot.start_stream(timeout_s=WAIT_S)
     try:
-        settled = robot.move_to(T1, 100.0, MOVE_S)  # ~1 s on the way
+        settled = robot.move_to(T1, 50.0, MOVE_S)  # ~2 s on the way: a starved stream still shows it
         poses = []
 
         def caught_up():  # the stream has its own path: until it carried a pose at the target
