@@ -18,10 +18,11 @@ from pathlib import Path
 
 import httpx
 import pytest
-from waiting import wait_until
 
 from api.security import hash_key
 from api.simcell import SimCellProcesses
+
+from waiting import wait_until
 
 KEY = "e2e-admin-key"
 HEADERS = {"X-API-Key": KEY}
@@ -66,7 +67,7 @@ class Service:
         self.proc: subprocess.Popen | None = None
         self.log = config.parent / "service.log"
 
-    def start(self, timeout_s: float = 120.0) -> "Service":
+    def start(self, timeout_s: float = 120.0) -> Service:
         with open(self.log, "ab") as log:
             self.proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--config", str(self.config),
                                           "--port", str(self.port)], stdout=log, stderr=log, start_new_session=True)

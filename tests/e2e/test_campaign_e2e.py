@@ -1,24 +1,37 @@
-"""The service, its drivers and the fakes as separate processes (issue 6, acceptance): a
-campaign over the real protocols survives a killed service, a lost robot link, and refuses
-unsafe motion before anything moves. Parametrised over both robot kinds (conftest.sim_cell)."""
+"""The service, its drivers and the fakes as separate processes: a campaign over the real
+protocols survives a killed service, a lost robot link, and refuses unsafe motion before anything
+moves. Parametrised over both robot kinds (conftest.sim_cell)."""
 
 from __future__ import annotations
 
 import json as _json
 import math
-import time
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
+import httpx
 import numpy as np
 
 from api.events import CampaignInterrupted, LinkLost, LinkRestored, RunStarted
+from api.security import hash_key
 from api.simcell import TRUE_T_TOOL_LIDAR
 from api.sse import read_events
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 
-from conftest import check, control, poll, robot_listening, wait_for
+from conftest import HEADERS, KEY, _free_port, check, control, poll, robot_listening, toml, wait_for
 
 N = 12
+
+# deg, mm against the hidden truth, for N poses of 3 scans. Measured over 3 runs of each robot
+# (12 results, a resumed and a plain campaign a run; at load 11-30, one run beside 4 CPU hogs):
+# at most 0.0091 deg / 0.196 mm, median 0.0069 deg / 0.138 mm. The errors differ run to run (the
+# fakes' noise draws follow the host's timing) at about the reported sd (0.0034 deg / 0.075 mm an
+# axis), so the bound is set on the worst seen: 0.03 deg is 3.3x it, 0.5 mm 2.6x it and over 6
+# times the reported sd (a draw of that size is rarer than one in a million, a 10x regression not).
+ROT_LIMIT_DEG, TRANS_LIMIT_MM = 0.03, 0.5
 
 
 def _start(client, plan_id=None) -> tuple[str, str]:
@@ -67,7 +80,8 @@ def test_killed_service_resumes_the_campaign_without_losing_a_sample(sim_cell, s
         assert prog2["status"] == "done", prog2
         T_plain, u2 = _calibrate(c, cid2)
     for T in (T_resumed, T_plain):
-        assert rotation_error_deg(T, TRUE_T_TOOL_LIDAR) < 0.05 and translation_error_mm(T, TRUE_T_TOOL_LIDAR) < 0.5
+        assert rotation_error_deg(T, TRUE_T_TOOL_LIDAR) < ROT_LIMIT_DEG
+        assert translation_error_mm(T, TRUE_T_TOOL_LIDAR) < TRANS_LIMIT_MM
     # The two agree to within their own uncertainty (5 sd of the difference; deg and mm).
     tol_deg = 5 * math.hypot(max(u1["sd_rot_deg"]), max(u2["sd_rot_deg"]))
     tol_mm = 5 * math.hypot(max(u1["sd_trans_mm"]), max(u2["sd_trans_mm"]))
@@ -135,33 +149,27 @@ def test_unsafe_targets_never_reach_the_controller(sim_cell, service_factory):
 
 
 def test_serve_sim_starts_the_fakes_and_takes_them_down_with_it(tmp_path):
-
-    import os
-    import signal
-    import subprocess
-    import sys
-
-    import httpx
-
-    from api.security import hash_key
-    from conftest import HEADERS, KEY, _free_port, toml
-
     keys = tmp_path / "keys.json"
     keys.write_text(_json.dumps({"keys": {hash_key(KEY): {"role": "admin", "name": "e2e"}}}))
     cfg = tmp_path / "cell.toml"
     cfg.write_text(toml({"service": {"data_dir": str(tmp_path / "data"), "api_key_file": str(keys)}}))
     port = _free_port()
-    p = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--config", str(cfg), "--sim", "--robot", "abb",
-                          "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log_path = tmp_path / "serve.log"  # a file, not a pipe: a pipe nobody reads fills and stalls the service
+    with open(log_path, "wb") as log:
+        p = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--config", str(cfg), "--sim", "--robot", "abb",
+                              "--port", str(port)], stdout=log, stderr=log)
+
+    def devices():
+        assert p.poll() is None, log_path.read_text()[-3000:]  # the service exited: its log says why
+        try:
+            return [httpx.get(f"http://127.0.0.1:{port}/v1/devices", params={"connect": "true"}, headers=HEADERS,
+                              timeout=60)]
+        except httpx.TransportError:
+            return None
+
     try:
-        end = time.monotonic() + 180  # s: a bound; the fakes, the service and a connect start
-        while True:
-            try:
-                r = httpx.get(f"http://127.0.0.1:{port}/v1/devices", params={"connect": "true"}, headers=HEADERS, timeout=60)
-                break
-            except httpx.TransportError:
-                assert p.poll() is None and time.monotonic() < end, p.stderr.read() if p.poll() is not None else "no answer"
-                time.sleep(0.2)
+        # s: a bound; the fakes, the service and a connect start
+        (r,) = poll(devices, 180, "the service answering /v1/devices")
         dev = r.json()
         assert dev["robot"]["connected"] and dev["robot"]["kind"] == "abb" and dev["scanner"]["connected"]
         children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
@@ -169,13 +177,14 @@ def test_serve_sim_starts_the_fakes_and_takes_them_down_with_it(tmp_path):
     finally:
         p.send_signal(signal.SIGTERM)
         code = p.wait(120)
-    assert code in (0, -signal.SIGTERM), p.stderr.read()[-3000:]  # uvicorn re-raises the signal after a clean shutdown
+    assert code in (0, -signal.SIGTERM), log_path.read_text()[-3000:]  # uvicorn re-raises the signal after a clean shutdown
     for pid in children:  # the fakes went with the service
-        end = time.monotonic() + 60
-        while True:
-            try:
-                os.kill(int(pid), 0)
-            except ProcessLookupError:
-                break
-            assert time.monotonic() < end, f"fake {pid} outlived the service"
-            time.sleep(0.1)
+        poll(lambda child=int(pid): not _alive(child), 60, f"fake {pid} exiting with the service")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True

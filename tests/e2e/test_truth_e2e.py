@@ -1,7 +1,8 @@
 """A campaign on a busy host, judged by the simulated cell's own truth (api/simtruth.py,
 drivers/sim/truth.py): CPU hogs and campaign readers beside the cell and the service; every
 stored sample's scans must have been measured with the arm at rest at that sample's pose, and
-the result must be right (0.05 deg / 0.5 mm of the hidden truth) or refused as untrusted.
+the result must be right (ROT_LIMIT_DEG / TRANS_LIMIT_MM of the hidden truth) or refused as
+untrusted.
 
 The figures under heavier load (6 hogs, 50 pollers, 100 SSE followers, 30 poses) come from
 benchmarks/bench_campaign_load.py; this test keeps to a load a loaded CI machine survives.
@@ -11,7 +12,12 @@ import pytest
 
 from api.simtruth import run_campaign_under_load
 
-ROT_LIMIT_DEG, TRANS_LIMIT_MM = 0.05, 0.5
+# deg, mm against the hidden truth. Measured (seed 3, 12 poses, at load 30 with the run's own 2
+# hogs, and again beside 4 more): 0.0022 deg / 0.035 mm and 0.0053 deg / 0.102 mm. The error
+# differs run to run (the fakes' noise draws follow the host's timing) at the reported sd
+# (0.0039 deg / 0.080 mm an axis), that of test_campaign_e2e.py's 12-pose campaigns, whose worst
+# of 12 was 0.0091 deg / 0.196 mm: the same bound, 3.3x / 2.6x that worst, over 6 reported sd.
+ROT_LIMIT_DEG, TRANS_LIMIT_MM = 0.03, 0.5
 
 
 @pytest.mark.parametrize("robot", ["abb"])
