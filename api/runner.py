@@ -49,6 +49,7 @@ from cellcal.consistency import FixtureConsistency, corner_pose_candidates, repe
 from cellcal.dataset import CampaignWriter, Sample, read_campaign
 from cellcal.errors import CalibrationError
 from cellcal.features import extract_corner
+from cellcal.fixture import FixtureKind
 from cellcal.geometry import rotation_error_deg
 from cellcal.scan import Scan
 from drivers.errors import DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, MotionRefused
@@ -181,7 +182,7 @@ class _Job:
     directory: Path
     targets: np.ndarray
     options: RunOptions
-    fixture_kind: str
+    fixture_kind: FixtureKind
     #: the campaign's fixture-pose check (cellcal.consistency), built when the run starts
     consistency: FixtureConsistency | None = None
     #: the plan's CAD mount T_tool_lidar and nominal fixture pose T_base_corner (4, 4, mm), if known
@@ -320,7 +321,8 @@ class CampaignRunner:
                 raise RunnerBusy(f"campaign {campaign_id} is {rec.status}; only a campaign that is "
                                  f"{', '.join(CampaignState.RESUMABLE)} can be started")
             meta = json.loads((directory / "campaign.json").read_text())
-            job = _Job(campaign_id, directory, targets, options, meta["fixture"]["kind"].split("-")[0],
+            kind = FixtureKind.parse(meta["fixture"]["kind"], f"{directory / 'campaign.json'}: fixture.kind")
+            job = _Job(campaign_id, directory, targets, options, kind,
                        prior={k: plan[k] for k in ("T_tool_lidar_nominal", "T_base_corner_nominal") if k in plan})
             self._job = job
             self.store.update_campaign(campaign_id, status=CampaignState.RUNNING)
