@@ -58,7 +58,7 @@ def main() -> None:
         rows.append((f"whole 50-scan solve, {method}" + (f" ({its} it)" if its else ""), med, p90))
     rows.append(("  of which extraction + reading + start", *timed(lambda: start_estimate(extract(campaign)), a.repeats)))
     rows.append(("  of which extract (features, corner, reading, check)", *timed(lambda: extract(campaign), a.repeats)))
-    kind = "outer" if campaign.fixture_kind == "outer-corner" else "inner"
+    kind = campaign.fixture_kind
     rows.append(("  of which feature extraction", *timed(lambda: [extract_corner(s.scan, kind) for s in campaign.samples], a.repeats)))
 
     def per_iteration(fn, n=20):

@@ -35,9 +35,12 @@ class FixtureKind(StrEnum):
         "inner" / "outer". Raises ValueError naming ``what`` and the bad value otherwise."""
         if isinstance(value, cls):
             return value
-        if isinstance(value, str):
-            for kind in cls:
-                if value in (kind.value, kind.short):
-                    return kind
-        allowed = ", ".join(f"{k.value!r} ({k.short!r})" for k in cls)
-        raise ValueError(f"{what} {value!r} is not a fixture kind; allowed: {allowed}")
+        kind = _SPELLINGS.get(value) if isinstance(value, str) else None
+        if kind is None:
+            allowed = ", ".join(f"{k.value!r} ({k.short!r})" for k in cls)
+            raise ValueError(f"{what} {value!r} is not a fixture kind; allowed: {allowed}")
+        return kind
+
+
+# Every spelling parse reads (extract_corner parses its kind once per scan).
+_SPELLINGS = {name: kind for kind in FixtureKind for name in (kind.value, kind.short)}

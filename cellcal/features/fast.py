@@ -33,6 +33,8 @@ _PIECE_IDS = np.arange(4)[:, None]  # one-hot rows of the chain's pieces
 _LOP = {kind: np.array(lop) for kind, lop in LINE_OF_PIECE.items()}
 # Rows of _Pts.A: x, y (mm), then the moment rows (1, xx, xy, yy) and the beam index.
 _X, _Y, _N, _B = 0, 1, 2, 6
+# Read per window and per refit: a global costs a fraction of the enum's class attribute.
+_OUTER = FixtureKind.OUTER
 
 
 def fast_extract(scan: Scan, kind: FixtureKind, p: FeatureParams, returns: Returns | None = None) -> CornerFeature | None:
@@ -276,7 +278,7 @@ def _fast_chain(pts: _Pts, pieces: list, kind: FixtureKind, p: FeatureParams) ->
             continue
         dirs = [(pc.dx, pc.dy) for pc in win[:3]]
         counts = [pc.n for pc in win[:3]]
-        if kind is FixtureKind.OUTER:
+        if kind is _OUTER:
             f0, f3 = win[0], win[3]
             floor = _line_of_moments([a + b for a, b in zip(f0.mom, f3.mom)], f3.lx - f0.fx, f3.ly - f0.fy)
             if _floor_share(pts, f0, f3, floor) < p.floor_inlier_fraction:
@@ -304,7 +306,7 @@ def _chain_lines(mom: list, ends_first: list, ends_last: list, kind: FixtureKind
     fits = [
         _line_of_moments(mo, b[_X] - a[_X], b[_Y] - a[_Y]) for mo, a, b in zip(mom[:3], ends_first, ends_last)
     ]
-    if kind is FixtureKind.OUTER:
+    if kind is _OUTER:
         a, b = ends_first[0], ends_last[3]
         fits[0] = _line_of_moments([u + v for u, v in zip(mom[0], mom[3])], b[_X] - a[_X], b[_Y] - a[_Y])
     return fits
@@ -448,13 +450,13 @@ def _fast_verified(pts: _Pts, ch: _Chain, kind: FixtureKind, p: FeatureParams) -
     and floor piece, joints that meet in the wanted pattern, both floor pieces in the band of
     the floor line, lines far enough from parallel."""
     counts = [pc.n for pc in ch.pieces]
-    floor = counts[0] + counts[-1] if kind is FixtureKind.OUTER else counts[0]
+    floor = counts[0] + counts[-1] if kind is _OUTER else counts[0]
     if min(floor, counts[1], counts[2]) < p.min_points_per_face:
         return False
     pcs = ch.pieces
     if [_fast_joint(a, b, p) for a, b in pairwise(pcs)] != list(PATTERN[kind]):
         return False
-    if kind is FixtureKind.OUTER:
+    if kind is _OUTER:
         if min(counts[0], counts[3]) < min(p.min_points_per_face, p.min_segment_points):
             return False
         # Settled, every labelled point lies in the band of the lines fitted to the labels.

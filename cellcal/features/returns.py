@@ -21,7 +21,7 @@ SIGMA_PER_MAD = 1.0 / float(ndtri(0.75))
 _FLOAT_MAX = float(np.finfo(float).max)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class Returns:
     """The m valid returns of one scan, in beam order.
 
