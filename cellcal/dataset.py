@@ -604,7 +604,7 @@ class CampaignWriter:
         return self.directory / SAMPLES_FILE
 
     @classmethod
-    def create(cls, directory, meta: dict, *, exist_ok: bool = False) -> "CampaignWriter":
+    def create(cls, directory, meta: dict, *, exist_ok: bool = False) -> CampaignWriter:
         """Start a new campaign in directory (made if needed) with campaign.json from meta.
 
         meta must hold fixture.kind, a FixtureKind value; "format" is filled in. A directory already
