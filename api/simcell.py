@@ -181,7 +181,7 @@ class SimCellProcesses:
                 if p.poll() is not None and lines.empty():
                     time.sleep(0.1)  # let the stderr pump finish
                     raise SimCellError(f"the {name} fake exited with status {p.returncode}: "
-                                       + " | ".join(proc.stderr_tail)[-2000:])
+                                       + " | ".join(proc.stderr_tail)[-2000:]) from None
                 continue
             if line is None:
                 continue
@@ -189,7 +189,7 @@ class SimCellProcesses:
                 return proc
             proc.lines.append(line)
 
-    def start(self) -> "SimCellProcesses":
+    def start(self) -> SimCellProcesses:
         try:
             self._start()
         except BaseException:
