@@ -54,7 +54,7 @@ def main() -> None:
     rows = []
 
     for method, its in (("joint", 10), ("paper", 10), ("carlson", 10), ("handeye", 0)):
-        med, p90 = timed(lambda: solve(campaign, method, its, trust=None), a.repeats)
+        med, p90 = timed(lambda method=method, its=its: solve(campaign, method, its, trust=None), a.repeats)
         rows.append((f"whole 50-scan solve, {method}" + (f" ({its} it)" if its else ""), med, p90))
     rows.append(("  of which extraction + reading + start", *timed(lambda: start_estimate(extract(campaign)), a.repeats)))
     rows.append(("  of which extract (features, corner, reading, check)", *timed(lambda: extract(campaign), a.repeats)))
