@@ -25,9 +25,9 @@ from conftest import HEADERS, KEY, _free_port, check, control, poll, robot_liste
 
 N = 12
 
-# deg, mm against the hidden truth, for N poses of 3 scans. Measured over 3 runs of each robot
-# (12 results, a resumed and a plain campaign a run; at load 11-30, one run beside 4 CPU hogs):
-# at most 0.0091 deg / 0.196 mm, median 0.0069 deg / 0.138 mm. The errors differ run to run (the
+# deg, mm against the hidden truth, for N poses of 3 scans. Measured over 4 runs of each robot
+# (16 results, a resumed and a plain campaign a run; at load 4-30, one run beside 4 CPU hogs):
+# at most 0.0091 deg / 0.196 mm, median 0.0075 deg / 0.138 mm. The errors differ run to run (the
 # fakes' noise draws follow the host's timing) at about the reported sd (0.0034 deg / 0.075 mm an
 # axis), so the bound is set on the worst seen: 0.03 deg is 3.3x it, 0.5 mm 2.6x it and over 6
 # times the reported sd (a draw of that size is rarer than one in a million, a 10x regression not).

@@ -12,11 +12,12 @@ import pytest
 
 from api.simtruth import run_campaign_under_load
 
-# deg, mm against the hidden truth. Measured (seed 3, 12 poses, at load 30 with the run's own 2
-# hogs, and again beside 4 more): 0.0022 deg / 0.035 mm and 0.0053 deg / 0.102 mm. The error
-# differs run to run (the fakes' noise draws follow the host's timing) at the reported sd
-# (0.0039 deg / 0.080 mm an axis), that of test_campaign_e2e.py's 12-pose campaigns, whose worst
-# of 12 was 0.0091 deg / 0.196 mm: the same bound, 3.3x / 2.6x that worst, over 6 reported sd.
+# deg, mm against the hidden truth. Measured over 3 runs (seed 3, 12 poses; at load 7 and 30
+# with the run's own 2 hogs, and beside 4 more): 0.0022 / 0.0053 / 0.0057 deg, 0.035 / 0.102 /
+# 0.089 mm. The error differs run to run (the fakes' noise draws follow the host's timing) at the
+# reported sd (0.0039 deg / 0.080 mm an axis), that of test_campaign_e2e.py's 12-pose campaigns,
+# whose worst of 16 was 0.0091 deg / 0.196 mm: the same bound, 3.3x / 2.6x that worst, over 6
+# reported sd, and about 5x this run's worst.
 ROT_LIMIT_DEG, TRANS_LIMIT_MM = 0.03, 0.5
 
 
