@@ -76,7 +76,7 @@ class KeyRing:
         return self._entries.get(hash_key(key))
 
     @classmethod
-    def from_mapping(cls, raw, source: str) -> "KeyRing":
+    def from_mapping(cls, raw, source: str) -> KeyRing:
         """Validate a key file's contents ({"keys": {hash: {"role", "name"}}})."""
         if not isinstance(raw, dict) or not isinstance(raw.get("keys"), dict):
             raise ConfigError(f"{source}: key file must hold a table 'keys' of key hash -> {{role, name}}")
