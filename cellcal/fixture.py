@@ -24,6 +24,10 @@ class FixtureKind(StrEnum):
     INNER = "inner-corner"
     OUTER = "outer-corner"
 
+    # Hash as the str it equals (Enum hashes the member's name): a member and its value are
+    # one key of a dict or set, and the lookups per scan stay in C.
+    __hash__ = str.__hash__
+
     @property
     def short(self) -> str:
         """"inner" or "outer": the spelling of the CLI, the HTTP API and plan requests."""

@@ -42,6 +42,8 @@ def test_the_value_is_what_campaign_json_holds_and_short_what_the_cli_takes():
     assert [(k.value, k.short) for k in FixtureKind] == [("inner-corner", "inner"), ("outer-corner", "outer")]
     assert json.dumps({"kind": FixtureKind.OUTER}) == '{"kind": "outer-corner"}'
     assert f"{FixtureKind.INNER}" == "inner-corner"
+    # equal to its value, so one key with it in a dict or set
+    assert {FixtureKind.INNER: 1}["inner-corner"] == 1 and "outer-corner" in {FixtureKind.OUTER}
 
 
 def test_a_campaign_reads_its_kind_as_the_enum(tmp_path):
