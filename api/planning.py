@@ -36,7 +36,7 @@ def plan_request(settings: Settings, *, n_poses: int | None = None, speed_mm_s: 
     # refused above the cap) by the planner.
     speed = min(p.speed_mm_s, r.speed_cap_mm_s) if speed_mm_s is None else speed_mm_s
     return PlanRequest(
-        T_base_corner=f.T(), fixture_kind=f.kind.split("-")[0], T_tool_lidar_nominal=p.mount.T(),
+        T_base_corner=f.T(), fixture_kind=f.kind, T_tool_lidar_nominal=p.mount.T(),
         T_base_tool_ref=ref, limits=limits, n_poses=p.n_poses if n_poses is None else n_poses,
         speed_mm_s=speed, plate_mm=f.plate_mm, seed=p.seed if seed is None else seed,
     )
