@@ -1,10 +1,11 @@
 """The campaign events (api.events) and their SSE wire (api.sse): the published JSON of every
 kind, field for field and in order, the SSE message bytes, a client's reading of a stream with
-the retry frame and keep-alive comments, the typed round trip."""
+the retry frame and keep-alive comments, the typed round trip, and the README's table."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import httpx
 import pytest
@@ -26,7 +27,10 @@ from api.events import (
     StateChanged,
     TargetRejected,
     event_from_dict,
+    markdown_table,
 )
+
+ROOT = Path(__file__).resolve().parents[2]
 
 # One event of every kind and the JSON fields the runner published for it (after the envelope),
 # in order: what the SSE clients and the README rely on.
@@ -106,3 +110,8 @@ def test_an_event_that_does_not_fit_its_kind_is_named(d, message):
     with pytest.raises(ValueError, match=message):
         event_from_dict(d)
 
+
+def test_the_readme_lists_the_event_kinds_from_the_code():
+    table = markdown_table()
+    assert all(f"| `{kind}` |" in table for kind in EVENT_TYPES)
+    assert table in (ROOT / "README.md").read_text(), "README.md: paste api.events.markdown_table()"
