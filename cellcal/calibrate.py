@@ -7,22 +7,22 @@ unless too few remain.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
+from .carlson import CarlsonIteration, refine_carlson
 from .corner import FLOOR, WALL_XZ, WALL_YZ, corner_poses_planes, corner_readings, reading_parity
 from .dataset import Campaign, read_campaign
 from .errors import CalibrationError, FeatureError, UntrustedResultError
 from .features import CornerFeature, FeatureParams, extract_corner
 from .geometry import T_to_xyz_quat, consensus_pose, rotation_angles_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
+from .joint import fit_planes_tls, jacobian, range_residuals, solve_joint
 from .labelling import resolve_labelling_arrays
 from .observations import PlaneObservations
-from .carlson import CarlsonIteration, refine_carlson
-from .joint import fit_planes_tls, jacobian, range_residuals, solve_joint
 from .quality import Uncertainty, fixed_point_uncertainty, uncertainty
 from .refine import PaperIteration, check_iterations, refine_paper
 from .validation import Validation, holdout_indices, validate

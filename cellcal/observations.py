@@ -62,7 +62,7 @@ class PlaneObservations:
         t = T_base_lidar[self.scan, :3, 3]
         return np.einsum("pij,pj->pi", R[:, :, :2], self.xy_mm) + t
 
-    def subset(self, scans) -> "PlaneObservations":
+    def subset(self, scans) -> PlaneObservations:
         """Observations of the given scan indices only, renumbered 0..len(scans)-1 in that order."""
         scans = np.asarray(scans, dtype=np.int64).reshape(-1)
         remap = -np.ones(self.n_scans, dtype=np.int64)

@@ -25,8 +25,8 @@ import socketserver
 import ssl
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 from urllib.parse import parse_qs, unquote, urlsplit
 
 from drivers.sim.abb_rws import (

@@ -10,7 +10,7 @@ from cellcal.errors import CalibrationError, UntrustedResultError
 from cellcal.geometry import euler_sum_error_deg, rotation_error_deg, translation_error_mm
 from cellcal.scan import Scan
 from cellcal.scanner_model import BeamModel
-from cellcal.sim import PAPER_FIXTURE_ERRORS_DEG, SimCell, Fixture, paper_cell, sample_tool_poses, simulate_campaign
+from cellcal.sim import PAPER_FIXTURE_ERRORS_DEG, Fixture, SimCell, paper_cell, sample_tool_poses, simulate_campaign
 from cellcal.simdata import sim_to_campaign, write_sim_campaign
 
 

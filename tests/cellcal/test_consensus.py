@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from cellcal.geometry import consensus_pose, exp_so3, make_T, rotation_angle_deg, rotation_angles_deg, rotation_error_deg
+from cellcal.geometry import (
+    consensus_pose,
+    exp_so3,
+    make_T,
+    rotation_angle_deg,
+    rotation_angles_deg,
+    rotation_error_deg,
+)
 
 
 def _poses(rng, n, T0, rot_sd_rad, trans_sd_mm):

@@ -150,7 +150,7 @@ def test_noise_gives_small_error():
     rng = np.random.default_rng(8)
     T_lc, lines = next(random_views(6))
     noisy = {}
-    for f, (p, d, pts) in lines.items():
+    for f, (_p, _d, pts) in lines.items():
         pts = pts[:: max(1, len(pts) // 200)]
         pts = pts + rng.normal(0, 0.3, pts.shape)
         c = pts.mean(axis=0)

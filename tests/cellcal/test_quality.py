@@ -8,11 +8,11 @@ from functools import cache
 import numpy as np
 import pytest
 
+from cellcal import quality
 from cellcal.errors import CalibrationError
 from cellcal.geometry import euler_sum_error_deg, exp_so3, make_T, rotation_error_deg
 from cellcal.joint import jacobian, solve_joint
 from cellcal.observations import PlaneObservations
-from cellcal import quality
 from cellcal.quality import (
     CONDITION_LIMIT,
     Uncertainty,
