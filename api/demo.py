@@ -142,6 +142,8 @@ def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: boo
             timing["start_s"] = time.monotonic() - t0
             try:
                 result = _drive(service.url, keys[0], n_poses, robot, say, progress, timing, t0)
+            except httpx.HTTPError as e:
+                raise DemoError(f"the service at {service.url} did not answer: {type(e).__name__}: {e}") from e
             finally:
                 service.stop()
     err = {"error_rot_deg": rotation_error_deg(result["T"], TRUE_T_TOOL_LIDAR),
@@ -151,6 +153,10 @@ def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: boo
     out = {**result["doc"], **err, "robot": robot, "campaign_id": result["campaign_id"],
            "calibration_id": result["calibration_id"], "samples": result["samples"], "timing_s": timing}
     return out
+
+
+# Planning and solving are seconds of CPU on an idle PC and can take minutes on a loaded one.
+LONG_WORK_TIMEOUT = httpx.Timeout(30.0, read=600.0)
 
 
 def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: dict, t0: float) -> dict:
@@ -165,7 +171,7 @@ def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: 
             st = _check(c.post("/v1/devices/robot/arm"), "arm the robot")
             say(f"robot armed remotely (mode {st['mode']})")
         say(f"planning {n_poses} poses around the taught reference ...")
-        plan = _check(c.post("/v1/plans", json={"n_poses": n_poses}), "plan")
+        plan = _check(c.post("/v1/plans", json={"n_poses": n_poses}, timeout=LONG_WORK_TIMEOUT), "plan")
         p = plan["plan"]
         say(f"plan {plan['id']}: predicted sd {max(p['sd_rot_deg']):.4f} deg / {max(p['sd_trans_mm']):.3f} mm, "
             f"condition {p['condition_number']:.1f}, travel {p['travel_mm'] / 1000:.1f} m")
@@ -184,7 +190,7 @@ def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: 
             raise DemoError(f"campaign {cid} ended {prog['status']}: {prog.get('error')}")
         last = {**last, "samples": prog["samples"]}
         say("calibrating (joint estimator) ...")
-        cal = _check(c.post(f"/v1/campaigns/{cid}/calibrate", json={}), "calibrate")
+        cal = _check(c.post(f"/v1/campaigns/{cid}/calibrate", json={}, timeout=LONG_WORK_TIMEOUT), "calibrate")
         timing["calibrate_s"] = time.monotonic() - t0
         T = np.asarray(cal["T_tool_lidar"]["matrix"], dtype=float)
         return {"T": T, "doc": cal["result"], "campaign_id": cid, "calibration_id": cal["id"],
