@@ -156,7 +156,15 @@ def _summary(result, truth=None) -> str:
 
 
 def _cmd_simulate(a) -> int:
-    path = _simulate(a.out_dir, a.poses, a.noise_mm, a.noise, a.seed, a.fixture, a.plane_error_deg, a.clutter, a.force)
+    from cellcal.dataset import DatasetError
+
+    try:
+        path = _simulate(a.out_dir, a.poses, a.noise_mm, a.noise, a.seed, a.fixture, a.plane_error_deg, a.clutter,
+                         a.force)
+    except DatasetError as e:
+        if a.force or "already holds a campaign" not in str(e):
+            raise
+        raise UsageError(f"{a.out_dir} already holds a campaign; pass --force to overwrite it") from None
     print(f"wrote {a.poses} samples to {path}")
     return 0
 

@@ -152,8 +152,15 @@ def sim_robot_argv(argv: list[str]) -> int | None:
         if word.startswith("--kind="):
             kind, rest = word.split("=", 1)[1], rest[:i] + rest[i + 1:]
             break
+    if kind is None and any(w in ("-h", "--help") for w in rest):
+        print("usage: cellcal sim robot --kind abb|ur [the fake's options]\n\n"
+              "Runs a fake ABB IRC5 (RWS + EGM) or UR (RTDE, dashboard, script) controller and prints "
+              "`ready`.\n`cellcal sim robot --kind abb --help` and `--kind ur --help` list each fake's options.")
+        return 0
     if kind not in ("abb", "ur"):
-        print("cellcal sim robot: --kind abb|ur is required", file=sys.stderr)
+        got = "" if kind is None else f" (got {kind!r})"
+        print(f"cellcal sim robot: --kind must be abb or ur{got}; "
+              "`cellcal sim robot --kind abb --help` lists the fake's options", file=sys.stderr)
         return 2
     return _cmd_sim_robot(argparse.Namespace(kind=kind, rest=rest))
 

@@ -472,6 +472,8 @@ def solve(
     iterations = check_iterations(iterations)
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}: choose one of {', '.join(LOSSES)}")
+    if loss != "linear" and method != "joint":
+        raise ValueError(f"loss {loss!r} is the joint estimator's; method {method!r} has no robust loss")
     if handeye_method not in HANDEYE_METHODS:
         raise ValueError(f"unknown hand-eye method {handeye_method!r}: choose one of {', '.join(HANDEYE_METHODS)}")
     campaign = source if isinstance(source, Campaign) else read_campaign(source)

@@ -105,6 +105,20 @@ def test_bad_input_exits_2_with_one_line(sim_dir, tmp_path, capsys, setup, argv_
 def test_simulate_refuses_to_overwrite(sim_dir, capsys):
     code, _, err = run(capsys, "simulate", str(sim_dir), "--poses", "5")
     assert code == 2 and err.count("\n") == 1
+    assert "--force" in err and str(sim_dir) in err  # the CLI's remedy, not the Python API's
+
+
+def test_a_robust_loss_with_a_method_that_has_none_is_refused(sim_dir, capsys):
+    code, out, err = run(capsys, "solve", str(sim_dir), "--method", "paper", "--loss", "huber")
+    assert code == 2 and out == ""
+    assert "huber" in err and "paper" in err
+
+
+def test_sim_robot_help_needs_no_kind_and_a_bad_kind_is_named(capsys):
+    code, out, _ = run(capsys, "sim", "robot", "--help")
+    assert code == 0 and "--kind abb|ur" in out
+    code, _, err = run(capsys, "sim", "robot", "--kind", "kuka")
+    assert code == 2 and "'kuka'" in err
 
 
 def test_demo_json_meets_the_headline(capsys):
