@@ -434,12 +434,18 @@ class SickLMS4000(Scanner):
             raise ProtocolError(f"{self.where}: sRA {name}: {e}") from e
 
     def _configure_and_subscribe(self, timeout_s: float | None) -> None:
+        self._configure(timeout_s)
+        self._subscribe(timeout_s)
+
+    def _configure(self, timeout_s: float | None) -> None:
         # Run (log off) ends the previous configuration session, so log in again first.
         self._login(timeout_s)
         self._request(Telegram("sWN", "LMPoutputRange", encode_output_range([self.output_range])), timeout_s)
         self._request(Telegram("sWN", "LMDscandatacfg", self.scan_config.encode()), timeout_s)
         self._request(Telegram("sMN", "LMCstartmeas"), timeout_s)
         self._request(Telegram("sMN", "Run"), timeout_s)
+
+    def _subscribe(self, timeout_s: float | None) -> None:
         self._request(Telegram("sEN", "LMDscandata", b"\x01"), timeout_s)
 
     # ------------------------------------------------------------------ requests
@@ -615,14 +621,22 @@ class SickLMS4000(Scanner):
             try:
                 self._open_session(None)
                 if self._want_stream:
-                    self._configure_and_subscribe(None)
+                    self._configure(None)
+                    # Scans follow the subscription's reply in the same read: the link is up and
+                    # streaming before they are buffered, so no scan is delivered while recovering.
                     self._last_scan_mono = time.monotonic()
+                    self._state = ScannerState.STREAMING
+                    self._buffer.resume()
+                    self._subscribe(None)
+                else:
+                    self._state = ScannerState.CONNECTED
+                    self._buffer.resume()
                 self.reconnects += 1
-                self._state = ScannerState.STREAMING if self._want_stream else ScannerState.CONNECTED
-                self._buffer.resume()
                 return True
             except DriverError as e:
                 last = e
+                self._state = ScannerState.RECOVERING
+                self._buffer.interrupt(cause)
                 self._close_transport()
                 self._closing.wait(delay)
                 delay = min(2 * delay, 1.0)

@@ -28,6 +28,7 @@ from drivers.errors import (
 )
 from drivers.sick.codec import unwrap_array
 from drivers.sick.device import SickLMS4000
+from drivers.sick.transport import Transport
 from drivers.sim.scanner import FakeLMS4121R
 
 from waiting import wait_until
@@ -443,8 +444,22 @@ def test_device_time_at_inverts_the_stamps(fake):
     assert s.stamp_source == "kernel" and s.support_age_s < dev.max_support_age_s
 
 
-def test_stalled_stream_is_a_lost_link_then_recovered(fake):
+def test_stalled_stream_is_a_lost_link_then_recovered(fake, monkeypatch):
     dev = SickLMS4000(*fake.address, timeout_s=0.5, stream_timeout_s=0.5, reconnect_timeout_s=120.0)
+    # The state each scan is buffered in: a scan a consumer can take must never be one buffered
+    # while the driver still says it is recovering. While recovering, each read comes 50 ms late
+    # (a loaded host), so the subscription's reply and the first scans arrive in one read.
+    buffered_in = []
+    put = dev._buffer.put
+    dev._buffer.put = lambda item: (buffered_in.append(dev.state), put(item))[1]
+    recv = Transport.recv_stamped
+
+    def late_recv(self, timeout_s, *args):
+        if dev.state is ScannerState.RECOVERING:
+            time.sleep(0.05)
+        return recv(self, timeout_s, *args)
+
+    monkeypatch.setattr(Transport, "recv_stamped", late_recv)
     with dev:
         dev.start()
         first_scan(dev)
@@ -465,6 +480,7 @@ def test_stalled_stream_is_a_lost_link_then_recovered(fake):
         s = dev.next_scan(10.0)
     assert dev.link_drops >= 1 and dev.reconnects >= 1
     assert s.scan.n_beams == 841
+    assert ScannerState.RECOVERING not in buffered_in and len(buffered_in) > 0
 
 
 def test_dead_scanner_is_a_lost_link_then_disconnected():
