@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cellcal.fixture import SHORT_SPELLINGS, FixtureKind
+
 EXIT_BAD_INPUT = 2
 EXIT_UNTRUSTED = 3
 
@@ -38,7 +40,7 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise-mm", type=float, default=2.0, help="range noise: lambda of U[-l, l] or sigma (default 2.0)")
     s.add_argument("--noise", choices=("uniform", "gauss"), default="uniform")
     s.add_argument("--seed", type=int, default=1)
-    s.add_argument("--fixture", choices=("inner", "outer"), default="inner")
+    s.add_argument("--fixture", choices=SHORT_SPELLINGS, default=FixtureKind.INNER.short)
     s.add_argument(
         "--plane-error-deg", type=float, nargs=3, metavar=("A", "B", "C"), default=(0.0, 0.0, 0.0),
         help="fixture dihedral angles minus 90 deg: (floor, x-z), (floor, y-z), (x-z, y-z); "

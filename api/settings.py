@@ -27,6 +27,8 @@ from pydantic import (
     model_validator,
 )
 
+from cellcal.fixture import DATASET_SPELLINGS, FixtureKind
+
 if TYPE_CHECKING:
     from cellcal.limits import MotionLimits
 
@@ -173,7 +175,7 @@ class PoseSettings(_Strict):
 class FixtureSettings(PoseSettings):
     """The nominal fixture pose T_base_corner (base frame, mm) that pose plans start from."""
 
-    kind: Literal["inner-corner", "outer-corner"] = "inner-corner"
+    kind: Literal[DATASET_SPELLINGS] = FixtureKind.INNER.value
     plate_mm: float = Field(420.0, gt=50, le=5000)
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-__all__ = ["FixtureKind"]
+__all__ = ["DATASET_SPELLINGS", "SHORT_SPELLINGS", "FixtureKind"]
 
 
 class FixtureKind(StrEnum):
@@ -48,3 +48,8 @@ class FixtureKind(StrEnum):
 
 # Every spelling parse reads (extract_corner parses its kind once per scan).
 _SPELLINGS = {name: kind for kind in FixtureKind for name in (kind.value, kind.short)}
+
+
+#: The kinds as campaign.json spells them, and as the CLI, the HTTP API and plan requests do.
+DATASET_SPELLINGS: tuple[str, ...] = tuple(k.value for k in FixtureKind)
+SHORT_SPELLINGS: tuple[str, ...] = tuple(k.short for k in FixtureKind)

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cellcal.dataset import Campaign, read_campaign
 from cellcal.errors import CalibrationError
+from cellcal.fixture import SHORT_SPELLINGS, FixtureKind
 from cellcal.geometry import T_to_xyz_quat
 
 from ..errors import BadRequest
@@ -47,7 +48,7 @@ class SimulateRequest(_Request):
     noise_mm: float = Field(2.0, ge=0, le=50, description="range noise along the ray, mm (lambda of U[-l, l], or sigma)")
     noise: Literal["uniform", "gauss"] = "uniform"
     seed: int = Field(1, ge=0, le=2**63 - 1, description="random seed (poses and noise)")
-    fixture: Literal["inner", "outer"] = "inner"
+    fixture: Literal[SHORT_SPELLINGS] = FixtureKind.INNER.short
     plane_error_deg: list[float] = Field(
         [0.0, 0.0, 0.0], min_length=3, max_length=3,
         description="dihedral angles minus 90 deg: (floor, x-z), (floor, y-z), (x-z, y-z)",
