@@ -28,6 +28,7 @@ from drivers.sick.device import SickLMS4000
 from drivers.sim.scanner import FakeLMS4121R
 
 from doubles import CELL, Devices, ScriptedRobot
+from waiting import wait_until
 
 # The plan's CAD mount: the true one off by 1.5 deg and 5 mm (the planner's mount margin).
 CAD_MOUNT = CELL.T_tool_lidar @ make_T(exp_so3(np.radians(1.5) * np.array([0.6, -0.48, 0.64])), [3.0, 4.0, 0.0])
@@ -156,19 +157,15 @@ def test_pause_resume_abort_and_one_campaign_at_a_time(cell):
         runner.start(other)
     runner.pause()
     assert events.wait(0, 10)
-    deadline = 60
-    t_end = time.monotonic() + deadline
-    while store.campaign(cid).status != CampaignState.PAUSED:
-        assert time.monotonic() < t_end, "never paused"
-        time.sleep(0.02)
+    wait_until(lambda: store.campaign(cid).status == CampaignState.PAUSED, 60.0, "paused")
     n_paused = store.campaign(cid).sample_count
     moves = robot.moves
+    # An absence has no event to wait on: a paused runner must not move in a window far longer
+    # than the runner takes between two targets when it runs.
     time.sleep(0.3)
     assert robot.moves == moves  # paused: no motion
     runner.resume()
-    while store.campaign(cid).sample_count < n_paused + 2:
-        assert time.monotonic() < t_end, "did not go on after resume"
-        time.sleep(0.02)
+    wait_until(lambda: store.campaign(cid).sample_count >= n_paused + 2, 60.0, "going on after resume")
     runner.abort()
     assert runner.wait(30)
     rec = store.campaign(cid)
