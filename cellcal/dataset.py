@@ -125,7 +125,7 @@ class Campaign:
 # ----------------------------------------------------------------------------- value checks
 
 
-def _show(value) -> str:
+def show(value) -> str:
     """A short JSON-ish rendering of a bad value for an error message."""
     try:
         text = json.dumps(value)
@@ -134,7 +134,7 @@ def _show(value) -> str:
     return text if len(text) <= _SHOWN_CHARS else text[: _SHOWN_CHARS - 3] + "..."
 
 
-def _type_name(value) -> str:
+def type_name(value) -> str:
     if isinstance(value, bool):
         return "a boolean"
     if value is None:
@@ -152,25 +152,25 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def _finite_number(value, file, line, fld) -> float:
+def finite_number(value, file, line, fld) -> float:
     """A finite JSON number as float; booleans, strings, NaN and infinities are rejected."""
     if not _is_number(value):
-        raise DatasetError(file, line, fld, f"not a number ({_show(value)})")
+        raise DatasetError(file, line, fld, f"not a number ({show(value)})")
     try:
         x = float(value)
     except OverflowError:
         x = math.inf
     if not math.isfinite(x):
-        raise DatasetError(file, line, fld, f"not finite ({_show(value)})")
+        raise DatasetError(file, line, fld, f"not finite ({show(value)})")
     return x
 
 
 def _optional_stamp(obj: dict, key, file, line, fld) -> float | None:
     value = obj.get(key)
-    return None if value is None else _finite_number(value, file, line, fld)
+    return None if value is None else finite_number(value, file, line, fld)
 
 
-def _number_array(value, file, line, fld, n: int | None = None) -> np.ndarray:
+def number_array(value, file, line, fld, n: int | None = None) -> np.ndarray:
     """(m,) float64 from a JSON list of finite numbers (m == n if n is given).
 
     The happy path is vectorised: the element types are collected in C (set(map(type, ...)))
@@ -178,7 +178,7 @@ def _number_array(value, file, line, fld, n: int | None = None) -> np.ndarray:
     """
     if not isinstance(value, list):
         want = f"{n} numbers" if n is not None else "a list of numbers"
-        raise DatasetError(file, line, fld, f"needs {want}, got {_type_name(value)}")
+        raise DatasetError(file, line, fld, f"needs {want}, got {type_name(value)}")
     if n is not None and len(value) != n:
         raise DatasetError(file, line, fld, f"needs {n} numbers, got {len(value)}")
     arr = None
@@ -189,19 +189,19 @@ def _number_array(value, file, line, fld, n: int | None = None) -> np.ndarray:
             arr = None  # an integer beyond float range: located below
     if arr is None or not np.all(np.isfinite(arr)):
         for i, v in enumerate(value):
-            _finite_number(v, file, line, f"{fld}[{i}]")
+            finite_number(v, file, line, f"{fld}[{i}]")
     return arr
 
 
-def _check_json_value(value, file, line, fld):
+def check_json_value(value, file, line, fld):
     """Raise unless value serialises as strict JSON (no NaN/Infinity, JSON types only)."""
     try:
-        json.dumps(value, allow_nan=False, default=_json_default)
+        json.dumps(value, allow_nan=False, default=json_default)
     except (TypeError, ValueError) as exc:
         raise DatasetError(file, line, fld, f"not representable as strict JSON ({exc})") from None
 
 
-def _json_default(obj):
+def json_default(obj):
     """Let numpy scalars and arrays (as drivers put them into meta) serialise as JSON."""
     if isinstance(obj, np.generic):
         return obj.item()
@@ -210,28 +210,28 @@ def _json_default(obj):
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
-def _dumps(obj) -> str:
-    return json.dumps(obj, allow_nan=False, separators=(",", ":"), default=_json_default)
+def dumps(obj) -> str:
+    return json.dumps(obj, allow_nan=False, separators=(",", ":"), default=json_default)
 
 
-def _require(obj: dict, key, file, line, fld):
+def require(obj: dict, key, file, line, fld):
     if key not in obj:
         raise DatasetError(file, line, fld, "missing (required)")
     return obj[key]
 
 
-def _require_object(value, file, line, fld) -> dict:
+def require_object(value, file, line, fld) -> dict:
     if not isinstance(value, dict):
-        raise DatasetError(file, line, fld, f"needs an object, got {_type_name(value)}")
+        raise DatasetError(file, line, fld, f"needs an object, got {type_name(value)}")
     return value
 
 
-def _check_rigid(T, file, line, fld) -> np.ndarray:
+def check_rigid(T, file, line, fld) -> np.ndarray:
     """(4, 4) float64 proper rigid transform, or a DatasetError saying what is wrong with it."""
     try:
         T = np.asarray(T, dtype=float)
     except (TypeError, ValueError):
-        raise DatasetError(file, line, fld, f"not a numeric matrix ({_show(T)})") from None
+        raise DatasetError(file, line, fld, f"not a numeric matrix ({show(T)})") from None
     if T.shape != (4, 4):
         raise DatasetError(file, line, fld, f"needs a (4, 4) matrix, got shape {T.shape}")
     bad = np.argwhere(~np.isfinite(T))
@@ -249,9 +249,9 @@ def _check_rigid(T, file, line, fld) -> np.ndarray:
     return T
 
 
-def _check_index(value, file, line, fld="index") -> int:
+def check_index(value, file, line, fld="index") -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise DatasetError(file, line, fld, f"not an integer ({_show(value)})")
+        raise DatasetError(file, line, fld, f"not an integer ({show(value)})")
     if value < 0:
         raise DatasetError(file, line, fld, f"negative ({int(value)})")
     return int(value)
@@ -267,7 +267,7 @@ def pose_to_json(
 
     Raises DatasetError (naming file, line and field) unless T is a finite proper rigid transform.
     """
-    T = _check_rigid(T, file, line, field)
+    T = check_rigid(T, file, line, field)
     xyz, q = T_to_xyz_quat(T)
     return {"xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()}
 
@@ -278,10 +278,10 @@ def pose_from_json(obj, file, line: int | None, field: str) -> np.ndarray:
     ``file``, ``line`` (1-based or None) and ``field`` (dotted path of obj) name the place in
     error messages. Extra keys of obj are ignored here (sample_from_json keeps them).
     """
-    obj = _require_object(obj, file, line, field)
+    obj = require_object(obj, file, line, field)
     fx, fq = f"{field}.xyz_mm", f"{field}.quat_wxyz"
-    xyz = _number_array(_require(obj, "xyz_mm", file, line, fx), file, line, fx, 3)
-    q = _number_array(_require(obj, "quat_wxyz", file, line, fq), file, line, fq, 4)
+    xyz = number_array(require(obj, "xyz_mm", file, line, fx), file, line, fx, 3)
+    q = number_array(require(obj, "quat_wxyz", file, line, fq), file, line, fq, 4)
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > _QUAT_NORM_TOL:
         raise DatasetError(file, line, fq, f"norm {norm:.6g} is not 1 (a unit quaternion is required)")
@@ -308,25 +308,13 @@ def _array_to_json(a: np.ndarray) -> list:
     return a.tolist()
 
 
-def sample_to_json(sample: Sample, *, file: str = "<memory>", line: int | None = None) -> dict:
-    """The JSON object of one sample (see module docstring), validated for writing.
+def scan_to_json(scan: Scan, *, file: str = "<memory>", line: int | None = None) -> dict:
+    """The JSON object of a scan: {"start_angle_deg", "step_deg", "ranges_mm", "rssi"?, meta...}.
 
-    Raises DatasetError naming ``file``, ``line`` and the field if the sample cannot be written
-    faithfully: a bad index, a non-finite or improper pose, negative or non-finite ranges,
-    non-finite rssi or stamps, or extras that clash with known keys or are not strict JSON.
+    Angles in degrees that read back to the very same radians; ranges mm (0 = no return).
+    Raises DatasetError naming ``file``, ``line`` and the field (``scan.ranges_mm[12]``) for
+    negative or non-finite ranges, non-finite rssi, or meta keys that clash or are not JSON.
     """
-    index = _check_index(sample.index, file, line)
-    pose = pose_to_json(sample.T_base_tool, file=file, line=line, field="T_base_tool")
-    pose_extra = sample.extra.get("T_base_tool", {})
-    if not isinstance(pose_extra, dict):
-        raise DatasetError(file, line, "extra.T_base_tool", "must be a dict of extra pose keys")
-    for key, value in pose_extra.items():
-        if key in _POSE_KEYS:
-            raise DatasetError(file, line, f"extra.T_base_tool.{key}", "clashes with a pose key")
-        _check_json_value(value, file, line, f"T_base_tool.{key}")
-        pose[key] = value
-
-    scan = sample.scan
     r = scan.ranges_mm
     bad = np.flatnonzero(~np.isfinite(r) | (r < 0))
     if bad.size:
@@ -348,20 +336,40 @@ def sample_to_json(sample: Sample, *, file: str = "<memory>", line: int | None =
     for key, value in scan.meta.items():
         if key in _SCAN_KEYS or not isinstance(key, str):
             raise DatasetError(file, line, f"scan.meta[{key!r}]", "clashes with a scan key or is not a string")
-        _check_json_value(value, file, line, f"scan.{key}")
+        check_json_value(value, file, line, f"scan.{key}")
         scan_obj[key] = value
+    return scan_obj
 
-    obj = {"index": index, "T_base_tool": pose, "scan": scan_obj}
+
+def sample_to_json(sample: Sample, *, file: str = "<memory>", line: int | None = None) -> dict:
+    """The JSON object of one sample (see module docstring), validated for writing.
+
+    Raises DatasetError naming ``file``, ``line`` and the field if the sample cannot be written
+    faithfully: a bad index, a non-finite or improper pose, negative or non-finite ranges,
+    non-finite rssi or stamps, or extras that clash with known keys or are not strict JSON.
+    """
+    index = check_index(sample.index, file, line)
+    pose = pose_to_json(sample.T_base_tool, file=file, line=line, field="T_base_tool")
+    pose_extra = sample.extra.get("T_base_tool", {})
+    if not isinstance(pose_extra, dict):
+        raise DatasetError(file, line, "extra.T_base_tool", "must be a dict of extra pose keys")
+    for key, value in pose_extra.items():
+        if key in _POSE_KEYS:
+            raise DatasetError(file, line, f"extra.T_base_tool.{key}", "clashes with a pose key")
+        check_json_value(value, file, line, f"T_base_tool.{key}")
+        pose[key] = value
+
+    obj = {"index": index, "T_base_tool": pose, "scan": scan_to_json(sample.scan, file=file, line=line)}
     for key in ("robot_stamp_s", "scan_stamp_s"):
         value = getattr(sample, key)
         if value is not None:
-            obj[key] = _finite_number(value.item() if isinstance(value, np.generic) else value, file, line, key)
+            obj[key] = finite_number(value.item() if isinstance(value, np.generic) else value, file, line, key)
     for key, value in sample.extra.items():
         if key == "T_base_tool":
             continue
         if key in _SAMPLE_KEYS or not isinstance(key, str):
             raise DatasetError(file, line, f"extra[{key!r}]", "clashes with a sample key or is not a string")
-        _check_json_value(value, file, line, key)
+        check_json_value(value, file, line, key)
         obj[key] = value
     return obj
 
@@ -369,51 +377,51 @@ def sample_to_json(sample: Sample, *, file: str = "<memory>", line: int | None =
 def sample_from_json(obj, file, line: int | None) -> Sample:
     """Sample from one parsed line of samples.jsonl; DatasetError names file, line and field."""
     if not isinstance(obj, dict):
-        raise DatasetError(file, line, None, f"not a JSON object (got {_type_name(obj)})")
-    index = _check_index(_require(obj, "index", file, line, "index"), file, line)
-    pose_obj = _require(obj, "T_base_tool", file, line, "T_base_tool")
-    pose_obj = _require_object(pose_obj, file, line, "T_base_tool")
+        raise DatasetError(file, line, None, f"not a JSON object (got {type_name(obj)})")
+    index = check_index(require(obj, "index", file, line, "index"), file, line)
+    pose_obj = require(obj, "T_base_tool", file, line, "T_base_tool")
+    pose_obj = require_object(pose_obj, file, line, "T_base_tool")
     T = pose_from_json(pose_obj, file, line, "T_base_tool")
-    scan = _scan_from_json(_require(obj, "scan", file, line, "scan"), file, line)
+    scan = scan_from_json(require(obj, "scan", file, line, "scan"), file, line)
     robot_stamp = _optional_stamp(obj, "robot_stamp_s", file, line, "robot_stamp_s")
     scan_stamp = _optional_stamp(obj, "scan_stamp_s", file, line, "scan_stamp_s")
 
     extra = {k: v for k, v in obj.items() if k not in _SAMPLE_KEYS}
     for key, value in extra.items():
-        _check_json_value(value, file, line, key)
+        check_json_value(value, file, line, key)
     pose_extra = {k: v for k, v in pose_obj.items() if k not in _POSE_KEYS}
     if pose_extra:
         for key, value in pose_extra.items():
-            _check_json_value(value, file, line, f"T_base_tool.{key}")
+            check_json_value(value, file, line, f"T_base_tool.{key}")
         extra["T_base_tool"] = pose_extra
     return Sample(index, T, scan, robot_stamp, scan_stamp, extra)
 
 
-def _scan_from_json(obj, file, line) -> Scan:
-    obj = _require_object(obj, file, line, "scan")
+def scan_from_json(obj, file, line) -> Scan:
+    obj = require_object(obj, file, line, "scan")
 
     def required(key):
-        return _require(obj, key, file, line, f"scan.{key}")
+        return require(obj, key, file, line, f"scan.{key}")
 
-    start_deg = _finite_number(required("start_angle_deg"), file, line, "scan.start_angle_deg")
-    step_deg = _finite_number(required("step_deg"), file, line, "scan.step_deg")
+    start_deg = finite_number(required("start_angle_deg"), file, line, "scan.start_angle_deg")
+    step_deg = finite_number(required("step_deg"), file, line, "scan.step_deg")
     if step_deg == 0:
         raise DatasetError(file, line, "scan.step_deg", "is 0 (beams need distinct angles)")
-    ranges = _number_array(required("ranges_mm"), file, line, "scan.ranges_mm")
+    ranges = number_array(required("ranges_mm"), file, line, "scan.ranges_mm")
     negative = np.flatnonzero(ranges < 0)
     if negative.size:
         i = int(negative[0])
         raise DatasetError(file, line, f"scan.ranges_mm[{i}]", f"negative ({ranges[i]}); 0 means no return")
     rssi = obj.get("rssi")
     if rssi is not None:
-        rssi = _number_array(rssi, file, line, "scan.rssi")
+        rssi = number_array(rssi, file, line, "scan.rssi")
         if rssi.size != ranges.size:
             raise DatasetError(
                 file, line, "scan.rssi", f"has {rssi.size} values but scan.ranges_mm has {ranges.size}"
             )
     meta = {k: v for k, v in obj.items() if k not in _SCAN_KEYS}
     for key, value in meta.items():
-        _check_json_value(value, file, line, f"scan.{key}")
+        check_json_value(value, file, line, f"scan.{key}")
     try:
         return Scan(ranges, math.radians(start_deg), math.radians(step_deg), rssi, meta)
     except ValueError as exc:  # e.g. a step so small its radians underflow to 0
@@ -442,7 +450,7 @@ def _no_duplicate_keys(pairs):
 _DECODER = json.JSONDecoder(object_pairs_hook=_no_duplicate_keys)
 
 
-def _parse_json(text: str, file, line: int | None):
+def parse_json(text: str, file, line: int | None):
     """Parsed JSON; DatasetError (line from the decoder if line is None) on invalid JSON."""
     try:
         return _DECODER.decode(text)
@@ -453,83 +461,103 @@ def _parse_json(text: str, file, line: int | None):
                            f"not valid JSON: {exc.msg} (column {exc.colno})") from None
 
 
-def _read_json_file(path: pathlib.Path):
+def read_json_file(path: pathlib.Path):
     if not path.is_file():
         raise DatasetError(path, None, None, "missing (not a file)")
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise DatasetError(path, None, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    return _parse_json(text, path, None)
+    return parse_json(text, path, None)
 
 
 def _validate_meta(meta, file) -> dict:
     """campaign.json's content: an object with the right format and a known fixture kind."""
     if not isinstance(meta, dict):
-        raise DatasetError(file, None, None, f"needs a JSON object, got {_type_name(meta)}")
+        raise DatasetError(file, None, None, f"needs a JSON object, got {type_name(meta)}")
     if "format" not in meta:
         raise DatasetError(file, None, "format", f"missing (expected {FORMAT!r})")
     if meta["format"] != FORMAT:
-        raise DatasetError(file, None, "format", f"is {_show(meta['format'])}, this reader reads {FORMAT!r}")
+        raise DatasetError(file, None, "format", f"is {show(meta['format'])}, this reader reads {FORMAT!r}")
     fixture = meta.get("fixture")
     if not isinstance(fixture, dict):
-        what = "missing" if fixture is None else f"needs an object, got {_type_name(fixture)}"
+        what = "missing" if fixture is None else f"needs an object, got {type_name(fixture)}"
         raise DatasetError(file, None, "fixture", f"{what} (with kind one of {', '.join(_KIND_VALUES)})")
     if not isinstance(fixture.get("kind"), str) or fixture["kind"] not in _KIND_VALUES:
-        what = "missing" if "kind" not in fixture else f"is {_show(fixture['kind'])}"
+        what = "missing" if "kind" not in fixture else f"is {show(fixture['kind'])}"
         raise DatasetError(file, None, "fixture.kind", f"{what}; allowed: {', '.join(_KIND_VALUES)}")
-    _check_json_value(meta, file, None, None)
+    check_json_value(meta, file, None, None)
     return meta
 
 
 def _read_truth(path: pathlib.Path) -> np.ndarray | None:
     if not path.exists():
         return None
-    obj = _require_object(_read_json_file(path), path, None, None)
-    return pose_from_json(_require(obj, "T_tool_lidar", path, None, "T_tool_lidar"), path, None, "T_tool_lidar")
+    obj = require_object(read_json_file(path), path, None, None)
+    return pose_from_json(require(obj, "T_tool_lidar", path, None, "T_tool_lidar"), path, None, "T_tool_lidar")
 
 
-def _parse_samples(data: bytes, file) -> tuple[tuple[Sample, ...], bool]:
-    """(samples, truncated_tail) of samples.jsonl's bytes.
+#: What parse_jsonl yields in place of a last line that was cut off (the writer died inside it).
+TRUNCATED_TAIL = object()
 
-    Only the last line, if it has no newline and does not parse, counts as truncated (the
-    writer died inside it); any other bad line, blank lines included, is an error.
+
+def parse_jsonl(data: bytes, file, what: str):
+    """Yield (line, parsed JSON) for each line of a JSON-lines file's bytes; lines are 1-based.
+
+    Lazily, so a caller converts each line before the next is parsed (a sweep's lists of
+    Python numbers would take several times the file's size at once). Only the last line, if it
+    has no newline and does not parse, counts as truncated: it yields (line, TRUNCATED_TAIL).
+    Any other bad line, blank lines included, raises DatasetError. ``what`` names a line's
+    content in the blank-line message ("sample", "scan").
     """
     lines = data.split(b"\n")
     terminated = lines[-1] == b""
     if terminated:
         lines.pop()  # the empty piece after the final newline
-    truncated = False
-    samples = []
-    previous: tuple[int, int] | None = None  # (index, line) of the last sample
     for number, raw in enumerate(lines, start=1):
         is_tail = number == len(lines) and not terminated
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError as exc:
             if is_tail:
-                truncated = True  # cut inside a multi-byte character
-                break
+                yield number, TRUNCATED_TAIL  # cut inside a multi-byte character
+                return
             reason = f"not UTF-8 text ({exc.reason} at byte {exc.start})"
             raise DatasetError(file, number, None, reason) from None
         if not text.strip():
-            raise DatasetError(file, number, None, "blank line (every line must hold one sample)")
+            raise DatasetError(file, number, None, f"blank line (every line must hold one {what})")
         try:
-            obj = _parse_json(text, file, number)
+            obj = parse_json(text, file, number)
         except DatasetError:
             if is_tail:
-                truncated = True
-                break
+                yield number, TRUNCATED_TAIL
+                return
             raise
+        yield number, obj
+
+
+def check_increasing_index(index: int, previous: tuple[int, int] | None, file, line) -> None:
+    """Refuse an index that does not follow ``previous`` = (index, line) of the last record."""
+    if previous is None:
+        return
+    last_index, last_line = previous
+    if index == last_index:
+        raise DatasetError(file, line, "index", f"duplicate index {index} (also on line {last_line})")
+    if index < last_index:
+        raise DatasetError(file, line, "index", f"{index} follows {last_index} (indices must increase)")
+
+
+def _parse_samples(data: bytes, file) -> tuple[tuple[Sample, ...], bool]:
+    """(samples, truncated_tail) of samples.jsonl's bytes (see parse_jsonl)."""
+    samples = []
+    truncated = False
+    previous: tuple[int, int] | None = None  # (index, line) of the last sample
+    for number, obj in parse_jsonl(data, file, "sample"):
+        if obj is TRUNCATED_TAIL:
+            truncated = True
+            break
         sample = sample_from_json(obj, file, number)
-        if previous is not None:
-            last_index, last_line = previous
-            if sample.index == last_index:
-                reason = f"duplicate index {sample.index} (also on line {last_line})"
-                raise DatasetError(file, number, "index", reason)
-            if sample.index < last_index:
-                reason = f"{sample.index} follows {last_index} (indices must increase)"
-                raise DatasetError(file, number, "index", reason)
+        check_increasing_index(sample.index, previous, file, number)
         previous = (sample.index, number)
         samples.append(sample)
     return tuple(samples), truncated
@@ -542,7 +570,7 @@ def read_campaign(directory) -> Campaign:
         raise DatasetError(path, None, None, "campaign directory does not exist")
     if not path.is_dir():
         raise DatasetError(path, None, None, "not a directory (a campaign is a directory)")
-    meta = _validate_meta(_read_json_file(path / CAMPAIGN_FILE), path / CAMPAIGN_FILE)
+    meta = _validate_meta(read_json_file(path / CAMPAIGN_FILE), path / CAMPAIGN_FILE)
     samples_path = path / SAMPLES_FILE
     if not samples_path.is_file():
         raise DatasetError(samples_path, None, None, "missing (an empty campaign has an empty file)")
@@ -554,7 +582,7 @@ def read_campaign(directory) -> Campaign:
 # ----------------------------------------------------------------------------- writing
 
 
-def _fsync_directory(directory: pathlib.Path) -> None:
+def fsync_directory(directory: pathlib.Path) -> None:
     """Make a created or replaced directory entry durable (POSIX; a no-op where unsupported)."""
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -568,9 +596,9 @@ def _fsync_directory(directory: pathlib.Path) -> None:
         os.close(fd)
 
 
-def _write_json_atomic(path: pathlib.Path, obj) -> None:
+def write_json_atomic(path: pathlib.Path, obj) -> None:
     """Write obj as JSON to path so a reader sees the old file or the whole new one, never half."""
-    text = json.dumps(obj, allow_nan=False, indent=2, default=_json_default) + "\n"
+    text = json.dumps(obj, allow_nan=False, indent=2, default=json_default) + "\n"
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "w", encoding="utf-8") as fh:
@@ -581,7 +609,7 @@ def _write_json_atomic(path: pathlib.Path, obj) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_directory(path.parent)
+    fsync_directory(path.parent)
 
 
 class CampaignWriter:
@@ -614,7 +642,7 @@ class CampaignWriter:
         path = pathlib.Path(directory)
         meta = dict(meta)
         if meta.setdefault("format", FORMAT) != FORMAT:
-            reason = f"is {_show(meta['format'])}, expected {FORMAT!r}"
+            reason = f"is {show(meta['format'])}, expected {FORMAT!r}"
             raise DatasetError(path / CAMPAIGN_FILE, None, "format", reason)
         meta = _validate_meta(meta, path / CAMPAIGN_FILE)
         if path.exists() and not path.is_dir():
@@ -629,7 +657,7 @@ class CampaignWriter:
         try:
             os.fsync(fh.fileno())
             (path / TRUTH_FILE).unlink(missing_ok=True)
-            _write_json_atomic(path / CAMPAIGN_FILE, meta)
+            write_json_atomic(path / CAMPAIGN_FILE, meta)
         except BaseException:
             fh.close()
             raise
@@ -654,7 +682,7 @@ class CampaignWriter:
                     fh.truncate(tail_start)
                     data = data[:tail_start]
                 else:
-                    _write_all(fh, b"\n")
+                    write_all(fh, b"\n")
                     data += b"\n"
                 os.fsync(fh.fileno())
         except BaseException:
@@ -670,13 +698,13 @@ class CampaignWriter:
         """
         self._check_open("append")
         line = self._lines + 1
-        index = _check_index(sample.index, self.samples_path, line)
+        index = check_index(sample.index, self.samples_path, line)
         if index < self.next_index:
             raise DatasetError(self.samples_path, line, "index",
                                f"{index} is below the next index {self.next_index} (indices must increase)")
-        data = (_dumps(sample_to_json(sample, file=str(self.samples_path), line=line)) + "\n").encode("ascii")
+        data = (dumps(sample_to_json(sample, file=str(self.samples_path), line=line)) + "\n").encode("ascii")
         try:
-            _write_all(self._fh, data)
+            write_all(self._fh, data)
             self._fh.flush()
             os.fsync(self._fh.fileno())
         except BaseException:
@@ -695,7 +723,7 @@ class CampaignWriter:
         self._check_open("write_truth")
         path = self.directory / TRUTH_FILE
         pose = pose_to_json(T_tool_lidar, file=str(path), line=None, field="T_tool_lidar")
-        _write_json_atomic(path, {"T_tool_lidar": pose})
+        write_json_atomic(path, {"T_tool_lidar": pose})
 
     def close(self) -> None:
         """Close the samples file; closing again does nothing."""
@@ -718,7 +746,7 @@ class CampaignWriter:
         self.close()
 
 
-def _write_all(fh, data: bytes) -> None:
+def write_all(fh, data: bytes) -> None:
     """Write every byte through an unbuffered file (a raw write may write only part)."""
     view = memoryview(data)
     while view:

@@ -1,0 +1,486 @@
+"""Sweep datasets, format ``cellcal.sweep/1``: scans and poses streamed while the robot moves.
+
+A sweep is a directory (docs/DESIGN.md, "Sweep dataset")::
+
+    sweep.json   {"format": "cellcal.sweep/1", "scanner": {"model": ...}, "robot": {"model": ...},
+                  "target": {"kind": "nozzle", "diameter_mm": 120} | {"kind": "inner-corner"}
+                            | {"kind": "outer-corner"} | {"kind": "none"}, ...}
+    scans.jsonl  one scan a line: {"index": i, "scan_stamp_s": t, "scan": {"start_angle_deg",
+                  "step_deg", "beam_dt_s", "ranges_mm": [...], "rssi": [...] (optional)}}
+    poses.jsonl  one controller pose a line: {"stamp_s": t,
+                  "T_base_tool": {"xyz_mm": [x, y, z], "quat_wxyz": [w, x, y, z]}}
+    truth.json   simulated sweeps only: {"T_tool_lidar": {"xyz_mm", "quat_wxyz"},
+                  "time_offset_s": s, ...}
+
+Two clocks (docs/protocols/moving-scans.md, "Time"): ``scan_stamp_s`` is the host time of a
+scan's first beam as cellcal.timesync maps the scanner's clock; beam i is measured at
+``scan_stamp_s + i * beam_dt_s`` (0 where the telegram does not tell). ``stamp_s`` is the host
+time at which the controller measured the pose. The true time of a scan on the pose clock is
+``scan_stamp_s + time_offset_s``, the offset unknown unless truth.json gives it.
+
+Written as it streams: every scan or pose is one appended line, handed to the OS at once and
+fsynced in batches spanning at most 0.5 s of data time (the core has no clock, so it judges by
+the stamps it is given), and on flush() and close(). A crash therefore loses at most the last
+0.5 s, and the reader accepts a truncated last line in either file. Everything else that is
+malformed raises :class:`cellcal.errors.DatasetError` naming file, 1-based line and field:
+scans must come in increasing index, poses in increasing time.
+
+Numbers read back exactly (JSON holds Python's shortest round-trip repr of each float); angles
+are stored in degrees that read back to the same radians; a pose goes through a quaternion, so
+its matrix comes back within a few ulp (cellcal/dataset.py holds these shared codecs).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellcal.dataset import (
+    TRUNCATED_TAIL,
+    check_increasing_index,
+    check_index,
+    check_json_value,
+    dumps,
+    finite_number,
+    parse_jsonl,
+    pose_from_json,
+    pose_to_json,
+    read_json_file,
+    require,
+    require_object,
+    scan_from_json,
+    scan_to_json,
+    show,
+    type_name,
+    write_all,
+    write_json_atomic,
+)
+from cellcal.errors import DatasetError
+from cellcal.fixture import FixtureKind
+from cellcal.scan import Scan
+
+__all__ = [
+    "FORMAT",
+    "TARGET_KINDS",
+    "SYNC_SPAN_S",
+    "SweepScan",
+    "Sweep",
+    "SweepWriter",
+    "read_sweep",
+]
+
+FORMAT = "cellcal.sweep/1"
+#: What a sweep looks at: the nozzle of issue 12's application, a corner fixture, or nothing known.
+TARGET_KINDS = ("nozzle", *(k.value for k in FixtureKind), "none")
+#: The writer fsyncs once the data it was given since the last fsync spans this much time, s.
+SYNC_SPAN_S = 0.5
+
+SWEEP_FILE = "sweep.json"
+SCANS_FILE = "scans.jsonl"
+POSES_FILE = "poses.jsonl"
+TRUTH_FILE = "truth.json"
+
+_SCAN_LINE_KEYS = frozenset(("index", "scan_stamp_s", "scan"))
+_POSE_LINE_KEYS = frozenset(("stamp_s", "T_base_tool"))
+_POSE_KEYS = frozenset(("xyz_mm", "quat_wxyz"))
+
+
+@dataclass(frozen=True, eq=False)
+class SweepScan:
+    """One scan of a sweep.
+
+    index:        scan number in the sweep (>= 0, strictly increasing along scans.jsonl).
+    scan_stamp_s: host time of beam 0, s (scanner clock mapped to the host).
+    scan:         the scan (angles in radians; the file holds degrees).
+    beam_dt_s:    time from one beam to the next, s (>= 0; 0 where unknown).
+    """
+
+    index: int
+    scan_stamp_s: float
+    scan: Scan
+    beam_dt_s: float = 0.0
+
+    def beam_stamps_s(self) -> np.ndarray:
+        """(n_beams,) host time of each beam, s: scan_stamp_s + i * beam_dt_s."""
+        return self.scan_stamp_s + self.beam_dt_s * np.arange(self.scan.n_beams)
+
+
+@dataclass(frozen=True, eq=False)
+class Sweep:
+    """A sweep as read from its directory.
+
+    meta:           sweep.json as read (every key kept).
+    scans:          the complete scans, in file (= index) order.
+    pose_stamps_s:  (M,) host times the controller measured the poses, s, strictly increasing.
+    T_base_tool:    (M, 4, 4) flange poses in the robot base frame, mm.
+    truth:          truth.json, or None: {"T_tool_lidar": (4, 4) ndarray mm, "time_offset_s":
+                    float s, other keys as JSON gave them (the nozzle's "center_mm", ...)}.
+    path:           the sweep directory, or None for one built in memory.
+    truncated:      names of the jsonl files whose cut-off last line was ignored.
+    """
+
+    meta: dict
+    scans: tuple[SweepScan, ...]
+    pose_stamps_s: np.ndarray
+    T_base_tool: np.ndarray
+    truth: dict | None = None
+    path: pathlib.Path | None = None
+    truncated: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "pose_stamps_s", np.asarray(self.pose_stamps_s, dtype=float).reshape(-1))
+        object.__setattr__(self, "T_base_tool", np.asarray(self.T_base_tool, dtype=float).reshape(-1, 4, 4))
+
+    @property
+    def target(self) -> dict:
+        """sweep.json's target object ({"kind": one of TARGET_KINDS, ...})."""
+        return self.meta["target"]
+
+    def scan_stamps_s(self) -> np.ndarray:
+        """(N,) host time of beam 0 of each scan, s."""
+        return np.array([s.scan_stamp_s for s in self.scans], dtype=float)
+
+
+# ----------------------------------------------------------------------------- sweep.json
+
+
+def _validate_meta(meta, file) -> dict:
+    """sweep.json's content: an object with the right format and a valid target."""
+    if not isinstance(meta, dict):
+        raise DatasetError(file, None, None, f"needs a JSON object, got {type_name(meta)}")
+    if "format" not in meta:
+        raise DatasetError(file, None, "format", f"missing (expected {FORMAT!r})")
+    if meta["format"] != FORMAT:
+        raise DatasetError(file, None, "format", f"is {show(meta['format'])}, this reader reads {FORMAT!r}")
+    allowed = ", ".join(TARGET_KINDS)
+    target = meta.get("target")
+    if not isinstance(target, dict):
+        what = "missing" if target is None else f"needs an object, got {type_name(target)}"
+        raise DatasetError(file, None, "target", f"{what} (with kind one of {allowed})")
+    kind = target.get("kind")
+    if not isinstance(kind, str) or kind not in TARGET_KINDS:
+        what = "missing" if "kind" not in target else f"is {show(kind)}"
+        raise DatasetError(file, None, "target.kind", f"{what}; allowed: {allowed}")
+    if kind == "nozzle":
+        d = finite_number(require(target, "diameter_mm", file, None, "target.diameter_mm"),
+                          file, None, "target.diameter_mm")
+        if d <= 0:
+            raise DatasetError(file, None, "target.diameter_mm", f"{d} is not a diameter > 0 mm")
+    elif "diameter_mm" in target:
+        raise DatasetError(file, None, "target.diameter_mm", f"belongs to a nozzle, not to a {kind!r} target")
+    for key in ("scanner", "robot"):
+        if key in meta and not isinstance(meta[key], dict):
+            raise DatasetError(file, None, key, f"needs an object, got {type_name(meta[key])}")
+    check_json_value(meta, file, None, None)
+    return meta
+
+
+# ----------------------------------------------------------------------------- lines
+
+
+def _check_keys(obj: dict, allowed: frozenset, file, line, prefix: str = "") -> None:
+    for key in obj:
+        if key not in allowed:
+            raise DatasetError(file, line, f"{prefix}{key}", f"unknown key; allowed: {', '.join(sorted(allowed))}")
+
+
+def _beam_dt(value, file, line, fld) -> float:
+    dt = finite_number(value, file, line, fld)
+    if dt < 0:
+        raise DatasetError(file, line, fld, f"negative ({dt}); 0 means unknown")
+    return dt
+
+
+def _scan_to_line(index, scan_stamp_s, scan: Scan, beam_dt_s, file, line) -> dict:
+    index = check_index(index, file, line)
+    stamp = finite_number(_plain(scan_stamp_s), file, line, "scan_stamp_s")
+    dt = _beam_dt(_plain(beam_dt_s), file, line, "scan.beam_dt_s")
+    if "beam_dt_s" in scan.meta:
+        raise DatasetError(file, line, "scan.meta['beam_dt_s']", "clashes with the sweep's beam_dt_s")
+    scan_obj = scan_to_json(scan, file=file, line=line)
+    scan_obj["beam_dt_s"] = dt
+    return {"index": index, "scan_stamp_s": stamp, "scan": scan_obj}
+
+
+def _scan_from_line(obj, file, line) -> SweepScan:
+    if not isinstance(obj, dict):
+        raise DatasetError(file, line, None, f"not a JSON object (got {type_name(obj)})")
+    _check_keys(obj, _SCAN_LINE_KEYS, file, line)
+    index = check_index(require(obj, "index", file, line, "index"), file, line)
+    stamp = finite_number(require(obj, "scan_stamp_s", file, line, "scan_stamp_s"), file, line, "scan_stamp_s")
+    scan_obj = dict(require_object(require(obj, "scan", file, line, "scan"), file, line, "scan"))
+    dt = _beam_dt(require(scan_obj, "beam_dt_s", file, line, "scan.beam_dt_s"), file, line, "scan.beam_dt_s")
+    del scan_obj["beam_dt_s"]
+    return SweepScan(index, stamp, scan_from_json(scan_obj, file, line), dt)
+
+
+def _pose_to_line(stamp_s, T_base_tool, file, line) -> dict:
+    stamp = finite_number(_plain(stamp_s), file, line, "stamp_s")
+    return {"stamp_s": stamp, "T_base_tool": pose_to_json(T_base_tool, file=file, line=line, field="T_base_tool")}
+
+
+def _pose_from_line(obj, file, line) -> tuple[float, np.ndarray]:
+    if not isinstance(obj, dict):
+        raise DatasetError(file, line, None, f"not a JSON object (got {type_name(obj)})")
+    _check_keys(obj, _POSE_LINE_KEYS, file, line)
+    stamp = finite_number(require(obj, "stamp_s", file, line, "stamp_s"), file, line, "stamp_s")
+    pose = require_object(require(obj, "T_base_tool", file, line, "T_base_tool"), file, line, "T_base_tool")
+    _check_keys(pose, _POSE_KEYS, file, line, "T_base_tool.")
+    return stamp, pose_from_json(pose, file, line, "T_base_tool")
+
+
+def _check_pose_order(stamp: float, previous: tuple[float, int] | None, file, line) -> None:
+    if previous is not None and not stamp > previous[0]:
+        last, last_line = previous
+        word = "repeats" if stamp == last else "is before"
+        raise DatasetError(file, line, "stamp_s", f"{stamp!r} {word} {last!r} of line {last_line} "
+                           "(poses must be in increasing time)")
+
+
+def _plain(value):
+    """A numpy scalar as the Python number it holds (JSON writes Python numbers)."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def _read_scans(path: pathlib.Path) -> tuple[tuple[SweepScan, ...], bool]:
+    scans = []
+    previous: tuple[int, int] | None = None
+    for number, obj in parse_jsonl(path.read_bytes(), path, "scan"):
+        if obj is TRUNCATED_TAIL:
+            return tuple(scans), True
+        scan = _scan_from_line(obj, path, number)
+        check_increasing_index(scan.index, previous, path, number)
+        previous = (scan.index, number)
+        scans.append(scan)
+    return tuple(scans), False
+
+
+def _read_poses(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray, bool]:
+    stamps, poses = [], []
+    truncated = False
+    previous: tuple[float, int] | None = None
+    for number, obj in parse_jsonl(path.read_bytes(), path, "pose"):
+        if obj is TRUNCATED_TAIL:
+            truncated = True
+            break
+        stamp, T = _pose_from_line(obj, path, number)
+        _check_pose_order(stamp, previous, path, number)
+        previous = (stamp, number)
+        stamps.append(stamp)
+        poses.append(T)
+    T_all = np.stack(poses) if poses else np.zeros((0, 4, 4))
+    return np.array(stamps, dtype=float), T_all, truncated
+
+
+def _read_truth(path: pathlib.Path) -> dict | None:
+    if not path.exists():
+        return None
+    obj = require_object(read_json_file(path), path, None, None)
+    truth = dict(obj)
+    truth["T_tool_lidar"] = pose_from_json(require(obj, "T_tool_lidar", path, None, "T_tool_lidar"),
+                                           path, None, "T_tool_lidar")
+    truth["time_offset_s"] = finite_number(require(obj, "time_offset_s", path, None, "time_offset_s"),
+                                           path, None, "time_offset_s")
+    return truth
+
+
+def read_sweep(directory) -> Sweep:
+    """Read and validate a sweep directory; DatasetError names the file, line and field."""
+    path = pathlib.Path(directory)
+    if not path.exists():
+        raise DatasetError(path, None, None, "sweep directory does not exist")
+    if not path.is_dir():
+        raise DatasetError(path, None, None, "not a directory (a sweep is a directory)")
+    meta = _validate_meta(read_json_file(path / SWEEP_FILE), path / SWEEP_FILE)
+    for name in (SCANS_FILE, POSES_FILE):
+        if not (path / name).is_file():
+            raise DatasetError(path / name, None, None, "missing (an empty stream has an empty file)")
+    scans, scans_cut = _read_scans(path / SCANS_FILE)
+    stamps, T, poses_cut = _read_poses(path / POSES_FILE)
+    truncated = tuple(n for n, cut in ((SCANS_FILE, scans_cut), (POSES_FILE, poses_cut)) if cut)
+    return Sweep(meta, scans, stamps, T, _read_truth(path / TRUTH_FILE), path, truncated)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+class _Stream:
+    """One jsonl file of a sweep, appended line by line through an unbuffered file."""
+
+    def __init__(self, path: pathlib.Path):
+        self.path = path
+        self.fh = open(path, "wb", buffering=0)
+        self.lines = 0
+        self.size = 0
+        self.dirty = False
+
+    def append(self, obj: dict) -> None:
+        data = (dumps(obj) + "\n").encode("ascii")
+        try:
+            write_all(self.fh, data)
+        except BaseException:
+            # Leave no partial line behind for the next append to glue onto.
+            try:
+                self.fh.truncate(self.size)
+            except OSError:
+                pass
+            raise
+        self.size += len(data)
+        self.lines += 1
+        self.dirty = True
+
+    def sync(self) -> None:
+        if self.dirty:
+            os.fsync(self.fh.fileno())
+            self.dirty = False
+
+
+class SweepWriter:
+    """Writes a sweep as it streams; use :meth:`create`; also a context manager.
+
+    Every add_scan/add_pose validates its record first (nothing is written if it is invalid) and
+    hands one line to the OS; both files are fsynced once the stamps given since the last fsync
+    span SYNC_SPAN_S, and on flush() and close().
+    """
+
+    def __init__(self, directory: pathlib.Path, meta: dict, scans: _Stream, poses: _Stream):
+        self.directory = directory
+        self.meta = meta
+        self._scans = scans
+        self._poses = poses
+        self._last_index: int | None = None
+        self._last_pose: tuple[float, int] | None = None  # (stamp, line)
+        self._span: tuple[float, float] | None = None  # (min, max) stamp since the last fsync
+        self._closed = False
+
+    @classmethod
+    def create(cls, directory, meta: dict, *, exist_ok: bool = False) -> SweepWriter:
+        """Start a new sweep in directory (made if needed) with sweep.json from meta.
+
+        meta must hold a valid target (module docstring); "format" is filled in. A directory
+        already holding a sweep is refused unless exist_ok, which starts it over (its scans,
+        poses and truth are discarded).
+        """
+        path = pathlib.Path(directory)
+        meta = dict(meta)
+        if meta.setdefault("format", FORMAT) != FORMAT:
+            raise DatasetError(path / SWEEP_FILE, None, "format", f"is {show(meta['format'])}, expected {FORMAT!r}")
+        meta = _validate_meta(meta, path / SWEEP_FILE)
+        if path.exists() and not path.is_dir():
+            raise DatasetError(path, None, None, "not a directory (a sweep is a directory)")
+        existing = [n for n in (SWEEP_FILE, SCANS_FILE, POSES_FILE, TRUTH_FILE) if (path / n).exists()]
+        if existing and not exist_ok:
+            raise DatasetError(path, None, None, f"already holds a sweep ({', '.join(existing)}); "
+                               "pass exist_ok=True to start it over")
+        path.mkdir(parents=True, exist_ok=True)
+        # The streams first, so a directory with sweep.json always has both files.
+        scans = _Stream(path / SCANS_FILE)
+        try:
+            poses = _Stream(path / POSES_FILE)
+        except BaseException:
+            scans.fh.close()
+            raise
+        try:
+            os.fsync(scans.fh.fileno())
+            os.fsync(poses.fh.fileno())
+            (path / TRUTH_FILE).unlink(missing_ok=True)
+            write_json_atomic(path / SWEEP_FILE, meta)
+        except BaseException:
+            scans.fh.close()
+            poses.fh.close()
+            raise
+        return cls(path, meta, scans, poses)
+
+    @property
+    def scans_path(self) -> pathlib.Path:
+        return self._scans.path
+
+    @property
+    def poses_path(self) -> pathlib.Path:
+        return self._poses.path
+
+    def add_scan(self, index: int, scan_stamp_s: float, scan: Scan, beam_dt_s: float = 0.0) -> None:
+        """Append one scan: index > the last one's, scan_stamp_s the host time of beam 0 (s),
+        beam_dt_s the time between beams (s, >= 0, 0 = unknown)."""
+        self._check_open("add_scan")
+        file, line = str(self._scans.path), self._scans.lines + 1
+        obj = _scan_to_line(index, scan_stamp_s, scan, beam_dt_s, file, line)
+        if self._last_index is not None and obj["index"] <= self._last_index:
+            raise DatasetError(file, line, "index",
+                               f"{obj['index']} does not follow {self._last_index} (indices must increase)")
+        last_stamp = obj["scan_stamp_s"] + obj["scan"]["beam_dt_s"] * max(scan.n_beams - 1, 0)
+        self._scans.append(obj)
+        self._last_index = obj["index"]
+        self._after_append(obj["scan_stamp_s"], last_stamp)
+
+    def add_pose(self, stamp_s: float, T_base_tool: np.ndarray) -> None:
+        """Append one controller pose: stamp_s host time it was measured (s, later than the last
+        pose's), T_base_tool (4, 4) the flange in the base frame, mm."""
+        self._check_open("add_pose")
+        file, line = str(self._poses.path), self._poses.lines + 1
+        obj = _pose_to_line(stamp_s, T_base_tool, file, line)
+        _check_pose_order(obj["stamp_s"], self._last_pose, file, line)
+        self._poses.append(obj)
+        self._last_pose = (obj["stamp_s"], line)
+        self._after_append(obj["stamp_s"], obj["stamp_s"])
+
+    def _after_append(self, first_s: float, last_s: float) -> None:
+        lo, hi = (first_s, last_s) if self._span is None else (min(self._span[0], first_s), max(self._span[1], last_s))
+        self._span = (lo, hi)
+        if hi - lo >= SYNC_SPAN_S:
+            self.flush()
+
+    def flush(self) -> None:
+        """fsync both streams: every line added so far is on disk when this returns."""
+        self._check_open("flush")
+        self._scans.sync()
+        self._poses.sync()
+        self._span = None
+
+    def write_truth(self, T_tool_lidar: np.ndarray, time_offset_s: float, **extra) -> None:
+        """Write truth.json atomically: T_tool_lidar (4, 4) the true flange-to-lidar transform
+        (mm), time_offset_s the true offset of the scan clock to the pose clock (s), and any
+        extra JSON values (the nozzle's center_mm, axis, ...)."""
+        self._check_open("write_truth")
+        path = self.directory / TRUTH_FILE
+        obj = {
+            "T_tool_lidar": pose_to_json(T_tool_lidar, file=str(path), line=None, field="T_tool_lidar"),
+            "time_offset_s": finite_number(_plain(time_offset_s), path, None, "time_offset_s"),
+        }
+        for key, value in extra.items():
+            check_json_value(value, path, None, key)
+            obj[key] = value
+        write_json_atomic(path, obj)
+
+    def close(self) -> None:
+        """fsync and close both streams; closing again does nothing."""
+        if self._closed:
+            return
+        try:
+            self._scans.sync()
+            self._poses.sync()
+        finally:
+            self._closed = True
+            self._scans.fh.close()
+            self._poses.fh.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _check_open(self, what: str) -> None:
+        if self._closed:
+            raise ValueError(f"sweep writer for {self.directory}: {what} after close")
+
+    def __enter__(self) -> SweepWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
