@@ -15,6 +15,7 @@ __all__ = [
     "make_T",
     "inv_T",
     "is_rigid",
+    "rigid_mask",
     "orthonormalize",
     "skew",
     "exp_so3",
@@ -58,14 +59,22 @@ def inv_T(T: np.ndarray) -> np.ndarray:
 def is_rigid(T: np.ndarray, tol: float = 1e-6) -> bool:
     """True if T is a (4, 4) proper rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
     T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4):
         return False
-    R = T[:3, :3]
-    return (
-        np.allclose(R.T @ R, np.eye(3), atol=tol)
-        and abs(np.linalg.det(R) - 1.0) < tol
-        and np.allclose(T[3], [0, 0, 0, 1], atol=tol)
-    )
+    return bool(rigid_mask(T, tol))
+
+
+def rigid_mask(T: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """(...,) bool: which transforms of a (..., 4, 4) stack are proper rigid transforms (finite,
+    R^T R = I and last row 0 0 0 1 as np.allclose with atol=tol, det R within tol of +1)."""
+    T = np.asarray(T, dtype=float)
+    R = T[..., :3, :3]
+    finite = np.all(np.isfinite(T), axis=(-2, -1))
+    with np.errstate(invalid="ignore", over="ignore"):
+        orthonormal = np.all(np.isclose(np.swapaxes(R, -1, -2) @ R, np.eye(3), atol=tol), axis=(-2, -1))
+        det_one = np.abs(np.linalg.det(np.where(finite[..., None, None], R, 0.0)) - 1.0) < tol
+    last_row = np.all(np.isclose(T[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=tol), axis=-1)
+    return finite & orthonormal & det_one & last_row
 
 
 def orthonormalize(M: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import CalibrationError
 from .fixture import FixtureKind
-from .geometry import inv_T, is_rigid, make_T
+from .geometry import inv_T, is_rigid, make_T, rigid_mask
 from .observations import PlaneObservations
 from .scan import Scan
 from .scanner_model import LMS4121R, BeamModel
@@ -275,39 +275,42 @@ def _background(fixture: Fixture) -> _Background:
 def _cast_plates(origin: np.ndarray, dirs: np.ndarray, plates: _Plates) -> tuple[np.ndarray, np.ndarray]:
     """Ranges (n, K) to each plate (inf where the beam misses it) and |cos incidence| (n, K).
 
-    origin: (3,) optical centre, dirs: (n, 3) unit beam directions, both in the corner frame (mm).
+    origin: (3,) optical centre, or (n, 3) one per beam (a scan taken on the move); dirs: (n, 3)
+    unit beam directions; both in the corner frame (mm).
     """
     K = plates.face.size
     denom = dirs @ plates.normal.T  # (n, K)
-    num = np.einsum("kj,kj->k", plates.normal, plates.origin - origin)
+    rel = plates.origin - origin[..., None, :]  # (K, 3), or (n, K, 3) per beam
+    num = np.einsum("kj,...kj->...k", plates.normal, rel)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = num / denom
     # Plate coordinates of origin + t d, split so that only matrix products touch (n, ...) arrays.
-    ab0 = np.einsum("kij,kj->ki", plates.dual, origin - plates.origin)  # (K, 2)
+    ab0 = np.einsum("kij,...kj->...ki", plates.dual, -rel)  # (K, 2), or (n, K, 2) per beam
     ab_d = (dirs @ plates.dual.reshape(2 * K, 3).T).reshape(-1, K, 2)
     with np.errstate(invalid="ignore"):
-        ab = ab0[None] + t[..., None] * ab_d
+        ab = ab0 + t[..., None] * ab_d
         inside = np.all((ab >= -_PLATE_EPS) & (ab <= 1.0 + _PLATE_EPS), axis=2)
         hit = inside & (t > _MIN_T_MM) & np.isfinite(t)
     return np.where(hit, t, np.inf), np.abs(denom)
 
 
 def _cast_background(origin: np.ndarray, dirs: np.ndarray, bg: _Background) -> np.ndarray:
-    """Ranges (n,) to the nearest clutter surface (inf for none); origin (3,), dirs (n, 3), corner frame."""
+    """Ranges (n,) to the nearest clutter surface (inf for none); origin (3,), or (n, 3) one per
+    beam; dirs (n, 3); corner frame, mm."""
     denom = dirs @ bg.normal.T
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_planes = (bg.d - bg.normal @ origin) / denom
+        t_planes = (bg.d - origin @ bg.normal.T) / denom
     t_planes = np.where(np.isfinite(t_planes) & (t_planes > _MIN_T_MM), t_planes, np.inf)
 
     # Vertical cylinders: |o_xy + t d_xy - c|^2 = r^2, nearest root from outside.
-    rel = origin[None, :2] - bg.centre_xy  # (C, 2)
+    rel = origin[..., None, :2] - bg.centre_xy  # (C, 2), or (n, C, 2) per beam
     a = np.sum(dirs[:, :2] ** 2, axis=1)[:, None]  # (n, 1)
-    b = 2.0 * dirs[:, :2] @ rel.T  # (n, C)
-    c = np.sum(rel**2, axis=1)[None, :] - bg.radius**2
+    b = 2.0 * (dirs[:, :2] @ rel.T if rel.ndim == 2 else np.einsum("nj,ncj->nc", dirs[:, :2], rel))  # (n, C)
+    c = np.sum(rel**2, axis=-1) - bg.radius**2
     disc = b * b - 4.0 * a * c
     with np.errstate(divide="ignore", invalid="ignore"):
         t_cyl = (-b - np.sqrt(np.where(disc >= 0, disc, np.nan))) / (2.0 * a)
-    z = origin[2] + t_cyl * dirs[:, 2:3]
+    z = origin[..., 2, None] + t_cyl * dirs[:, 2:3]
     ok = np.isfinite(t_cyl) & (t_cyl > _MIN_T_MM) & (z >= bg.z_range[0]) & (z <= bg.z_range[1])
     t_cyl = np.where(ok, t_cyl, np.inf)
     return np.min(np.column_stack([t_planes, t_cyl]), axis=1)
@@ -326,8 +329,12 @@ class _Cast:
 
 
 def _cast(cell: SimCell, T_corner_lidar: np.ndarray, with_background: bool) -> _Cast:
-    dirs = cell.beam.directions() @ T_corner_lidar[:3, :3].T
-    origin = T_corner_lidar[:3, 3]
+    """The scan from T_corner_lidar (4, 4), or (n, 4, 4) one lidar pose per beam; corner frame, mm."""
+    if T_corner_lidar.ndim == 3:
+        dirs = np.einsum("nij,nj->ni", T_corner_lidar[:, :3, :3], cell.beam.directions())
+    else:
+        dirs = cell.beam.directions() @ T_corner_lidar[:3, :3].T
+    origin = T_corner_lidar[..., :3, 3]
     plates = _plates_of(cell.fixture)
     t, cos = _cast_plates(origin, dirs, plates)
     k = np.argmin(t, axis=1)
@@ -422,7 +429,9 @@ def simulate_scan(
     spikes: float = 0.0,
     mixed_edges: bool | None = None,
 ) -> SimScan:
-    """Simulate one scan of ``cell`` with the flange at T_base_tool (4, 4, base frame, mm).
+    """Simulate one scan of ``cell`` with the flange at T_base_tool (4, 4, base frame, mm), or
+    at (n_beams, 4, 4) poses, one per beam: a scan taken on the move, each beam cast from where
+    the flange was when the beam was measured (cellcal/simsweep.py).
 
     noise_mm: range noise along each ray, mm: "uniform" U[-noise_mm, noise_mm] (the paper's
     lambda) or "gauss" N(0, noise_mm^2). dropout: probability a beam with a return reads 0.
@@ -431,7 +440,13 @@ def simulate_scan(
     background in. ``rng`` may be None only when nothing random is asked for.
     """
     T = np.asarray(T_base_tool, dtype=float)
-    if not is_rigid(T):
+    if T.ndim == 3:
+        if T.shape != (cell.beam.n_beams, 4, 4) or not rigid_mask(T).all():
+            raise CalibrationError(
+                f"simulate_scan: T_base_tool per beam must be ({cell.beam.n_beams}, 4, 4) rigid transforms, "
+                f"got shape {T.shape}"
+            )
+    elif not is_rigid(T):
         raise CalibrationError("simulate_scan: T_base_tool is not a (4, 4) rigid transform")
     noise_mm = _check_noise(noise_mm, noise)
     dropout = _check_prob("dropout", dropout)
