@@ -1,0 +1,217 @@
+"""cellcal.cloud: a sweep's beams in the base frame, each with the pose at its own time.
+
+The synthetic sweeps here move the lidar over a tilted plane along an analytic trajectory
+(position linear in time, a constant yaw rate), pose samples included at the turnaround, so
+the pose track's interpolation is exact and every point of a correctly timed cloud lies on
+the plane to rounding. The ranges are ray-plane intersections at each beam's true time.
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cellcal.cloud import build_cloud
+from cellcal.geometry import make_T
+from cellcal.scan import Scan
+from cellcal.scanner_model import LMS4121R
+from cellcal.sweep import Sweep, SweepScan
+
+SIN30 = 0.5
+NORMAL = np.array([SIN30, 0.0, np.sqrt(1 - SIN30**2)])  # the plane n . p = 0, tilted 30 deg about y
+X_TRUE = make_T(Rotation.from_euler("xyz", [1.5, -2.0, 3.0], degrees=True).as_matrix(), [40.0, -25.0, 120.0])
+# Lidar x -> base y, lidar y (the fan's centre) -> base -z: the fan looks down across y.
+R_BASE_LIDAR0 = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
+R_BASE_TOOL0 = R_BASE_LIDAR0 @ X_TRUE[:3, :3].T
+POSE_RATE_HZ = 250.0
+SCAN_RATE_HZ = 600.0
+T0 = 1000.0  # host seconds at the first pose
+
+
+def _tool_pose(t, speed_mm_s, pass_s, passes, yaw_rate):
+    """(len(t), 4, 4) T_base_tool at pose-clock times t: x goes forward then back at speed_mm_s
+    (one pass lasts pass_s), z = 1500 mm, yaw about base z at yaw_rate rad/s."""
+    t = np.asarray(t, dtype=float)
+    u = np.clip(t - T0, 0.0, pass_s * passes)
+    k = np.minimum(np.floor(u / pass_s), passes - 1)
+    s = u - k * pass_s
+    x = np.where(k % 2 == 0, s, pass_s - s) * speed_mm_s - 0.5 * pass_s * speed_mm_s
+    R = Rotation.from_euler("z", (yaw_rate * (t - T0))[:, None]).as_matrix() @ R_BASE_TOOL0
+    T = np.zeros((t.size, 4, 4))
+    T[:, :3, :3] = R
+    T[:, 0, 3], T[:, 2, 3] = x, 1500.0
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def plane_sweep(rng, *, offset_s=0.004, speed_mm_s=250.0, passes=2, pass_s=0.4, yaw_rate=0.0, beam_dt_s=4e-7,
+                noise_mm=0.0, recorded_beam_dt_s=None, scan_span=None, pose_keep=None):
+    """A Sweep over the tilted plane; the scanner clock lags the pose clock by offset_s (a beam
+    recorded at t was measured at t + offset_s on the pose clock). scan_span: (first, last) scan
+    times on the pose clock relative to T0 (default: inside the stream). pose_keep: bool mask
+    over the pose samples (to cut gaps)."""
+    duration = pass_s * passes
+    stamps = T0 + np.arange(round(duration * POSE_RATE_HZ) + 1) / POSE_RATE_HZ
+    T_tool = _tool_pose(stamps, speed_mm_s, pass_s, passes, yaw_rate)
+    if pose_keep is not None:
+        stamps, T_tool = stamps[pose_keep], T_tool[pose_keep]
+    first, last = scan_span or (0.005, duration - 0.005)
+    t_scan = T0 + np.arange(first, last, 1.0 / SCAN_RATE_HZ)  # true beam-0 times, pose clock
+    n = LMS4121R.n_beams
+    t_beam = t_scan[:, None] + beam_dt_s * np.arange(n)  # (S, n)
+    T_lidar = _tool_pose(t_beam.ravel(), speed_mm_s, pass_s, passes, yaw_rate) @ X_TRUE
+    o = T_lidar[:, :3, 3]
+    d = np.einsum("kij,kj->ki", T_lidar[:, :3, :3], np.tile(LMS4121R.directions(), (t_scan.size, 1)))
+    r = (-(o @ NORMAL) / (d @ NORMAL)).reshape(t_scan.size, n)
+    r = r + rng.uniform(-noise_mm, noise_mm, r.shape) if noise_mm else r
+    r[(r < LMS4121R.min_range_mm) | (r > LMS4121R.max_range_mm)] = 0.0
+    dt_rec = beam_dt_s if recorded_beam_dt_s is None else recorded_beam_dt_s
+    scans = tuple(
+        SweepScan(index=10 + j, scan_stamp_s=float(t - offset_s),
+                  scan=Scan(r[j], LMS4121R.start_angle_rad, LMS4121R.step_rad, rssi=np.full(n, 100.0 + j)),
+                  beam_dt_s=dt_rec)
+        for j, t in enumerate(t_scan)
+    )
+    meta = {"format": "cellcal.sweep/1", "target": {"kind": "none"}}
+    return Sweep(meta=meta, scans=scans, pose_stamps_s=stamps, T_base_tool=T_tool)
+
+
+def plane_distance(cloud):
+    return cloud.points_mm @ NORMAL
+
+
+def passes(cloud, turn_s=0.4):
+    """(forward, backward) masks of a two-pass cloud's points, leaving out 5 ms around the
+    turnaround (there a timing error does not move the point by the velocity times it)."""
+    t = cloud.stamp_s - T0
+    return t < turn_s - 0.005, t > turn_s + 0.005
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    return plane_sweep(np.random.default_rng(1))
+
+
+def test_right_offset_puts_every_point_on_the_plane(sweep):
+    cloud = build_cloud(sweep, X_TRUE, 0.004)
+    assert cloud.scans_used == len(sweep.scans) and cloud.scans_dropped == {}
+    returns = sum(int(s.scan.valid().sum()) for s in sweep.scans)
+    assert len(cloud) == returns > 400 * len(sweep.scans)
+    # Exact interpolation and exact ranges: rounding only (measured 6e-12 mm).
+    assert np.max(np.abs(plane_distance(cloud))) < 2e-11
+
+
+def test_wrong_offset_splits_the_passes_by_the_motion_in_that_time(sweep):
+    # Pure translation at 250 mm/s: a 4 ms error moves every point by 1 mm along x, which is
+    # 0.5 mm off this plane, toward opposite sides on the forward and the backward pass.
+    cloud = build_cloud(sweep, X_TRUE, 0.0)
+    dist = plane_distance(cloud)
+    forward, backward = passes(cloud)
+    assert forward.sum() > 100_000 and backward.sum() > 100_000
+    assert np.max(np.abs(dist[forward] + 0.5)) < 1e-11  # mm; measured 3.6e-12
+    assert np.max(np.abs(dist[backward] - 0.5)) < 1e-11
+
+
+def test_each_beam_has_its_own_time_and_pose():
+    rng = np.random.default_rng(2)
+    # A slow fan (20 us a beam: 17 ms a scan) under a fast yaw: the pose changes along a scan.
+    sw = plane_sweep(rng, yaw_rate=0.5, beam_dt_s=2e-5)
+    cloud = build_cloud(sw, X_TRUE, 0.004)
+    by_index = {s.index: s for s in sw.scans}
+    j = len(cloud) // 2
+    s = by_index[int(cloud.scan_index[j])]
+    assert cloud.stamp_s[j] == pytest.approx(s.scan_stamp_s + cloud.beam_index[j] * 2e-5 + 0.004, abs=1e-12)
+    assert np.max(np.abs(plane_distance(cloud))) < 2e-11  # mm; measured 6.7e-12
+    # The same data recorded without beam timing (all beams at the scan's stamp) is off the plane.
+    flat = build_cloud(plane_sweep(rng, yaw_rate=0.5, beam_dt_s=2e-5, recorded_beam_dt_s=0.0), X_TRUE, 0.004)
+    assert np.max(np.abs(plane_distance(flat))) > 2.0  # mm; measured 6.7
+
+
+def test_range_noise_moves_a_point_along_its_beam_only():
+    sw = plane_sweep(np.random.default_rng(3), noise_mm=2.0, yaw_rate=0.2)
+    sw_clean = plane_sweep(np.random.default_rng(3), yaw_rate=0.2)
+    cloud, clean = build_cloud(sw, X_TRUE, 0.004), build_cloud(sw_clean, X_TRUE, 0.004)
+    assert np.array_equal(cloud.beam_index, clean.beam_index)  # the noise moves no range out of the window
+    by_index = {s.index: s.scan.ranges_mm for s in sw.scans}
+    clean_ranges = {s.index: s.scan.ranges_mm for s in sw_clean.scans}
+    e = np.array([by_index[i][b] - clean_ranges[i][b] for i, b in zip(cloud.scan_index[::97], cloud.beam_index[::97])])
+    moved = np.linalg.norm(cloud.points_mm[::97] - clean.points_mm[::97], axis=1)
+    assert np.max(np.abs(moved - np.abs(e))) < 1e-9  # mm
+    dist = plane_distance(cloud)
+    assert np.max(np.abs(dist)) <= 2.0  # U[-2, 2] mm along a beam, at most that along the normal
+    # With the offset 4 ms off, the passes' means part by 1.0 mm (0.5 mm each way) through the noise.
+    wrong = build_cloud(sw, X_TRUE, 0.0)
+    d = plane_distance(wrong)
+    forward, backward = passes(wrong)
+    assert d[backward].mean() - d[forward].mean() == pytest.approx(1.0, abs=0.03)  # mm; measured 0.991
+
+
+def test_per_point_fields_follow_the_scans(sweep):
+    cloud = build_cloud(sweep, X_TRUE, 0.004)
+    first = sweep.scans[0]
+    valid = np.flatnonzero(first.scan.valid())
+    rows = cloud.scan_index == first.index
+    assert np.array_equal(cloud.beam_index[rows], valid)
+    assert np.all(cloud.rssi[rows] == 100.0)
+    assert cloud.stamp_s[rows] == pytest.approx(first.scan_stamp_s + 0.004 + valid * 4e-7, abs=1e-12)
+    assert np.all(np.diff(cloud.scan_index) >= 0)
+    assert set(np.unique(cloud.scan_index)) == {s.index for s in sweep.scans if s.scan.valid().any()}
+
+
+def test_zero_ranges_and_missing_rssi_give_no_point_and_nan():
+    sw = plane_sweep(np.random.default_rng(4), passes=1)
+    s0 = sw.scans[0]
+    r = s0.scan.ranges_mm.copy()
+    r[::2] = 0.0
+    r[1] = np.nan
+    blank = SweepScan(s0.index, s0.scan_stamp_s, Scan(r, s0.scan.start_angle_rad, s0.scan.step_rad), s0.beam_dt_s)
+    sw = Sweep(sw.meta, (blank, *sw.scans[1:]), sw.pose_stamps_s, sw.T_base_tool)
+    cloud = build_cloud(sw, X_TRUE, 0.004)
+    rows = cloud.scan_index == s0.index
+    want = np.flatnonzero((r > 0) & np.isfinite(r))
+    assert np.array_equal(cloud.beam_index[rows], want) and np.all(np.isnan(cloud.rssi[rows]))
+    assert np.all(cloud.rssi[~rows] > 0)
+
+
+def test_scans_outside_the_track_are_dropped_whole_and_counted():
+    rng = np.random.default_rng(5)
+    # Scans from 19.5 ms before the stream to 20.5 ms after it, and a 44 ms hole in the poses.
+    keep = np.ones(round(0.8 * POSE_RATE_HZ) + 1, dtype=bool)
+    keep[100:110] = False  # poses 0.400..0.436 s missing: a 44 ms gap around the turnaround
+    sw = plane_sweep(rng, scan_span=(-0.0195, 0.8205), pose_keep=keep)
+    cloud = build_cloud(sw, X_TRUE, 0.004)
+    t_first = np.array([s.scan_stamp_s + 0.004 for s in sw.scans])
+    t_last = t_first + 840 * 4e-7
+    before = np.sum(t_first < T0)
+    after = np.sum(t_last > T0 + 0.8)
+    in_gap = np.sum((t_last > T0 + 0.396) & (t_first < T0 + 0.440))
+    assert before == 12 and after == 12 and in_gap == 26  # 1/600 s scans in 19.5 ms and in 44 ms
+    assert cloud.scans_dropped == {"after_stream": after, "before_stream": before, "gap": in_gap}
+    assert cloud.scans_used == len(sw.scans) - before - after - in_gap
+    used = {int(i) for i in np.unique(cloud.scan_index)}
+    for s, t0, t1 in zip(sw.scans, t_first, t_last):
+        inside = T0 <= t0 and t1 <= T0 + 0.8 and not (t1 > T0 + 0.396 and t0 < T0 + 0.440)
+        assert (s.index in used) == inside, s.index
+    assert np.max(np.abs(plane_distance(cloud))) < 2e-11
+    # A gap allowance wider than the hole maps the scans in it (interpolated across 44 ms).
+    wide = build_cloud(sw, X_TRUE, 0.004, max_gap_s=0.05)
+    assert "gap" not in wide.scans_dropped and wide.scans_used == cloud.scans_used + in_gap
+
+
+def test_a_scan_straddling_the_stream_start_is_dropped_not_cut():
+    sw = plane_sweep(np.random.default_rng(6), beam_dt_s=2e-5, scan_span=(-0.01, 0.5))
+    cloud = build_cloud(sw, X_TRUE, 0.004)
+    straddling = [s for s in sw.scans if s.scan_stamp_s + 0.004 < T0 < s.scan_stamp_s + 0.004 + 840 * 2e-5]
+    assert straddling
+    assert not np.isin([s.index for s in straddling], cloud.scan_index).any()
+
+
+def test_an_empty_sweep_and_bad_arguments():
+    sw = plane_sweep(np.random.default_rng(7), passes=1)
+    empty = build_cloud(Sweep(sw.meta, (), sw.pose_stamps_s, sw.T_base_tool), X_TRUE)
+    assert len(empty) == 0 and empty.points_mm.shape == (0, 3) and empty.scans_used == 0
+    bad = X_TRUE.copy()
+    bad[0, 0] = 2.0
+    with pytest.raises(ValueError, match="T_tool_lidar is not a finite"):
+        build_cloud(sw, bad)
+    with pytest.raises(ValueError, match="time_offset_s nan is not finite"):
+        build_cloud(sw, X_TRUE, float("nan"))
