@@ -77,6 +77,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_scanner_parser(sub)
     _add_sim_parser(sub)
     _add_serve_parser(sub)
+    _add_cloud_parser(sub)
     from api.cli_cell import add_robot_parser
 
     add_robot_parser(sub)
@@ -474,6 +475,68 @@ def _cmd_serve(a) -> int:
         print(f"cellcal serve --sim: scanner fake {cell.scanner[0]}:{cell.scanner[1]}, {kind} fake at {cell.robot_host}"
               f" (control {cell.robot_control[0]}:{cell.robot_control[1]})", file=sys.stderr, flush=True)
         _run_uvicorn(create_app(settings), a)
+    return 0
+
+
+# --- cloud: a sweep's points in the base frame (cellcal/cloud.py, api/cloudio.py) ---------
+
+
+def _add_cloud_parser(sub) -> None:
+    c = sub.add_parser("cloud", help="build a sweep's point cloud in the robot's base frame, as binary PLY or .npz")
+    c.add_argument("sweep_dir", metavar="SWEEP_DIR", help="a cellcal.sweep/1 directory")
+    c.add_argument("--calibration", required=True, metavar="FILE",
+                   help="JSON holding T_tool_lidar as `cellcal solve --json` prints it (matrix, or xyz_mm and "
+                        "quat_wxyz), e.g. a calibration's JSON export")
+    c.add_argument("--time-offset-ms", default="0", metavar="X",
+                   help="scan clock to pose clock offset, ms (default 0): a beam measured at scan time t is at "
+                        "t + X on the pose clock. A number only: estimating it from the data (auto) is not "
+                        "implemented yet")
+    c.add_argument("--out", required=True, metavar="FILE.ply|FILE.npz", help="output file; replaced if it exists")
+    c.add_argument("--json", action="store_true", help="print one JSON object")
+    c.set_defaults(handler=_cmd_cloud)
+
+
+def _cmd_cloud(a) -> int:
+    import math
+
+    from api.cloudio import read_calibration, write_cloud
+    from cellcal.cloud import build_cloud
+    from cellcal.sweep import read_sweep
+
+    try:
+        offset_ms = float(a.time_offset_ms)
+    except ValueError:
+        hint = " (estimating the offset is not implemented yet)" if a.time_offset_ms.strip().lower() == "auto" else ""
+        raise UsageError(f"--time-offset-ms {a.time_offset_ms!r}: needs a number of ms{hint}") from None
+    if not math.isfinite(offset_ms):
+        raise UsageError(f"--time-offset-ms {a.time_offset_ms}: must be finite")
+    out = Path(a.out)
+    if out.suffix.lower() not in (".ply", ".npz"):
+        raise UsageError(f"--out {a.out}: a cloud file ends in .ply or .npz")
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {a.out}: directory {out.parent} does not exist")
+    T = read_calibration(a.calibration)
+    sweep = read_sweep(a.sweep_dir)
+    if not sweep.scans:
+        raise UsageError(f"{a.sweep_dir}: the sweep holds no scans")
+    cloud = build_cloud(sweep, T, offset_ms / 1000.0)
+    if cloud.scans_used == 0:
+        p = np.asarray(sweep.pose_stamps_s)
+        span = f"{p[0]:.3f}..{p[-1]:.3f} s" if p.size else "empty"
+        raise UsageError(f"{a.sweep_dir}: no scan lies inside the pose stream ({span}): "
+                         + ", ".join(f"{n} {r}" for r, n in cloud.scans_dropped.items()) + " dropped")
+    write_cloud(out, cloud)
+    dropped = sum(cloud.scans_dropped.values())
+    if a.json:
+        print(json.dumps({
+            "points": len(cloud), "scans_used": cloud.scans_used, "scans_dropped": cloud.scans_dropped,
+            "time_offset_ms": offset_ms, "time_offset_sd_ms": None, "time_offset_source": "given", "out": str(out),
+        }))
+    else:
+        why = ", ".join(f"{n} {r}" for r, n in cloud.scans_dropped.items())
+        print(f"wrote {len(cloud)} points of {cloud.scans_used} scans to {out}"
+              + (f"; {dropped} scans dropped ({why})" if dropped else "")
+              + f"; time offset {offset_ms:g} ms (given)")
     return 0
 
 
