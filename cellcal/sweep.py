@@ -1,6 +1,6 @@
 """Sweep datasets, format ``cellcal.sweep/1``: scans and poses streamed while the robot moves.
 
-A sweep is a directory (docs/DESIGN.md, "Sweep dataset")::
+A sweep is a directory, laid out like a campaign (docs/DESIGN.md, "Campaign dataset")::
 
     sweep.json   {"format": "cellcal.sweep/1", "scanner": {"model": ...}, "robot": {"model": ...},
                   "target": {"kind": "nozzle", "diameter_mm": 120} | {"kind": "inner-corner"}

@@ -2,9 +2,15 @@
 
 A pose stream is (M,) stamps (s, strictly increasing, the controller's measurement times on the
 host clock) with (M, 4, 4) poses T_base_tool (mm). Between two neighbouring poses the position
-is interpolated linearly and the orientation by slerp (scipy.spatial.transform.Slerp): constant
-speed and constant rotation rate over one pose period, which a controller streaming at 250 Hz
-or more makes exact to well under the scanner's noise on a MoveL (docs/protocols/moving-scans.md).
+is interpolated linearly and the orientation by slerp, R(t) = R_i exp(f log(R_i^T R_i+1)) with
+f the fraction of the interval: constant speed and constant rotation rate over one pose period,
+which a controller streaming at 250 Hz or more makes exact to well under the scanner's noise on a
+MoveL (docs/protocols/moving-scans.md). It is scipy.spatial.transform.Slerp's formula (the tests
+hold the two equal), evaluated here by Rodrigues' formula on per-interval tables: with
+log(R_i^T R_i+1) = theta_i k_i (k_i a unit axis, K_i its cross-product matrix),
+R(f) = R_i + sin(f theta_i) R_i K_i + (1 - cos(f theta_i)) R_i K_i^2, two trigonometric
+functions and three multiply-adds of 12 numbers per time. scipy's Rotation composes 500k
+rotations in over a second, and one second of scanning asks 600 scans x 841 beams.
 
 Time is data (docs/DESIGN.md): a time outside the stream, or inside a gap longer than
 ``max_gap_s`` (a lost stretch of the stream, where the robot may have done anything), gets no
@@ -16,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from cellcal.errors import CalibrationError
 
@@ -66,7 +72,7 @@ class PoseTrack:
         if bad.size:
             i = int(bad[0]) + 1
             raise CalibrationError(
-                f"pose track: stamp {i} ({t[i]!r} s) does not follow stamp {i - 1} ({t[i - 1]!r} s); "
+                f"pose track: stamp {i} ({float(t[i])!r} s) does not follow stamp {i - 1} ({float(t[i - 1])!r} s); "
                 "stamps must increase")
         bad = np.argwhere(~np.isfinite(T.reshape(t.size, -1)))
         if bad.size:
@@ -78,8 +84,7 @@ class PoseTrack:
         self.stamps_s = t
         self.T_base_tool = T
         self.max_gap_s = float(max_gap_s)
-        self._xyz = T[:, :3, 3]
-        self._slerp = Slerp(t, Rotation.from_matrix(T[:, :3, :3]))
+        self._tables = _interval_tables(T)
         self._gap = step > self.max_gap_s  # (M - 1,) intervals not bridged
 
     @property
@@ -99,22 +104,50 @@ class PoseTrack:
         i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, t.size - 2)
         before = q < t[0]
         after = q > t[-1]
-        on_stamp = (q == t[i]) | (q == t[i + 1])
-        gap = self._gap[i] & ~before & ~after & ~on_stamp
+        on_stamp = (q == t.take(i)) | (q == t.take(i + 1))
+        gap = self._gap.take(i) & ~before & ~after & ~on_stamp
         ok = ~(before | after | gap)
         reason = np.full(q.size, "", dtype="<U13")
         reason[before] = "before_stream"
         reason[after] = "after_stream"
         reason[gap] = "gap"
 
-        out = np.full((q.size, 4, 4), np.nan)
-        if np.any(ok):
-            qi, ii = q[ok], i[ok]
-            frac = (qi - t[ii]) / (t[ii + 1] - t[ii])
-            xyz = self._xyz[ii] + frac[:, None] * (self._xyz[ii + 1] - self._xyz[ii])
-            sel = out[ok]
-            sel[:, :3, :3] = self._slerp(qi).as_matrix()
-            sel[:, :3, 3] = xyz
-            sel[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
-            out[ok] = sel
+        t0, t1 = t.take(i), t.take(i + 1)
+        f = (q - t0) / (t1 - t0)
+        R0, RK, RKK, p0, dp, theta = self._tables
+        a = f * theta.take(i)
+        # In place on gathered rows (take is twice as fast as fancy indexing): each pass over
+        # (N, 9) arrays costs about as much as the trigonometry.
+        rot = RK.take(i, axis=0)  # (N, 9) row-major rotations
+        rot *= np.sin(a)[:, None]
+        tmp = RKK.take(i, axis=0)
+        tmp *= (1.0 - np.cos(a))[:, None]
+        rot += tmp
+        rot += R0.take(i, axis=0)
+        pos = dp.take(i, axis=0)
+        pos *= f[:, None]
+        pos += p0.take(i, axis=0)
+        out = np.empty((q.size, 4, 4))
+        out[:, :3, :3] = rot.reshape(-1, 3, 3)
+        out[:, :3, 3] = pos
+        out[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
+        out[~ok] = np.nan
         return TrackPoses(out, ok, reason)
+
+
+def _interval_tables(T: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per interval i of a (M, 4, 4) stream (M - 1 of them): R_i, R_i K_i and R_i K_i^2 as
+    (M - 1, 9) row-major rows, p_i and p_i+1 - p_i (M - 1, 3) mm, theta_i (M - 1,) rad."""
+    n = T.shape[0] - 1
+    rot = Rotation.from_matrix(T[:, :3, :3])
+    rotvec = (rot[:-1].inv() * rot[1:]).as_rotvec()  # (n, 3) log(R_i^T R_i+1), rad
+    theta = np.linalg.norm(rotvec, axis=1)
+    axis = np.divide(rotvec, theta[:, None], out=np.zeros_like(rotvec), where=theta[:, None] > 0)
+    K = np.zeros((n, 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = axis[:, 2], -axis[:, 1], axis[:, 0]
+    R0 = rot[:-1].as_matrix()  # orthonormalised, as Slerp uses them
+    RK = R0 @ K
+    xyz = T[:, :3, 3]
+    return (R0.reshape(n, 9), RK.reshape(n, 9), (RK @ K).reshape(n, 9),
+            xyz[:-1].copy(), xyz[1:] - xyz[:-1], theta)
