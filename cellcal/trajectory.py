@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from cellcal.errors import CalibrationError
 
-__all__ = ["PoseTrack", "TrackPoses", "REASONS", "GAP_PERIODS"]
+__all__ = ["PoseTrack", "TrackPoses", "TrackPoints", "REASONS", "GAP_PERIODS"]
 
 #: Why a time gets no pose ("" = it has one).
 REASONS = ("", "before_stream", "after_stream", "gap")
@@ -44,6 +44,20 @@ class TrackPoses:
     """
 
     T_base_tool: np.ndarray
+    ok: np.ndarray
+    reason: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class TrackPoints:
+    """Tool-frame points mapped at their times (PoseTrack.apply).
+
+    points_mm: (N, 3) in the base frame, mm; NaN where not ok.
+    ok:        (N,) bool, as TrackPoses.ok.
+    reason:    (N,) str, as TrackPoses.reason.
+    """
+
+    points_mm: np.ndarray
     ok: np.ndarray
     reason: np.ndarray
 
@@ -95,6 +109,31 @@ class PoseTrack:
     def at(self, times_s) -> TrackPoses:
         """Poses at (N,) times on the pose clock, s (see TrackPoses). A time exactly on the first
         or last stamp is inside; a time on the stamp that ends a gap is that pose itself."""
+        i, f, ok, reason = self._locate(times_s)
+        rot, pos = self._interpolate(i, f)
+        out = np.empty((i.size, 4, 4))
+        out[:, :3, :3] = rot.reshape(-1, 3, 3)
+        out[:, :3, 3] = pos
+        out[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
+        out[~ok] = np.nan
+        return TrackPoses(out, ok, reason)
+
+    def apply(self, times_s, points_tool_mm) -> TrackPoints:
+        """Points fixed to the flange, (N, 3) mm in the tool frame, each at its own time of (N,)
+        times on the pose clock (s), into the base frame: T_base_tool(t_k) @ p_k, with at()'s
+        poses and refusals. The same as at() followed by the product, without the (N, 4, 4)
+        stack: a cloud maps half a million beams per second of scanning."""
+        i, f, ok, reason = self._locate(times_s)
+        x = np.asarray(points_tool_mm, dtype=float)
+        if x.shape != (i.size, 3):
+            raise CalibrationError(f"pose track: points_tool_mm has shape {x.shape}, needs ({i.size}, 3)")
+        rot, out = self._interpolate(i, f)
+        out += np.einsum("nij,nj->ni", rot.reshape(-1, 3, 3), x)
+        out[~ok] = np.nan
+        return TrackPoints(out, ok, reason)
+
+    def _locate(self, times_s):
+        """(interval i (N,) int, fraction f (N,) in [0, 1], ok (N,), reason (N,)) of times."""
         q = np.asarray(times_s, dtype=float).reshape(-1)
         bad = np.flatnonzero(~np.isfinite(q))
         if bad.size:
@@ -102,23 +141,24 @@ class PoseTrack:
         t = self.stamps_s
         # Interval i holds stamps[i] <= q < stamps[i+1]; the last stamp belongs to the last interval.
         i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, t.size - 2)
+        t0, t1 = t.take(i), t.take(i + 1)
         before = q < t[0]
         after = q > t[-1]
-        on_stamp = (q == t.take(i)) | (q == t.take(i + 1))
-        gap = self._gap.take(i) & ~before & ~after & ~on_stamp
+        gap = self._gap.take(i) & ~before & ~after & (q != t0) & (q != t1)
         ok = ~(before | after | gap)
         reason = np.full(q.size, "", dtype="<U13")
         reason[before] = "before_stream"
         reason[after] = "after_stream"
         reason[gap] = "gap"
+        return i, (q - t0) / (t1 - t0), ok, reason
 
-        t0, t1 = t.take(i), t.take(i + 1)
-        f = (q - t0) / (t1 - t0)
+    def _interpolate(self, i: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((N, 9) row-major rotations, (N, 3) positions mm) at fraction f of intervals i."""
         R0, RK, RKK, p0, dp, theta = self._tables
         a = f * theta.take(i)
         # In place on gathered rows (take is twice as fast as fancy indexing): each pass over
         # (N, 9) arrays costs about as much as the trigonometry.
-        rot = RK.take(i, axis=0)  # (N, 9) row-major rotations
+        rot = RK.take(i, axis=0)
         rot *= np.sin(a)[:, None]
         tmp = RKK.take(i, axis=0)
         tmp *= (1.0 - np.cos(a))[:, None]
@@ -127,12 +167,7 @@ class PoseTrack:
         pos = dp.take(i, axis=0)
         pos *= f[:, None]
         pos += p0.take(i, axis=0)
-        out = np.empty((q.size, 4, 4))
-        out[:, :3, :3] = rot.reshape(-1, 3, 3)
-        out[:, :3, 3] = pos
-        out[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
-        out[~ok] = np.nan
-        return TrackPoses(out, ok, reason)
+        return rot, pos
 
 
 def _interval_tables(T: np.ndarray) -> tuple[np.ndarray, ...]:
