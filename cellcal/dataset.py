@@ -45,6 +45,8 @@ __all__ = [
     "sample_from_json",
     "pose_to_json",
     "pose_from_json",
+    "scan_to_json",
+    "scan_from_json",
 ]
 
 FORMAT = "cellcal.campaign/1"
@@ -123,6 +125,8 @@ class Campaign:
 
 
 # ----------------------------------------------------------------------------- value checks
+# The public helpers below are shared with cellcal/sweep.py, so both formats check values and
+# word their errors alike.
 
 
 def show(value) -> str:
@@ -135,6 +139,7 @@ def show(value) -> str:
 
 
 def type_name(value) -> str:
+    """The JSON type of a parsed value, for error messages ("a string", "an object", ...)."""
     if isinstance(value, bool):
         return "a boolean"
     if value is None:
@@ -170,7 +175,7 @@ def _optional_stamp(obj: dict, key, file, line, fld) -> float | None:
     return None if value is None else finite_number(value, file, line, fld)
 
 
-def number_array(value, file, line, fld, n: int | None = None) -> np.ndarray:
+def _number_array(value, file, line, fld, n: int | None = None) -> np.ndarray:
     """(m,) float64 from a JSON list of finite numbers (m == n if n is given).
 
     The happy path is vectorised: the element types are collected in C (set(map(type, ...)))
@@ -211,22 +216,25 @@ def json_default(obj):
 
 
 def dumps(obj) -> str:
+    """Compact strict JSON of obj (one jsonl line; numpy values allowed)."""
     return json.dumps(obj, allow_nan=False, separators=(",", ":"), default=json_default)
 
 
 def require(obj: dict, key, file, line, fld):
+    """obj[key], or a DatasetError naming fld as missing."""
     if key not in obj:
         raise DatasetError(file, line, fld, "missing (required)")
     return obj[key]
 
 
 def require_object(value, file, line, fld) -> dict:
+    """value if it is a JSON object, else a DatasetError naming fld."""
     if not isinstance(value, dict):
         raise DatasetError(file, line, fld, f"needs an object, got {type_name(value)}")
     return value
 
 
-def check_rigid(T, file, line, fld) -> np.ndarray:
+def _check_rigid(T, file, line, fld) -> np.ndarray:
     """(4, 4) float64 proper rigid transform, or a DatasetError saying what is wrong with it."""
     try:
         T = np.asarray(T, dtype=float)
@@ -250,6 +258,7 @@ def check_rigid(T, file, line, fld) -> np.ndarray:
 
 
 def check_index(value, file, line, fld="index") -> int:
+    """A record index: an integer >= 0 (booleans refused), else a DatasetError naming fld."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise DatasetError(file, line, fld, f"not an integer ({show(value)})")
     if value < 0:
@@ -267,7 +276,7 @@ def pose_to_json(
 
     Raises DatasetError (naming file, line and field) unless T is a finite proper rigid transform.
     """
-    T = check_rigid(T, file, line, field)
+    T = _check_rigid(T, file, line, field)
     xyz, q = T_to_xyz_quat(T)
     return {"xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()}
 
@@ -280,8 +289,8 @@ def pose_from_json(obj, file, line: int | None, field: str) -> np.ndarray:
     """
     obj = require_object(obj, file, line, field)
     fx, fq = f"{field}.xyz_mm", f"{field}.quat_wxyz"
-    xyz = number_array(require(obj, "xyz_mm", file, line, fx), file, line, fx, 3)
-    q = number_array(require(obj, "quat_wxyz", file, line, fq), file, line, fq, 4)
+    xyz = _number_array(require(obj, "xyz_mm", file, line, fx), file, line, fx, 3)
+    q = _number_array(require(obj, "quat_wxyz", file, line, fq), file, line, fq, 4)
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > _QUAT_NORM_TOL:
         raise DatasetError(file, line, fq, f"norm {norm:.6g} is not 1 (a unit quaternion is required)")
@@ -398,6 +407,8 @@ def sample_from_json(obj, file, line: int | None) -> Sample:
 
 
 def scan_from_json(obj, file, line) -> Scan:
+    """Scan from the parsed ``scan`` object of a line (scan_to_json's inverse); unknown keys go
+    to Scan.meta. DatasetError names file, line and the field (``scan.ranges_mm[12]``)."""
     obj = require_object(obj, file, line, "scan")
 
     def required(key):
@@ -407,14 +418,14 @@ def scan_from_json(obj, file, line) -> Scan:
     step_deg = finite_number(required("step_deg"), file, line, "scan.step_deg")
     if step_deg == 0:
         raise DatasetError(file, line, "scan.step_deg", "is 0 (beams need distinct angles)")
-    ranges = number_array(required("ranges_mm"), file, line, "scan.ranges_mm")
+    ranges = _number_array(required("ranges_mm"), file, line, "scan.ranges_mm")
     negative = np.flatnonzero(ranges < 0)
     if negative.size:
         i = int(negative[0])
         raise DatasetError(file, line, f"scan.ranges_mm[{i}]", f"negative ({ranges[i]}); 0 means no return")
     rssi = obj.get("rssi")
     if rssi is not None:
-        rssi = number_array(rssi, file, line, "scan.rssi")
+        rssi = _number_array(rssi, file, line, "scan.rssi")
         if rssi.size != ranges.size:
             raise DatasetError(
                 file, line, "scan.rssi", f"has {rssi.size} values but scan.ranges_mm has {ranges.size}"
@@ -582,7 +593,7 @@ def read_campaign(directory) -> Campaign:
 # ----------------------------------------------------------------------------- writing
 
 
-def fsync_directory(directory: pathlib.Path) -> None:
+def _fsync_directory(directory: pathlib.Path) -> None:
     """Make a created or replaced directory entry durable (POSIX; a no-op where unsupported)."""
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -609,7 +620,7 @@ def write_json_atomic(path: pathlib.Path, obj) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    fsync_directory(path.parent)
+    _fsync_directory(path.parent)
 
 
 class CampaignWriter:

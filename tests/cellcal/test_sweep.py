@@ -161,7 +161,7 @@ def test_fsync_batches_span_at_most_half_a_second_of_data(tmp_path, monkeypatch)
             pending.append(t)
             w.add_pose(t, np.eye(4))
             n_poses += 1
-        # What a crash would lose now spans less than SYNC_SPAN_S of data.
+        # What a crash would lose here spans less than SYNC_SPAN_S of data.
         assert not pending or max(pending) - min(pending) < SYNC_SPAN_S
         # Every line is with the OS already (an independent reader sees it).
         assert (tmp_path / "s" / "scans.jsonl").read_bytes().count(b"\n") == n_scans
