@@ -76,6 +76,7 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     _add_scanner_parser(sub)
     _add_sim_parser(sub)
+    _add_simulate_sweep_parser(sub)
     _add_serve_parser(sub)
     _add_cloud_parser(sub)
     from api.cli_cell import add_robot_parser
@@ -169,6 +170,57 @@ def _cmd_simulate(a) -> int:
             raise
         raise UsageError(f"{a.out_dir} already holds a campaign; pass --force to overwrite it") from None
     print(f"wrote {a.poses} samples to {path}")
+    return 0
+
+
+# --- simulate-sweep: a simulated sweep dataset with its truth (cellcal/simsweep.py) ----------
+
+
+def _add_simulate_sweep_parser(sub) -> None:
+    w = sub.add_parser("simulate-sweep", help="write a simulated sweep directory (cellcal.sweep/1, with truth.json): "
+                       "the scanner streaming while the robot moves forward and back over the nozzle or the corner")
+    w.add_argument("out_dir", metavar="OUT_DIR")
+    w.add_argument("--target", choices=("nozzle", "corner"), default="nozzle",
+                   help="nozzle: the paper's ladle nozzle (120 mm) 2.5 m above the scanner, a 300 mm sweep under "
+                        "it; corner: the inner corner fixture, a 120 mm sweep across it (default nozzle)")
+    w.add_argument("--speed", type=float, default=80.0, metavar="MM_S", help="flange speed, mm/s (default 80)")
+    w.add_argument("--passes", type=int, default=2, help="passes, alternately forward and back (default 2)")
+    w.add_argument("--offset-ms", type=float, default=4.0, metavar="X",
+                   help="hidden scanner clock offset, ms: true time = scan stamp + X (default 4)")
+    w.add_argument("--noise-mm", type=float, default=2.0, help="range noise lambda of U[-l, l], mm (default 2.0)")
+    w.add_argument("--seed", type=int, default=1)
+    w.add_argument("--force", action="store_true", help="overwrite a sweep already in OUT_DIR")
+    w.set_defaults(handler=_cmd_simulate_sweep)
+
+
+def _cmd_simulate_sweep(a) -> int:
+    import math
+
+    from cellcal.dataset import DatasetError
+    from cellcal.simsweep import simulate_sweep, write_sim_sweep
+
+    if not (math.isfinite(a.speed) and a.speed > 0):
+        raise UsageError(f"--speed {a.speed:g}: must be a speed > 0 mm/s")
+    if a.passes < 1:
+        raise UsageError(f"--passes {a.passes}: at least 1")
+    if not math.isfinite(a.offset_ms):
+        raise UsageError(f"--offset-ms {a.offset_ms:g}: must be finite")
+    if not (math.isfinite(a.noise_mm) and a.noise_mm >= 0):
+        raise UsageError(f"--noise-mm {a.noise_mm:g}: must be a finite number >= 0")
+    if a.seed < 0:
+        raise UsageError(f"--seed {a.seed}: must be >= 0")
+    sim = simulate_sweep(np.random.default_rng(a.seed), target=a.target, speed_mm_s=a.speed, passes=a.passes,
+                         time_offset_s=a.offset_ms / 1000.0, noise_mm=a.noise_mm)
+    try:
+        path = write_sim_sweep(a.out_dir, sim, exist_ok=a.force, seed=a.seed)
+    except DatasetError as e:
+        if a.force or "already holds a sweep" not in str(e):
+            raise
+        raise UsageError(f"{a.out_dir} already holds a sweep; pass --force to overwrite it") from None
+    m = sim.motion
+    passes = f"{m.passes} pass" + ("es" if m.passes > 1 else "")
+    print(f"wrote {len(sim.scans)} scans and {sim.pose_stamps_s.size} poses ({passes} at {m.speed_mm_s:g} mm/s, "
+          f"{sim.meta['target']['kind']}, {m.duration_s:.2f} s, clock offset {a.offset_ms:g} ms) to {path}")
     return 0
 
 

@@ -65,15 +65,25 @@ def is_rigid(T: np.ndarray, tol: float = 1e-6) -> bool:
 
 
 def rigid_mask(T: np.ndarray, tol: float = 1e-6) -> np.ndarray:
-    """(...,) bool: which transforms of a (..., 4, 4) stack are proper rigid transforms (finite,
-    R^T R = I and last row 0 0 0 1 as np.allclose with atol=tol, det R within tol of +1)."""
+    """(...,) bool: which transforms of a (..., 4, 4) stack are proper rigid transforms: finite,
+    R^T R = I and the last row 0 0 0 1 within np.isclose(atol=tol) (rtol 1e-5), det R within tol
+    of +1. Written out row by row (no batched 3 x 3 products): a scan on the move checks a pose
+    per beam."""
     T = np.asarray(T, dtype=float)
-    R = T[..., :3, :3]
-    finite = np.all(np.isfinite(T), axis=(-2, -1))
+    finite = np.isfinite(T.reshape(*T.shape[:-2], 16)).all(axis=-1)
+    r0, r1, r2 = T[..., 0, :3], T[..., 1, :3], T[..., 2, :3]  # rows of R
+    eye = np.eye(3)
     with np.errstate(invalid="ignore", over="ignore"):
-        orthonormal = np.all(np.isclose(np.swapaxes(R, -1, -2) @ R, np.eye(3), atol=tol), axis=(-2, -1))
-        det_one = np.abs(np.linalg.det(np.where(finite[..., None, None], R, 0.0)) - 1.0) < tol
-    last_row = np.all(np.isclose(T[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=tol), axis=-1)
+        gram = r0[..., :, None] * r0[..., None, :] + r1[..., :, None] * r1[..., None, :]
+        gram += r2[..., :, None] * r2[..., None, :]  # R^T R
+        err = np.abs(gram - eye) <= tol + 1e-5 * eye
+        orthonormal = err.reshape(*err.shape[:-2], 9).all(axis=-1)
+        det = (r0[..., 0] * (r1[..., 1] * r2[..., 2] - r1[..., 2] * r2[..., 1])
+               + r0[..., 1] * (r1[..., 2] * r2[..., 0] - r1[..., 0] * r2[..., 2])
+               + r0[..., 2] * (r1[..., 0] * r2[..., 1] - r1[..., 1] * r2[..., 0]))
+        det_one = np.abs(det - 1.0) < tol
+        last = np.array([0.0, 0.0, 0.0, 1.0])
+        last_row = np.all(np.abs(T[..., 3, :] - last) <= tol + 1e-5 * last, axis=-1)
     return finite & orthonormal & det_one & last_row
 
 

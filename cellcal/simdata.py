@@ -7,28 +7,32 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import Campaign, CampaignWriter, Sample
-from .scanner_model import LMS4121R
+from .scanner_model import LMS4121R, BeamModel
 from .sim import SimCampaign
 
-__all__ = ["write_sim_campaign", "sim_meta", "sim_to_campaign"]
+__all__ = ["write_sim_campaign", "scanner_meta", "sim_meta", "sim_to_campaign"]
+
+
+def scanner_meta(beam: BeamModel) -> dict:
+    """The "scanner" object of a simulated dataset's metadata: model name and fan."""
+    return {
+        "model": "simulated LMS4121R-13000" if beam.n_beams == LMS4121R.n_beams else "simulated 2D lidar",
+        "n_beams": beam.n_beams,
+        "start_angle_deg": float(np.degrees(beam.start_angle_rad)),
+        "step_deg": float(np.degrees(beam.step_rad)),
+    }
 
 
 def sim_meta(sim: SimCampaign, **extra) -> dict:
     """campaign.json contents describing a simulated campaign."""
     cell = sim.cell
-    b = cell.beam
     return {
         "fixture": {
             "kind": cell.fixture.kind.value,
             "plate_mm": cell.fixture.plate_mm,
             "plane_error_deg": list(cell.fixture.plane_error_deg),
         },
-        "scanner": {
-            "model": "simulated LMS4121R-13000" if b.n_beams == LMS4121R.n_beams else "simulated 2D lidar",
-            "n_beams": b.n_beams,
-            "start_angle_deg": float(np.degrees(b.start_angle_rad)),
-            "step_deg": float(np.degrees(b.step_rad)),
-        },
+        "scanner": scanner_meta(cell.beam),
         "robot": {"model": "simulated"},
         "simulated": True,
         **extra,
