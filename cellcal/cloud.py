@@ -17,14 +17,15 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from cellcal.geometry import is_rigid
 from cellcal.trajectory import PoseTrack
 
 __all__ = ["Cloud", "build_cloud"]
 
-# Beams mapped per PoseTrack call: bounds the (N, 4, 4) pose stack to about 30 MB.
-_CHUNK_BEAMS = 1 << 18
+# Beams mapped at once: the (S, n, 3) working arrays of a run stay within a few MB.
+_CHUNK_BEAMS = 1 << 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,7 +115,7 @@ def _fan_runs(scans):
 
 
 def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts) -> None:
-    """Map one run of same-fan scans into ``parts`` (all beams of all scans at once)."""
+    """Map one run of same-fan scans into ``parts``, in scan then beam order."""
     first = run[0].scan
     n = first.n_beams
     S = len(run)
@@ -125,44 +126,99 @@ def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts)
     valid = np.isfinite(ranges) & (ranges > 0)
     t0 = np.fromiter((s.scan_stamp_s for s in run), dtype=float, count=S) + offset
     dt = np.fromiter((s.beam_dt_s for s in run), dtype=float, count=S)
-    # Beam times of the valid beams, and of every scan's first and last beam: a scan is inside
-    # the track when its whole span is (a gap is longer than a scan, so it cannot hide between
-    # two checked beams), whichever beams returned.
-    ask = valid.copy()
-    ask[:, 0] = True
-    ask[:, -1] = True
-    si, bi = np.nonzero(ask)  # row-major: scan then beam order
-    times = t0[si] + bi * dt[si]
-    poses = track.at(times)
-    bad = ~poses.ok
-    if bad.any():
-        bad_scans = np.zeros(S, dtype=bool)
-        bad_scans[si[bad]] = True
-        # The reason of a scan is that of its first beam off the track.
-        first_bad = np.flatnonzero(bad)
-        _, where = np.unique(si[first_bad], return_index=True)
-        for r in poses.reason[first_bad[where]]:
-            parts.dropped[str(r)] = parts.dropped.get(str(r), 0) + 1
-    else:
-        bad_scans = None
-    keep = valid[si, bi]
-    if bad_scans is not None:
-        keep &= ~bad_scans[si]
-    parts.used += S - (0 if bad_scans is None else int(bad_scans.sum()))
+    t1 = t0 + (n - 1) * dt
+    ends = track.at(np.concatenate([t0, t1]))
+    st = track.stamps_s
+    # A scan whose first and last beam lie inside one pose interval (most of them: a scan's
+    # beams span 0.3 ms, a 250 Hz pose period 4 ms) is mapped by the fan path below; the others
+    # (across a pose stamp, at the stream's ends, in a gap) beam by beam through the track.
+    fan = ends.ok[:S] & ends.ok[S:] & (np.searchsorted(st, t0, side="right") == np.searchsorted(st, t1, side="right"))
+    used = fan.copy()
+    d = first.directions()  # (n, 2) unit, lidar x-y plane
+    # Each beam's tool-frame point is r * a_k + tau: the lidar points have z = 0.
+    a = d @ X[:3, :2].T  # (n, 3)
+    tau = X[:3, 3]
+    P = np.empty((S, n, 3))
+    if fan.any():
+        P[fan] = _fan_points(ends.T_base_tool[:S][fan], ends.T_base_tool[S:][fan], ranges[fan], a, tau)
+    rest = np.flatnonzero(~fan)
+    if rest.size:
+        _beam_by_beam(rest, ranges, valid, t0, dt, track, a, tau, P, used, parts)
+    parts.used += int(used.sum())
+    keep = valid & used[:, None]
     if not keep.any():
         return
-    si, bi, times = si[keep], bi[keep], times[keep]
-    T = poses.T_base_tool[keep]
-    d = first.directions()  # (n, 2) unit, lidar x-y plane
-    r = ranges[si, bi]
-    # p_tool = R_tl[:, :2] @ (r * d) + t_tl: the lidar points have z = 0.
-    p_tool = (r[:, None] * d[bi]) @ X[:3, :2].T + X[:3, 3]
-    p_base = np.einsum("kij,kj->ki", T[:, :3, :3], p_tool) + T[:, :3, 3]
-    parts.points.append(p_base)
-    parts.stamps.append(times)
-    parts.scans.append(np.fromiter((s.index for s in run), dtype=np.int64, count=S)[si])
-    parts.beams.append(bi.astype(np.int64))
-    parts.rssi.append(_rssi(run, n)[si, bi])
+    k = np.arange(n)
+    parts.points.append(P[keep])
+    parts.stamps.append((t0[:, None] + k * dt[:, None])[keep])
+    idx = np.fromiter((s.index for s in run), dtype=np.int64, count=S)
+    parts.scans.append(np.broadcast_to(idx[:, None], (S, n))[keep])
+    parts.beams.append(np.broadcast_to(k, (S, n))[keep])
+    parts.rssi.append(_rssi(run, n)[keep])
+
+
+def _fan_points(Ta: np.ndarray, Tb: np.ndarray, ranges: np.ndarray, a: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """(m, n, 3) base-frame points, mm, of m scans each inside one pose interval, from the
+    flange poses Ta, Tb (m, 4, 4) at their first and last beam (PoseTrack.at).
+
+    Inside one interval the track moves at constant velocity and turns at a constant rate
+    about one axis, so beam k of n, at the fraction g = k / (n - 1) of the scan's span, has the
+    position p_a + g (p_b - p_a) and the rotation R_a exp(g log(R_a^T R_b)): the track's own
+    interpolation, restricted to the scan (a part of a geodesic is the geodesic between its
+    ends). By Rodrigues' formula with log(R_a^T R_b) = theta u, K the cross-product matrix of u:
+    R(g) q = R_a q + sin(g theta) R_a K q + (1 - cos(g theta)) R_a K^2 q, with q = r a_k + tau
+    the beam's point in the tool frame: three (n, 3) x (3, 3) products per scan."""
+    m, n = ranges.shape
+    Ra = Ta[:, :3, :3]
+    w = Rotation.from_matrix(np.swapaxes(Ra, 1, 2) @ Tb[:, :3, :3]).as_rotvec()  # (m, 3) rad
+    theta = np.linalg.norm(w, axis=1)
+    u = np.divide(w, theta[:, None], out=np.zeros_like(w), where=theta[:, None] > 0)
+    K = np.zeros((m, 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = u[:, 2], -u[:, 1], u[:, 0]
+    RK = Ra @ K
+    g = np.arange(n) / (n - 1) if n > 1 else np.zeros(1)
+    phi = theta[:, None] * g  # (m, n) rad
+    q = ranges[:, :, None] * a  # (m, n, 3) tool frame, mm
+    q += tau
+    out = q @ np.swapaxes(Ra, 1, 2)
+    term = np.empty_like(out)
+    for M, weight in ((RK, np.sin(phi)), (RK @ K, 2.0 * np.sin(0.5 * phi) ** 2)):
+        np.matmul(q, np.swapaxes(M, 1, 2), out=term)
+        term *= weight[:, :, None]
+        out += term
+    out += Ta[:, None, :3, 3]
+    np.multiply(g[None, :, None], (Tb[:, :3, 3] - Ta[:, :3, 3])[:, None, :], out=term)
+    out += term
+    return out
+
+
+def _beam_by_beam(rows, ranges, valid, t0, dt, track: PoseTrack, a, tau, P, used, parts: _Parts) -> None:
+    """Map the scans ``rows`` beam by beam with PoseTrack.apply into P, marking the ones with
+    every asked beam on the track in ``used`` and counting the others by reason.
+
+    Asked are the valid beams and each scan's first and last: a gap is longer than a scan, so
+    it cannot hide between two checked beams."""
+    ask = valid[rows].copy()
+    ask[:, 0] = True
+    ask[:, -1] = True
+    ri, bi = np.nonzero(ask)  # row-major: scan then beam order
+    si = rows[ri]
+    times = t0[si] + bi * dt[si]
+    x = ranges[si, bi, None] * a[bi] + tau
+    x[~np.isfinite(x)] = 0.0  # beams asked for their time only (no return): any point will do
+    mapped = track.apply(times, x)
+    P[si, bi] = mapped.points_mm
+    bad = ~mapped.ok
+    ok_rows = np.ones(rows.size, dtype=bool)
+    if bad.any():
+        ok_rows[ri[bad]] = False
+        # The reason of a scan is that of its first beam off the track.
+        first_bad = np.flatnonzero(bad)
+        _, where = np.unique(ri[first_bad], return_index=True)
+        for reason in mapped.reason[first_bad[where]]:
+            parts.dropped[str(reason)] = parts.dropped.get(str(reason), 0) + 1
+    used[rows] = ok_rows
 
 
 def _rssi(run, n: int) -> np.ndarray:

@@ -11,6 +11,7 @@ from sweep_cases import POSE_RATE_HZ, T0, X_TRUE, pass_masks, plane_distance, pl
 from cellcal.cloud import build_cloud
 from cellcal.scan import Scan
 from cellcal.sweep import Sweep, SweepScan
+from cellcal.trajectory import PoseTrack
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +24,8 @@ def test_right_offset_puts_every_point_on_the_plane(sweep):
     assert cloud.scans_used == len(sweep.scans) and cloud.scans_dropped == {}
     returns = sum(int(s.scan.valid().sum()) for s in sweep.scans)
     assert len(cloud) == returns > 400 * len(sweep.scans)
-    # Exact interpolation and exact ranges: rounding only (measured 6e-12 mm).
-    assert np.max(np.abs(plane_distance(cloud))) < 2e-11
+    # Exact interpolation and exact ranges: rounding only (measured 1.4e-11 mm).
+    assert np.max(np.abs(plane_distance(cloud))) < 5e-11
 
 
 def test_wrong_offset_splits_the_passes_by_the_motion_in_that_time(sweep):
@@ -34,8 +35,8 @@ def test_wrong_offset_splits_the_passes_by_the_motion_in_that_time(sweep):
     dist = plane_distance(cloud)
     forward, backward = pass_masks(cloud)
     assert forward.sum() > 100_000 and backward.sum() > 100_000
-    assert np.max(np.abs(dist[forward] + 0.5)) < 1e-11  # mm; measured 3.6e-12
-    assert np.max(np.abs(dist[backward] - 0.5)) < 1e-11
+    assert np.max(np.abs(dist[forward] + 0.5)) < 5e-11  # mm; measured 1.6e-11
+    assert np.max(np.abs(dist[backward] - 0.5)) < 5e-11
 
 
 def test_each_beam_has_its_own_time_and_pose():
@@ -51,6 +52,22 @@ def test_each_beam_has_its_own_time_and_pose():
     # The same data recorded without beam timing (all beams at the scan's stamp) is off the plane.
     flat = build_cloud(plane_sweep(rng, yaw_rate=0.5, beam_dt_s=2e-5, recorded_beam_dt_s=0.0), X_TRUE, 0.004)
     assert np.max(np.abs(plane_distance(flat))) > 2.0  # mm; measured 6.7
+
+
+def test_the_cloud_is_the_track_applied_beam_by_beam():
+    # build_cloud maps a scan inside one pose interval from the poses at its ends; that must be
+    # PoseTrack's own pose at every beam. Here under a fast turn, against PoseTrack.apply.
+    sw = plane_sweep(np.random.default_rng(8), yaw_rate=2.0)
+    cloud = build_cloud(sw, X_TRUE, 0.004)
+    track = PoseTrack(sw.pose_stamps_s, sw.T_base_tool)
+    s = {x.index: x for x in sw.scans}
+    r = np.array([s[i].scan.ranges_mm[b] for i, b in zip(cloud.scan_index, cloud.beam_index)])
+    d = sw.scans[0].scan.directions()[cloud.beam_index]
+    p_lidar = np.column_stack([r[:, None] * d, np.zeros(r.size), np.ones(r.size)])
+    p_tool = (p_lidar @ X_TRUE.T)[:, :3]
+    want = track.apply(cloud.stamp_s, p_tool)
+    assert want.ok.all()
+    assert np.max(np.abs(cloud.points_mm - want.points_mm)) < 1e-9  # mm; measured 3.3e-10
 
 
 def test_range_noise_moves_a_point_along_its_beam_only():
@@ -118,7 +135,7 @@ def test_scans_outside_the_track_are_dropped_whole_and_counted():
     for s, t0, t1 in zip(sw.scans, t_first, t_last):
         inside = T0 <= t0 and t1 <= T0 + 0.8 and not (t1 > T0 + 0.396 and t0 < T0 + 0.440)
         assert (s.index in used) == inside, s.index
-    assert np.max(np.abs(plane_distance(cloud))) < 2e-11
+    assert np.max(np.abs(plane_distance(cloud))) < 5e-11
     # A gap allowance wider than the hole maps the scans in it (interpolated across 44 ms).
     wide = build_cloud(sw, X_TRUE, 0.004, max_gap_s=0.05)
     assert "gap" not in wide.scans_dropped and wide.scans_used == cloud.scans_used + in_gap
