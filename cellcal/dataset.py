@@ -482,21 +482,34 @@ def read_json_file(path: pathlib.Path):
     return parse_json(text, path, None)
 
 
-def _validate_meta(meta, file) -> dict:
-    """campaign.json's content: an object with the right format and a known fixture kind."""
+def check_format(meta, file, expected: str) -> dict:
+    """meta if it is a JSON object whose "format" is ``expected``, else a DatasetError."""
     if not isinstance(meta, dict):
         raise DatasetError(file, None, None, f"needs a JSON object, got {type_name(meta)}")
     if "format" not in meta:
-        raise DatasetError(file, None, "format", f"missing (expected {FORMAT!r})")
-    if meta["format"] != FORMAT:
-        raise DatasetError(file, None, "format", f"is {show(meta['format'])}, this reader reads {FORMAT!r}")
-    fixture = meta.get("fixture")
-    if not isinstance(fixture, dict):
-        what = "missing" if fixture is None else f"needs an object, got {type_name(fixture)}"
-        raise DatasetError(file, None, "fixture", f"{what} (with kind one of {', '.join(_KIND_VALUES)})")
-    if not isinstance(fixture.get("kind"), str) or fixture["kind"] not in _KIND_VALUES:
-        what = "missing" if "kind" not in fixture else f"is {show(fixture['kind'])}"
-        raise DatasetError(file, None, "fixture.kind", f"{what}; allowed: {', '.join(_KIND_VALUES)}")
+        raise DatasetError(file, None, "format", f"missing (expected {expected!r})")
+    if meta["format"] != expected:
+        raise DatasetError(file, None, "format", f"is {show(meta['format'])}, this reader reads {expected!r}")
+    return meta
+
+
+def check_kind_object(meta: dict, key: str, kinds: tuple[str, ...], file) -> dict:
+    """meta[key] if it is an object whose "kind" is one of ``kinds``, else a DatasetError."""
+    allowed = ", ".join(kinds)
+    obj = meta.get(key)
+    if not isinstance(obj, dict):
+        what = "missing" if obj is None else f"needs an object, got {type_name(obj)}"
+        raise DatasetError(file, None, key, f"{what} (with kind one of {allowed})")
+    if not isinstance(obj.get("kind"), str) or obj["kind"] not in kinds:
+        what = "missing" if "kind" not in obj else f"is {show(obj['kind'])}"
+        raise DatasetError(file, None, f"{key}.kind", f"{what}; allowed: {allowed}")
+    return obj
+
+
+def _validate_meta(meta, file) -> dict:
+    """campaign.json's content: an object with the right format and a known fixture kind."""
+    meta = check_format(meta, file, FORMAT)
+    check_kind_object(meta, "fixture", _KIND_VALUES, file)
     check_json_value(meta, file, None, None)
     return meta
 
@@ -574,13 +587,19 @@ def _parse_samples(data: bytes, file) -> tuple[tuple[Sample, ...], bool]:
     return tuple(samples), truncated
 
 
-def read_campaign(directory) -> Campaign:
-    """Read and validate a campaign directory; DatasetError names the file, line and field."""
+def existing_directory(directory, what: str) -> pathlib.Path:
+    """The path of a dataset directory that exists; ``what`` ("campaign") names it in the error."""
     path = pathlib.Path(directory)
     if not path.exists():
-        raise DatasetError(path, None, None, "campaign directory does not exist")
+        raise DatasetError(path, None, None, f"{what} directory does not exist")
     if not path.is_dir():
-        raise DatasetError(path, None, None, "not a directory (a campaign is a directory)")
+        raise DatasetError(path, None, None, f"not a directory (a {what} is a directory)")
+    return path
+
+
+def read_campaign(directory) -> Campaign:
+    """Read and validate a campaign directory; DatasetError names the file, line and field."""
+    path = existing_directory(directory, "campaign")
     meta = _validate_meta(read_json_file(path / CAMPAIGN_FILE), path / CAMPAIGN_FILE)
     samples_path = path / SAMPLES_FILE
     if not samples_path.is_file():
@@ -693,7 +712,7 @@ class CampaignWriter:
                     fh.truncate(tail_start)
                     data = data[:tail_start]
                 else:
-                    write_all(fh, b"\n")
+                    _write_all(fh, b"\n")
                     data += b"\n"
                 os.fsync(fh.fileno())
         except BaseException:
@@ -714,17 +733,7 @@ class CampaignWriter:
             raise DatasetError(self.samples_path, line, "index",
                                f"{index} is below the next index {self.next_index} (indices must increase)")
         data = (dumps(sample_to_json(sample, file=str(self.samples_path), line=line)) + "\n").encode("ascii")
-        try:
-            write_all(self._fh, data)
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-        except BaseException:
-            # Leave no partial line behind for the next append to glue onto.
-            try:
-                self._fh.truncate(self._size)
-            except OSError:
-                pass
-            raise
+        append_line(self._fh, data, self._size, fsync=True)
         self._size += len(data)
         self._lines += 1
         self.next_index = index + 1
@@ -757,7 +766,23 @@ class CampaignWriter:
         self.close()
 
 
-def write_all(fh, data: bytes) -> None:
+def append_line(fh, data: bytes, size: int, *, fsync: bool) -> None:
+    """Append one whole line to an unbuffered file now ``size`` bytes long (and fsync it if
+    asked); if that fails the file is cut back to ``size``, so no partial line is left behind
+    for the next append to glue onto."""
+    try:
+        _write_all(fh, data)
+        if fsync:
+            os.fsync(fh.fileno())
+    except BaseException:
+        try:
+            fh.truncate(size)
+        except OSError:
+            pass
+        raise
+
+
+def _write_all(fh, data: bytes) -> None:
     """Write every byte through an unbuffered file (a raw write may write only part)."""
     view = memoryview(data)
     while view:

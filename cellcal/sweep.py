@@ -40,10 +40,14 @@ import numpy as np
 
 from cellcal.dataset import (
     TRUNCATED_TAIL,
+    append_line,
+    check_format,
     check_increasing_index,
     check_index,
     check_json_value,
+    check_kind_object,
     dumps,
+    existing_directory,
     finite_number,
     parse_jsonl,
     pose_from_json,
@@ -55,7 +59,6 @@ from cellcal.dataset import (
     scan_to_json,
     show,
     type_name,
-    write_all,
     write_json_atomic,
 )
 from cellcal.errors import DatasetError
@@ -149,21 +152,9 @@ class Sweep:
 
 def _validate_meta(meta, file) -> dict:
     """sweep.json's content: an object with the right format and a valid target."""
-    if not isinstance(meta, dict):
-        raise DatasetError(file, None, None, f"needs a JSON object, got {type_name(meta)}")
-    if "format" not in meta:
-        raise DatasetError(file, None, "format", f"missing (expected {FORMAT!r})")
-    if meta["format"] != FORMAT:
-        raise DatasetError(file, None, "format", f"is {show(meta['format'])}, this reader reads {FORMAT!r}")
-    allowed = ", ".join(TARGET_KINDS)
-    target = meta.get("target")
-    if not isinstance(target, dict):
-        what = "missing" if target is None else f"needs an object, got {type_name(target)}"
-        raise DatasetError(file, None, "target", f"{what} (with kind one of {allowed})")
-    kind = target.get("kind")
-    if not isinstance(kind, str) or kind not in TARGET_KINDS:
-        what = "missing" if "kind" not in target else f"is {show(kind)}"
-        raise DatasetError(file, None, "target.kind", f"{what}; allowed: {allowed}")
+    meta = check_format(meta, file, FORMAT)
+    target = check_kind_object(meta, "target", TARGET_KINDS, file)
+    kind = target["kind"]
     if kind == "nozzle":
         d = finite_number(require(target, "diameter_mm", file, None, "target.diameter_mm"),
                           file, None, "target.diameter_mm")
@@ -292,11 +283,7 @@ def _read_truth(path: pathlib.Path) -> dict | None:
 
 def read_sweep(directory) -> Sweep:
     """Read and validate a sweep directory; DatasetError names the file, line and field."""
-    path = pathlib.Path(directory)
-    if not path.exists():
-        raise DatasetError(path, None, None, "sweep directory does not exist")
-    if not path.is_dir():
-        raise DatasetError(path, None, None, "not a directory (a sweep is a directory)")
+    path = existing_directory(directory, "sweep")
     meta = _validate_meta(read_json_file(path / SWEEP_FILE), path / SWEEP_FILE)
     for name in (SCANS_FILE, POSES_FILE):
         if not (path / name).is_file():
@@ -322,15 +309,7 @@ class _Stream:
 
     def append(self, obj: dict) -> None:
         data = (dumps(obj) + "\n").encode("ascii")
-        try:
-            write_all(self.fh, data)
-        except BaseException:
-            # Leave no partial line behind for the next append to glue onto.
-            try:
-                self.fh.truncate(self.size)
-            except OSError:
-                pass
-            raise
+        append_line(self.fh, data, self.size, fsync=False)
         self.size += len(data)
         self.lines += 1
         self.dirty = True
