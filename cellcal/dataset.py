@@ -777,6 +777,7 @@ def append_line(fh, data: bytes, size: int, *, fsync: bool) -> None:
     except BaseException:
         try:
             fh.truncate(size)
+            fh.seek(size)  # truncate leaves the position past the end: the next line would follow a hole
         except OSError:
             pass
         raise

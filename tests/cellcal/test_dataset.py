@@ -621,3 +621,25 @@ def test_missing_directory_and_missing_samples_file(tmp_path):
     assert e.value.file == str(d / "samples.jsonl") and "missing" in e.value.reason
     with pytest.raises(DatasetError, match="not a directory"):
         read_campaign(d / "campaign.json")
+
+
+def test_a_failed_append_leaves_no_partial_line_nor_hole(tmp_path, monkeypatch):
+    rng = np.random.default_rng(13)
+    w = CampaignWriter.create(tmp_path / "c", META)
+    w.append(make_sample(0, rng))
+    path = tmp_path / "c" / "samples.jsonl"
+    before = path.read_bytes()
+    real = ds._write_all
+
+    def disk_full(fh, data):
+        real(fh, data[: len(data) // 2])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ds, "_write_all", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        w.append(make_sample(1, rng))
+    assert path.read_bytes() == before
+    monkeypatch.setattr(ds, "_write_all", real)
+    w.append(make_sample(1, rng))  # written where the cut line began, not after a hole of NULs
+    w.close()
+    assert len(read_campaign(tmp_path / "c").samples) == 2
