@@ -16,9 +16,10 @@ The truth a sweep is built from, and what the files then say of it:
   beam i of a scan is measured ``i * beam_dt_s`` after beam 0, and each beam is cast from the
   flange pose at its own true time (cellcal/sim.py casts a pose per beam). ``beam_dt_s`` is the
   fan's share of one mirror turn: step / 360 deg / rate_hz, 0.386 us for the LMS4121R at 600 Hz,
-  0.32 ms over its 841 beams (docs/protocols/sick.md, section 7, "Per-point time"). Ranges get
+  0.32 ms over its 841 beams (docs/protocols/sick.md, section 7, item 5 "Per-point time": the
+  maintainer's angle formula, not the 3x larger 1 / measurement frequency). Ranges get
   cellcal.sim's range noise, the working range window, and the DIST1 resolution of 0.1 mm
-  (docs/protocols/sick.md, section 6).
+  (docs/protocols/sick.md, section 6, "DIST1 unit").
 - Clocks: a scan's stamp is on the scanner clock as cellcal.timesync maps it to the host, which
   lags the pose clock by the hidden ``time_offset_s`` and jitters (independent normal errors of sd
   ``offset_jitter_s`` per scan): scan_stamp_s = true time - time_offset_s + jitter. The true time
@@ -78,10 +79,10 @@ __all__ = [
     "write_sim_sweep",
 ]
 
-#: The LMS4000's DIST1 channel counts tenths of a millimetre (docs/protocols/sick.md, section 6).
+#: The LMS4000's DIST1 channel counts tenths of a millimetre (docs/protocols/sick.md, section 6, "DIST1 unit").
 RANGE_RESOLUTION_MM = 0.1
-#: Longest recording simulate_sweep makes, s (600 Hz x 841 beams: 1.2 GB of ranges at the limit
-#: would be too much; 120 s is 0.5 GB).
+#: Longest recording simulate_sweep makes, s: 120 s at 600 Hz are 72,000 scans, 0.5 GB of ranges
+#: in memory.
 MAX_DURATION_S = 120.0
 # A hit must lie in front of the optical centre, mm (as cellcal.sim).
 _MIN_T_MM = 1e-6
@@ -91,7 +92,7 @@ _BATCH_SCANS = 64
 
 def beam_dt_s(beam: BeamModel, rate_hz: float) -> float:
     """Time between neighbouring beams, s: the beam step's share of one mirror turn per scan
-    (|step| / 2 pi / rate_hz; docs/protocols/sick.md, section 7, "Per-point time")."""
+    (|step| / 2 pi / rate_hz; docs/protocols/sick.md, section 7, item 5 "Per-point time")."""
     return abs(float(beam.step_rad)) / (2.0 * math.pi) / float(rate_hz)
 
 
@@ -113,8 +114,8 @@ def _finite(name: str, value, *, low: float | None = None, strict: bool = True, 
 @dataclass(frozen=True, eq=False)
 class Motion:
     """Flange motion through ``waypoints`` (W, 4, 4) T_base_tool (base frame, mm), W >= 2: see
-    the module docstring. speed_mm_s, accel_mm_s2 > 0; passes >= 1 (odd passes end at the last
-    waypoint, even ones back at the first); dwell_s >= 0 standing still at either end. Time 0 is
+    the module docstring. speed_mm_s, accel_mm_s2 > 0; passes >= 1 (an odd number ends at the
+    last waypoint, an even one back at the first); dwell_s >= 0 standing still at either end. Time 0 is
     the start of the first dwell; ``duration_s`` the end of the last."""
 
     waypoints: np.ndarray
@@ -143,7 +144,11 @@ class Motion:
                                    "every segment needs a length > 0")
         v = _finite("speed_mm_s", self.speed_mm_s, low=0.0)
         a = _finite("accel_mm_s2", self.accel_mm_s2, low=0.0)
-        if int(self.passes) != self.passes or self.passes < 1:
+        try:
+            whole = int(self.passes) == self.passes and self.passes >= 1
+        except (TypeError, ValueError):
+            whole = False
+        if not whole:
             raise CalibrationError(f"simulate_sweep: passes {self.passes!r} must be an integer >= 1")
         passes = int(self.passes)
         dwell = _finite("dwell_s", self.dwell_s, low=0.0, strict=False)

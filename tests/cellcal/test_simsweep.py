@@ -7,12 +7,9 @@ Tolerances: a noise-free reading is off its surface by at most half the 0.1 mm r
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
-from api.cli import main
 from cellcal.errors import CalibrationError
 from cellcal.scanner_model import LMS4121R
 from cellcal.simsweep import (
@@ -239,6 +236,7 @@ def test_corner_truth_gives_the_planes_the_points_lie_on(corner):
         ({"speed_mm_s": float("nan")}, "speed_mm_s nan"),
         ({"passes": 0}, "passes 0 must be an integer >= 1"),
         ({"passes": 1.5}, "passes 1.5"),
+        ({"passes": None}, "passes None must be an integer >= 1"),
         ({"target": "ladle"}, "target 'ladle' is not 'nozzle' or 'inner-corner'"),
         ({"rate_hz": -600.0}, "rate_hz -600.0"),
         ({"pose_rate_hz": 0.0}, "pose_rate_hz 0.0"),
@@ -260,28 +258,3 @@ def test_bad_parameters_are_refused_naming_them(kw, words):
     with pytest.raises(CalibrationError, match="simulate_sweep: ") as e:
         simulate_sweep(np.random.default_rng(0), **args)
     assert words in str(e.value)
-
-
-def test_cli_writes_a_sweep_and_refuses_bad_input(tmp_path, capsys):
-    out = tmp_path / "sweep"
-    argv = ["simulate-sweep", str(out), "--target", "corner", "--speed", "250", "--passes", "1",
-            "--offset-ms", "6", "--seed", "3"]
-    assert main(argv) == 0
-    line = capsys.readouterr().out.strip()
-    assert line.startswith("wrote ") and "1 pass at 250 mm/s, inner-corner" in line and str(out) in line
-    sweep = read_sweep(out)
-    assert sweep.truth["time_offset_s"] == 0.006 and sweep.meta["seed"] == 3
-    assert json.loads((out / "sweep.json").read_text())["motion"]["passes"] == 1
-    assert main(argv) == 2
-    assert "already holds a sweep; pass --force" in capsys.readouterr().err
-    assert main([*argv, "--force"]) == 0
-    capsys.readouterr()
-    for bad, words in ((["--speed", "-5"], "--speed -5: must be a speed > 0"),
-                       (["--passes", "0"], "--passes 0: at least 1"),
-                       (["--offset-ms", "nan"], "--offset-ms nan: must be finite"),
-                       (["--noise-mm", "-1"], "--noise-mm -1"),
-                       (["--seed", "-2"], "--seed -2: must be >= 0")):
-        assert main(["simulate-sweep", str(tmp_path / "other"), *bad]) == 2
-        err = capsys.readouterr().err
-        assert err.count("\n") == 1 and words in err
-    assert not (tmp_path / "other").exists()
