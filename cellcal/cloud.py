@@ -126,46 +126,69 @@ def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts)
     valid = np.isfinite(ranges) & (ranges > 0)
     t0 = np.fromiter((s.scan_stamp_s for s in run), dtype=float, count=S) + offset
     dt = np.fromiter((s.beam_dt_s for s in run), dtype=float, count=S)
-    t1 = t0 + (n - 1) * dt
+    k = np.arange(n)
+    times = t0[:, None] + k * dt[:, None]  # (S, n) beam times on the pose clock, s
+    t1 = times[:, -1]
     ends = track.at(np.concatenate([t0, t1]))
+    # A scan inside one pose interval, or across one pose stamp (a scan's beams span about 1 ms,
+    # a 250 Hz pose period 4 ms), is mapped in one or two pieces by the fan path below; the
+    # others (at the stream's ends, in or beside a gap, longer than a pose period) beam by beam
+    # through the track.
     st = track.stamps_s
-    # A scan whose first and last beam lie inside one pose interval (most of them: a scan's
-    # beams span 0.3 ms, a 250 Hz pose period 4 ms) is mapped by the fan path below; the others
-    # (across a pose stamp, at the stream's ends, in a gap) beam by beam through the track.
-    fan = ends.ok[:S] & ends.ok[S:] & (np.searchsorted(st, t0, side="right") == np.searchsorted(st, t1, side="right"))
-    used = fan.copy()
+    after0 = np.searchsorted(st, t0, side="right")  # the first stamp after beam 0
+    steps = np.searchsorted(st, t1, side="right") - after0  # pose stamps inside the scan
+    ends_ok = ends.ok[:S] & ends.ok[S:]
+    one = np.flatnonzero(ends_ok & (steps == 0))
+    two = np.flatnonzero(ends_ok & (steps == 1))
+    split = (times[two] < st[after0[two]][:, None]).sum(axis=1)  # first beam after the stamp
+    inner = track.at(np.concatenate([times[two, split - 1], times[two, split]]))
+    inner_ok = inner.ok[: two.size] & inner.ok[two.size:]
+    two, split = two[inner_ok], split[inner_ok]
+    Ta, Tb = ends.T_base_tool[:S], ends.T_base_tool[S:]
+    Tm = inner.T_base_tool[: inner_ok.size][inner_ok], inner.T_base_tool[inner_ok.size:][inner_ok]
+    used = np.zeros(S, dtype=bool)
+    used[one] = used[two] = True
     d = first.directions()  # (n, 2) unit, lidar x-y plane
     # Each beam's tool-frame point is r * a_k + tau: the lidar points have z = 0.
     a = d @ X[:3, :2].T  # (n, 3)
     tau = X[:3, 3]
     P = np.empty((S, n, 3))
-    if fan.any():
-        P[fan] = _fan_points(ends.T_base_tool[:S][fan], ends.T_base_tool[S:][fan], ranges[fan], a, tau)
-    rest = np.flatnonzero(~fan)
+    rows = np.concatenate([one, two, two])
+    if rows.size:
+        zero = np.zeros(one.size + two.size, dtype=np.int64)
+        last = np.full(one.size, n - 1)
+        res = _fan_points(
+            np.concatenate([Ta[one], Ta[two], Tm[1]]), np.concatenate([Tb[one], Tm[0], Tb[two]]),
+            np.concatenate([zero, split]), np.concatenate([last, split - 1, np.full(two.size, n - 1)]),
+            ranges[rows], a, tau)
+        m1, m2 = one.size, two.size
+        P[one] = res[:m1]
+        P[two] = np.where((k >= split[:, None])[:, :, None], res[m1 + m2:], res[m1:m1 + m2])
+    rest = np.flatnonzero(~used)
     if rest.size:
         _beam_by_beam(rest, ranges, valid, t0, dt, track, a, tau, P, used, parts)
     parts.used += int(used.sum())
     keep = valid & used[:, None]
     if not keep.any():
         return
-    k = np.arange(n)
     parts.points.append(P[keep])
-    parts.stamps.append((t0[:, None] + k * dt[:, None])[keep])
+    parts.stamps.append(times[keep])
     idx = np.fromiter((s.index for s in run), dtype=np.int64, count=S)
     parts.scans.append(np.broadcast_to(idx[:, None], (S, n))[keep])
     parts.beams.append(np.broadcast_to(k, (S, n))[keep])
     parts.rssi.append(_rssi(run, n)[keep])
 
 
-def _fan_points(Ta: np.ndarray, Tb: np.ndarray, ranges: np.ndarray, a: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    """(m, n, 3) base-frame points, mm, of m scans each inside one pose interval, from the
-    flange poses Ta, Tb (m, 4, 4) at their first and last beam (PoseTrack.at).
+def _fan_points(Ta, Tb, ka, kb, ranges: np.ndarray, a: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """(m, n, 3) base-frame points, mm, of m scan pieces, piece j the beams ka[j]..kb[j] of a
+    scan inside one pose interval, from the flange poses Ta, Tb (m, 4, 4) at those two beams
+    (PoseTrack.at); rows outside a piece's beams are of no use.
 
     Inside one interval the track moves at constant velocity and turns at a constant rate
-    about one axis, so beam k of n, at the fraction g = k / (n - 1) of the scan's span, has the
-    position p_a + g (p_b - p_a) and the rotation R_a exp(g log(R_a^T R_b)): the track's own
-    interpolation, restricted to the scan (a part of a geodesic is the geodesic between its
-    ends). By Rodrigues' formula with log(R_a^T R_b) = theta u, K the cross-product matrix of u:
+    about one axis, so beam k, at the fraction g = (k - ka) / (kb - ka) of the piece's span (its
+    beams are evenly timed), has the position p_a + g (p_b - p_a) and the rotation
+    R_a exp(g log(R_a^T R_b)): the track's own interpolation, restricted to the piece (a part of
+    a geodesic is the geodesic between its ends). By Rodrigues' formula with log(R_a^T R_b) = theta u, K the cross-product matrix of u:
     R(g) q = R_a q + sin(g theta) R_a K q + (1 - cos(g theta)) R_a K^2 q, with q = r a_k + tau
     the beam's point in the tool frame: three (n, 3) x (3, 3) products per scan."""
     m, n = ranges.shape
@@ -177,7 +200,7 @@ def _fan_points(Ta: np.ndarray, Tb: np.ndarray, ranges: np.ndarray, a: np.ndarra
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = u[:, 2], -u[:, 1], u[:, 0]
     RK = Ra @ K
-    g = np.arange(n) / (n - 1) if n > 1 else np.zeros(1)
+    g = (np.arange(n) - ka[:, None]) / np.maximum(kb - ka, 1)[:, None]  # (m, n)
     phi = theta[:, None] * g  # (m, n) rad
     q = ranges[:, :, None] * a  # (m, n, 3) tool frame, mm
     q += tau
@@ -188,7 +211,7 @@ def _fan_points(Ta: np.ndarray, Tb: np.ndarray, ranges: np.ndarray, a: np.ndarra
         term *= weight[:, :, None]
         out += term
     out += Ta[:, None, :3, 3]
-    np.multiply(g[None, :, None], (Tb[:, :3, 3] - Ta[:, :3, 3])[:, None, :], out=term)
+    np.multiply(g[:, :, None], (Tb[:, :3, 3] - Ta[:, :3, 3])[:, None, :], out=term)
     out += term
     return out
 

@@ -55,11 +55,16 @@ def test_each_beam_has_its_own_time_and_pose():
 
 
 def test_the_cloud_is_the_track_applied_beam_by_beam():
-    # build_cloud maps a scan inside one pose interval from the poses at its ends; that must be
-    # PoseTrack's own pose at every beam. Here under a fast turn, against PoseTrack.apply.
-    sw = plane_sweep(np.random.default_rng(8), yaw_rate=2.0)
+    # build_cloud maps a scan inside one pose interval, or each side of the one pose stamp it
+    # crosses, from the poses at the ends of that piece; that must be PoseTrack's own pose at
+    # every beam. Here under a fast turn, with the LMS4000's beam timing (1 / 864 kHz,
+    # docs/protocols/sick.md), against PoseTrack.apply.
+    sw = plane_sweep(np.random.default_rng(8), yaw_rate=2.0, beam_dt_s=1 / 864_000)
     cloud = build_cloud(sw, X_TRUE, 0.004)
     track = PoseTrack(sw.pose_stamps_s, sw.T_base_tool)
+    t0 = np.array([x.scan_stamp_s + 0.004 for x in sw.scans])
+    crossing = np.searchsorted(track.stamps_s, t0) != np.searchsorted(track.stamps_s, t0 + 840 / 864_000)
+    assert 0.15 < crossing.mean() < 0.35  # a quarter of the scans cross a pose stamp
     s = {x.index: x for x in sw.scans}
     r = np.array([s[i].scan.ranges_mm[b] for i, b in zip(cloud.scan_index, cloud.beam_index)])
     d = sw.scans[0].scan.directions()[cloud.beam_index]
