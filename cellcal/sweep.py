@@ -134,8 +134,13 @@ class Sweep:
     truncated: tuple[str, ...] = ()
 
     def __post_init__(self):
-        object.__setattr__(self, "pose_stamps_s", np.asarray(self.pose_stamps_s, dtype=float).reshape(-1))
-        object.__setattr__(self, "T_base_tool", np.asarray(self.T_base_tool, dtype=float).reshape(-1, 4, 4))
+        stamps = np.asarray(self.pose_stamps_s, dtype=float)
+        T = np.asarray(self.T_base_tool, dtype=float)
+        if stamps.ndim != 1 or T.shape != (stamps.size, 4, 4):
+            raise ValueError(f"sweep: pose_stamps_s {stamps.shape} and T_base_tool {T.shape} "
+                             "are not (M,) and (M, 4, 4)")
+        object.__setattr__(self, "pose_stamps_s", stamps)
+        object.__setattr__(self, "T_base_tool", T)
 
     @property
     def target(self) -> dict:
@@ -325,7 +330,8 @@ class SweepWriter:
 
     Every add_scan/add_pose validates its record first (nothing is written if it is invalid) and
     hands one line to the OS; both files are fsynced once the stamps given since the last fsync
-    span SYNC_SPAN_S, and on flush() and close().
+    span SYNC_SPAN_S, and on flush() and close(). One thread writes: a caller with a scanner
+    thread and a robot thread hands both to one writer under its own lock.
     """
 
     def __init__(self, directory: pathlib.Path, meta: dict, scans: _Stream, poses: _Stream):

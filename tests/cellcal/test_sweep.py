@@ -432,3 +432,10 @@ def test_a_failed_write_leaves_no_partial_line(tmp_path, monkeypatch):
     w.add_scan(1, 1.1, make_scan(rng), BEAM_DT_S)  # the same index is still free
     w.close()
     assert [s.index for s in read_sweep(tmp_path / "s").scans] == [0, 1]
+
+
+def test_a_sweep_in_memory_needs_matching_pose_arrays():
+    with pytest.raises(ValueError, match=r"pose_stamps_s \(3,\) and T_base_tool \(2, 4, 4\)"):
+        Sweep({"format": FORMAT, "target": {"kind": "none"}}, (), np.zeros(3), np.tile(np.eye(4), (2, 1, 1)))
+    empty = Sweep({"format": FORMAT, "target": {"kind": "none"}}, (), [], np.zeros((0, 4, 4)))
+    assert empty.pose_stamps_s.shape == (0,) and empty.scan_stamps_s().shape == (0,)
