@@ -34,9 +34,9 @@ import numpy as np
 import plyfile
 
 from cellcal.cloud import Cloud
-from cellcal.dataset import check_rigid, fsync_directory, pose_from_json, read_json_file, require_object
+from cellcal.dataset import pose_from_json, read_json_file, require_object
 from cellcal.errors import DatasetError
-from cellcal.geometry import rotation_error_deg, translation_error_mm
+from cellcal.geometry import is_rigid, rotation_error_deg, translation_error_mm
 
 __all__ = ["CLOUD_SUFFIXES", "write_cloud", "read_cloud", "read_calibration"]
 
@@ -69,7 +69,6 @@ def _replace_atomically(path: pathlib.Path, write) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-        fsync_directory(path.parent)
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
@@ -216,10 +215,15 @@ def read_calibration(path) -> np.ndarray:
     T_matrix = None
     if "matrix" in obj:
         rows = obj["matrix"]
-        if not (isinstance(rows, list) and all(isinstance(r, list) for r in rows)
+        if not (isinstance(rows, list) and all(isinstance(r, list) for r in rows) and len({len(r) for r in rows}) < 2
                 and all(type(x) in (int, float) for r in rows for x in r)):
             raise DatasetError(path, None, "T_tool_lidar.matrix", "needs 4 rows of 4 numbers")
-        T_matrix = check_rigid(rows, path, None, "T_tool_lidar.matrix")
+        T_matrix = np.array(rows, dtype=float)
+        if T_matrix.shape != (4, 4):
+            raise DatasetError(path, None, "T_tool_lidar.matrix", f"needs a (4, 4) matrix, got shape {T_matrix.shape}")
+        if not is_rigid(T_matrix):
+            raise DatasetError(path, None, "T_tool_lidar.matrix",
+                               "is not a rigid transform (finite, orthonormal rotation with det +1, last row 0 0 0 1)")
     T_pose = None
     if "xyz_mm" in obj or "quat_wxyz" in obj:
         T_pose = pose_from_json(obj, path, None, "T_tool_lidar")

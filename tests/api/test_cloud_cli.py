@@ -140,13 +140,14 @@ def test_calibration_as_solve_prints_it_and_as_an_export(tmp_path):
     ({"T_tool_lidar": [[1, 0, 0, 0]]}, "field 'T_tool_lidar': needs an object"),
     ({"T_tool_lidar": {"rms_mm": 1}}, "has neither matrix nor xyz_mm and quat_wxyz"),
     ({"T_tool_lidar": {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}}, r"needs a \(4, 4\) matrix"),
-    ({"T_tool_lidar": {"matrix": np.diag([2.0, 1, 1, 1]).tolist()}}, "rotation is not orthonormal"),
+    ({"T_tool_lidar": {"matrix": np.diag([2.0, 1, 1, 1]).tolist()}}, "is not a rigid transform"),
     ({"T_tool_lidar": {"matrix": [["1", 0, 0, 0]] * 4}}, "needs 4 rows of 4 numbers"),
     ({"T_tool_lidar": {"xyz_mm": [1, 2, 3]}}, "field 'T_tool_lidar.quat_wxyz': missing"),
     ({"T_tool_lidar": {"matrix": np.eye(4).tolist(), "xyz_mm": [0, 0, 1], "quat_wxyz": [1, 0, 0, 0]}},
      "matrix and xyz_mm/quat_wxyz disagree by 0 deg, 1 mm"),
     ({"trusted": False, "untrusted_reason": "sd 0.3 deg", "T_tool_lidar": {"matrix": np.eye(4).tolist()}},
      r"field 'trusted': the calibration is marked untrusted \(sd 0.3 deg\)"),
+    ({"T_tool_lidar": {"matrix": [[1, 0, 0, 0]] * 3 + [[0, 0, 0]]}}, "needs 4 rows of 4 numbers"),
     ([1, 2], "needs an object, got a list"),
 ])
 def test_bad_calibration_files_are_refused_naming_file_and_field(tmp_path, doc, message):
