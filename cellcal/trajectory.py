@@ -4,17 +4,17 @@ A pose stream is (M,) stamps (s, strictly increasing, the controller's measureme
 host clock) with (M, 4, 4) poses T_base_tool (mm). Between two neighbouring poses the position
 is interpolated linearly and the orientation by slerp, R(t) = R_i exp(f log(R_i^T R_i+1)) with
 f the fraction of the interval: constant speed and constant rotation rate over one pose period,
-which a controller streaming at 250 Hz or more makes exact to well under the scanner's noise on a
-MoveL (docs/protocols/moving-scans.md). It is scipy.spatial.transform.Slerp's formula (the tests
-hold the two equal), evaluated here by Rodrigues' formula on per-interval tables: with
-log(R_i^T R_i+1) = theta_i k_i (k_i a unit axis, K_i its cross-product matrix),
+as a MoveL (docs/protocols/moving-scans.md, "What the paper did") moves between two samples of
+a 250 Hz stream. It is scipy.spatial.transform.Slerp's formula (the tests hold the two equal),
+evaluated by Rodrigues' formula on per-interval tables: with log(R_i^T R_i+1) = theta_i k_i
+(k_i a unit axis, K_i its cross-product matrix),
 R(f) = R_i + sin(f theta_i) R_i K_i + (1 - cos(f theta_i)) R_i K_i^2, two trigonometric
-functions and three multiply-adds of 12 numbers per time. scipy's Rotation composes 500k
-rotations in over a second, and one second of scanning asks 600 scans x 841 beams.
+functions and a few multiply-adds per time, because scipy's Rotation takes over a second to
+compose 500k rotations and one second of scanning asks 600 scans x 841 beams.
 
-Time is data (docs/DESIGN.md): a time outside the stream, or inside a gap longer than
-``max_gap_s`` (a lost stretch of the stream, where the robot may have done anything), gets no
-pose: it is refused with its reason, never extrapolated or bridged.
+Time is data (docs/DESIGN.md, "Conventions"): a time outside the stream, or inside a gap longer
+than ``max_gap_s`` (a lost stretch of the stream, where the robot may have done anything), gets
+no pose: it is refused with its reason, never extrapolated or bridged.
 """
 
 from __future__ import annotations
