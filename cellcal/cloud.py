@@ -145,7 +145,9 @@ def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts)
     inner_ok = inner.ok[: two.size] & inner.ok[two.size:]
     two, split = two[inner_ok], split[inner_ok]
     Ta, Tb = ends.T_base_tool[:S], ends.T_base_tool[S:]
-    Tm = inner.T_base_tool[: inner_ok.size][inner_ok], inner.T_base_tool[inner_ok.size:][inner_ok]
+    # The poses at the last beam before the stamp and at the first beam after it.
+    T_before = inner.T_base_tool[: inner_ok.size][inner_ok]
+    T_after = inner.T_base_tool[inner_ok.size:][inner_ok]
     used = np.zeros(S, dtype=bool)
     used[one] = used[two] = True
     d = first.directions()  # (n, 2) unit, lidar x-y plane
@@ -158,7 +160,7 @@ def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts)
         zero = np.zeros(one.size + two.size, dtype=np.int64)
         last = np.full(one.size, n - 1)
         res = _fan_points(
-            np.concatenate([Ta[one], Ta[two], Tm[1]]), np.concatenate([Tb[one], Tm[0], Tb[two]]),
+            np.concatenate([Ta[one], Ta[two], T_after]), np.concatenate([Tb[one], T_before, Tb[two]]),
             np.concatenate([zero, split]), np.concatenate([last, split - 1, np.full(two.size, n - 1)]),
             ranges[rows], a, tau)
         m1, m2 = one.size, two.size
@@ -188,7 +190,8 @@ def _fan_points(Ta, Tb, ka, kb, ranges: np.ndarray, a: np.ndarray, tau: np.ndarr
     about one axis, so beam k, at the fraction g = (k - ka) / (kb - ka) of the piece's span (its
     beams are evenly timed), has the position p_a + g (p_b - p_a) and the rotation
     R_a exp(g log(R_a^T R_b)): the track's own interpolation, restricted to the piece (a part of
-    a geodesic is the geodesic between its ends). By Rodrigues' formula with log(R_a^T R_b) = theta u, K the cross-product matrix of u:
+    a geodesic is the geodesic between its ends). By Rodrigues' formula, with
+    log(R_a^T R_b) = theta u and K the cross-product matrix of u,
     R(g) q = R_a q + sin(g theta) R_a K q + (1 - cos(g theta)) R_a K^2 q, with q = r a_k + tau
     the beam's point in the tool frame: three (n, 3) x (3, 3) products per scan."""
     m, n = ranges.shape
