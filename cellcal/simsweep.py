@@ -46,7 +46,7 @@ import numpy as np
 
 from .dataset import pose_to_json
 from .errors import CalibrationError
-from .geometry import inv_T, make_T, rigid_mask
+from .geometry import make_T, rigid_mask
 from .scan import Scan
 from .scanner_model import LMS4121R, BeamModel
 from .sim import (
@@ -235,6 +235,7 @@ class NozzleScene:
     length_mm: float = 300.0
     T_tool_lidar: np.ndarray = field(default_factory=lambda: PAPER_T_TOOL_LIDAR.copy())
     beam: BeamModel = LMS4121R
+    _beams_in_tool: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
         for name in ("T_base_nozzle", "T_tool_lidar"):
@@ -245,6 +246,8 @@ class NozzleScene:
             object.__setattr__(self, name, T)
         for name in ("diameter_mm", "length_mm"):
             object.__setattr__(self, name, _finite(name, getattr(self, name), low=0.0, what="nozzle scene"))
+        # (n, 3) unit beam directions in the tool frame, computed once.
+        object.__setattr__(self, "_beams_in_tool", self.beam.directions() @ self.T_tool_lidar[:3, :3].T)
 
     @property
     def radius_mm(self) -> float:
@@ -276,9 +279,12 @@ class NozzleScene:
     def true_ranges_mm(self, T_base_tool: np.ndarray) -> np.ndarray:
         """(n,) noise-free range of each beam to the nearest surface (inf = none), mm, from
         T_base_tool (n, 4, 4): the flange pose when each beam was measured (base frame, mm)."""
-        T_nl = inv_T(self.T_base_nozzle) @ T_base_tool @ self.T_tool_lidar  # (n, 4, 4)
-        dirs = np.einsum("nij,nj->ni", T_nl[:, :3, :3], self.beam.directions())
-        origin = T_nl[:, :3, 3]
+        # Beam i's direction and the optical centre in the base frame, then in the nozzle frame
+        # (products with the fixed rotations as (n, 3) @ (3, 3): no batched 4 x 4 products).
+        R_bt, t_bt = T_base_tool[:, :3, :3], T_base_tool[:, :3, 3]
+        R_nb, t_nb = self.T_base_nozzle[:3, :3].T, self.T_base_nozzle[:3, 3]
+        dirs = np.einsum("nij,nj->ni", R_bt, self._beams_in_tool) @ R_nb.T
+        origin = (np.einsum("nij,j->ni", R_bt, self.T_tool_lidar[:3, 3]) + t_bt - t_nb) @ R_nb.T
         # The plate and the side (from outside) as cellcal.sim casts its background ...
         t = _cast_background(origin, dirs, self._background())
         # ... and the bottom face, a disc in z = 0.

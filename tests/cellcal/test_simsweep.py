@@ -60,6 +60,12 @@ def corner():
     return small("inner-corner")
 
 
+@pytest.fixture(scope="module")
+def noisy():
+    """Both scenes with lambda = 2 mm uniform range noise."""
+    return {"nozzle": small("nozzle", noise_mm=2.0, seed=6), "corner": small("inner-corner", noise_mm=2.0, seed=6)}
+
+
 def test_beam_timing_is_the_fans_share_of_a_mirror_turn():
     # 1/12 deg of 360 deg at 600 Hz: 0.386 us a beam, 0.324 ms over the 841 beams.
     assert beam_dt_s(LMS4121R, 600.0) == pytest.approx(1.0 / (12 * 360 * 600), rel=1e-12)
@@ -76,8 +82,8 @@ def test_points_cast_back_at_true_beam_times_lie_on_the_scene(which, nozzle, cor
 
 
 @pytest.mark.parametrize("which", ["nozzle", "corner"])
-def test_noisy_points_stay_within_lambda_of_the_scene(which):
-    sim = small({"nozzle": "nozzle", "corner": "inner-corner"}[which], noise_mm=2.0)
+def test_noisy_points_stay_within_lambda_of_the_scene(which, noisy):
+    sim = noisy[which]
     p, _ = base_points(sim, lambda k: sim.true_scan_times_s[k])
     d = sim.scene.distance_mm(p)
     assert np.max(d) <= 2.0 + HALF_STEP
@@ -96,13 +102,13 @@ def test_ignoring_the_offset_at_250_mm_s_puts_points_off_the_corner(corner):
     assert rms_off > 0.3
 
 
-def test_ignoring_the_offset_splits_the_nozzles_bottom_face_between_the_passes():
+def test_ignoring_the_offset_splits_the_nozzles_bottom_face_between_the_passes(noisy):
     # The bottom face is level and the motion along it, so a wrong time slides its points
     # within its plane: forward by v * dt in one pass, back in the other (docs/protocols/
     # moving-scans.md, "Time"). Its centre along x per pass: measured 0.009 mm apart with the
     # true times, 3.28 mm apart with the offset ignored (2 x 250 mm/s x 8 ms = 4 mm at full
     # speed; less where the ramps at the ends cross the face).
-    sim = small("nozzle", noise_mm=2.0, seed=6)
+    sim = noisy["nozzle"]
     c = np.asarray(sim.truth["center_mm"])
     split = {}
     for name, times in (("true", lambda k: sim.true_scan_times_s[k]), ("ignored", lambda k: sim.scans[k].scan_stamp_s)):
@@ -115,8 +121,9 @@ def test_ignoring_the_offset_splits_the_nozzles_bottom_face_between_the_passes()
     assert 2.5 < split["ignored"] < 4.0
 
 
-def test_stamps_lag_the_true_times_by_the_offset_with_the_stated_jitter():
-    sim = small("nozzle", offset_jitter_s=50e-6, seed=8)
+def test_stamps_lag_the_true_times_by_the_offset_with_the_stated_jitter(nozzle):
+    sim = nozzle  # simulate_sweep's default jitter, 50 us
+    assert sim.truth["offset_jitter_s"] == 50e-6
     stamps = np.array([s.scan_stamp_s for s in sim.scans])
     err = stamps + sim.truth["time_offset_s"] - sim.true_scan_times_s
     assert len(stamps) > 500
