@@ -241,3 +241,21 @@ def test_the_sweep_on_disk_is_the_sweep_in_memory(sweep_dir, sweep, cloud):
     back = build_cloud(read_sweep(sweep_dir), X_TRUE, OFFSET_S)
     assert np.array_equal(back.scan_index, cloud.scan_index)
     assert np.max(np.abs(back.points_mm - cloud.points_mm)) < 1e-11  # mm; measured 0
+
+
+def test_a_simulated_corner_sweep_lies_on_its_planes_with_the_true_offset(tmp_path, capsys):
+    # cellcal simulate-sweep -> cellcal cloud with its truth.json as the calibration: noise-free
+    # ranges, so only the simulated clock jitter (50 us at 250 mm/s) moves points off the planes.
+    d = tmp_path / "corner"
+    assert run(capsys, "simulate-sweep", d, "--target", "corner", "--speed", "250", "--offset-ms", "6",
+               "--noise-mm", "0", "--seed", "4")[0] == 0
+    planes = np.array(json.loads((d / "truth.json").read_text())["planes_base"])  # (3, 4): n, d
+    spread = {}
+    for offset_ms in ("6", "0"):
+        code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", offset_ms,
+                           "--out", tmp_path / "c.npz", "--json")
+        assert code == 0 and json.loads(out)["scans_dropped"] == {}
+        p = read_cloud(tmp_path / "c.npz").points_mm
+        spread[offset_ms] = np.min(np.abs(p @ planes[:, :3].T - planes[:, 3]), axis=1)
+    assert np.max(spread["6"]) < 0.2  # mm; measured 0.061
+    assert np.median(spread["0"]) > 0.3  # mm; measured 0.42 (6 ms at 250 mm/s is 1.5 mm along the motion)
