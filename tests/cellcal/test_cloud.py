@@ -72,7 +72,7 @@ def test_the_cloud_is_the_track_applied_beam_by_beam():
     p_tool = (p_lidar @ X_TRUE.T)[:, :3]
     want = track.apply(cloud.stamp_s, p_tool)
     assert want.ok.all()
-    assert np.max(np.abs(cloud.points_mm - want.points_mm)) < 1e-9  # mm; measured 3.3e-10
+    assert np.max(np.abs(cloud.points_mm - want.points_mm)) < 1e-9  # mm; measured 2.1e-10
 
 
 def test_range_noise_moves_a_point_along_its_beam_only():
@@ -84,7 +84,7 @@ def test_range_noise_moves_a_point_along_its_beam_only():
     clean_ranges = {s.index: s.scan.ranges_mm for s in sw_clean.scans}
     e = np.array([by_index[i][b] - clean_ranges[i][b] for i, b in zip(cloud.scan_index[::97], cloud.beam_index[::97])])
     moved = np.linalg.norm(cloud.points_mm[::97] - clean.points_mm[::97], axis=1)
-    assert np.max(np.abs(moved - np.abs(e))) < 1e-9  # mm
+    assert np.max(np.abs(moved - np.abs(e))) < 2e-12  # mm; measured 5.3e-13
     dist = plane_distance(cloud)
     assert np.max(np.abs(dist)) <= 2.0  # U[-2, 2] mm along a beam, at most that along the normal
     # With the offset 4 ms off, the passes' means part by 1.0 mm (0.5 mm each way) through the noise.
