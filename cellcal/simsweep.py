@@ -46,6 +46,7 @@ import numpy as np
 
 from .dataset import pose_to_json
 from .errors import CalibrationError
+from .fixture import FixtureKind
 from .geometry import make_T, rigid_mask
 from .scan import Scan
 from .scanner_model import LMS4121R, BeamModel
@@ -86,6 +87,8 @@ RANGE_RESOLUTION_MM = 0.1
 MAX_DURATION_S = 120.0
 # A hit must lie in front of the optical centre, mm (as cellcal.sim).
 _MIN_T_MM = 1e-6
+# What simulate_sweep can look at (sweep.json's target kinds but "none").
+_TARGETS = ("nozzle", *(k.value for k in FixtureKind))
 # Scans simulated per batch of per-beam poses (bounds the (batch x n_beams, 4, 4) pose array).
 _BATCH_SCANS = 64
 
@@ -469,8 +472,9 @@ def simulate_sweep(
     speed_mm_s (mm/s, accel_mm_s2 mm/s^2 at the stops), ``passes`` times forward and back, the
     scanner streaming at rate_hz (Hz) and the controller at pose_rate_hz (Hz).
 
-    target "nozzle" (default scene and path: ``paper_nozzle(sweep_mm=300)``) or "inner-corner"
-    (``CornerScene()``, path ``corner_waypoints(sweep_mm=120)``; "corner" is read as it); a
+    target "nozzle" (default scene and path: ``paper_nozzle(sweep_mm=300)``), "inner-corner" or
+    "outer-corner" (``CornerScene(paper_cell(target))``, path ``corner_waypoints(sweep_mm=120)``;
+    "corner" is read as "inner-corner"); a
     given scene or waypoints replace the defaults (sweep_mm sets a default path's length, mm).
     time_offset_s: the scanner clock's lag behind the pose clock, s; offset_jitter_s the sd of
     each scan stamp's error, s. noise_mm, noise: range noise as cellcal.sim.simulate_scan.
@@ -480,8 +484,8 @@ def simulate_sweep(
     """
     if target == "corner":
         target = "inner-corner"
-    if target not in ("nozzle", "inner-corner"):
-        raise CalibrationError(f"simulate_sweep: target {target!r} is not 'nozzle' or 'inner-corner'")
+    if target not in _TARGETS:
+        raise CalibrationError(f"simulate_sweep: target {target!r} is not one of {', '.join(map(repr, _TARGETS))}")
     rate_hz = _finite("rate_hz", rate_hz, low=0.0)
     pose_rate_hz = _finite("pose_rate_hz", pose_rate_hz, low=0.0)
     time_offset_s = _finite("time_offset_s", time_offset_s)
@@ -497,13 +501,14 @@ def simulate_sweep(
         if target == "nozzle":
             scene, default_path = paper_nozzle(sweep_mm=300.0 if sweep_mm is None else sweep_mm)
         else:
-            scene, default_path = CornerScene(), None
+            scene, default_path = CornerScene(paper_cell(target)), None
     elif not isinstance(scene, NozzleScene | CornerScene):
         raise CalibrationError(f"simulate_sweep: scene must be a NozzleScene or CornerScene, got {type(scene).__name__}")
     else:
         default_path = None
-        if (target == "nozzle") != isinstance(scene, NozzleScene):
-            raise CalibrationError(f"simulate_sweep: target {target!r} does not match the {type(scene).__name__} given")
+        if scene.target()["kind"] != target:
+            raise CalibrationError(f"simulate_sweep: target {target!r} does not match the {type(scene).__name__} "
+                                   f"given ({scene.target()['kind']})")
     if waypoints is None:
         if default_path is None:
             if isinstance(scene, NozzleScene):

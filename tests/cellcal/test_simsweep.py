@@ -61,6 +61,11 @@ def corner():
 
 
 @pytest.fixture(scope="module")
+def outer():
+    return small("outer-corner", seed=3)
+
+
+@pytest.fixture(scope="module")
 def noisy():
     """Both scenes with lambda = 2 mm uniform range noise."""
     return {"nozzle": small("nozzle", noise_mm=2.0, seed=6), "corner": small("inner-corner", noise_mm=2.0, seed=6)}
@@ -72,9 +77,9 @@ def test_beam_timing_is_the_fans_share_of_a_mirror_turn():
     assert 840 * beam_dt_s(LMS4121R, 600.0) == pytest.approx(0.324e-3, abs=1e-6)
 
 
-@pytest.mark.parametrize("which", ["nozzle", "corner"])
-def test_points_cast_back_at_true_beam_times_lie_on_the_scene(which, nozzle, corner):
-    sim = {"nozzle": nozzle, "corner": corner}[which]
+@pytest.mark.parametrize("which", ["nozzle", "corner", "outer"])
+def test_points_cast_back_at_true_beam_times_lie_on_the_scene(which, request):
+    sim = request.getfixturevalue(which)
     p, _ = base_points(sim, lambda k: sim.true_scan_times_s[k])
     d = sim.scene.distance_mm(p)
     assert p.shape[0] > 100_000
@@ -244,7 +249,7 @@ def test_corner_truth_gives_the_planes_the_points_lie_on(corner):
         ({"passes": 0}, "passes 0 must be an integer >= 1"),
         ({"passes": 1.5}, "passes 1.5"),
         ({"passes": None}, "passes None must be an integer >= 1"),
-        ({"target": "ladle"}, "target 'ladle' is not 'nozzle' or 'inner-corner'"),
+        ({"target": "ladle"}, "target 'ladle' is not one of 'nozzle', 'inner-corner', 'outer-corner'"),
         ({"rate_hz": -600.0}, "rate_hz -600.0"),
         ({"pose_rate_hz": 0.0}, "pose_rate_hz 0.0"),
         ({"time_offset_s": float("inf")}, "time_offset_s inf must be a finite number"),
@@ -256,7 +261,8 @@ def test_corner_truth_gives_the_planes_the_points_lie_on(corner):
         ({"waypoints": np.eye(4)[None]}, "waypoints must be (W, 4, 4) with W >= 2"),
         ({"waypoints": np.stack([np.eye(4), np.eye(4)])}, "waypoints 0 and 1 are at the same place"),
         ({"waypoints": np.stack([np.eye(4), 2 * np.eye(4)])}, "waypoint 1 is not a rigid transform"),
-        ({"target": "nozzle", "scene": CornerScene()}, "does not match the CornerScene"),
+        ({"target": "nozzle", "scene": CornerScene()}, "does not match the CornerScene given (inner-corner)"),
+        ({"target": "outer-corner", "scene": CornerScene()}, "does not match the CornerScene given (inner-corner)"),
     ],
 )
 def test_bad_parameters_are_refused_naming_them(kw, words):
