@@ -32,6 +32,10 @@ __all__ = ["PoseTrack", "TrackPoses", "TrackPoints", "REASONS", "GAP_PERIODS"]
 REASONS = ("", "before_stream", "after_stream", "gap")
 #: The default max_gap_s, in median pose periods.
 GAP_PERIODS = 3.0
+_REASON_DTYPE = "<U13"
+# Times per pass: the (n, 9) temporaries of a pass stay in a core's cache, which takes a third
+# off the CPU time of 500k times against one pass over all of them.
+_CHUNK = 8192
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,12 +113,18 @@ class PoseTrack:
     def at(self, times_s) -> TrackPoses:
         """Poses at (N,) times on the pose clock, s (see TrackPoses). A time exactly on the first
         or last stamp is inside; a time on the stamp that ends a gap is that pose itself."""
-        i, f, ok, reason = self._locate(times_s)
-        rot, pos = self._interpolate(i, f)
-        out = np.empty((i.size, 4, 4))
-        out[:, :3, :3] = rot.reshape(-1, 3, 3)
-        out[:, :3, 3] = pos
-        out[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
+        q = self._times(times_s)
+        out = np.empty((q.size, 4, 4))
+        ok = np.empty(q.size, dtype=bool)
+        reason = np.empty(q.size, dtype=_REASON_DTYPE)
+        for lo in range(0, q.size, _CHUNK):
+            part = slice(lo, lo + _CHUNK)
+            i, f, ok[part], reason[part] = self._locate(q[part])
+            rot, pos = self._interpolate(i, f)
+            o = out[part]
+            o[:, :3, :3] = rot.reshape(-1, 3, 3)
+            o[:, :3, 3] = pos
+            o[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
         out[~ok] = np.nan
         return TrackPoses(out, ok, reason)
 
@@ -123,21 +133,32 @@ class PoseTrack:
         times on the pose clock (s), into the base frame: T_base_tool(t_k) @ p_k, with at()'s
         poses and refusals. The same as at() followed by the product, without the (N, 4, 4)
         stack: a cloud maps half a million beams per second of scanning."""
-        i, f, ok, reason = self._locate(times_s)
+        q = self._times(times_s)
         x = np.asarray(points_tool_mm, dtype=float)
-        if x.shape != (i.size, 3):
-            raise CalibrationError(f"pose track: points_tool_mm has shape {x.shape}, needs ({i.size}, 3)")
-        rot, out = self._interpolate(i, f)
-        out += np.einsum("nij,nj->ni", rot.reshape(-1, 3, 3), x)
+        if x.shape != (q.size, 3):
+            raise CalibrationError(f"pose track: points_tool_mm has shape {x.shape}, needs ({q.size}, 3)")
+        out = np.empty((q.size, 3))
+        ok = np.empty(q.size, dtype=bool)
+        reason = np.empty(q.size, dtype=_REASON_DTYPE)
+        for lo in range(0, q.size, _CHUNK):
+            part = slice(lo, lo + _CHUNK)
+            i, f, ok[part], reason[part] = self._locate(q[part])
+            rot, pos = self._interpolate(i, f)
+            pos += np.einsum("nij,nj->ni", rot.reshape(-1, 3, 3), x[part])
+            out[part] = pos
         out[~ok] = np.nan
         return TrackPoints(out, ok, reason)
 
-    def _locate(self, times_s):
-        """(interval i (N,) int, fraction f (N,) in [0, 1], ok (N,), reason (N,)) of times."""
+    @staticmethod
+    def _times(times_s) -> np.ndarray:
         q = np.asarray(times_s, dtype=float).reshape(-1)
         bad = np.flatnonzero(~np.isfinite(q))
         if bad.size:
             raise CalibrationError(f"pose track: asked time {int(bad[0])} is not finite ({q[bad[0]]})")
+        return q
+
+    def _locate(self, q: np.ndarray):
+        """(interval i (n,) int, fraction f (n,) in [0, 1], ok (n,), reason (n,)) of finite times."""
         t = self.stamps_s
         # Interval i holds stamps[i] <= q < stamps[i+1]; the last stamp belongs to the last interval.
         i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, t.size - 2)
@@ -146,7 +167,7 @@ class PoseTrack:
         after = q > t[-1]
         gap = self._gap.take(i) & ~before & ~after & (q != t0) & (q != t1)
         ok = ~(before | after | gap)
-        reason = np.full(q.size, "", dtype="<U13")
+        reason = np.full(q.size, "", dtype=_REASON_DTYPE)
         reason[before] = "before_stream"
         reason[after] = "after_stream"
         reason[gap] = "gap"

@@ -166,14 +166,14 @@ def test_apply_maps_tool_points_as_the_poses_do():
     stamps = np.cumsum(rng.uniform(0.003, 0.005, 80))
     T = np.stack([make_T(exp_so3(rng.normal(size=3)), rng.uniform(-1000, 1000, 3)) for _ in range(80)])
     track = PoseTrack(stamps, T)
-    q = rng.uniform(stamps[0] - 0.01, stamps[-1] + 0.01, 5000)
-    x = rng.uniform(-2500.0, 2500.0, (5000, 3))  # mm, tool frame
+    q = rng.uniform(stamps[0] - 0.01, stamps[-1] + 0.01, 20_000)
+    x = rng.uniform(-2500.0, 2500.0, (20_000, 3))  # mm, tool frame
     poses = track.at(q)
     mapped = track.apply(q, x)
     assert np.array_equal(mapped.ok, poses.ok) and np.array_equal(mapped.reason, poses.reason)
-    assert 0 < mapped.ok.sum() < 5000
+    assert 0 < mapped.ok.sum() < 20_000  # both kinds, over several of PoseTrack's passes of 8192
     want = np.einsum("nij,nj->ni", poses.T_base_tool[:, :3, :3], x) + poses.T_base_tool[:, :3, 3]
     assert np.abs(mapped.points_mm[mapped.ok] - want[mapped.ok]).max() < 1e-9  # mm; measured 5e-13
     assert np.isnan(mapped.points_mm[~mapped.ok]).all()
-    with pytest.raises(CalibrationError, match=r"points_tool_mm has shape \(4999, 3\), needs \(5000, 3\)"):
+    with pytest.raises(CalibrationError, match=r"points_tool_mm has shape \(19999, 3\), needs \(20000, 3\)"):
         track.apply(q, x[1:])
