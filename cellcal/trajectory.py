@@ -115,16 +115,14 @@ class PoseTrack:
         or last stamp is inside; a time on the stamp that ends a gap is that pose itself."""
         q = self._times(times_s)
         out = np.empty((q.size, 4, 4))
-        ok = np.empty(q.size, dtype=bool)
-        reason = np.empty(q.size, dtype=_REASON_DTYPE)
-        for lo in range(0, q.size, _CHUNK):
-            part = slice(lo, lo + _CHUNK)
-            i, f, ok[part], reason[part] = self._locate(q[part])
-            rot, pos = self._interpolate(i, f)
+
+        def emit(part, rot, pos):
             o = out[part]
             o[:, :3, :3] = rot.reshape(-1, 3, 3)
             o[:, :3, 3] = pos
             o[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
+
+        ok, reason = self._passes(q, emit)
         out[~ok] = np.nan
         return TrackPoses(out, ok, reason)
 
@@ -138,16 +136,25 @@ class PoseTrack:
         if x.shape != (q.size, 3):
             raise CalibrationError(f"pose track: points_tool_mm has shape {x.shape}, needs ({q.size}, 3)")
         out = np.empty((q.size, 3))
+
+        def emit(part, rot, pos):
+            pos += np.einsum("nij,nj->ni", rot.reshape(-1, 3, 3), x[part])
+            out[part] = pos
+
+        ok, reason = self._passes(q, emit)
+        out[~ok] = np.nan
+        return TrackPoints(out, ok, reason)
+
+    def _passes(self, q: np.ndarray, emit) -> tuple[np.ndarray, np.ndarray]:
+        """(ok (N,), reason (N,)) of times q, calling emit(slice, (n, 9) rotations, (n, 3)
+        positions) for each pass of at most _CHUNK of them."""
         ok = np.empty(q.size, dtype=bool)
         reason = np.empty(q.size, dtype=_REASON_DTYPE)
         for lo in range(0, q.size, _CHUNK):
             part = slice(lo, lo + _CHUNK)
             i, f, ok[part], reason[part] = self._locate(q[part])
-            rot, pos = self._interpolate(i, f)
-            pos += np.einsum("nij,nj->ni", rot.reshape(-1, 3, 3), x[part])
-            out[part] = pos
-        out[~ok] = np.nan
-        return TrackPoints(out, ok, reason)
+            emit(part, *self._interpolate(i, f))
+        return ok, reason
 
     @staticmethod
     def _times(times_s) -> np.ndarray:

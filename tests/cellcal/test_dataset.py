@@ -8,6 +8,7 @@ import os
 
 import numpy as np
 import pytest
+from disk_full import disk_full_halfway
 
 from cellcal import dataset as ds
 from cellcal.dataset import (
@@ -629,17 +630,9 @@ def test_a_failed_append_leaves_no_partial_line_nor_hole(tmp_path, monkeypatch):
     w.append(make_sample(0, rng))
     path = tmp_path / "c" / "samples.jsonl"
     before = path.read_bytes()
-    real = ds._write_all
-
-    def disk_full(fh, data):
-        real(fh, data[: len(data) // 2])
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(ds, "_write_all", disk_full)
-    with pytest.raises(OSError, match="No space left"):
+    with disk_full_halfway(monkeypatch), pytest.raises(OSError, match="No space left"):
         w.append(make_sample(1, rng))
     assert path.read_bytes() == before
-    monkeypatch.setattr(ds, "_write_all", real)
     w.append(make_sample(1, rng))  # written where the cut line began, not after a hole of NULs
     w.close()
     assert len(read_campaign(tmp_path / "c").samples) == 2

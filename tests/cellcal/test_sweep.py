@@ -8,6 +8,7 @@ import os
 
 import numpy as np
 import pytest
+from disk_full import disk_full_halfway
 
 from cellcal.errors import DatasetError
 from cellcal.geometry import exp_so3, make_T
@@ -411,24 +412,14 @@ def test_bad_truth_is_named(tmp_path):
 
 
 def test_a_failed_write_leaves_no_partial_line(tmp_path, monkeypatch):
-    from cellcal import dataset
-
     rng = np.random.default_rng(12)
     w = SweepWriter.create(tmp_path / "s", META)
     w.add_scan(0, 1.0, make_scan(rng), BEAM_DT_S)
     path = tmp_path / "s" / "scans.jsonl"
     before = path.read_bytes()
-    real = dataset._write_all
-
-    def disk_full(fh, data):
-        real(fh, data[: len(data) // 2])
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(dataset, "_write_all", disk_full)
-    with pytest.raises(OSError, match="No space left"):
+    with disk_full_halfway(monkeypatch), pytest.raises(OSError, match="No space left"):
         w.add_scan(1, 1.1, make_scan(rng), BEAM_DT_S)
     assert path.read_bytes() == before  # the half line was cut off again
-    monkeypatch.setattr(dataset, "_write_all", real)
     w.add_scan(1, 1.1, make_scan(rng), BEAM_DT_S)  # the same index is still free
     w.close()
     assert [s.index for s in read_sweep(tmp_path / "s").scans] == [0, 1]
