@@ -339,7 +339,7 @@ class SweepWriter:
         self.meta = meta
         self._scans = scans
         self._poses = poses
-        self._last_index: int | None = None
+        self._last_scan: tuple[int, int] | None = None  # (index, line)
         self._last_pose: tuple[float, int] | None = None  # (stamp, line)
         self._span: tuple[float, float] | None = None  # (min, max) stamp since the last fsync
         self._closed = False
@@ -396,12 +396,10 @@ class SweepWriter:
         self._check_open("add_scan")
         file, line = str(self._scans.path), self._scans.lines + 1
         obj = _scan_to_line(index, scan_stamp_s, scan, beam_dt_s, file, line)
-        if self._last_index is not None and obj["index"] <= self._last_index:
-            raise DatasetError(file, line, "index",
-                               f"{obj['index']} does not follow {self._last_index} (indices must increase)")
+        check_increasing_index(obj["index"], self._last_scan, file, line)
         last_stamp = obj["scan_stamp_s"] + obj["scan"]["beam_dt_s"] * max(scan.n_beams - 1, 0)
         self._scans.append(obj)
-        self._last_index = obj["index"]
+        self._last_scan = (obj["index"], line)
         self._after_append(obj["scan_stamp_s"], last_stamp)
 
     def add_pose(self, stamp_s: float, T_base_tool: np.ndarray) -> None:

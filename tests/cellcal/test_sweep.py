@@ -191,8 +191,9 @@ def test_bad_adds_write_nothing(tmp_path):
     ranges = make_scan(rng).ranges_mm.copy()
     ranges[4] = np.nan
     cases = [
-        (lambda: w.add_scan(3, 1.1, make_scan(rng), BEAM_DT_S), "scans.jsonl:2", "index", "does not follow 3"),
-        (lambda: w.add_scan(2, 1.1, make_scan(rng), BEAM_DT_S), "scans.jsonl:2", "index", "does not follow 3"),
+        (lambda: w.add_scan(3, 1.1, make_scan(rng), BEAM_DT_S), "scans.jsonl:2", "index",
+         "duplicate index 3 (also on line 1)"),
+        (lambda: w.add_scan(2, 1.1, make_scan(rng), BEAM_DT_S), "scans.jsonl:2", "index", "2 follows 3"),
         (lambda: w.add_scan(4, math.nan, make_scan(rng), BEAM_DT_S), "scans.jsonl:2", "scan_stamp_s", "finite"),
         (lambda: w.add_scan(4, 1.1, make_scan(rng), -1e-6), "scans.jsonl:2", "scan.beam_dt_s", "negative"),
         (lambda: w.add_scan(4, 1.1, Scan(ranges, 0.0, 0.01), 0.0), "scans.jsonl:2", "scan.ranges_mm[4]", "finite"),
