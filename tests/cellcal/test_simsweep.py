@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cellcal.cloud import build_cloud
 from cellcal.errors import CalibrationError
 from cellcal.scanner_model import LMS4121R
 from cellcal.simsweep import (
@@ -102,7 +103,8 @@ def test_ignoring_the_offset_at_250_mm_s_puts_points_off_the_corner(corner):
     off = base_points(corner, lambda k: corner.scans[k].scan_stamp_s)[0]
     rms_on = np.sqrt(np.mean(corner.scene.distance_mm(on) ** 2))
     rms_off = np.sqrt(np.mean(corner.scene.distance_mm(off) ** 2))
-    # 8 ms at 250 mm/s is 2 mm along the scan plane's normal; measured 0.029 vs 0.68 mm RMS.
+    # 8 ms at 250 mm/s is 2 mm along the scan plane's normal; measured 0.020 vs 0.74 mm RMS (the
+    # first is the 0.1 mm range resolution's, at most 0.029 mm).
     assert rms_on < 0.04
     assert rms_off > 0.3
 
@@ -155,8 +157,24 @@ def test_the_recorded_poses_rebuild_the_scene_through_the_pose_track(nozzle):
         p = np.einsum("nij,nj->ni", T[:, :3, :2], s.scan.points_xy()[v]) + T[:, :3, 3]
         worst = max(worst, float(np.max(nozzle.scene.distance_mm(p))))
     # Quantisation (0.05 mm), the stamps' 50 us jitter (0.0125 mm sd at 250 mm/s along x, which
-    # only the rim shows) and interpolating the speed ramps; measured 0.08 mm.
-    assert worst < 0.25
+    # only the rim shows) and interpolating the speed ramps; measured 0.050 mm.
+    assert worst < 0.15
+
+
+def test_the_cloud_builder_reads_the_offset_with_the_simulators_sign(corner):
+    # cellcal.cloud maps beam i to scan_stamp_s + i * beam_dt_s + time_offset_s on the pose
+    # clock; the truth's offset must put the corner's points back on its plates, its negative
+    # (a sign slip) smears them by 2 x 250 mm/s x 8 ms.
+    sweep = corner.sweep()
+    d = {}
+    for sign in (1.0, -1.0):
+        cloud = build_cloud(sweep, corner.truth["T_tool_lidar"], sign * corner.truth["time_offset_s"])
+        assert cloud.scans_used == len(corner.scans) or sign < 0
+        d[sign] = corner.scene.distance_mm(cloud.points_mm)
+    # Measured: max 0.058 mm (quantisation, the stamps' 50 us jitter, the pose interpolation)
+    # against 1.47 mm RMS.
+    assert np.max(d[1.0]) < 0.18
+    assert np.sqrt(np.mean(d[-1.0] ** 2)) > 0.6
 
 
 def test_the_nozzles_bottom_face_is_seen_in_both_passes(nozzle):
