@@ -61,7 +61,7 @@ def test_constant_rate_turn_slerps_exactly_and_chords_the_arc():
     assert got.ok.all()
     true = np.stack([make_T(*turn(dt)) for dt in q[:5000] - T0])
     # Matrix entries, not an arccos angle (which cannot resolve below ~1e-6 deg).
-    assert np.abs(got.T_base_tool[:5000, :3, :3] - true[:, :3, :3]).max() < 1e-12  # measured 3e-16
+    assert np.abs(got.T_base_tool[:5000, :3, :3] - true[:, :3, :3]).max() < 1e-12  # measured 6e-16
     arc = P0 + radius * np.column_stack([np.cos(omega * (q - T0)), np.sin(omega * (q - T0)), np.zeros_like(q)])
     p_err = np.linalg.norm(got.T_base_tool[:, :3, 3] - arc, axis=1)
     sagitta = radius * (1 - np.cos(omega * PERIOD_S / 2))
@@ -80,7 +80,7 @@ def test_orientation_is_scipys_slerp_even_for_large_steps():
     q = rng.uniform(stamps[0], stamps[-1], 20_000)
     got = PoseTrack(stamps, T, max_gap_s=1.0).at(q)
     want = Slerp(stamps, rot)(q).as_matrix()
-    assert np.abs(got.T_base_tool[:, :3, :3] - want).max() < 1e-12  # measured 9e-16
+    assert np.abs(got.T_base_tool[:, :3, :3] - want).max() < 1e-12  # measured 1.2e-15
     assert_rigid(got.T_base_tool)
 
 
@@ -173,7 +173,7 @@ def test_apply_maps_tool_points_as_the_poses_do():
     assert np.array_equal(mapped.ok, poses.ok) and np.array_equal(mapped.reason, poses.reason)
     assert 0 < mapped.ok.sum() < 20_000  # both kinds, over several of PoseTrack's passes of 8192
     want = np.einsum("nij,nj->ni", poses.T_base_tool[:, :3, :3], x) + poses.T_base_tool[:, :3, 3]
-    assert np.abs(mapped.points_mm[mapped.ok] - want[mapped.ok]).max() < 1e-9  # mm; measured 5e-13
+    assert np.abs(mapped.points_mm[mapped.ok] - want[mapped.ok]).max() < 1e-9  # mm; measured 0 (the same arithmetic)
     assert np.isnan(mapped.points_mm[~mapped.ok]).all()
     with pytest.raises(CalibrationError, match=r"points_tool_mm has shape \(19999, 3\), needs \(20000, 3\)"):
         track.apply(q, x[1:])
