@@ -151,8 +151,8 @@ def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts)
     used = np.zeros(S, dtype=bool)
     used[one] = used[two] = True
     d = first.directions()  # (n, 2) unit, lidar x-y plane
-    # Each beam's tool-frame point is r * a_k + tau: the lidar points have z = 0.
-    a = d @ X[:3, :2].T  # (n, 3)
+    # Each beam's tool-frame point is r * a[:, k] + tau: the lidar points have z = 0.
+    a = X[:3, :2] @ d.T  # (3, n)
     tau = X[:3, 3]
     P = np.empty((S, n, 3))
     rows = np.concatenate([one, two, two])
@@ -164,8 +164,8 @@ def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts)
             np.concatenate([zero, split]), np.concatenate([last, split - 1, np.full(two.size, n - 1)]),
             ranges[rows], a, tau)
         m1, m2 = one.size, two.size
-        P[one] = res[:m1]
-        P[two] = np.where((k >= split[:, None])[:, :, None], res[m1 + m2:], res[m1:m1 + m2])
+        P[one] = res[:m1].transpose(0, 2, 1)
+        P[two] = np.where((k >= split[:, None])[:, None, :], res[m1 + m2:], res[m1:m1 + m2]).transpose(0, 2, 1)
     rest = np.flatnonzero(~used)
     if rest.size:
         _beam_by_beam(rest, ranges, valid, t0, dt, track, a, tau, P, used, parts)
@@ -182,7 +182,7 @@ def _map_run(run, track: PoseTrack, X: np.ndarray, offset: float, parts: _Parts)
 
 
 def _fan_points(Ta, Tb, ka, kb, ranges: np.ndarray, a: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    """(m, n, 3) base-frame points, mm, of m scan pieces, piece j the beams ka[j]..kb[j] of a
+    """(m, 3, n) base-frame points, mm, of m scan pieces, piece j the beams ka[j]..kb[j] of a
     scan inside one pose interval, from the flange poses Ta, Tb (m, 4, 4) at those two beams
     (PoseTrack.at); rows outside a piece's beams are of no use.
 
@@ -193,7 +193,8 @@ def _fan_points(Ta, Tb, ka, kb, ranges: np.ndarray, a: np.ndarray, tau: np.ndarr
     a geodesic is the geodesic between its ends). By Rodrigues' formula, with
     log(R_a^T R_b) = theta u and K the cross-product matrix of u,
     R(g) q = R_a q + sin(g theta) R_a K q + (1 - cos(g theta)) R_a K^2 q, with q = r a_k + tau
-    the beam's point in the tool frame: three (n, 3) x (3, 3) products per scan."""
+    the beam's point in the tool frame: three (3, 3) x (3, n) products per scan. The arrays
+    hold a component's n beams contiguously, so every elementwise pass runs along n."""
     m, n = ranges.shape
     Ra = Ta[:, :3, :3]
     w = Rotation.from_matrix(np.swapaxes(Ra, 1, 2) @ Tb[:, :3, :3]).as_rotvec()  # (m, 3) rad
@@ -205,16 +206,16 @@ def _fan_points(Ta, Tb, ka, kb, ranges: np.ndarray, a: np.ndarray, tau: np.ndarr
     RK = Ra @ K
     g = (np.arange(n) - ka[:, None]) / np.maximum(kb - ka, 1)[:, None]  # (m, n)
     phi = theta[:, None] * g  # (m, n) rad
-    q = ranges[:, :, None] * a  # (m, n, 3) tool frame, mm
-    q += tau
-    out = q @ np.swapaxes(Ra, 1, 2)
+    q = a * ranges[:, None, :]  # (m, 3, n) tool frame, mm
+    q += tau[:, None]
+    out = Ra @ q
     term = np.empty_like(out)
     for M, weight in ((RK, np.sin(phi)), (RK @ K, 2.0 * np.sin(0.5 * phi) ** 2)):
-        np.matmul(q, np.swapaxes(M, 1, 2), out=term)
-        term *= weight[:, :, None]
+        np.matmul(M, q, out=term)
+        term *= weight[:, None, :]
         out += term
-    out += Ta[:, None, :3, 3]
-    np.multiply(g[:, :, None], (Tb[:, :3, 3] - Ta[:, :3, 3])[:, None, :], out=term)
+    out += Ta[:, :3, 3, None]
+    np.multiply(g[:, None, :], (Tb[:, :3, 3] - Ta[:, :3, 3])[:, :, None], out=term)
     out += term
     return out
 
@@ -231,7 +232,7 @@ def _beam_by_beam(rows, ranges, valid, t0, dt, track: PoseTrack, a, tau, P, used
     ri, bi = np.nonzero(ask)  # row-major: scan then beam order
     si = rows[ri]
     times = t0[si] + bi * dt[si]
-    x = ranges[si, bi, None] * a[bi] + tau
+    x = ranges[si, bi, None] * a[:, bi].T + tau
     x[~np.isfinite(x)] = 0.0  # beams asked for their time only (no return): any point will do
     mapped = track.apply(times, x)
     P[si, bi] = mapped.points_mm
