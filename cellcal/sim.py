@@ -29,12 +29,17 @@ __all__ = [
     "PAPER_FIXTURE_ERRORS_DEG",
     "PAPER_T_BASE_CORNER",
     "PAPER_T_TOOL_LIDAR",
+    "Background",
     "Fixture",
     "SimCampaign",
     "SimCell",
     "SimScan",
+    "cast_background",
+    "check_noise",
     "lidar_corner_pose",
     "paper_cell",
+    "plates_of",
+    "range_noise",
     "sample_tool_poses",
     "simulate_campaign",
     "simulate_scan",
@@ -174,7 +179,7 @@ class Fixture:
 
 
 @lru_cache(maxsize=64)
-def _plates_of(fixture: Fixture) -> _Plates:
+def plates_of(fixture: Fixture) -> _Plates:
     """The fixture's plates (built once per fixture: fixtures are frozen and hashable)."""
     L = float(fixture.plate_mm)
     ux, uy, uz = fixture.edges()
@@ -241,7 +246,7 @@ def _corner_lidar(cell: SimCell, T_base_tool: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class _Background:
+class Background:
     """Clutter in the corner frame: infinite planes n . p = d (normal (B, 3), d (B,)) and vertical
     cylinders (centre_xy (C, 2), radius, z range), mm."""
 
@@ -253,7 +258,7 @@ class _Background:
 
 
 @lru_cache(maxsize=64)
-def _background(fixture: Fixture) -> _Background:
+def _background(fixture: Fixture) -> Background:
     L = float(fixture.plate_mm)
     a, b = POST_OFFSET_MM
     h = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
@@ -269,7 +274,7 @@ def _background(fixture: Fixture) -> _Background:
         posts = [(L + b, -a), (-a, L + b)]
     normal = np.vstack([[0.0, 0.0, 1.0], wall[0]])
     d = np.array([CELL_FLOOR_Z_MM, wall[1]])
-    return _Background(normal, d, np.array(posts, dtype=float), POST_RADIUS_MM, POST_Z_RANGE_MM)
+    return Background(normal, d, np.array(posts, dtype=float), POST_RADIUS_MM, POST_Z_RANGE_MM)
 
 
 def _cast_plates(origin: np.ndarray, dirs: np.ndarray, plates: _Plates) -> tuple[np.ndarray, np.ndarray]:
@@ -294,7 +299,7 @@ def _cast_plates(origin: np.ndarray, dirs: np.ndarray, plates: _Plates) -> tuple
     return np.where(hit, t, np.inf), np.abs(denom)
 
 
-def _cast_background(origin: np.ndarray, dirs: np.ndarray, bg: _Background) -> np.ndarray:
+def cast_background(origin: np.ndarray, dirs: np.ndarray, bg: Background) -> np.ndarray:
     """Ranges (n,) to the nearest clutter surface (inf for none); origin (3,), or (n, 3) one per
     beam; dirs (n, 3); corner frame, mm."""
     denom = dirs @ bg.normal.T
@@ -335,7 +340,7 @@ def _cast(cell: SimCell, T_corner_lidar: np.ndarray, with_background: bool) -> _
     else:
         dirs = cell.beam.directions() @ T_corner_lidar[:3, :3].T
     origin = T_corner_lidar[..., :3, 3]
-    plates = _plates_of(cell.fixture)
+    plates = plates_of(cell.fixture)
     t, cos = _cast_plates(origin, dirs, plates)
     k = np.argmin(t, axis=1)
     rows = np.arange(t.shape[0])
@@ -343,7 +348,7 @@ def _cast(cell: SimCell, T_corner_lidar: np.ndarray, with_background: bool) -> _
     on_plate = np.isfinite(t_plate)
     t_all = t_plate
     if with_background:
-        t_bg = _cast_background(origin, dirs, _background(cell.fixture))
+        t_bg = cast_background(origin, dirs, _background(cell.fixture))
         on_plate &= t_plate <= t_bg
         t_all = np.minimum(t_plate, t_bg)
     face = np.where(on_plate, plates.face[k], -1)
@@ -382,7 +387,9 @@ def _check_prob(name: str, p: float) -> float:
     return p
 
 
-def _check_noise(noise_mm: float, noise: str) -> float:
+def check_noise(noise_mm: float, noise: str) -> float:
+    """The range-noise half-width (uniform) or sd (gauss), mm, checked; CalibrationError naming
+    a bad kind or value."""
     if noise not in ("uniform", "gauss"):
         raise CalibrationError(f"simulate_scan: noise {noise!r} is not 'uniform' or 'gauss'")
     noise_mm = float(noise_mm)
@@ -391,7 +398,7 @@ def _check_noise(noise_mm: float, noise: str) -> float:
     return noise_mm
 
 
-def _range_noise(rng, n: int, noise_mm: float, noise: str) -> np.ndarray:
+def range_noise(rng, n: int, noise_mm: float, noise: str) -> np.ndarray:
     """(n,) range errors along the rays, mm."""
     if noise_mm == 0:
         return np.zeros(n)
@@ -448,7 +455,7 @@ def simulate_scan(
             )
     elif not is_rigid(T):
         raise CalibrationError("simulate_scan: T_base_tool is not a (4, 4) rigid transform")
-    noise_mm = _check_noise(noise_mm, noise)
+    noise_mm = check_noise(noise_mm, noise)
     dropout = _check_prob("dropout", dropout)
     spikes = _check_prob("spikes", spikes)
     mixed_edges = cell.clutter if mixed_edges is None else bool(mixed_edges)
@@ -462,11 +469,11 @@ def simulate_scan(
     cast = _cast(cell, _corner_lidar(cell, T), with_background=cell.clutter or mixed_edges)
     lo, hi = beam.min_range_mm, beam.max_range_mm
 
-    reading = cast.range_mm + _range_noise(rng, n, noise_mm, noise)
+    reading = cast.range_mm + range_noise(rng, n, noise_mm, noise)
     mixed = np.zeros(n, dtype=bool)
     if mixed_edges:
         idx, r_mixed = _mix_edges(rng, cast.range_mm)
-        reading[idx] = r_mixed + _range_noise(rng, idx.size, noise_mm, noise)
+        reading[idx] = r_mixed + range_noise(rng, idx.size, noise_mm, noise)
         mixed[idx] = True
     spike = np.zeros(n, dtype=bool)
     if spike_p > 0:

@@ -52,13 +52,13 @@ from .scan import Scan
 from .scanner_model import LMS4121R, BeamModel
 from .sim import (
     PAPER_T_TOOL_LIDAR,
+    Background,
     SimCell,
-    _Background,
-    _cast_background,
-    _check_noise,
-    _plates_of,
-    _range_noise,
+    cast_background,
+    check_noise,
     paper_cell,
+    plates_of,
+    range_noise,
     sample_tool_poses,
     simulate_scan,
 )
@@ -275,9 +275,9 @@ class NozzleScene:
         return {"center_mm": self.center_mm.tolist(), "axis": self.axis.tolist(),
                 "length_mm": float(self.length_mm)}
 
-    def _background(self) -> _Background:
+    def _background(self) -> Background:
         L = float(self.length_mm)
-        return _Background(np.array([[0.0, 0.0, 1.0]]), np.array([L]), np.zeros((1, 2)), self.radius_mm, (0.0, L))
+        return Background(np.array([[0.0, 0.0, 1.0]]), np.array([L]), np.zeros((1, 2)), self.radius_mm, (0.0, L))
 
     def true_ranges_mm(self, T_base_tool: np.ndarray) -> np.ndarray:
         """(n,) noise-free range of each beam to the nearest surface (inf = none), mm, from
@@ -289,7 +289,7 @@ class NozzleScene:
         dirs = np.einsum("nij,nj->ni", R_bt, self._beams_in_tool) @ R_nb.T
         origin = (np.einsum("nij,j->ni", R_bt, self.T_tool_lidar[:3, 3]) + t_bt - t_nb) @ R_nb.T
         # The plate and the side (from outside) as cellcal.sim casts its background ...
-        t = _cast_background(origin, dirs, self._background())
+        t = cast_background(origin, dirs, self._background())
         # ... and the bottom face, a disc in z = 0.
         with np.errstate(divide="ignore", invalid="ignore"):
             t_disc = -origin[:, 2] / dirs[:, 2]
@@ -301,7 +301,7 @@ class NozzleScene:
         """One scan with a pose per beam, T_base_tool (n, 4, 4): cellcal.sim's range noise, then
         as the device reports it (0 = no return, 0.1 mm steps)."""
         true = self.true_ranges_mm(T_base_tool)
-        reading = true + _range_noise(rng, true.size, noise_mm, noise)
+        reading = true + range_noise(rng, true.size, noise_mm, noise)
         return Scan(_device_ranges(reading, self.beam), float(self.beam.start_angle_rad), float(self.beam.step_rad))
 
     def distance_mm(self, points_mm: np.ndarray) -> np.ndarray:
@@ -351,7 +351,7 @@ class CornerScene:
         """(K,) distance of base-frame points (K, 3, mm) to the nearest plate of the fixture
         (to its plane where the point lies over the plate, within 5 mm of its edges; else inf)."""
         p = (np.asarray(points_mm, dtype=float) - self.cell.T_base_corner[:3, 3]) @ self.cell.T_base_corner[:3, :3]
-        plates = _plates_of(self.cell.fixture)
+        plates = plates_of(self.cell.fixture)
         rel = p[:, None, :] - plates.origin[None]  # (K, P, 3)
         ab = np.einsum("pij,kpj->kpi", plates.dual, rel)
         margin = 5.0 / float(self.cell.fixture.plate_mm)
@@ -492,7 +492,7 @@ def simulate_sweep(
     offset_jitter_s = _finite("offset_jitter_s", offset_jitter_s, low=0.0, strict=False)
     start_s = _finite("start_s", start_s)
     try:
-        noise_mm = _check_noise(noise_mm, noise)
+        noise_mm = check_noise(noise_mm, noise)
     except CalibrationError as e:  # cellcal.sim's rule, said of this call
         raise CalibrationError(str(e).replace("simulate_scan:", "simulate_sweep:", 1)) from None
     if sweep_mm is not None:

@@ -197,7 +197,7 @@ def test_the_nearest_plate_hides_the_one_behind():
 def test_clutter_in_front_of_a_plate_hides_it(monkeypatch):
     import cellcal.sim as sim_module
 
-    post = sim_module._Background(
+    post = sim_module.Background(
         normal=np.zeros((0, 3)), d=np.zeros(0), centre_xy=np.array([[-200.0, 200.0]]), radius=50.0, z_range=(0.0, 900.0)
     )
     monkeypatch.setattr(sim_module, "_background", lambda fixture: post)
