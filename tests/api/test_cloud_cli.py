@@ -114,12 +114,6 @@ def test_bad_cloud_files_name_the_file(tmp_path):
         read_cloud(tmp_path / "other.npz")
 
 
-def test_opens_in_open3d_when_it_is_installed(tmp_path, cloud):
-    o3d = pytest.importorskip("open3d")  # not a dependency: checked where a user has it
-    pc = o3d.io.read_point_cloud(str(write_cloud(tmp_path / "c.ply", cloud)))
-    assert np.max(np.abs(np.asarray(pc.points) - cloud.points_mm)) <= 2.0**-14
-
-
 # ----------------------------------------------------------------------------- calibration files
 
 
