@@ -14,6 +14,7 @@ import math
 import socket
 import threading
 import time
+from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING
 
 from drivers.errors import ProtocolError
@@ -70,7 +71,7 @@ class CycleSchedule:
         return due, 0.0
 
 
-class _Session:
+class _Session(ABC):
     """One client connection: a reader thread, sends serialised by a lock; closing it tells the
     controller (which frees what the session held)."""
 
@@ -88,8 +89,9 @@ class _Session:
     def start(self) -> None:
         spawn(self._read_loop, f"fake-ur-{type(self).__name__}")
 
+    @abstractmethod
     def _read_loop(self) -> None:
-        raise NotImplementedError
+        """Serve the connection until it closes (each port's own dialogue)."""
 
     def close(self) -> None:
         if self.closed.is_set():
