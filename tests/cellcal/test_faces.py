@@ -1,0 +1,66 @@
+"""cellcal.faces: per-point face labels from plane estimates."""
+
+import numpy as np
+import pytest
+
+from cellcal.errors import CalibrationError
+from cellcal.faces import NO_FACE, assign_faces, plane_distances
+
+# The unit corner: floor z = 0, walls y = 0 and x = 0 (rows n, d), plates 0..400 mm.
+PLANES = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+
+
+def _points_on(face: int, rng, n: int, noise_mm: float) -> np.ndarray:
+    p = rng.uniform(30.0, 400.0, (n, 3))
+    p[:, 2 - face] = rng.uniform(-noise_mm, noise_mm, n)
+    return p
+
+
+def test_points_near_one_plane_get_that_face():
+    rng = np.random.default_rng(3)
+    P = np.vstack([_points_on(j, rng, 200, 2.0) for j in range(3)])
+    face = assign_faces(P, PLANES, 5.0)
+    np.testing.assert_array_equal(face, np.repeat([0, 1, 2], 200))
+
+
+def test_far_points_edges_and_nan_get_no_face():
+    P = np.array([
+        [100.0, 100.0, 20.0],   # 20 mm above the floor, far from the walls
+        [100.0, 2.0, 1.0],      # within 5 mm of the floor and the x-z wall: an edge
+        [1.0, 1.0, 1.0],        # the vertex: near all three
+        [np.nan, 0.0, 0.0],
+        [100.0, 100.0, -4.9],   # under the floor, within the tolerance: the floor
+    ])
+    np.testing.assert_array_equal(assign_faces(P, PLANES, 5.0), [NO_FACE, NO_FACE, NO_FACE, NO_FACE, 0])
+
+
+def test_extent_drops_points_on_a_planes_extension():
+    P = np.array([[100.0, 100.0, 0.5], [2000.0, 100.0, 0.5]])
+    np.testing.assert_array_equal(assign_faces(P, PLANES, 5.0), [0, 0])
+    np.testing.assert_array_equal(assign_faces(P, PLANES, 5.0, center_mm=[0, 0, 0], radius_mm=700.0), [0, NO_FACE])
+
+
+def test_non_unit_normals_are_the_same_planes():
+    P = np.array([[100.0, 100.0, 3.0]])
+    np.testing.assert_allclose(plane_distances(P, PLANES * 7.0), plane_distances(P, PLANES))
+    assert assign_faces(P, PLANES * 7.0, 4.0)[0] == 0
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        ((np.zeros((2, 2)), PLANES, 5.0), "points must be (K, 3)"),
+        ((np.zeros((2, 3)), PLANES[:2], 5.0), "planes must be (3, 4)"),
+        ((np.zeros((2, 3)), np.zeros((3, 4)), 5.0), "zero normal"),
+        ((np.zeros((2, 3)), PLANES, 0.0), "max_distance_mm"),
+        ((np.zeros((2, 3)), PLANES, float("nan")), "max_distance_mm"),
+    ],
+)
+def test_bad_input_is_named(args, words):
+    with pytest.raises(CalibrationError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        assign_faces(*args)
+
+
+def test_extent_needs_both_values():
+    with pytest.raises(CalibrationError, match="go together"):
+        assign_faces(np.zeros((1, 3)), PLANES, 5.0, radius_mm=10.0)
