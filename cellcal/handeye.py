@@ -30,6 +30,7 @@ __all__ = [
     "AXZB_METHODS",
     "check_motion",
     "motion_pairs",
+    "pair_indices",
     "screw_invariants",
     "solve_axxb",
     "solve_axzb",
@@ -47,6 +48,14 @@ _RIGID_TOL = 1e-6
 # 180 deg; beyond this angle it is solved about a first estimate (see _solve_rotation_tsai).
 _TSAI_RECENTRE_RAD = np.pi / 2
 
+
+# Up to this many poses every pair i < j is used (2,016 pairs at 64). Beyond, each pose is paired
+# with its successor and PAIR_PARTNERS partners spread evenly over the campaign: all pairs of
+# 1,000 poses are 499,500 motions (0.8 s and 0.5 GB of 4 x 4 blocks, 10,000 poses 50 GB), while
+# the spread pairs keep the wide motions AX = XB needs and lose nothing measurable in accuracy
+# (benchmarks/bench_solve_scale.py compares both).
+ALL_PAIRS_MAX_POSES = 64
+PAIR_PARTNERS = 15
 
 # Daniilidis: RMS length (dimensionless) the robot motions' translations are scaled to before
 # the dual quaternion system is built; 0.03 to 0.3 did about equally well (_daniilidis_length_scale).
@@ -108,20 +117,40 @@ def _check_method(method: str, allowed: tuple[str, ...]) -> str:
 # Motions and their invariants
 
 
-def motion_pairs(T_base_tool, T_lidar_corner) -> tuple[np.ndarray, np.ndarray]:
-    """Relative motions over all pose pairs i < j (row-major order of ``np.triu_indices``).
+def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pose pairs (i, j), i < j, each (M,) int, that the solvers and the motion check use.
+
+    n <= ALL_PAIRS_MAX_POSES: every pair, in the row-major order of ``np.triu_indices``.
+    Otherwise each pose k with (k + 1) mod n and with (k + round(m n / (PAIR_PARTNERS + 1))) mod n
+    for m = 1..PAIR_PARTNERS, duplicates removed, sorted by (i, j): M <= (PAIR_PARTNERS + 1) n,
+    deterministic, every pose in several pairs, and partners from all over the campaign (wide
+    relative rotations whatever order the poses were taken in).
+    """
+    if n <= ALL_PAIRS_MAX_POSES:
+        return np.triu_indices(n, k=1)
+    offsets = np.unique(np.r_[1, np.rint(np.arange(1, PAIR_PARTNERS + 1) * n / (PAIR_PARTNERS + 1))].astype(np.int64))
+    k = np.repeat(np.arange(n, dtype=np.int64), offsets.size)
+    other = (k + np.tile(offsets, n)) % n
+    lo, hi = np.minimum(k, other), np.maximum(k, other)
+    code = np.unique(lo * n + hi)
+    return code // n, code % n
+
+
+def motion_pairs(T_base_tool, T_lidar_corner, *, all_pairs: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Relative motions over the pose pairs of ``pair_indices`` (every pair i < j if all_pairs).
 
     T_base_tool:    (N, 4, 4) flange poses in the base frame, mm.
     T_lidar_corner: (N, 4, 4) fixture poses in the lidar frame, mm.
-    Returns (A, B), each (M, 4, 4) with M = N (N - 1) / 2:
+    Returns (A, B), each (M, 4, 4), pair m = (i, j) in the order of ``pair_indices`` (or
+    ``np.triu_indices``):
     A[m] = inv(T_base_tool[j]) @ T_base_tool[i] (tool motion, in the tool frame, mm) and
     B[m] = T_lidar_corner[j] @ inv(T_lidar_corner[i]) (the same motion seen by the lidar, mm),
     so that A[m] @ T_tool_lidar = T_tool_lidar @ B[m].
     """
     G, C = _validated(T_base_tool, T_lidar_corner, min_poses=2)
-    i, j = np.triu_indices(G.shape[0], k=1)
-    A = inv_T(G[j]) @ G[i]
-    B = C[j] @ inv_T(C[i])
+    i, j = np.triu_indices(G.shape[0], k=1) if all_pairs else pair_indices(G.shape[0])
+    A = inv_T(G)[j] @ G[i]
+    B = C[j] @ inv_T(C)[i]
     return A, B
 
 
@@ -191,8 +220,8 @@ def check_motion(
 # Solvers
 
 
-def solve_axxb(T_base_tool, T_lidar_corner, method: str = "daniilidis") -> np.ndarray:
-    """T_tool_lidar (4, 4, mm) from A X = X B over all pose pairs.
+def solve_axxb(T_base_tool, T_lidar_corner, method: str = "daniilidis", *, all_pairs: bool = False) -> np.ndarray:
+    """T_tool_lidar (4, 4, mm) from A X = X B over the pose pairs of ``pair_indices``.
 
     T_base_tool:    (N, 4, 4) flange poses in the base frame, mm, N >= 3.
     T_lidar_corner: (N, 4, 4) fixture poses in the lidar frame, mm (fixture fixed in base).
@@ -201,11 +230,12 @@ def solve_axxb(T_base_tool, T_lidar_corner, method: str = "daniilidis") -> np.nd
             "daniilidis" (dual quaternions: SVD of the 6M x 8 system, unit-norm quadratic;
             translations scaled to an RMS of 0.1 first, so the result does not depend on the
             length unit and the rotation rows are not swamped by the translation rows).
+    all_pairs: use every pose pair even beyond ALL_PAIRS_MAX_POSES (quadratic; for comparison).
     Raises HandEyeError for bad input, degenerate motion or a non-finite result.
     """
     _check_method(method, AXXB_METHODS)
     G, C = _validated(T_base_tool, T_lidar_corner, min_poses=3)
-    A, B = motion_pairs(G, C)
+    A, B = motion_pairs(G, C, all_pairs=all_pairs)
     check_motion(A, what="robot motions (T_base_tool)")
     check_motion(B, what="lidar motions (T_lidar_corner)")
     if method == "daniilidis":

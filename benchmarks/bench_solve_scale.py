@@ -1,0 +1,114 @@
+"""How the stop-and-scan solve grows with the number of scans: prints two tables.
+
+    python benchmarks/bench_solve_scale.py [--sizes 100 1000 3000 10000] [--seed 0] [--noise-mm 2]
+
+Table 1, one fresh subprocess per size (so the peak memory is that size's alone): a simulated
+campaign of the paper's cell (cellcal.sim.simulate_campaign, inner corner, U[-noise, noise] mm
+range noise) solved with the defaults of cellcal.calibrate.solve (joint, shah start). Columns:
+the time to simulate the campaign (its pose sampler's rejection sampling: not part of a solve),
+the solve's wall time, its extraction part (features, corner poses, reading, consistency check),
+the process's peak resident memory (ru_maxrss: simulation and solve together), the peak of the
+solve's own allocations (tracemalloc, in a second, untimed solve), and the rotation (deg) and
+translation (mm) error of the result against the simulation's truth.
+
+Table 2: the AX = XB hand-eye starts (cellcal.handeye.solve_axxb, tsai / park / daniilidis)
+from every pose pair against the spread pairs of cellcal.handeye.pair_indices, on the same
+corner poses of campaigns of 300 and 1,000 scans: error against the truth and wall time.
+The solve's own result does not depend on the pairs (the default shah start is per pose and the
+joint optimum does not depend on its start), so this is where accuracy could be lost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cellcal.calibrate import extract, solve
+from cellcal.geometry import rotation_error_deg, translation_error_mm
+from cellcal.handeye import AXXB_METHODS, pair_indices, solve_axxb
+from cellcal.sim import paper_cell, simulate_campaign
+from cellcal.simdata import sim_to_campaign
+
+
+def campaign_of(n: int, seed: int, noise_mm: float):
+    return sim_to_campaign(simulate_campaign(paper_cell(), n, np.random.default_rng(seed), noise_mm=noise_mm))
+
+
+def one_size(n: int, seed: int, noise_mm: float) -> dict:
+    """Measure one size in this process; returns the row as a dict."""
+    t0 = time.perf_counter()
+    campaign = campaign_of(n, seed, noise_mm)
+    t_sim = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    r = solve(campaign, trust=None)
+    t_solve = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    extract(campaign)
+    t_extract = time.perf_counter() - t0
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
+    tracemalloc.start()
+    solve(campaign, trust=None)
+    traced_mb = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    truth = campaign.truth_T_tool_lidar
+    return {
+        "scans": n, "used": len(r.scans_used), "sim_s": t_sim, "solve_s": t_solve, "extract_s": t_extract,
+        "rss_mb": rss_mb, "traced_mb": traced_mb,
+        "rot_deg": rotation_error_deg(r.T_tool_lidar, truth), "trans_mm": translation_error_mm(r.T_tool_lidar, truth),
+    }
+
+
+def pairs_table(seed: int, noise_mm: float) -> None:
+    print(f"\n{'scans':>6s} {'method':>11s} {'pairs':>8s} {'rot err deg':>12s} {'trans err mm':>13s} {'s':>7s}")
+    for n in (300, 1000):
+        campaign = campaign_of(n, seed, noise_mm)
+        ex = extract(campaign)
+        G, C, truth = ex.obs.T_base_tool, ex.T_lidar_corner, campaign.truth_T_tool_lidar
+        k = ex.obs.n_scans
+        for method in AXXB_METHODS:
+            for all_pairs in (True, False):
+                t0 = time.perf_counter()
+                X = solve_axxb(G, C, method, all_pairs=all_pairs)
+                dt = time.perf_counter() - t0
+                m = k * (k - 1) // 2 if all_pairs else pair_indices(k)[0].size
+                print(f"{k:6d} {method:>11s} {m:8d} {rotation_error_deg(X, truth):12.4f} "
+                      f"{translation_error_mm(X, truth):13.3f} {dt:7.3f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 3000, 10000])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise-mm", type=float, default=2.0)
+    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # the subprocess's own size
+    ap.add_argument("--no-pairs", action="store_true", help="skip table 2")
+    a = ap.parse_args()
+    if a.one is not None:
+        print(json.dumps(one_size(a.one, a.seed, a.noise_mm)))
+        return
+    print(f"{'scans':>6s} {'used':>6s} {'sim s':>7s} {'solve s':>8s} {'extract s':>10s} {'peak RSS MB':>12s} "
+          f"{'solve alloc MB':>15s} {'rot err deg':>12s} {'trans err mm':>13s}")
+    for n in a.sizes:
+        out = subprocess.run(
+            [sys.executable, __file__, "--one", str(n), "--seed", str(a.seed), "--noise-mm", str(a.noise_mm)],
+            capture_output=True, text=True, check=True,
+        )
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        print(f"{r['scans']:6d} {r['used']:6d} {r['sim_s']:7.1f} {r['solve_s']:8.2f} {r['extract_s']:10.2f} "
+              f"{r['rss_mb']:12.0f} {r['traced_mb']:15.0f} {r['rot_deg']:12.5f} {r['trans_mm']:13.4f}", flush=True)
+    if not a.no_pairs:
+        pairs_table(a.seed, a.noise_mm)
+
+
+if __name__ == "__main__":
+    main()
