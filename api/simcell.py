@@ -3,6 +3,13 @@ its own process on loopback, the robot fake telling the scanner fake the arm's t
 each scan shows the cell as it was when it was measured (drivers/sim/motion.py). ``cellcal serve --sim`` and ``cellcal demo`` start one and connect the real
 drivers to it; the settings it returns describe it like a real cell (a nominal mount and
 fixture pose a few mm and a fraction of a degree off the hidden truth, as CAD values are).
+
+The scene holds the corner fixture and, out of every corner view's reach, the ladle nozzle of
+the paper's moving-scan application (:func:`cell_nozzle`: a 120 mm cylinder hanging from its
+plate, its bottom face 2.5 m above the scanner looking straight up from the sweep path). The
+scanner's stamps lag its true measuring times by a hidden offset with jitter
+(TRUE_CLOCK_OFFSET_S, CLOCK_JITTER_S; drivers/sim/scanner.py), which a moving scan must
+estimate and a stop-and-scan campaign never sees.
 """
 
 from __future__ import annotations
@@ -28,12 +35,26 @@ from scipy.spatial.transform import Rotation
 
 from cellcal.geometry import T_to_xyz_quat
 from cellcal.sim import PAPER_T_BASE_CORNER, PAPER_T_TOOL_LIDAR, paper_cell, sample_tool_poses
+from cellcal.simsweep import NozzleScene, paper_nozzle
 from drivers.ur.rtde import DASHBOARD_PORT, RTDE_PORT, SCRIPT_PORT
 
-__all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "nominal_mount", "reference_pose", "reserve_ur_host"]
+__all__ = ["SimCellProcesses", "cell_settings_dict", "SimCellError", "TRUE_T_TOOL_LIDAR", "TRUE_CLOCK_OFFSET_S",
+           "CLOCK_JITTER_S", "MAX_ROTATION_DEG", "cell_nozzle", "nominal_mount", "reference_pose", "reserve_ur_host"]
 
 #: The hidden truth of the simulated cell (what `cellcal demo` compares against).
 TRUE_T_TOOL_LIDAR = np.array(PAPER_T_TOOL_LIDAR)
+#: The scanner's hidden clock offset, s: its scan stamps lag the true measuring time by this
+#: (cellcal.sweep's time_offset_s: true time on the pose clock = scan_stamp_s + offset).
+TRUE_CLOCK_OFFSET_S = 0.006
+#: sd of each scan stamp's jitter about that offset, s.
+CLOCK_JITTER_S = 50e-6
+#: The cell's orientation limit from the taught reference, deg: wide enough for the sweep under
+#: the nozzle, whose scanner looks straight up (121 deg from the reference, which looks down at
+#: the corner). The planner turns at most 35 deg (cellcal/plan.py), so the campaign is unchanged.
+MAX_ROTATION_DEG = 135.0
+# The flange at the middle of the sweep under the nozzle, base frame, mm: inside the workspace
+# box, 1.3 m above the corner campaign's highest views, so no corner view reaches the nozzle.
+_SWEEP_MIDDLE_MM = (1500.0, 0.0, 600.0)
 
 # The CAD mount is never the real one: off by a few mm and about a degree.
 _MOUNT_OFFSET_MM = np.array([2.0, -3.0, 1.5])
@@ -44,6 +65,13 @@ def reference_pose() -> np.ndarray:
     """The simulated cell's taught reference flange pose, (4, 4) base frame, mm: a view that sees
     the corner with room around it (one of the simulator's sampled views, fixed by its seed)."""
     return sample_tool_poses(paper_cell(), 3, np.random.default_rng(11))[2]
+
+
+def cell_nozzle() -> tuple[NozzleScene, np.ndarray]:
+    """The simulated cell's nozzle (the hidden truth of its centre and axis) and the waypoints
+    (2, 4, 4) T_base_tool (base frame, mm) of the straight 300 mm sweep along base x under it:
+    cellcal.simsweep.paper_nozzle with the flange at _SWEEP_MIDDLE_MM and the cell's scanner."""
+    return paper_nozzle(flange_mm=_SWEEP_MIDDLE_MM, T_tool_lidar=TRUE_T_TOOL_LIDAR)
 
 
 def nominal_mount() -> np.ndarray:
@@ -129,6 +157,8 @@ class SimCellProcesses:
     """Start with :meth:`start` (or as a context manager), stop with :meth:`stop` (idempotent).
 
     kind: "abb" or "ur". noise_mm: the scanner's uniform range noise (the paper's 2 mm).
+    ``nozzle``: the nozzle of :func:`cell_nozzle` in the scanner's scene (default on).
+    ``clock_offset_s`` / ``clock_jitter_s``: the scanner's hidden stamp lag and its per-scan sd, s.
     ``log_dir``: a directory for the fakes' truth logs (off by default): the scanner fake's send
     log ``scanner-send.jsonl`` and the robot fake's motion log ``robot-motion.jsonl``
     (:attr:`send_log` / :attr:`motion_log`; drivers/sim/truth.py checks a campaign against them).
@@ -137,7 +167,8 @@ class SimCellProcesses:
     """
 
     def __init__(self, kind: str = "abb", *, noise_mm: float = 2.0, seed: int = 0, ur_host: str | None = None,
-                 startup_timeout_s: float = 30.0, python: str = sys.executable, log_dir=None):
+                 startup_timeout_s: float = 30.0, python: str = sys.executable, log_dir=None, nozzle: bool = True,
+                 clock_offset_s: float = TRUE_CLOCK_OFFSET_S, clock_jitter_s: float = CLOCK_JITTER_S):
         if kind not in ("abb", "ur"):
             raise ValueError(f"robot kind {kind!r} must be 'abb' or 'ur'")
         self.kind = kind
@@ -146,6 +177,9 @@ class SimCellProcesses:
         self.ur_host = ur_host
         self.startup_timeout_s = startup_timeout_s
         self.python = python
+        self.nozzle = nozzle
+        self.clock_offset_s = float(clock_offset_s)
+        self.clock_jitter_s = float(clock_jitter_s)
         self.procs: list[_Proc] = []
         self.scanner = self.scanner_control = self.robot_control = None
         self.robot_host = None
@@ -200,8 +234,14 @@ class SimCellProcesses:
     def _start(self) -> None:
         send = ["--send-log", str(self.send_log)] if self.send_log else []
         motion = ["--motion-log", str(self.motion_log)] if self.motion_log else []
+        scene = []
+        if self.nozzle:
+            noz, _ = cell_nozzle()
+            scene = ["--nozzle", *(repr(float(v)) for v in noz.center_mm), "--nozzle-diameter-mm", repr(noz.diameter_mm),
+                     "--nozzle-length-mm", repr(noz.length_mm)]
+        clock = ["--clock-offset-ms", repr(self.clock_offset_s * 1e3), "--clock-jitter-us", repr(self.clock_jitter_s * 1e6)]
         sc = self._spawn("scanner", ["drivers.sim.scanner", "--host", "127.0.0.1", "--port", "0", "--control-port", "0",
-                                     "--noise-mm", str(self.noise_mm), "--seed", str(self.seed), *send])
+                                     "--noise-mm", str(self.noise_mm), "--seed", str(self.seed), *send, *scene, *clock])
         m = re.search(r"scanner (\S+):(\d+) control (\S+):(\d+)", " ".join(sc.lines))
         if not m:
             raise SimCellError(f"scanner fake printed no addresses: {sc.lines}")
@@ -273,7 +313,7 @@ def cell_settings_dict(kind: str, robot_host: str, scanner: tuple[str, int], *, 
     rx, rq = T_to_xyz_quat(ref)
     mx, mq = T_to_xyz_quat(nominal_mount())
     centre = PAPER_T_BASE_CORNER[:3, 3]
-    robot = {"kind": kind, "address": robot_host, "speed_cap_mm_s": 1000.0, "max_rotation_deg": 75.0,
+    robot = {"kind": kind, "address": robot_host, "speed_cap_mm_s": 1000.0, "max_rotation_deg": MAX_ROTATION_DEG,
              "workspace_box_mm": {"min_mm": (centre - 2600.0).tolist(), "max_mm": (centre + 2600.0).tolist()}}
     if kind == "abb":
         robot.update(port=rws_port, egm_port=egm_port)

@@ -28,6 +28,17 @@ see them wrap. Telegrams at rest are encoded once
 per pose and configuration and only counters, stamps and checksum are patched per telegram;
 while the arm moves every scan is ray-cast on its own (about 1 ms).
 
+The scene is the cell's corner fixture and, when given one (``nozzle``, a
+cellcal.simsweep.NozzleScene; ``--nozzle X Y Z``), the ladle nozzle of the paper's moving-scan
+application hanging from its plate: each beam reads the nearer of the two (docs/protocols/moving-scans.md).
+A hidden clock offset (``clock_offset_s``, ``--clock-offset-ms``): the device stamps each scan's
+first shot (``time_since_startup_us``) that long before it truly measured it, plus a per-scan
+normal jitter of sd ``clock_jitter_s`` (``--clock-jitter-us``), while its transmission stamp stays
+true, so a host that maps the device clock by the transmissions (cellcal/timesync.py) gets scan
+stamps that lag the pose clock by the offset, as cellcal/simsweep.py's sweeps do
+(docs/protocols/moving-scans.md, "Time"). Standing still it changes no view; a stop-and-scan
+check of "measured after the settle" only gets stricter by it.
+
 Faults, by method or over the control channel (a TCP port speaking one JSON object per line,
 each answered with one JSON line): ``{"cmd": "drop"}`` (reset every client connection),
 ``{"cmd": "stall", "seconds": s}`` (answer nothing and stream nothing for s seconds; requests
@@ -37,7 +48,8 @@ pieces), ``{"cmd": "corrupt", "count": n}`` (the next n scan telegrams carry a w
 "T_base_tool": [[...4x4...]]}``, ``{"cmd": "status"}``. The send log (``send_log``) is one
 JSON line per scan telegram sent: ``scan_counter``, ``time_since_startup_us``, ``measured_s``
 and ``sent_s`` (host wall clock, s), ``view_xyz_mm`` (the flange position the view was cast
-from) and ``moving``.
+from), ``moving``, and ``true_us`` (the device clock, u32 us, at the true first shot: the
+stamp without the hidden offset and jitter).
 
 Run it as a process: ``python -m drivers.sim.scanner --host 127.0.0.1 --port 2112`` prints
 ``scanner HOST:PORT control HOST:PORT`` and then ``ready`` once it listens, and stops cleanly on
@@ -88,6 +100,7 @@ __all__ = ["FakeLMS4121R", "main"]
 
 U32 = 1 << 32
 U16 = 1 << 16
+_JITTER_TABLE = 1 << 16  # per-scan stamp errors drawn once, indexed by scan mod this
 # The fan it sends, in the device's units: the LMS4121R's, whose BeamModel (cellcal/scanner_model.py)
 # is the beam of the simulated cell it ray-casts.
 FAN = LMS4121R_FAN
@@ -144,16 +157,25 @@ class FakeLMS4121R:
     cellcal.sim.SimCell (default paper_cell()). ``noise_mm``: uniform range noise, drawn for ``variants`` cached telegrams per pose from ``seed``.
     ``send_log``: path of the JSON-lines log of every scan telegram sent (module docstring).
     ``view_budget_s``: a moving view not made by this long after its measuring time is refused;
-    ``hold_limit_s``: a scan past the robot's promised horizon for this long is refused."""
+    ``hold_limit_s``: a scan past the robot's promised horizon for this long is refused.
+    ``nozzle``: a cellcal.simsweep.NozzleScene also in the scene (None: the corner alone); its
+    T_tool_lidar must be the cell's. ``clock_offset_s`` / ``clock_jitter_s``: the hidden lag of
+    each scan's first-shot stamp behind its true measuring time and the sd of its per-scan
+    jitter, s (module docstring; drawn from ``seed``, the same for a scan however often sent)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 2112, *, control_port: int | None = None,
                  rate_hz: float = 600.0, cell=None, T_base_tool=None,
                  serial: str = "23450001", firmware: str = "1.5.0.0R", device_type: str = "LMS4121R-13000",
                  clock_start_us: int = U32 - 30_000_000, counter_start: int = U16 - 3000,
                  noise_mm: float = 0.0, variants: int = 4, seed: int = 0, dialect: str = "B",
-                 send_log: str | None = None, view_budget_s: float = 0.05, hold_limit_s: float = 0.5):
+                 send_log: str | None = None, view_budget_s: float = 0.05, hold_limit_s: float = 0.5,
+                 nozzle=None, clock_offset_s: float = 0.0, clock_jitter_s: float = 0.0):
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 2000):
             raise ValueError(f"fake scanner: rate_hz {rate_hz} must be in (0, 2000]")
+        if not (math.isfinite(clock_offset_s) and abs(clock_offset_s) <= 1.0):
+            raise ValueError(f"fake scanner: clock_offset_s {clock_offset_s} must be a finite number within +-1 s")
+        if not (math.isfinite(clock_jitter_s) and 0.0 <= clock_jitter_s <= 1e-3):
+            raise ValueError(f"fake scanner: clock_jitter_s {clock_jitter_s} must be in [0, 1e-3] s")
         if dialect not in ("A", "B"):
             raise ValueError(f"fake scanner: dialect {dialect!r} must be 'A' or 'B'")
         self.host = host
@@ -168,6 +190,15 @@ class FakeLMS4121R:
         if (b.start_angle_rad, b.step_rad, b.n_beams) != (fan.start_angle_rad, fan.step_rad, fan.n_beams):
             # Its telegrams give every beam the LMS4121R's angle: another fan would be sent mislabelled.
             raise ValueError(f"fake scanner: the cell's beam fan {b} is not the LMS4121R's {fan}")
+        if nozzle is not None and not np.allclose(nozzle.T_tool_lidar, self.cell.T_tool_lidar, atol=1e-9):
+            raise ValueError("fake scanner: the nozzle scene's T_tool_lidar is not the cell's: one scanner sees both")
+        self.nozzle = nozzle
+        self.clock_offset_s = float(clock_offset_s)
+        self.clock_jitter_s = float(clock_jitter_s)
+        # Per-scan stamp error, us (true first shot minus stamp), a table indexed by k mod its
+        # size (109 s at 600 Hz): O(1) per telegram, the same for a scan sent twice.
+        jitter = np.random.default_rng([int(seed), 0x7157]).normal(0.0, 1.0, _JITTER_TABLE) * self.clock_jitter_s
+        self._lag_us = np.rint((self.clock_offset_s - jitter) * 1e6).astype(np.int64)
         self.serial = serial
         self.firmware = firmware
         self.device_type = device_type
@@ -281,17 +312,24 @@ class FakeLMS4121R:
         if self._send_log is not None and ks:
             sent = time.time()
             views = views or [(self._pose[:3, 3], False)] * len(ks)
-            self._send_log.write([(self.scan_fields(k)[1], self.scan_fields(k)[2], self.measured_s(k), sent, xyz, mv)
-                                  for k, (xyz, mv) in zip(ks, views)])
+            self._send_log.write([(self.scan_fields(k)[1], self.scan_fields(k)[2], self.measured_s(k), sent, xyz, mv,
+                                   self.true_device_us(k)) for k, (xyz, mv) in zip(ks, views)])
+
+    def true_device_us(self, k: int) -> int:
+        """The device clock (u32 us) at scan k's true first shot: its stamp without the hidden
+        offset and jitter."""
+        return (self.clock_start_us + round(k * 1e6 / self.rate_hz)) % U32
 
     def scan_fields(self, k: int, now: float | None = None) -> tuple[int, int, int, int]:
         """(telegram counter, scan counter, time since start-up us, time of transmission us) of
         scan k sent at ``now`` (host monotonic s; default: on schedule). Transmission is
         ``TX_DELAY_S`` after the first shot, or when the scan really goes out if that is later: a
-        device that sends late stamps its transmission late too."""
+        device that sends late stamps its transmission late too. The first-shot stamp lags the true
+        first shot by the hidden clock offset and jitter (module docstring); the transmission's does not."""
         counter = (self.counter_start + k) % U16
-        t_us = self.clock_start_us + round(k * 1e6 / self.rate_hz)
-        tx_us = t_us + round(TX_DELAY_S * 1e6)
+        true_us = self.clock_start_us + round(k * 1e6 / self.rate_hz)
+        t_us = true_us - int(self._lag_us[k % _JITTER_TABLE])
+        tx_us = true_us + round(TX_DELAY_S * 1e6)
         if now is not None:
             tx_us = max(tx_us, self.clock_start_us + round((now - self.t0) * 1e6))
         return counter, counter, t_us % U32, tx_us % U32
@@ -406,12 +444,15 @@ class FakeLMS4121R:
         sl = self._beam_slice()
         start = round(FAN.start_angle + sl.start * FAN.pitch)
         cfg = self.scan_config
-        sim = simulate_scan(self.cell, T_base_tool, rng, noise_mm=self.noise_mm if rng is not None else 0.0)
-        ranges = sim.scan.ranges_mm[sl]
+        noise_mm = self.noise_mm if rng is not None else 0.0
+        sim = simulate_scan(self.cell, T_base_tool, rng, noise_mm=noise_mm)
+        ranges, cos = sim.scan.ranges_mm, np.nan_to_num(sim.cos_incidence, nan=0.0)
+        if self.nozzle is not None:
+            ranges, cos = self._with_nozzle(T_base_tool, rng, noise_mm, sim.true_ranges_mm, ranges, cos)
+        ranges, cos = ranges[sl], cos[sl]
         dist = Channel("DIST1", 0.1, 0.0, start, FAN.step, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
         channels = [dist]
         if cfg.remission:
-            cos = np.nan_to_num(sim.cos_incidence[sl], nan=0.0)
             rssi = np.where(ranges > 0, 300.0 + 700.0 * np.abs(cos), 0.0)
             channels.append(Channel("RSSI1", 1.0, 0.0, start, FAN.step, np.rint(rssi).astype(np.uint16)))
         sd = ScanData(
@@ -420,6 +461,28 @@ class FakeLMS4121R:
             time=DeviceTime(1970, 1, 1, 0, 0, 0, 0) if cfg.time else None,
         )
         return encode_frame(b"sSN LMDscandata " + encode_scandata(sd))
+
+    def _with_nozzle(self, T_base_tool: np.ndarray, rng, noise_mm: float, corner_true_mm: np.ndarray,
+                     ranges: np.ndarray, cos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) ranges (mm, 0 = no return) and |cos incidence| (n,) of the corner's scan with the
+        nozzle scene in it: a beam whose nozzle hit lies nearer than the corner's return (or where
+        the corner gives none in the working range) reads the nozzle, with the same range noise
+        and working range. The nozzle's returns get no incidence (the background's RSSI)."""
+        from cellcal.sim import range_noise
+
+        beam = self.cell.beam
+        T = np.broadcast_to(np.asarray(T_base_tool, dtype=float), (beam.n_beams, 4, 4))
+        t_noz = self.nozzle.true_ranges_mm(T)
+        corner = np.where(corner_true_mm > 0, corner_true_mm, np.inf)
+        near = np.isfinite(t_noz) & (t_noz < corner)
+        if not near.any():
+            return ranges, cos
+        reading = t_noz[near] + range_noise(rng, int(near.sum()), noise_mm, "uniform")
+        ok = (reading >= beam.min_range_mm) & (reading <= beam.max_range_mm)
+        ranges, cos = ranges.copy(), cos.copy()
+        ranges[near] = np.where(ok, reading, 0.0)
+        cos[near] = 0.0
+        return ranges, cos
 
     # ------------------------------------------------------------------ faults
 
@@ -501,6 +564,7 @@ class FakeLMS4121R:
                 "connections": self.connections, "clients": len(self._sessions),
                 "views_refused": sum(refused.values()), "views_refused_by_reason": refused,
                 "views_cast": self.views_cast, "views_held": self.views_held,
+                "scene": ["corner"] + (["nozzle"] if self.nozzle is not None else []),
                 "trajectory": None if traj is None else traj.status()}
 
     def control(self, line: bytes | str | dict) -> dict:
@@ -903,8 +967,8 @@ class _Trajectory:
 
 
 class _SendLog:
-    """JSON lines of (scan counter, device stamp us, measured_s, sent_s, view xyz, moving), one
-    per telegram sent; flushed after every batch so a reader of the file sees what was sent so far."""
+    """JSON lines of (scan counter, device stamp us, measured_s, sent_s, view xyz, moving, true
+    device us), one per telegram sent; flushed after every batch so a reader of the file sees what was sent so far."""
 
     def __init__(self, path: str):
         self._fh = open(path, "a", encoding="utf-8")
@@ -913,7 +977,7 @@ class _SendLog:
     def write(self, rows: list[tuple]) -> None:
         text = "".join(json.dumps({"scan_counter": c, "time_since_startup_us": us, "measured_s": round(m, 6),
                                    "sent_s": round(t, 6), "view_xyz_mm": [round(float(x), 3) for x in xyz],
-                                   "moving": bool(mv)}) + "\n" for c, us, m, t, xyz, mv in rows)
+                                   "moving": bool(mv), "true_us": int(tu)}) + "\n" for c, us, m, t, xyz, mv, tu in rows)
         with self._lock:
             if not self._fh.closed:
                 self._fh.write(text)
@@ -995,14 +1059,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dialect", choices=("A", "B"), default="B", help="B (default) or A: factory CoLa-A")
     p.add_argument("--send-log", metavar="FILE", default=None,
                    help="append one JSON line per scan telegram sent: scan_counter, time_since_startup_us, "
-                        "measured_s and sent_s (host wall clock, s)")
+                        "measured_s and sent_s (host wall clock, s), true_us")
+    p.add_argument("--nozzle", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+                   help="put the ladle nozzle in the scene: the centre of its bottom face, base frame, mm "
+                        "(a vertical cylinder hanging from a plate; default: no nozzle)")
+    p.add_argument("--nozzle-diameter-mm", type=float, default=120.0, help="the nozzle's diameter, mm (default 120)")
+    p.add_argument("--nozzle-length-mm", type=float, default=300.0,
+                   help="from its bottom face up to the plate, mm (default 300)")
+    p.add_argument("--clock-offset-ms", type=float, default=0.0,
+                   help="hidden lag of each scan's first-shot stamp behind its true time, ms (default 0)")
+    p.add_argument("--clock-jitter-us", type=float, default=0.0,
+                   help="sd of the per-scan stamp jitter, us (default 0)")
 
 
 def serve(a, out=sys.stdout) -> int:
     """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
+    nozzle = None
+    if a.nozzle is not None:
+        from cellcal.geometry import make_T
+        from cellcal.sim import PAPER_T_TOOL_LIDAR
+        from cellcal.simsweep import NozzleScene
+
+        nozzle = NozzleScene(make_T(np.eye(3), np.array(a.nozzle)), a.nozzle_diameter_mm, a.nozzle_length_mm,
+                             PAPER_T_TOOL_LIDAR)
     fake = FakeLMS4121R(a.host, a.port, control_port=None if a.control_port < 0 else a.control_port,
                         rate_hz=a.rate_hz, noise_mm=a.noise_mm, seed=a.seed, dialect=a.dialect,
-                        clock_start_us=a.clock_start_us, counter_start=a.counter_start, send_log=a.send_log)
+                        clock_start_us=a.clock_start_us, counter_start=a.counter_start, send_log=a.send_log,
+                        nozzle=nozzle, clock_offset_s=a.clock_offset_ms * 1e-3, clock_jitter_s=a.clock_jitter_us * 1e-6)
 
     def line(f) -> str:
         ctl = f.control_address

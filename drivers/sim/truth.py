@@ -5,7 +5,7 @@ The fakes log what really happened: the scanner fake, per scan telegram, when th
 measured and from which flange position its view was cast (``--send-log``, drivers/sim/scanner.py);
 the robot fakes, per motion segment, when it started and ended and between which poses
 (``--motion-log``, drivers/sim/motion.py MotionLog). Both on the host wall clock. A sample names
-its scans by ``extra.scan_device_us`` (their ``time_since_startup_us``) or, in older campaigns,
+its scans by ``extra.scan_device_us`` (their ``time_since_startup_us``) or, in campaigns stored without them,
 only by ``extra.scan_counters`` (u16, matched nearest to the sample's ``scan_stamp_s``).
 
 A sample is **stale** if any of its scans was measured while the arm moved, or at rest at
@@ -175,9 +175,11 @@ class _SendLog:
             float(_need(r, "measured_s", path, i))
             self.by_us.setdefault(us, []).append(r)
             self.by_counter.setdefault(c, []).append(r)
-        # device clock -> wall clock, from the logged pairs (the fake's schedule is exact)
+        # device clock -> wall clock, from the logged pairs (the fake's schedule is exact): the
+        # device clock at the true first shot (``true_us``), not the stamp, which may carry the
+        # fake's hidden clock offset and jitter (drivers/sim/scanner.py)
         if rows:
-            us = np.array([int(r["time_since_startup_us"]) for r in rows], dtype=np.int64)
+            us = np.array([int(r.get("true_us", r["time_since_startup_us"])) for r in rows], dtype=np.int64)
             m = np.array([float(r["measured_s"]) for r in rows])
             order = np.argsort(m)
             self._m = m[order]

@@ -19,7 +19,7 @@ def test_the_plan_and_the_driver_get_the_same_limits():
     lim = limits_from_settings(s)
     np.testing.assert_array_equal(lim.workspace_min_mm, raw["robot"]["workspace_box_mm"]["min_mm"])
     np.testing.assert_array_equal(lim.workspace_max_mm, raw["robot"]["workspace_box_mm"]["max_mm"])
-    assert lim.speed_cap_mm_s == 1000.0 and lim.max_rotation_deg == 75.0
+    assert lim.speed_cap_mm_s == 1000.0 and lim.max_rotation_deg == 135.0
     # the orientation limit is measured from the taught reference (quaternion in the config: 1e-12)
     np.testing.assert_allclose(lim.reference_R, reference_pose()[:3, :3], atol=1e-12)
     assert plan_request(s).limits.to_json() == lim.to_json()
