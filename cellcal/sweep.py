@@ -12,6 +12,17 @@ A sweep is a directory, laid out like a campaign (docs/DESIGN.md, "Campaign data
     truth.json   simulated sweeps only: {"T_tool_lidar": {"xyz_mm", "quat_wxyz"},
                   "time_offset_s": s, ...}
 
+Where the controller streams no poses (an ABB without the EGM option), poses.jsonl is empty and
+sweep.json holds the planned motion instead (docs/protocols/moving-scans.md, "What the paper
+did")::
+
+    "motion": {"source": "planned", "segments": [{"from": pose, "to": pose, "start_s": t,
+               "speed_mm_s": v, "accel_mm_s2": a}, ...]}
+
+pose as {"xyz_mm", "quat_wxyz"} (T_base_tool, mm), start_s the host time the MoveL starts on
+the pose clock; cellcal.trajectory.PlannedTrack is what it means. A "motion" object without
+"source" (or with "source": "stream") only describes the motion; its other keys are kept.
+
 Two clocks (docs/protocols/moving-scans.md, "Time"): ``scan_stamp_s`` is the host time of a
 scan's first beam as cellcal.timesync maps the scanner's clock; beam i is measured at
 ``scan_stamp_s + i * beam_dt_s`` (0 where the telegram does not tell). ``stamp_s`` is the host
@@ -64,6 +75,7 @@ from cellcal.dataset import (
 from cellcal.errors import DatasetError
 from cellcal.fixture import FixtureKind
 from cellcal.scan import Scan
+from cellcal.trajectory import PlanError, PlannedSegment, PlannedTrack
 
 __all__ = [
     "FORMAT",
@@ -73,6 +85,7 @@ __all__ = [
     "Sweep",
     "SweepWriter",
     "read_sweep",
+    "planned_motion_to_json",
 ]
 
 FORMAT = "cellcal.sweep/1"
@@ -143,6 +156,11 @@ class Sweep:
         object.__setattr__(self, "T_base_tool", T)
 
     @property
+    def planned_motion(self) -> tuple[PlannedSegment, ...] | None:
+        """The segments of sweep.json's planned motion, or None where it has none."""
+        return _planned_segments(self.meta, self.path / SWEEP_FILE if self.path else "sweep.json")
+
+    @property
     def target(self) -> dict:
         """sweep.json's target object ({"kind": one of TARGET_KINDS, ...})."""
         return self.meta["target"]
@@ -167,11 +185,62 @@ def _validate_meta(meta, file) -> dict:
             raise DatasetError(file, None, "target.diameter_mm", f"{d} is not a diameter > 0 mm")
     elif "diameter_mm" in target:
         raise DatasetError(file, None, "target.diameter_mm", f"belongs to a nozzle, not to a {kind!r} target")
-    for key in ("scanner", "robot"):
+    for key in ("scanner", "robot", "motion"):
         if key in meta and not isinstance(meta[key], dict):
             raise DatasetError(file, None, key, f"needs an object, got {type_name(meta[key])}")
     check_json_value(meta, file, None, None)
+    plan = _planned_segments(meta, file)
+    if plan is not None:
+        try:
+            PlannedTrack(plan)
+        except PlanError as e:
+            raise DatasetError(file, None, f"motion.{e.field}", e.reason) from None
     return meta
+
+
+_MOTION_SOURCES = ("stream", "planned")
+_SEGMENT_KEYS = frozenset(("from", "to", "start_s", "speed_mm_s", "accel_mm_s2"))
+
+
+def _planned_segments(meta: dict, file) -> tuple[PlannedSegment, ...] | None:
+    """sweep.json's planned motion as segments (module docstring), None where it has none;
+    DatasetError names the field."""
+    motion = meta.get("motion")
+    if not isinstance(motion, dict) or "source" not in motion:
+        return None
+    source = motion["source"]
+    if source not in _MOTION_SOURCES:
+        raise DatasetError(file, None, "motion.source", f"is {show(source)}; allowed: {', '.join(_MOTION_SOURCES)}")
+    if source != "planned":
+        return None
+    segments = require(motion, "segments", file, None, "motion.segments")
+    if not isinstance(segments, list) or not segments:
+        raise DatasetError(file, None, "motion.segments", f"needs a non-empty list of segments, got {show(segments)}")
+    out = []
+    for j, seg in enumerate(segments):
+        fld = f"motion.segments[{j}]"
+        seg = require_object(seg, file, None, fld)
+        _check_keys(seg, _SEGMENT_KEYS, file, None, f"{fld}.")
+        poses = [pose_from_json(require(seg, k, file, None, f"{fld}.{k}"), file, None, f"{fld}.{k}") for k in ("from", "to")]
+        numbers = [finite_number(require(seg, k, file, None, f"{fld}.{k}"), file, None, f"{fld}.{k}")
+                   for k in ("start_s", "speed_mm_s", "accel_mm_s2")]
+        for k, v in zip(("speed_mm_s", "accel_mm_s2"), numbers[1:]):
+            if v <= 0:
+                raise DatasetError(file, None, f"{fld}.{k}", f"{v!r} is not > 0")
+        out.append(PlannedSegment(*poses, *numbers))
+    return tuple(out)
+
+
+def planned_motion_to_json(segments) -> dict:
+    """sweep.json's "motion" object of a planned motion: PlannedSegment-like objects (T_from,
+    T_to (4, 4) mm, start_s s, speed_mm_s, accel_mm_s2) as the module docstring lays it out."""
+    out = []
+    for j, seg in enumerate(segments):
+        fld = f"motion.segments[{j}]"
+        out.append({"from": pose_to_json(seg.T_from, field=f"{fld}.from"), "to": pose_to_json(seg.T_to, field=f"{fld}.to"),
+                    "start_s": float(seg.start_s), "speed_mm_s": float(seg.speed_mm_s),
+                    "accel_mm_s2": float(seg.accel_mm_s2)})
+    return {"source": "planned", "segments": out}
 
 
 # ----------------------------------------------------------------------------- lines

@@ -15,6 +15,18 @@ compose 500k rotations and one second of scanning asks 600 scans x 841 beams.
 Time is data (docs/DESIGN.md, "Conventions"): a time outside the stream, or inside a gap longer
 than ``max_gap_s`` (a lost stretch of the stream, where the robot may have done anything), gets
 no pose: it is refused with its reason, never extrapolated or bridged.
+
+Scans (``PoseTrack.apply_fans``): a scan's beams are evenly timed over a fraction of a
+millisecond, inside one pose interval or across a stamp or two. Per scan and interval the three
+matrices R_i, R_i K_i, R_i K_i^2 go once through a matrix product with the fan's beam
+directions (one BLAS product for many scans), and each beam then takes its own sin and cos: the
+same formula as ``at``, rearranged, so it agrees with ``at`` per beam to rounding.
+
+Without a pose stream (an ABB without the EGM option) the pose comes from the planned motion
+(docs/protocols/moving-scans.md, "What the paper did"): ``PlannedTrack``, straight MoveL
+segments from their start times with a trapezoidal speed profile (``trapezoid``), the one
+motion model cellcal/simsweep.py's Motion simulates with. ``track_of(sweep)`` picks the stream
+when there is one, else the plan; each track says which in ``pose_source``.
 """
 
 from __future__ import annotations
@@ -25,8 +37,23 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cellcal.errors import CalibrationError
+from cellcal.geometry import is_rigid
 
-__all__ = ["PoseTrack", "TrackPoses", "TrackPoints", "REASONS", "GAP_PERIODS"]
+__all__ = [
+    "PoseTrack",
+    "PlannedTrack",
+    "PlannedSegment",
+    "PlanError",
+    "TrackPoses",
+    "TrackPoints",
+    "FanPoints",
+    "REASONS",
+    "GAP_PERIODS",
+    "apply_fans_by_beam",
+    "trapezoid",
+    "trapezoid_distance",
+    "track_of",
+]
 
 #: Why a time gets no pose ("" = it has one).
 REASONS = ("", "before_stream", "after_stream", "gap")
@@ -36,6 +63,8 @@ _REASON_DTYPE = "<U13"
 # Times per pass: the (n, 9) temporaries of a pass stay in a core's cache, which takes a third
 # off the CPU time of 500k times against one pass over all of them.
 _CHUNK = 8192
+# Scans per pass of apply_fans: its (3, scans, beams) working arrays stay within a few hundred kB.
+_FAN_SCANS = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,6 +77,21 @@ class TrackPoses:
     """
 
     T_base_tool: np.ndarray
+    ok: np.ndarray
+    reason: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class FanPoints:
+    """Scans' beams mapped at their own times (PoseTrack.apply_fans, PlannedTrack.apply_fans).
+
+    points_mm: (S, n, 3) base frame, mm; NaN rows for the scans not ok. A view of (3, S, n)
+               component planes: ``points_mm[..., c]`` is contiguous.
+    ok:        (S,) bool, True where every beam of the scan has a pose.
+    reason:    (S,) str, "" where ok, else the reason (REASONS) of the scan's first beam without one.
+    """
+
+    points_mm: np.ndarray
     ok: np.ndarray
     reason: np.ndarray
 
@@ -74,6 +118,9 @@ class PoseTrack:
     max_gap_s:   longest interval between neighbouring poses that is bridged, s; None takes
                  GAP_PERIODS x the median pose period.
     """
+
+    #: Where the poses come from: the controller's measurements.
+    pose_source = "stream"
 
     def __init__(self, stamps_s, T_base_tool, max_gap_s: float | None = None):
         t = np.asarray(stamps_s, dtype=float).reshape(-1)
@@ -145,6 +192,90 @@ class PoseTrack:
         out[~ok] = np.nan
         return TrackPoints(out, ok, reason)
 
+    def apply_fans(self, t0_s, dt_s, ranges_mm, directions, origin_mm) -> FanPoints:
+        """Fans of beams fixed to the flange into the base frame, each beam at its own time.
+
+        t0_s:       (S,) time of each scan's beam 0 on the pose clock, s; beam k is at
+                    t0_s + k * dt_s.
+        dt_s:       (S,) time from beam to beam, s, >= 0.
+        ranges_mm:  (S, n) finite ranges, mm (0 where there is no return: that beam maps the
+                    origin; the caller masks it).
+        directions: (3, n) beam directions in the tool frame (unit vectors).
+        origin_mm:  (3,) the beams' common origin in the tool frame, mm.
+        Beam k of scan s maps to T_base_tool(t_sk) @ (ranges[s, k] * directions[:, k] + origin),
+        at()'s pose to rounding (module docstring). A scan with any beam without a pose (before
+        or after the stream, in a gap) is refused whole, with its first such beam's reason.
+        """
+        t0, dt, r, D, tau = _fan_args(t0_s, dt_s, ranges_mm, directions, origin_mm)
+        S, n = r.shape
+        out = np.full((3, S, n), np.nan)
+        ok = np.ones(S, dtype=bool)
+        reason = np.full(S, "", dtype=_REASON_DTYPE)
+        if S == 0 or n == 0:
+            return FanPoints(out.transpose(1, 2, 0), ok, reason)
+        st = self.stamps_s
+        tl = t0 + (n - 1) * dt
+        i0, i1 = self._interval(t0), self._interval(tl)
+        gaps = np.concatenate([[0], np.cumsum(self._gap)])
+        suspect = np.flatnonzero((t0 < st[0]) | (tl > st[-1]) | (gaps.take(i1 + 1) > gaps.take(i0)))
+        if suspect.size:
+            # Beam by beam for the few scans at the stream's ends or beside a gap: a beam exactly
+            # on a stamp that ends a gap has its pose.
+            beams = (t0[suspect, None] + np.arange(n) * dt[suspect, None]).reshape(-1)
+            _, _, beam_ok, beam_reason = self._locate(beams)
+            beam_ok = beam_ok.reshape(suspect.size, n)
+            ok[suspect] = beam_ok.all(axis=1)
+            first = np.argmin(beam_ok, axis=1)
+            reason[suspect] = np.where(ok[suspect], "", beam_reason.reshape(suspect.size, n)[np.arange(suspect.size), first])
+        rows = np.flatnonzero(ok)
+        k = np.arange(n, dtype=float)
+        for lo in range(0, rows.size, _FAN_SCANS):
+            part = rows[lo:lo + _FAN_SCANS]
+            times = t0[part, None] + k * dt[part, None]  # (m, n) s
+            a, b = i0.take(part), i1.take(part)
+            buf = self._fan(a, times, r[part], D, tau)
+            for c in range(1, int((b - a).max()) + 1):
+                # Scans crossing c or more stamps: their beams after the c-th one, with the tables
+                # of the interval they lie in.
+                sub = np.flatnonzero(b - a >= c)
+                j = a[sub] + c
+                later = times[sub] >= st.take(j)[:, None]
+                res = self._fan(j, times[sub], r[part[sub]], D, tau)
+                buf[:, sub] = np.where(later, res, buf[:, sub])
+            out[:, part] = buf
+        return FanPoints(out.transpose(1, 2, 0), ok, reason)
+
+    def _interval(self, q: np.ndarray) -> np.ndarray:
+        """(N,) interval index of times q as _locate gives it (the last stamp in the last interval)."""
+        return np.clip(np.searchsorted(self.stamps_s, q, side="right") - 1, 0, self.stamps_s.size - 2)
+
+    def _fan(self, i: np.ndarray, times: np.ndarray, r: np.ndarray, D: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """(3, m, n) base-frame points of m scans' beams at times (m, n), each scan with the
+        tables of its interval i (m,): R(f) (r d + tau) + p_i + f dp_i with
+        R(f) = R_i + sin(f theta_i) R_i K_i + (1 - cos(f theta_i)) R_i K_i^2 (module docstring)."""
+        R0, RK, RKK, p0, dp, theta = self._tables
+        st = self.stamps_s
+        m, n = times.shape
+        ts = st.take(i)
+        f = (times - ts[:, None]) / (st.take(i + 1) - ts)[:, None]  # (m, n)
+        phi = f * theta.take(i)[:, None]
+        sin, vers = np.sin(phi), np.cos(phi)
+        np.subtract(1.0, vers, out=vers)
+        mats = [M.take(i, axis=0).reshape(m, 3, 3) for M in (R0, RK, RKK)]
+        # (m, 3, 3) -> (3 m, 3) rows, one product with the fan's (3, n) directions for all m scans.
+        B0, B1, B2 = ((M.transpose(1, 0, 2).reshape(3 * m, 3) @ D).reshape(3, m, n) for M in mats)
+        C0, C1, C2 = (M @ tau for M in mats)  # (m, 3): the origin through each matrix
+        B1 *= sin
+        B2 *= vers
+        B0 += B1
+        B0 += B2
+        B0 *= r
+        B0 += (C0 + p0.take(i, axis=0)).T[:, :, None]
+        for vec, w in ((C1, sin), (C2, vers), (dp.take(i, axis=0), f)):
+            np.multiply(vec.T[:, :, None], w, out=B1)
+            B0 += B1
+        return B0
+
     def _passes(self, q: np.ndarray, emit) -> tuple[np.ndarray, np.ndarray]:
         """(ok (N,), reason (N,)) of times q, calling emit(slice, (n, 9) rotations, (n, 3)
         positions) for each pass of at most _CHUNK of them."""
@@ -214,3 +345,238 @@ def _interval_tables(T: np.ndarray) -> tuple[np.ndarray, ...]:
     xyz = T[:, :3, 3]
     return (R0.reshape(n, 9), RK.reshape(n, 9), (RK @ K).reshape(n, 9),
             xyz[:-1].copy(), xyz[1:] - xyz[:-1], theta)
+
+
+def _fan_args(t0_s, dt_s, ranges_mm, directions, origin_mm):
+    """apply_fans' arguments as float arrays of checked shapes; CalibrationError names the bad one."""
+    t0 = np.asarray(t0_s, dtype=float).reshape(-1)
+    dt = np.asarray(dt_s, dtype=float).reshape(-1)
+    r = np.asarray(ranges_mm, dtype=float)
+    D = np.asarray(directions, dtype=float)
+    tau = np.asarray(origin_mm, dtype=float).reshape(-1)
+    S = t0.size
+    if dt.shape != (S,):
+        raise CalibrationError(f"pose track: dt_s has shape {dt.shape}, needs ({S},)")
+    if r.ndim != 2 or r.shape[0] != S:
+        raise CalibrationError(f"pose track: ranges_mm has shape {r.shape}, needs ({S}, n)")
+    if D.shape != (3, r.shape[1]):
+        raise CalibrationError(f"pose track: directions has shape {D.shape}, needs (3, {r.shape[1]})")
+    if tau.shape != (3,):
+        raise CalibrationError(f"pose track: origin_mm has shape {tau.shape}, needs (3,)")
+    for name, v in (("t0_s", t0), ("dt_s", dt), ("ranges_mm", r), ("directions", D), ("origin_mm", tau)):
+        if not np.all(np.isfinite(v)):
+            raise CalibrationError(f"pose track: {name} holds a value that is not finite")
+    if np.any(dt < 0):
+        raise CalibrationError("pose track: dt_s holds a negative beam spacing")
+    return t0, dt, r, D, tau
+
+
+def apply_fans_by_beam(track, t0_s, dt_s, ranges_mm, directions, origin_mm) -> FanPoints:
+    """PoseTrack.apply_fans for any track: every beam through ``track.apply(times_s,
+    points_tool_mm) -> TrackPoints`` where the track has it, else through ``track.at(times_s)
+    -> TrackPoses`` and the product. Same arguments and result as PoseTrack.apply_fans."""
+    t0, dt, r, D, tau = _fan_args(t0_s, dt_s, ranges_mm, directions, origin_mm)
+    S, n = r.shape
+    out = np.full((3, S, n), np.nan)
+    ok = np.ones(S, dtype=bool)
+    reason = np.full(S, "", dtype=_REASON_DTYPE)
+    if S == 0 or n == 0:
+        return FanPoints(out.transpose(1, 2, 0), ok, reason)
+    times = (t0[:, None] + np.arange(n) * dt[:, None]).reshape(-1)
+    q = (r[:, None, :] * D[None] + tau[None, :, None]).transpose(0, 2, 1).reshape(-1, 3)  # (S n, 3) tool frame
+    apply = getattr(track, "apply", None)
+    if apply is not None:
+        mapped = apply(times, q)
+        points, beam_ok, beam_reason = mapped.points_mm, mapped.ok, mapped.reason
+    else:
+        poses = track.at(times)
+        T = poses.T_base_tool
+        points = np.einsum("nij,nj->ni", T[:, :3, :3], q) + T[:, :3, 3]
+        beam_ok, beam_reason = np.asarray(poses.ok, dtype=bool), np.asarray(poses.reason, dtype=_REASON_DTYPE)
+    beam_ok = beam_ok.reshape(S, n)
+    ok[:] = beam_ok.all(axis=1)
+    first = np.argmin(beam_ok, axis=1)
+    reason[:] = np.where(ok, "", beam_reason.reshape(S, n)[np.arange(S), first])
+    out[:, ok] = points.reshape(S, n, 3)[ok].transpose(2, 0, 1)
+    return FanPoints(out.transpose(1, 2, 0), ok, reason)
+
+
+# ----------------------------------------------------------------------------- planned motion
+
+
+class PlanError(CalibrationError):
+    """A planned motion that cannot be followed; ``field`` names the segment's field
+    ("segments[2].start_s"), ``reason`` says what is wrong."""
+
+    def __init__(self, field: str, reason: str):
+        self.field = field
+        self.reason = reason
+        super().__init__(f"planned motion: {field}: {reason}")
+
+
+def trapezoid(length_mm, speed_mm_s, accel_mm_s2) -> tuple[np.ndarray, np.ndarray]:
+    """(peak speed mm/s, duration s), each (S,), of MoveLs of (S,) lengths (mm > 0) to a stop:
+    accelerate at accel_mm_s2 to speed_mm_s, cruise, decelerate at accel_mm_s2 (a line too short
+    to reach the speed is a triangle, peak sqrt(a L)); speed and acceleration (S,) or scalars."""
+    L = np.asarray(length_mm, dtype=float)
+    v, a = np.asarray(speed_mm_s, dtype=float), np.asarray(accel_mm_s2, dtype=float)
+    peak = np.minimum(v, np.sqrt(a * L))
+    return peak, L / peak + peak / a
+
+
+def trapezoid_distance(tau_s, length_mm, peak_mm_s, accel_mm_s2, duration_s) -> np.ndarray:
+    """(N,) distance travelled, mm, at times tau_s (N,) after the start of MoveLs with trapezoid()'s
+    profile (lengths, peaks, durations (N,) or scalars; accel_mm_s2 (N,) or a scalar);
+    clipped to 0 before the start and to the length after the end."""
+    tau = np.asarray(tau_s, dtype=float)
+    L, v, T, a = (np.asarray(x, dtype=float) for x in (length_mm, peak_mm_s, duration_s, accel_mm_s2))
+    ta = v / a
+    s = np.where(tau < ta, 0.5 * a * tau**2,
+                 np.where(tau > T - ta, L - 0.5 * a * (T - tau) ** 2, 0.5 * a * ta**2 + v * (tau - ta)))
+    return np.clip(np.where(tau <= 0.0, 0.0, np.where(tau >= T, L, s)), 0.0, L)
+
+
+@dataclass(frozen=True, eq=False)
+class PlannedSegment:
+    """One planned MoveL to a stop (a fine point).
+
+    T_from, T_to: (4, 4) flange poses T_base_tool at its start and end, base frame, mm.
+    start_s:      host time the move starts, on the pose clock, s.
+    speed_mm_s:   programmed TCP speed, mm/s > 0.
+    accel_mm_s2:  acceleration and deceleration, mm/s^2 > 0.
+    """
+
+    T_from: np.ndarray
+    T_to: np.ndarray
+    start_s: float
+    speed_mm_s: float
+    accel_mm_s2: float
+
+
+# A segment must start where the one before it ended (mm, rad): the plan says nothing of how
+# the robot got from one place to another.
+_JOIN_MM = 1e-3
+_JOIN_RAD = 1e-6
+
+
+class PlannedTrack:
+    """The flange pose at any time of a planned sequence of straight MoveLs, and nowhere else.
+
+    segments: PlannedSegment, in time order, each starting where the one before it ended and
+    no earlier than its end. Along a segment the position moves by trapezoid()'s profile and the
+    orientation turns with the distance travelled (slerp from T_from to T_to); between segments
+    the flange stands at the last end. Outside [first start, last end] there is no pose
+    ("before_stream" / "after_stream", as PoseTrack's refusals: the plan is this track's
+    stream). Same interface as PoseTrack: span_s, at, apply, apply_fans; pose_source "planned".
+    Raises PlanError naming the segment field that cannot be followed.
+    """
+
+    pose_source = "planned"
+
+    def __init__(self, segments):
+        segments = tuple(segments)
+        if not segments:
+            raise PlanError("segments", "empty; a planned motion needs at least one segment")
+        poses = []
+        for j, seg in enumerate(segments):
+            for name in ("T_from", "T_to"):
+                T = np.asarray(getattr(seg, name), dtype=float)
+                if T.shape != (4, 4) or not is_rigid(T):
+                    raise PlanError(f"segments[{j}].{_FIELD[name]}", "is not a finite (4, 4) rigid transform")
+                poses.append(T)
+            for name in ("speed_mm_s", "accel_mm_s2"):
+                v = float(getattr(seg, name))
+                if not (np.isfinite(v) and v > 0):
+                    raise PlanError(f"segments[{j}].{name}", f"{v!r} is not a finite number > 0")
+            if not np.isfinite(float(seg.start_s)):
+                raise PlanError(f"segments[{j}].start_s", f"{seg.start_s!r} is not finite")
+        W = np.stack(poses)  # (2 S, 4, 4): from_0, to_0, from_1, to_1, ...
+        length = np.linalg.norm(W[1::2, :3, 3] - W[0::2, :3, 3], axis=1)
+        short = np.flatnonzero(length < 1e-6)
+        if short.size:
+            raise PlanError(f"segments[{int(short[0])}].to", "is where the segment starts; a MoveL needs a length > 0 mm")
+        start = np.array([float(s.start_s) for s in segments])
+        speed = np.array([float(s.speed_mm_s) for s in segments])
+        accel = np.array([float(s.accel_mm_s2) for s in segments])
+        peak, dur = trapezoid(length, speed, accel)
+        for j in range(1, len(segments)):
+            if start[j] < start[j - 1] + dur[j - 1]:
+                raise PlanError(f"segments[{j}].start_s", f"{start[j]!r} s is before segment {j - 1} ends "
+                                f"({start[j - 1] + dur[j - 1]!r} s)")
+            step = np.linalg.norm(W[2 * j, :3, 3] - W[2 * j - 1, :3, 3])
+            turn = np.linalg.norm(Rotation.from_matrix(W[2 * j - 1, :3, :3].T @ W[2 * j, :3, :3]).as_rotvec())
+            if step > _JOIN_MM or turn > _JOIN_RAD:
+                raise PlanError(f"segments[{j}].from", f"is {step:.3g} mm and {turn:.3g} rad from where segment "
+                                f"{j - 1} ends; the plan must be continuous")
+        self.segments = segments
+        self._start, self._length, self._peak, self._dur, self._accel = start, length, peak, dur, accel
+        # Path parameter x: 2 j + s / L_j along segment j, 2 j + 1 standing at its end; the
+        # waypoint track interpolates the poses W at the integers as the stream's track does.
+        self._path = PoseTrack(np.arange(W.shape[0], dtype=float), W, max_gap_s=1.5)
+
+    @property
+    def span_s(self) -> tuple[float, float]:
+        """(start of the first segment, end of the last), s."""
+        return float(self._start[0]), float(self._start[-1] + self._dur[-1])
+
+    def segment_at(self, times_s) -> np.ndarray:
+        """(N,) index of the segment under way at each time (its start and end included; at a
+        time that ends one and starts the next, the next), -1 where none is."""
+        t = PoseTrack._times(times_s)
+        j = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, self._start.size - 1)
+        tau = t - self._start[j]
+        return np.where((tau >= 0.0) & (tau <= self._dur[j]), j, -1)
+
+    def at(self, times_s) -> TrackPoses:
+        """Poses at (N,) times on the pose clock, s (see TrackPoses)."""
+        x, ok, reason = self._parameter(times_s)
+        poses = self._path.at(x)
+        T = poses.T_base_tool
+        T[~ok] = np.nan
+        return TrackPoses(T, ok, reason)
+
+    def apply(self, times_s, points_tool_mm) -> TrackPoints:
+        """As PoseTrack.apply: tool-frame points (N, 3) mm, each at its own time, into the base frame."""
+        x, ok, reason = self._parameter(times_s)
+        mapped = self._path.apply(x, points_tool_mm)
+        points = mapped.points_mm
+        points[~ok] = np.nan
+        return TrackPoints(points, ok, reason)
+
+    def apply_fans(self, t0_s, dt_s, ranges_mm, directions, origin_mm) -> FanPoints:
+        """As PoseTrack.apply_fans, beam by beam (the speed changes along a scan while the robot
+        accelerates, so a scan is no single interpolation interval)."""
+        return apply_fans_by_beam(self, t0_s, dt_s, ranges_mm, directions, origin_mm)
+
+    def _parameter(self, times_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """((N,) path parameter, (N,) ok, (N,) reason) of times."""
+        t = PoseTrack._times(times_s)
+        j = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, self._start.size - 1)
+        tau = t - self._start[j]
+        s = trapezoid_distance(tau, self._length[j], self._peak[j], self._accel[j], self._dur[j])
+        x = np.where(tau <= self._dur[j], 2.0 * j + s / self._length[j], 2.0 * j + 1.0)
+        lo, hi = self.span_s
+        before, after = t < lo, t > hi
+        x = np.where(before | after, 0.0, x)
+        reason = np.full(t.size, "", dtype=_REASON_DTYPE)
+        reason[before] = "before_stream"
+        reason[after] = "after_stream"
+        return x, ~(before | after), reason
+
+
+_FIELD = {"T_from": "from", "T_to": "to"}
+
+
+def track_of(sweep, max_gap_s: float | None = None) -> PoseTrack | PlannedTrack:
+    """The poses of a sweep (cellcal.sweep.Sweep): its pose stream (PoseTrack with max_gap_s)
+    when poses.jsonl holds poses, else the planned motion of sweep.json's "motion"
+    (PlannedTrack; ``sweep.planned_motion``), else CalibrationError naming the sweep."""
+    stamps = np.asarray(sweep.pose_stamps_s)
+    if stamps.size:
+        return PoseTrack(stamps, sweep.T_base_tool, max_gap_s=max_gap_s)
+    plan = getattr(sweep, "planned_motion", None)
+    if plan:
+        return PlannedTrack(plan)
+    where = getattr(sweep, "path", None) or "in memory"
+    raise CalibrationError(f"sweep {where}: poses.jsonl holds no poses and sweep.json no planned motion "
+                           '("motion": {"source": "planned", ...}); there is no pose for any scan')
