@@ -1,0 +1,575 @@
+"""Calibration on the move: T_tool_lidar, the corner's three planes and the clock offset from a sweep.
+
+A sweep (cellcal.sweep, docs/protocols/moving-scans.md) streams scans while the robot moves over
+the corner fixture. Each beam has its own time, ``scan_stamp_s + i * beam_dt_s``, and on the pose
+clock ``+ time_offset_s``; its flange pose is the pose stream's at that time
+(cellcal.trajectory.PoseTrack: position linear, orientation slerp, never extrapolated). So a
+point of beam i maps to the base frame as
+
+    P = T_base_tool(t_i + time_offset_s) @ T_tool_lidar @ (x_i, y_i, 0, 1)          (mm)
+
+and its residual is the joint estimator's (cellcal.joint): the range error that puts it on its
+face's plane. The estimate minimises those residuals over the 6 parameters of T_tool_lidar,
+the 3 x 3 of the planes and the offset (16 in all):
+
+1. Start: the scans that cut all three faces give stop-and-scan corner poses (cellcal.calibrate
+   .extract on a spread of the sweep's scans, each with its pose at mid-scan), a hand-eye start
+   and a joint solve of those scans: T_tool_lidar and the planes within a fraction of a mm.
+2. Faces per point (cellcal.faces): every beam of every scan is labelled by the plane it lies
+   near under the current estimate, so scans that cut one or two faces count as well.
+3. The 15 parameters of T_tool_lidar and the planes by cellcal.joint.solve_joint at the current
+   offset (each point its own pose), then a Gauss-Newton step of the offset on the profile of
+   that least squares: the offset's column of the Jacobian, d r / d offset, is the residual's
+   change with the tool's motion at the point's time (a central difference of the pose track),
+   and the step is -g / s with g its gradient and s the Schur complement of the 16 x 16
+   information. Repeat 2-3 until the offset's step is below a thousandth of its sd and the faces
+   no longer change.
+4. Loss "auto": least squares, unless the residuals' kurtosis shows outliers (above
+   HUBER_KURTOSIS: a Gaussian has 3, the uniform noise of the paper's lambda 1.8), then Huber.
+5. Uncertainty: the 16 x 16 information (residuals whitened with the fitted sigma) gives the
+   covariance; T_tool_lidar's is reported as for stop-and-scan (cellcal.quality) with the
+   planes and the offset marginalised out, and the offset's sd with it. Trust: the stop-and-scan
+   rule (cellcal.calibrate's TrustLimits).
+
+Points are subsampled (evenly over the sweep, at most ``max_points``) so a sweep of 10,000+
+scans solves in seconds; the uncertainty is that of the points used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import kurtosis, median_abs_deviation
+
+from .calibrate import (
+    CalibrationResult,
+    RejectedScan,
+    TrustLimits,
+    _check_trust,
+    extract,
+    start_estimate,
+)
+from .dataset import Campaign, Sample
+from .errors import CalibrationError, UntrustedResultError
+from .faces import NO_FACE, assign_faces
+from .fixture import FixtureKind
+from .joint import N_PARAMS, _retract, _robust_weights, solve_joint, tangent_basis
+from .quality import uncertainty
+from .sweep import Sweep
+from .trajectory import PoseTrack
+
+__all__ = [
+    "HUBER_KURTOSIS",
+    "MAX_POINTS",
+    "SweepCalibrationResult",
+    "solve_sweep",
+]
+
+#: Points the solve uses at most (evenly spread over the sweep's face points).
+MAX_POINTS = 400_000
+#: Residual kurtosis (Pearson's, a Gaussian's is 3) above which loss "auto" takes Huber.
+HUBER_KURTOSIS = 4.0
+#: Scans the start's stop-and-scan extraction looks at (spread evenly over the sweep).
+START_SCANS = 120
+# Beams looked at per point kept: the candidates the faces are assigned among.
+_CANDIDATES_PER_POINT = 2.5
+# Passes of face assignment and solve at most; a pass ends when fewer than this share of the
+# points changed face.
+_MAX_PASSES = 5
+_FACE_CHANGES = 1e-3
+# Levenberg-Marquardt iterations per pass at most, and its relative-decrease test.
+_ITERATIONS = 30
+_REL_TOL = 1e-10
+# Huber's threshold in scale units (cellcal.joint's default).
+HUBER_K = 1.345
+# Points per block of the Jacobian (bounds its (block, 16) temporaries).
+_CHUNK = 1 << 15
+# Half-width of the central difference of the pose track, s (the pose period is ~4 ms: a
+# difference across an interval boundary averages the two intervals' velocities).
+_DT_S = 1e-3
+# Face assignment: the first pass's tolerance (mm) and later ones' in fitted sigmas.
+_FIRST_TOL_MM = 10.0
+_TOL_SIGMAS = 5.0
+_MIN_TOL_MM = 1.0
+# The fixture's extent: the start's farthest face point from the vertex, times this, plus _EXTENT_MM.
+_EXTENT_FACTOR = 1.1
+_EXTENT_MM = 20.0
+_CORNER_KINDS = tuple(k.value for k in FixtureKind)
+
+
+@dataclass(frozen=True, eq=False)
+class SweepCalibrationResult(CalibrationResult):
+    """A CalibrationResult (see there) from a sweep, with the clock offset estimated with it.
+
+    time_offset_s: added to the scan clock to reach the pose clock, s (the given value when it
+    was not estimated). time_offset_sd_s: its standard deviation, s (None when given).
+    time_offset_source: "auto" (estimated) or "given".
+    """
+
+    time_offset_s: float = 0.0
+    time_offset_sd_s: float | None = None
+    time_offset_source: str = "auto"
+
+    def to_json(self) -> dict:
+        out = super().to_json()
+        out["time_offset_ms"] = 1e3 * float(self.time_offset_s)
+        out["time_offset_sd_ms"] = None if self.time_offset_sd_s is None else 1e3 * float(self.time_offset_sd_s)
+        out["time_offset_source"] = self.time_offset_source
+        return out
+
+
+def _name(sweep: Sweep) -> str:
+    return f"sweep {sweep.path}" if sweep.path is not None else "sweep"
+
+
+def _check_offset(time_offset) -> float | None:
+    if isinstance(time_offset, str):
+        if time_offset != "auto":
+            raise CalibrationError(f"solve_sweep: time_offset {time_offset!r} must be 'auto' or a number of seconds")
+        return None
+    v = float(time_offset)
+    if not math.isfinite(v):
+        raise CalibrationError(f"solve_sweep: time_offset {time_offset!r} is not finite")
+    return v
+
+
+def _usable_scans(sweep: Sweep, track: PoseTrack, offset_s: float) -> tuple[np.ndarray, list[RejectedScan]]:
+    """Positions of the scans whose beams have a pose at offset_s (with the velocity difference's
+    margin either side), and the others with PoseTrack's reason."""
+    n = np.array([s.scan.n_beams for s in sweep.scans])
+    t0 = sweep.scan_stamps_s() + offset_s - _DT_S
+    t1 = t0 + np.array([s.beam_dt_s for s in sweep.scans]) * (n - 1) + 2.0 * _DT_S
+    first, last = track.at(t0), track.at(t1)
+    ok = first.ok & last.ok
+    reason = np.where(first.ok, last.reason, first.reason)
+    rejected = [RejectedScan(int(sweep.scans[i].index), str(reason[i])) for i in np.flatnonzero(~ok)]
+    return np.flatnonzero(ok), rejected
+
+
+def _candidates(sweep: Sweep, usable: np.ndarray, budget: int) -> tuple[_Points, np.ndarray]:
+    """Every k-th beam with a return of the usable scans (k so that about ``budget`` remain,
+    staggered from scan to scan so all beam angles are used), face unset; and (N,) the mid-scan
+    time of every usable scan (scan clock, s). The points' k index usable."""
+    valid = [sweep.scans[i].scan.valid() for i in usable]
+    total = int(sum(int(v.sum()) for v in valid))
+    stride = max(1, math.ceil(total / max(1, budget)))
+    mid = np.empty(usable.size)
+    parts = []
+    for pos, (i, v) in enumerate(zip(usable, valid)):
+        s = sweep.scans[i]
+        half = 0.5 * s.beam_dt_s * (s.scan.n_beams - 1)
+        mid[pos] = s.scan_stamp_s + half
+        b = np.flatnonzero(v)[(pos % stride)::stride]
+        if b.size:
+            a = s.scan.start_angle_rad + s.scan.step_rad * b
+            parts.append((np.full(b.size, pos), s.beam_dt_s * b - half, np.cos(a), np.sin(a), s.scan.ranges_mm[b]))
+    if not parts:
+        raise CalibrationError(f"{_name(sweep)}: no scan inside the pose stream has a return")
+    k, delta, ux, uy, rng = (np.concatenate(c) for c in zip(*parts))
+    return _Points(k, delta, ux * rng, uy * rng, ux, uy, np.full(k.size, NO_FACE)), mid
+
+
+def _start(sweep: Sweep, track: PoseTrack, usable: np.ndarray, offset_s: float, kind: str, start):
+    """(T_tool_lidar (4, 4), planes (3, 4), the start's extent (vertex (3,), radius mm)) from the
+    scans that cut all three faces, each with its flange pose at mid-scan."""
+    pick = usable[np.unique(np.linspace(0, usable.size - 1, min(START_SCANS, usable.size)).round().astype(int))]
+    mid = np.array([sweep.scans[i].scan_stamp_s + 0.5 * sweep.scans[i].beam_dt_s * (sweep.scans[i].scan.n_beams - 1)
+                    for i in pick])
+    poses = track.at(mid + offset_s).T_base_tool
+    samples = tuple(Sample(int(sweep.scans[i].index), T, sweep.scans[i].scan) for i, T in zip(pick, poses))
+    campaign = Campaign(sweep.path, {"fixture": {"kind": kind}}, samples, None)
+    try:
+        ex = extract(campaign)
+    except CalibrationError as e:
+        raise CalibrationError(f"{_name(sweep)}: too few scans cut all three faces for a start ({e})") from None
+    X0 = start_estimate(ex, fixture_aware=False) if start is None else _rigid(start)
+    j = solve_joint(ex.obs, X0, iterations=10)
+    vertex = np.linalg.solve(j.planes[:, :3], j.planes[:, 3])
+    reach = np.linalg.norm(ex.obs.points_base(j.T_tool_lidar) - vertex, axis=1).max()
+    return X0, j.T_tool_lidar, j.planes, vertex, _EXTENT_FACTOR * reach + _EXTENT_MM
+
+
+def _rigid(T) -> np.ndarray:
+    X = np.asarray(T, dtype=float)
+    if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+        raise CalibrationError(f"solve_sweep: start must be a finite (4, 4) T_tool_lidar, got shape {X.shape}")
+    return X
+
+
+# --- the per-point model --------------------------------------------------------------------
+#
+# A scan lasts 0.32 ms (docs/protocols/sick.md, section 7, item 5); over it the flange moves on
+# a straight line at constant velocity to ~1e-5 mm (1000 mm/s^2 x (0.16 ms)^2 / 2), so each
+# beam's pose is its scan's pose at mid-scan plus delta = t_i - t_mid times the scan's rate of
+# change: three pose look-ups per scan instead of one per beam, exact to far below the noise.
+# Then, as in cellcal.joint, everything about a point is affine within its (scan, face) group,
+# here in phi = (x, y, 1, delta x, delta y, delta): s = phi . S_g, c = (u_x, u_y, 0, delta u_x,
+# delta u_y, 0) . S_g, and the Jacobian row of r = s / |c| is phi' W_g / |c| with phi' at the
+# point moved along its beam onto the plane (W_g: (6, 16) per group). So the normal equations
+# need only each group's moments of phi', and each point costs a few vector multiplies.
+
+
+@dataclass(frozen=True, eq=False)
+class _ScanMotion:
+    """Per scan (N): R (N, 3, 3), t (N, 3) the flange pose at mid-scan + offset (base frame, mm);
+    dR (N, 3, 3) per s and dt (N, 3) mm/s its rate of change (central difference of the track)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    dR: np.ndarray
+    dt: np.ndarray
+
+
+def _scan_motion(track: PoseTrack, mid_s: np.ndarray, offset_s: float) -> _ScanMotion:
+    T = track.at(mid_s + offset_s).T_base_tool
+    d = (track.at(mid_s + offset_s + _DT_S).T_base_tool - track.at(mid_s + offset_s - _DT_S).T_base_tool) / (2.0 * _DT_S)
+    return _ScanMotion(T[:, :3, :3], T[:, :3, 3], d[:, :3, :3], d[:, :3, 3])
+
+
+@dataclass(frozen=True, eq=False)
+class _Points:
+    """Beams: k (P,) their scan (an index of _ScanMotion), delta (P,) time after mid-scan (s),
+    x, y (P,) lidar-frame point (mm), ux, uy (P,) unit beam direction, face (P,) or NO_FACE."""
+
+    k: np.ndarray
+    delta: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    ux: np.ndarray
+    uy: np.ndarray
+    face: np.ndarray
+
+    def take(self, i) -> _Points:
+        return _Points(*(getattr(self, f)[i] for f in ("k", "delta", "x", "y", "ux", "uy", "face")))
+
+    def labelled(self, face: np.ndarray) -> _Points:
+        return _Points(self.k, self.delta, self.x, self.y, self.ux, self.uy, face)
+
+    @property
+    def size(self) -> int:
+        return int(self.k.size)
+
+
+def _points_base(pts: _Points, mo: _ScanMotion, X: np.ndarray) -> np.ndarray:
+    """(P, 3) base-frame points, mm, each with its own pose."""
+    # Per scan, the map of (x, y, 1) to the base frame and its rate: (N, 3, 3) each.
+    Q = np.concatenate([mo.R @ X[:3, :2], (mo.R @ X[:3, 3] + mo.t)[:, :, None]], axis=2)
+    dQ = np.concatenate([mo.dR @ X[:3, :2], (mo.dR @ X[:3, 3] + mo.dt)[:, :, None]], axis=2)
+    out = np.empty((pts.size, 3))
+    for a in range(0, pts.size, _CHUNK):
+        c = pts.take(slice(a, a + _CHUNK))
+        h = np.column_stack([c.x, c.y, np.ones(c.size)])
+        out[a:a + _CHUNK] = np.einsum("pij,pj->pi", Q[c.k] + c.delta[:, None, None] * dQ[c.k], h)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """Labelled points sorted by (scan, face) group: the sorted _Points, g_scan, g_face (G,)
+    each group's scan and face, starts, counts (G,) its first point and size."""
+
+    pts: _Points
+    g_scan: np.ndarray
+    g_face: np.ndarray
+    starts: np.ndarray
+    counts: np.ndarray
+
+    def spread(self, per_group: np.ndarray) -> np.ndarray:
+        return np.repeat(per_group, self.counts, axis=0)
+
+
+def _prepare(pts: _Points) -> _Problem:
+    gid = pts.k * 3 + pts.face
+    order = np.argsort(gid, kind="stable")
+    ids, starts, counts = np.unique(gid[order], return_index=True, return_counts=True)
+    return _Problem(pts.take(order), ids // 3, ids % 3, starts, counts)
+
+
+def _groups(prob: _Problem, mo: _ScanMotion, X: np.ndarray, planes: np.ndarray, with_jacobian: bool):
+    """(S (G, 6), W (G, 6, 16) or None): see the comment above."""
+    a1, a2, t0 = X[:3, 0], X[:3, 1], X[:3, 3]
+    R, dR = mo.R[prob.g_scan], mo.dR[prob.g_scan]
+    t, dt = mo.t[prob.g_scan], mo.dt[prob.g_scan]
+    n = planes[prob.g_face, :3]
+    m = np.einsum("gji,gj->gi", R, n)  # the normal in the tool frame ...
+    dm = np.einsum("gji,gj->gi", dR, n)  # ... and its rate
+    S = np.column_stack([m @ a1, m @ a2, m @ t0 + np.einsum("gi,gi->g", n, t) - planes[prob.g_face, 3],
+                         dm @ a1, dm @ a2, dm @ t0 + np.einsum("gi,gi->g", n, dt)])
+    if not with_jacobian:
+        return S, None
+    G = prob.g_scan.size
+    W = np.zeros((G, 6, N_PARAMS + 1))
+    # d s / d dw = (R0 p) x m, R0 p = x a1 + y a2; d s / d dt = m.
+    W[:, 0, 0:3], W[:, 1, 0:3] = np.cross(a1, m), np.cross(a2, m)
+    W[:, 3, 0:3], W[:, 4, 0:3] = np.cross(a1, dm), np.cross(a2, dm)
+    W[:, 2, 3:6], W[:, 5, 3:6] = m, dm
+    # Normal tilts: d s / d a_k = e_k . P' (base frame).
+    E = np.stack([tangent_basis(nj) for nj in planes[:, :3]])[prob.g_face]  # (G, 2, 3)
+    e = np.einsum("gji,gkj->gki", R, E)
+    de = np.einsum("gji,gkj->gki", dR, E)
+    rows = np.arange(G)[:, None]
+    cols = 6 + 3 * prob.g_face[:, None] + np.arange(2)
+    W[rows, 0, cols], W[rows, 1, cols] = e @ a1, e @ a2
+    W[rows, 2, cols] = e @ t0 + np.einsum("gkj,gj->gk", E, t)
+    W[rows, 3, cols], W[rows, 4, cols] = de @ a1, de @ a2
+    W[rows, 5, cols] = de @ t0 + np.einsum("gkj,gj->gk", E, dt)
+    W[np.arange(G), 2, 8 + 3 * prob.g_face] = -1.0
+    # The offset: d s / d offset = n . (dR q + dt), its rate's own change (second order) left out.
+    W[:, 0:3, N_PARAMS] = S[:, 3:6]
+    return S, W
+
+
+@dataclass(frozen=True, eq=False)
+class _Eval:
+    """s, c, r (P,) as cellcal.joint's; xp, yp (P,) the point moved onto the plane (sorted order)."""
+
+    W: np.ndarray | None
+    s: np.ndarray
+    c: np.ndarray
+    r: np.ndarray
+    xp: np.ndarray
+    yp: np.ndarray
+
+
+def _evaluate(prob: _Problem, mo: _ScanMotion, X, planes, with_jacobian: bool) -> _Eval:
+    S, W = _groups(prob, mo, X, planes, with_jacobian)
+    p = prob.pts
+    Sp = prob.spread(S)
+    dl = p.delta
+    s = p.x * (Sp[:, 0] + dl * Sp[:, 3]) + p.y * (Sp[:, 1] + dl * Sp[:, 4]) + Sp[:, 2] + dl * Sp[:, 5]
+    c = p.ux * (Sp[:, 0] + dl * Sp[:, 3]) + p.uy * (Sp[:, 1] + dl * Sp[:, 4])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = s / np.abs(c)
+        along = s / c
+    return _Eval(W, s, c, r, p.x - along * p.ux, p.y - along * p.uy)
+
+
+# (i, j) of the 21 distinct moments of phi' phi'^T, and where each lands in the 6 x 6.
+_IU = np.triu_indices(6)
+
+
+def _normal_equations(prob: _Problem, ev: _Eval, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(16, 16) J^T W J and (16,) J^T W r, residuals in mm (per unit range variance)."""
+    dl = prob.pts.delta
+    phi = np.stack([ev.xp, ev.yp, np.ones_like(dl), dl * ev.xp, dl * ev.yp, dl])  # (6, P)
+    omega = w / (ev.c * ev.c)
+    feats = np.empty((_IU[0].size + 6, dl.size))
+    phio = phi * omega
+    np.multiply(phio[_IU[0]], phi[_IU[1]], out=feats[:_IU[0].size])
+    np.multiply(phio, ev.s, out=feats[_IU[0].size:])
+    sums = np.add.reduceat(feats, prob.starts, axis=1).T  # (G, 27)
+    G = sums.shape[0]
+    M = np.zeros((G, 6, 6))
+    M[:, _IU[0], _IU[1]] = sums[:, :_IU[0].size]
+    M[:, _IU[1], _IU[0]] = sums[:, :_IU[0].size]
+    W = ev.W
+    WtM = np.einsum("gki,gkl->gil", W, M)
+    H = WtM.transpose(1, 0, 2).reshape(N_PARAMS + 1, 6 * G) @ W.reshape(6 * G, N_PARAMS + 1)
+    g = np.einsum("gki,gk->i", W, sums[:, _IU[0].size:])
+    return 0.5 * (H + H.T), g
+
+
+def _weights(r: np.ndarray, loss: str) -> tuple[np.ndarray, float]:
+    """cellcal.joint's robust weights (min(1, k / |r / scale|), scale the normal-consistent MAD
+    about zero) and that scale (mm); all 1 (scale 1) for least squares."""
+    if loss == "linear":
+        return np.ones_like(r), 1.0
+    scale = float(median_abs_deviation(r, center=_zero, scale="normal")) or 1e-12
+    return _robust_weights(r / scale, loss, HUBER_K), scale
+
+
+def _zero(r, axis) -> float:
+    return 0.0
+
+
+def _objective(r: np.ndarray, loss: str, scale: float) -> float:
+    """2 sum rho(r / scale): least squares' sum r^2, or Huber's."""
+    if not np.all(np.isfinite(r)):
+        return np.inf
+    if loss == "linear":
+        return float(r @ r)
+    a = np.abs(r) / scale
+    return float(np.sum(np.where(a <= HUBER_K, a * a, 2.0 * HUBER_K * a - HUBER_K * HUBER_K)))
+
+
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    X: np.ndarray
+    planes: np.ndarray
+    offset_s: float
+    r: np.ndarray  # (P,) residuals, mm (sorted order)
+    info: np.ndarray  # (16, 16) J^T W J per unit range variance
+    sigma_mm: float  # sqrt(sum w r^2 / (P - free parameters))
+    iterations: int
+    converged: bool
+
+
+def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_s: float, loss: str,
+         free_offset: bool) -> _Fit:
+    """Levenberg-Marquardt over the 16 parameters (15 with the offset held) on labelled points;
+    a step is kept only if the objective goes down (cellcal.joint's rule)."""
+    mo = _scan_motion(track, mid_s, offset_s)
+    ev = _evaluate(prob, mo, X, planes, True)
+    n_free = N_PARAMS + (1 if free_offset else 0)
+    lam, k, converged = 1e-6, 0, False
+    while k < _ITERATIONS and not converged:
+        k += 1
+        w, scale = _weights(ev.r, loss)
+        obj = _objective(ev.r, loss, scale)
+        H, g = _normal_equations(prob, ev, w)
+        H, g = H[:n_free, :n_free], g[:n_free]
+        D = np.diag(np.diag(H))
+        while True:
+            delta = np.linalg.solve(H + lam * D, -g)
+            X_try, planes_try = _retract(X, planes, delta[:N_PARAMS])
+            off_try = offset_s + (float(delta[N_PARAMS]) if free_offset else 0.0)
+            mo_try = _scan_motion(track, mid_s, off_try) if free_offset else mo
+            ev_try = _evaluate(prob, mo_try, X_try, planes_try, True)
+            obj_try = _objective(ev_try.r, loss, scale)
+            if obj_try <= obj:
+                X, planes, offset_s, mo, ev = X_try, planes_try, off_try, mo_try, ev_try
+                converged = (obj - obj_try) <= _REL_TOL * obj_try
+                lam = max(lam / 10.0, 1e-12)
+                break
+            if lam >= 1e10:
+                converged = True  # no decrease even for a vanishing step: at the floor
+                break
+            lam *= 10.0
+    w, _ = _weights(ev.r, loss)
+    info, _ = _normal_equations(prob, ev, w)
+    sigma = float(np.sqrt(np.sum(w * ev.r * ev.r) / max(1, ev.r.size - n_free)))
+    return _Fit(X, planes, offset_s, ev.r, info, sigma, k, converged)
+
+
+def _select(faces: np.ndarray, max_points: int) -> np.ndarray:
+    """Indices of the labelled points, evenly thinned to at most max_points."""
+    on = np.flatnonzero(faces != NO_FACE)
+    if on.size > max_points:
+        on = on[np.unique(np.linspace(0, on.size - 1, max_points).round().astype(np.int64))]
+    return on
+
+
+def solve_sweep(
+    sweep: Sweep,
+    *,
+    time_offset="auto",
+    loss: str = "auto",
+    trust: TrustLimits | None = TrustLimits(),
+    start=None,
+    max_points: int = MAX_POINTS,
+    max_gap_s: float | None = None,
+) -> SweepCalibrationResult:
+    """Calibrate T_tool_lidar from a sweep over the corner fixture (see the module docstring).
+
+    sweep: a cellcal.sweep.Sweep whose target is "inner-corner" or "outer-corner".
+    time_offset: "auto" (estimated with T_tool_lidar and the planes, its sd reported) or the
+    offset in s held fixed. loss: "auto", "linear" or "huber". trust: the result's limits (None:
+    any result). start: None (hand-eye from the scans that cut all three faces) or a (4, 4)
+    T_tool_lidar (mm) to start from. max_points: points used at most. max_gap_s: PoseTrack's.
+    Raises CalibrationError naming the sweep and what is missing (not a corner, too few corner
+    scans, nothing inside the pose stream), UntrustedResultError (its .result holds the
+    estimate) when the result is not to be trusted.
+    """
+    given = _check_offset(time_offset)
+    if loss not in ("auto", "linear", "huber"):
+        raise CalibrationError(f"solve_sweep: loss {loss!r} must be 'auto', 'linear' or 'huber'")
+    kind = sweep.target.get("kind")
+    if kind not in _CORNER_KINDS:
+        raise CalibrationError(f"{_name(sweep)}: target {kind!r} is not a corner fixture "
+                               f"({' or '.join(_CORNER_KINDS)}); a sweep calibrates over the corner")
+    max_points = int(max_points)
+    if max_points < 100:
+        raise CalibrationError(f"solve_sweep: max_points {max_points} must be at least 100")
+    track = PoseTrack(sweep.pose_stamps_s, sweep.T_base_tool, max_gap_s=max_gap_s)
+    offset = 0.0 if given is None else given
+    usable, rejected = _usable_scans(sweep, track, offset)
+    if usable.size < 2:
+        raise CalibrationError(f"{_name(sweep)}: {usable.size} of {len(sweep.scans)} scans lie inside the pose "
+                               f"stream ({track.span_s[0]:.3f}..{track.span_s[1]:.3f} s)")
+    X_init, X, planes, vertex, radius = _start(sweep, track, usable, offset, kind, start)
+    cand, mid = _candidates(sweep, usable, int(_CANDIDATES_PER_POINT * max_points))
+
+    free = given is None
+    use_loss = "linear" if loss == "auto" else loss
+    tol = _FIRST_TOL_MM
+    history = [X_init, X]
+    faces_prev = None
+    kurt = float("nan")
+    converged = False
+    for n_pass in range(1, _MAX_PASSES + 1):
+        P = _points_base(cand, _scan_motion(track, mid, offset), X)
+        faces = assign_faces(P, planes, tol, center_mm=vertex, radius_mm=radius)
+        sel = _select(faces, max_points)
+        prob = _prepare(cand.labelled(faces).take(sel))
+        pts = prob.pts
+        if np.bincount(pts.face, minlength=3).min() < 3:
+            raise CalibrationError(f"{_name(sweep)}: the scans show fewer than 3 points on face "
+                                   f"{int(np.argmin(np.bincount(pts.face, minlength=3)))} of the corner")
+        fit = _fit(prob, track, mid, X, planes, offset, use_loss, free)
+        passes = n_pass
+        X, planes, offset = fit.X, fit.planes, fit.offset_s
+        history.append(X)
+        _, scale = _weights(fit.r, "huber")
+        tol = max(_TOL_SIGMAS * scale, _MIN_TOL_MM)
+        switched = False
+        if use_loss == "linear":
+            kurt = float(kurtosis(fit.r, fisher=False))
+            if loss == "auto" and kurt > HUBER_KURTOSIS:
+                use_loss, switched = "huber", True
+        changed = 1.0 if faces_prev is None else float(np.mean(faces_prev != faces))
+        faces_prev = faces
+        if changed < _FACE_CHANGES and fit.converged and not switched:
+            converged = True
+            break
+    # T_tool_lidar's covariance with the offset marginalised (its Schur complement), in
+    # cellcal.joint's 15-parameter layout, so cellcal.quality's warnings name the planes right.
+    I = fit.info
+    info15 = I[:N_PARAMS, :N_PARAMS]
+    offset_sd = None
+    if free:
+        I_tt = I[N_PARAMS, N_PARAMS] - I[N_PARAMS, :N_PARAMS] @ np.linalg.lstsq(I[:N_PARAMS, :N_PARAMS], I[:N_PARAMS, N_PARAMS], rcond=None)[0]
+        offset_sd = fit.sigma_mm / math.sqrt(I_tt) if I_tt > 0 else math.inf
+        info15 = info15 - np.outer(I[:N_PARAMS, N_PARAMS], I[N_PARAMS, :N_PARAMS]) / I[N_PARAMS, N_PARAMS]
+    unc = uncertainty(info15, fit.sigma_mm, R_tool_lidar=X)
+    if offset_sd is not None and not math.isfinite(offset_sd):
+        unc = replace(unc, warnings=(*unc.warnings, "the motion does not determine the clock offset: give it "
+                                     "(time_offset) or sweep in more than one direction"))
+    _, rejected = _usable_scans(sweep, track, offset)
+    dropped: dict[str, int] = {}
+    for rj in rejected:
+        dropped[rj.reason] = dropped.get(rj.reason, 0) + 1
+    result = SweepCalibrationResult(
+        T_tool_lidar=X,
+        method="joint",
+        iterations=passes,
+        converged=converged,
+        scans_used=tuple(int(sweep.scans[usable[k]].index) for k in np.unique(pts.k)),
+        scans_rejected=tuple(rejected),
+        T_tool_lidar_initial=X_init,
+        planes=planes,
+        rms_mm=float(np.sqrt(np.mean(fit.r**2))),
+        history=tuple(history),
+        uncertainty=unc,
+        sigma_hat_mm=fit.sigma_mm,
+        extras={
+            "input": "sweep",
+            "loss": use_loss,
+            "loss_requested": loss,
+            "residual_kurtosis": kurt,
+            "points_used": pts.size,
+            "points_on_faces": int(np.count_nonzero(faces != NO_FACE)),
+            "points_per_face": np.bincount(pts.face, minlength=3).tolist(),
+            "scans_total": len(sweep.scans),
+            "scans_dropped": dict(sorted(dropped.items())),
+        },
+        time_offset_s=float(offset),
+        time_offset_sd_s=offset_sd,
+        time_offset_source="auto" if free else "given",
+    )
+    if trust is not None:
+        _check_trust(result, trust)
+    if offset_sd is not None and not math.isfinite(offset_sd) and trust is not None:
+        raise UntrustedResultError(f"calibration not trusted from sweep: {unc.warnings[-1]}", result)
+    return result
