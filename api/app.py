@@ -27,8 +27,13 @@ from .runner import CampaignRunner
 from .security import API_KEY_HEADER, KeyRing, prepare_keys
 from .settings import Settings
 from .store import Store
+from .sweeps import SweepRunner
 
-__all__ = ["create_app", "announce_key", "start_modbus"]
+__all__ = ["create_app", "announce_key", "start_modbus", "SWEEPS_DIR"]
+
+#: Where the service writes its sweeps (api/sweeps.py), under [service].data_dir.
+SWEEPS_DIR = "sweeps"
+
 
 def announce_key(key: str, settings: Settings) -> None:
     """Print a newly generated admin key, once, to stderr (it is stored only as a hash)."""
@@ -73,6 +78,8 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
     events = EventLog()
     runner = CampaignRunner(store, devices, events)
     runner.recover()
+    sweeps = SweepRunner(store, devices, events, settings, settings.service.data_dir / SWEEPS_DIR, campaigns=runner)
+    sweeps.recover()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -87,6 +94,7 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
         if modbus is not None:
             modbus.stop()
         runner.shutdown()
+        sweeps.shutdown()
         devices.close()
         if own_store:
             store.close()
@@ -107,6 +115,7 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
     app.state.devices = devices
     app.state.events = events
     app.state.runner = runner
+    app.state.sweeps = sweeps
     install_error_handlers(app)
     include_routes(app)
     return app

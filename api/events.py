@@ -1,4 +1,4 @@
-"""The campaign runner's events: one typed class per kind, the log the service keeps of them.
+"""The events of campaigns and sweeps: one typed class per kind, the log the service keeps of them.
 
 An event is a frozen dataclass with a ``kind`` (its SSE ``event:`` name and the JSON ``type``)
 and its fields. :class:`EventLog` publishes one as a dict, the event's fields after the envelope
@@ -7,7 +7,11 @@ sends (api.sse) and what :func:`event_from_dict` turns back into the typed event
 JSON values: ints, floats, strings; ``target`` is a 0-based index into the plan's targets.
 A field whose default is None is left out of the dict while it is None.
 
-:data:`EVENT_TYPES` lists every kind; :func:`markdown_table` is the README's table of them.
+:data:`EVENT_TYPES` lists every campaign kind; :func:`markdown_table` is the README's table of
+them. A sweep (api/sweeps.py) publishes the kinds of :data:`SWEEP_EVENT_TYPES` (subclasses of
+:class:`SweepEvent`, named ``sweep_...``) in the same log, its id in the envelope's ``campaign``
+key, on ``GET /v1/sweeps/{id}/events``; ``markdown_table(SWEEP_EVENT_TYPES)`` is their table.
+A kind is unique across both.
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import ClassVar
 
-__all__ = ["Event", "CampaignInterrupted", "ResumeSkipped", "RunStarted", "StateChanged", "Moving",
+__all__ = ["Event", "SweepEvent", "SweepStarted", "SweepPassStarted", "SweepPassDone", "SweepProgress",
+           "SweepFinished", "SWEEP_EVENT_TYPES", "CampaignInterrupted", "ResumeSkipped", "RunStarted", "StateChanged", "Moving",
            "MovedWhileScanning", "SampleStored", "TargetRejected", "LinkLost", "LinkRestored",
            "EVENT_TYPES", "ENVELOPE", "EventLog", "event_from_dict", "markdown_table"]
 
@@ -30,6 +35,8 @@ ENVELOPE = ("id", "campaign", "type", "time_s")
 
 #: kind -> event class, in the order a run meets them (filled by Event subclasses).
 EVENT_TYPES: dict[str, type[Event]] = {}
+#: kind -> event class of a sweep's events (filled by SweepEvent subclasses).
+SWEEP_EVENT_TYPES: dict[str, type[Event]] = {}
 
 
 @dataclass(frozen=True)
@@ -37,14 +44,18 @@ class Event:
     """One thing that happened to a campaign; subclasses set ``kind`` and their fields."""
 
     kind: ClassVar[str] = ""
+    #: the registry a subclass's kind goes into
+    registry: ClassVar[dict] = EVENT_TYPES
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
-        if not cls.kind or cls.kind in EVENT_TYPES:
+        if "kind" not in cls.__dict__ and "registry" in cls.__dict__:
+            return  # a family's base class (SweepEvent), not a kind of its own
+        if not cls.kind or cls.kind in EVENT_TYPES or cls.kind in SWEEP_EVENT_TYPES:
             raise TypeError(f"event class {cls.__name__}: kind {cls.kind!r} is empty or taken")
         if cls.kind in ENVELOPE or any(k in ENVELOPE for k in cls.__annotations__):
             raise TypeError(f"event class {cls.__name__}: a kind or field clashes with the envelope {ENVELOPE}")
-        EVENT_TYPES[cls.kind] = cls
+        cls.registry[cls.kind] = cls
 
     def to_dict(self) -> dict:
         """The event's own fields, in declaration order (a None optional field left out)."""
@@ -165,13 +176,75 @@ class LinkRestored(Event):
     outage_s: float
 
 
+@dataclass(frozen=True)
+class SweepEvent(Event):
+    """One thing that happened to a sweep (api/sweeps.py); pass numbers are 1-based."""
+
+    registry: ClassVar[dict] = SWEEP_EVENT_TYPES
+
+
+@dataclass(frozen=True)
+class SweepStarted(SweepEvent):
+    """The sweep is at its start pose and recording: ``passes`` straight moves at ``speed_mm_s``
+    (mm/s) follow, from the start pose to the end pose and back."""
+
+    kind: ClassVar[str] = "sweep_started"
+    passes: int
+    speed_mm_s: float
+
+
+@dataclass(frozen=True)
+class SweepPassStarted(SweepEvent):
+    """Pass ``number`` of ``of`` began: the robot moves to the ``toward`` pose ("to" or "from")."""
+
+    kind: ClassVar[str] = "sweep_pass"
+    number: int
+    of: int
+    toward: str
+
+
+@dataclass(frozen=True)
+class SweepPassDone(SweepEvent):
+    """Pass ``number`` of ``of`` ended at its pose, with ``scans`` and ``poses`` recorded so far."""
+
+    kind: ClassVar[str] = "sweep_pass_done"
+    number: int
+    of: int
+    scans: int
+    poses: int
+
+
+@dataclass(frozen=True)
+class SweepProgress(SweepEvent):
+    """About once a second while recording: ``scans`` and ``poses`` written so far, and the
+    scans dropped so far (``scans_dropped``, all reasons)."""
+
+    kind: ClassVar[str] = "sweep_progress"
+    scans: int
+    poses: int
+    scans_dropped: int
+
+
+@dataclass(frozen=True)
+class SweepFinished(SweepEvent):
+    """The sweep ended in ``state`` (done or failed) with ``scans`` and ``poses`` kept in its
+    directory; ``reason`` says why it failed. The stream ends after it."""
+
+    kind: ClassVar[str] = "sweep_state"
+    state: str
+    scans: int
+    poses: int
+    reason: str | None = None
+
+
 def event_from_dict(d: Mapping) -> Event:
     """The typed event of a published dict (as the SSE stream's ``data`` carries it); the
     envelope keys are not part of it. ValueError naming the kind or fields that do not fit."""
     kind = d.get("type")
-    cls = EVENT_TYPES.get(kind)
+    cls = EVENT_TYPES.get(kind) or SWEEP_EVENT_TYPES.get(kind)
     if cls is None:
-        raise ValueError(f"event {d.get('id')}: unknown type {kind!r} (known: {', '.join(EVENT_TYPES)})")
+        known = ", ".join([*EVENT_TYPES, *SWEEP_EVENT_TYPES])
+        raise ValueError(f"event {d.get('id')}: unknown type {kind!r} (known: {known})")
     data = {k: v for k, v in d.items() if k not in ENVELOPE}
     names = {f.name for f in dataclasses.fields(cls)}
     extra = sorted(set(data) - names)
@@ -226,12 +299,14 @@ def _type_name(t) -> str:
             "int | None": "int, optional"}.get(str(t), str(t))
 
 
-def markdown_table() -> str:
-    """The README's table of the event kinds: kind, fields (with types), when it is sent."""
+def markdown_table(types: Mapping[str, type[Event]] = EVENT_TYPES) -> str:
+    """The README's table of the event kinds of ``types`` (the campaigns' by default, or
+    SWEEP_EVENT_TYPES): kind, fields (with types), when it is sent."""
+    whose = "sweep" if types is SWEEP_EVENT_TYPES else "campaign"
     rows = ["| event | fields | sent when |", "| --- | --- | --- |",
             "| (every event) | " + ", ".join(f"`{k}`" for k in ENVELOPE)
-            + " | the envelope: id (the SSE `Last-Event-ID`), campaign id, kind, host time published (s) |"]
-    for kind, cls in EVENT_TYPES.items():
+            + f" | the envelope: id (the SSE `Last-Event-ID`), {whose} id, kind, host time published (s) |"]
+    for kind, cls in types.items():
         fields = ", ".join(f"`{f.name}` ({_type_name(f.type)})" for f in dataclasses.fields(cls))
         when = " ".join(cls.__doc__.split()).replace("``", "`")
         rows.append(f"| `{kind}` | {fields} | {when} |")

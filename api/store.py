@@ -1,11 +1,13 @@
 """The service's metadata store: SQLite (one file, WAL), migrated by a schema version table.
 
 What is kept here: campaigns (id, directory, created, status, sample count, a few fields of
-campaign.json), calibrations (id, campaign, created, method and parameters, the full result
+campaign.json), sweeps (id, directory, created, state, finished, the reason it failed, its
+counts of scans and poses kept and dropped, the request it was started with), calibrations (id, campaign, created, method and parameters, the full result
 JSON with its uncertainty and validation, T_tool_lidar, whether it passed the trust check,
 its drift against the calibration active when it was computed), the active calibration per
 cell and the history of activations. The samples themselves stay in the campaign directories
-(cellcal.campaign/1), which remain the record: any campaign can be solved again offline.
+(cellcal.campaign/1) and the sweeps' scans and poses in theirs (cellcal.sweep/1), which remain
+the record: any campaign can be solved again offline, any sweep's cloud built again.
 
 One connection is shared by every thread behind a lock: the service's writes are few and
 small, and a single connection keeps each request's reads consistent with its own writes.
@@ -29,6 +31,7 @@ __all__ = [
     "NotFoundError",
     "ConflictError",
     "CampaignRecord",
+    "SweepRecord",
     "CalibrationRecord",
     "ActivationRecord",
     "Store",
@@ -97,6 +100,18 @@ _MIGRATIONS: tuple[str, ...] = (
         plan_json  TEXT NOT NULL
     );
     """,
+    """
+    CREATE TABLE sweeps (
+        id          TEXT PRIMARY KEY,
+        directory   TEXT NOT NULL UNIQUE,
+        created_s   REAL NOT NULL,
+        state       TEXT NOT NULL,
+        finished_s  REAL,
+        reason      TEXT,
+        counts_json TEXT NOT NULL,
+        meta_json   TEXT NOT NULL
+    );
+    """,
 )
 SCHEMA_VERSION = len(_MIGRATIONS)
 
@@ -117,6 +132,23 @@ class CampaignRecord:
     created_s: float
     status: str
     sample_count: int
+    meta: dict
+
+
+@dataclass(frozen=True)
+class SweepRecord:
+    """A sweep (api/sweeps.py): ``state`` running, done or failed; ``reason`` why it failed (None
+    otherwise); ``counts`` the figures of its recording ({"scans", "poses", "scans_dropped",
+    "poses_dropped", "scans_missed", "passes_done"}); ``meta`` its sweep.json; ``finished_s``
+    host time it ended, s (None while running)."""
+
+    id: str
+    directory: str
+    created_s: float
+    state: str
+    finished_s: float | None
+    reason: str | None
+    counts: dict
     meta: dict
 
 
@@ -285,6 +317,49 @@ class Store:
             rows = self._db.execute("SELECT * FROM campaigns ORDER BY created_s DESC, rowid DESC").fetchall()
         return [_campaign(r) for r in rows]
 
+    # -- sweeps ----------------------------------------------------------------------------
+    def add_sweep(self, sweep_id: str, directory: str | Path, state: str, counts: dict, meta: dict) -> SweepRecord:
+        """Register a sweep directory (stored as an absolute path). ConflictError if that
+        directory or id is already registered."""
+        directory = str(Path(directory).resolve())
+        rec = SweepRecord(sweep_id, directory, self._clock(), state, None, None, dict(counts), meta)
+        with self._lock:
+            existing = self._db.execute("SELECT id FROM sweeps WHERE directory = ? OR id = ?",
+                                        (directory, sweep_id)).fetchone()
+            if existing is not None:
+                raise ConflictError(f"sweep directory {directory} or id {sweep_id} is already registered as {existing['id']}")
+            self._db.execute("INSERT INTO sweeps VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                             (rec.id, rec.directory, rec.created_s, rec.state, None, None, _dumps(rec.counts),
+                              _dumps(rec.meta)))
+        return rec
+
+    def update_sweep(self, sweep_id: str, *, state: str | None = None, counts: dict | None = None,
+                     reason: str | None = None, finished: bool = False) -> SweepRecord:
+        """Change a sweep's state, counts or reason; ``finished`` stamps its end (the store's clock)."""
+        with self._lock:
+            cur = self._db.execute(
+                "UPDATE sweeps SET state = COALESCE(?, state), counts_json = COALESCE(?, counts_json), "
+                "reason = COALESCE(?, reason), finished_s = COALESCE(?, finished_s) WHERE id = ?",
+                (state, None if counts is None else _dumps(counts), reason, self._clock() if finished else None,
+                 sweep_id),
+            )
+            if cur.rowcount == 0:
+                raise NotFoundError(f"no sweep {sweep_id!r}")
+        return self.sweep(sweep_id)
+
+    def sweep(self, sweep_id: str) -> SweepRecord:
+        with self._lock:
+            row = self._db.execute("SELECT * FROM sweeps WHERE id = ?", (sweep_id,)).fetchone()
+        if row is None:
+            raise NotFoundError(f"no sweep {sweep_id!r}")
+        return _sweep(row)
+
+    def sweeps(self) -> list[SweepRecord]:
+        """Every sweep, newest first."""
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM sweeps ORDER BY created_s DESC, rowid DESC").fetchall()
+        return [_sweep(r) for r in rows]
+
     # -- calibrations ----------------------------------------------------------------------
     def add_calibration(self, campaign_id: str, method: str, params: dict, T_tool_lidar: np.ndarray, result: dict,
                         *, trusted: bool, untrusted_reason: str | None = None, drift: dict | None = None) -> CalibrationRecord:
@@ -379,6 +454,11 @@ class Store:
 def _campaign(row: sqlite3.Row) -> CampaignRecord:
     return CampaignRecord(row["id"], row["directory"], row["created_s"], row["status"], row["sample_count"],
                           json.loads(row["meta_json"]))
+
+
+def _sweep(row: sqlite3.Row) -> SweepRecord:
+    return SweepRecord(row["id"], row["directory"], row["created_s"], row["state"], row["finished_s"], row["reason"],
+                       json.loads(row["counts_json"]), json.loads(row["meta_json"]))
 
 
 def _calibration(row: sqlite3.Row) -> CalibrationRecord:

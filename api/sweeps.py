@@ -1,0 +1,493 @@
+"""Sweeps in the service: the robot moves continuously while the scanner and the pose stream are
+recorded into a sweep directory (cellcal.sweep/1; issue 12 part 4, docs/protocols/moving-scans.md).
+
+A sweep is started by :meth:`SweepRunner.start` (``POST /v1/sweeps``). Before anything moves it
+checks, in the caller's thread, that no campaign or other sweep runs, that the robot is connected,
+armed and without fault, that both poses and the speed are inside the configured motion limits
+(drivers.limits.check_move, the drivers' own check; the straight line between two poses inside the
+box stays inside it), that the scanner streams, and that the pose stream starts; any refusal
+raises before motion (MotionRefused, RunnerBusy, DriverError). Then, on a worker thread:
+
+1. ``robot.move_to(from)`` (stop and go), then what both buffers hold is discarded;
+2. a recorder thread drains ``robot.poses`` (StampedPose, stamped with ``measured_stamp_s``: when
+   the controller measured it, on the host clock) and the scanner's buffer (StampedScan, stamped
+   with ``scan_stamp_s``: the first beam's device time mapped to the host clock by
+   cellcal.timesync) into one SweepWriter, every ``poll_s``;
+3. ``passes`` straight moves at ``speed_mm_s`` (the drivers' ``move_to`` is MoveL / moveL):
+   pass 1 to ``to``, pass 2 back to ``from``, ...;
+4. after the last pass the recorder waits (at most ``drain_s``) for a scan and a pose measured
+   after the robot settled, stops, and the writer is closed.
+
+What is dropped is counted, never guessed (``counts``): a pose without a measured stamp
+("unstamped") or not later than the last ("not_increasing"); a scan whose stamp is after its
+arrival ("stamp_after_arrival"), not later than the last, or whose scan counter does not advance
+("not_increasing"); the scans a full buffer pushed out ("buffer_full"), and those the driver
+refused to stamp, by its reason ("clock_not_ready", ...). ``scans_missed`` counts every scan the
+device counted but the sweep does not hold (the scan counter's gaps; the index of a scan in
+scans.jsonl is its unwrapped scan counter from the first one, so the gaps stay visible).
+``beam_dt_s`` is the beam step's share of one mirror turn in the scan period the device clock
+measured (docs/protocols/sick.md, section 7, item 5 "Per-point time"; cellcal.simsweep.beam_dt_s),
+0 for a scan before the period is known.
+
+A lost link (a DriverConnectionError of the robot's move, a scanner whose driver says its link is
+down or that sends nothing for ``scan_timeout_s``, a pose stream silent for ``pose_timeout_s``),
+a write that fails (DatasetError, OSError) or an abort ends the sweep ``failed`` with the reason:
+the robot is stopped, the writer closed, and every line written so far stays readable by
+cellcal.sweep.read_sweep. A sweep a dead service left running is marked failed at the next start.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import statistics
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cellcal.errors import CalibrationError, DatasetError
+from cellcal.geometry import T_to_xyz_quat
+from cellcal.scanner_model import BeamModel
+from cellcal.simsweep import beam_dt_s
+from cellcal.sweep import SweepWriter, read_sweep
+from cellcal.timesync import unwrap_counter
+from drivers.errors import DriverConnectionError, DriverError, MotionRefused
+from drivers.limits import check_move
+
+from .events import SweepFinished, SweepPassDone, SweepPassStarted, SweepProgress, SweepStarted
+from .runner import RunnerBusy, ScannerLinkLost
+from .settings import limits_from_settings
+from .store import new_id
+
+__all__ = ["SweepState", "SweepOptions", "SweepRunner", "SweepCounts"]
+
+log = logging.getLogger("cellcal.sweeps")
+
+U16 = 16  # bits of the scanner's scan counter
+U32 = 1 << 32  # the scanner's device clock (time_since_startup_us) wraps here
+#: scan periods (device clock) the beam_dt_s estimate is the median of
+PERIODS_KEPT = 64
+
+
+class SweepState:
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+    FINAL = (DONE, FAILED)
+
+
+@dataclass(frozen=True)
+class SweepOptions:
+    """speed_mm_s: TCP speed of every pass (mm/s); passes: straight moves, the first toward
+    ``to``; scan_timeout_s / pose_timeout_s: no scan / no pose for this long while recording is a
+    lost link (s); drain_s: after the last pass, how long to wait for a scan and a pose measured
+    after the robot settled (s); poll_s: how often the recorder drains the buffers (s);
+    progress_s: how often progress is published and stored (s)."""
+
+    speed_mm_s: float = 80.0
+    passes: int = 2
+    scan_timeout_s: float = 2.0
+    pose_timeout_s: float = 1.0
+    drain_s: float = 1.0
+    poll_s: float = 0.02
+    progress_s: float = 1.0
+
+    def move_timeout_s(self, T_a: np.ndarray, T_b: np.ndarray) -> float:
+        """The time a straight move from T_a to T_b (4, 4, mm) may take: three times its
+        length at the speed, plus 10 s for acceleration, orientation and a busy controller."""
+        length = float(np.linalg.norm(np.asarray(T_b)[:3, 3] - np.asarray(T_a)[:3, 3]))
+        return 3.0 * length / self.speed_mm_s + 10.0
+
+
+@dataclass
+class SweepCounts:
+    """What the sweep holds and left out: scans and poses written, dropped by reason, scans the
+    device counted but the sweep lacks (``scans_missed``), passes ended."""
+
+    scans: int = 0
+    poses: int = 0
+    scans_dropped: dict = field(default_factory=dict)
+    poses_dropped: dict = field(default_factory=dict)
+    scans_missed: int = 0
+    passes_done: int = 0
+    #: scans the scanner's driver refused to stamp during the sweep, by the driver's reason
+    unstamped: dict = field(default_factory=dict)
+
+    def dropped(self) -> dict:
+        """Every scan left out, by reason: the sweep's own and the driver's."""
+        out = dict(self.scans_dropped)
+        for reason, n in self.unstamped.items():
+            _count(out, reason, n)
+        return dict(sorted(out.items()))
+
+    def to_json(self) -> dict:
+        return {"scans": self.scans, "poses": self.poses, "scans_dropped": self.dropped(),
+                "poses_dropped": dict(sorted(self.poses_dropped.items())), "scans_missed": self.scans_missed,
+                "passes_done": self.passes_done}
+
+
+def _count(d: dict, reason: str, n: int = 1) -> None:
+    if n:
+        d[reason] = d.get(reason, 0) + n
+
+
+def _pose_json(T: np.ndarray) -> dict:
+    xyz, q = T_to_xyz_quat(np.asarray(T, dtype=float))
+    return {"xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()}
+
+
+class _Recorder(threading.Thread):
+    """Drains the robot's pose stream and the scanner's buffer into ``writer`` (the only thread
+    that writes, under ``lock``) until :meth:`finish`; a failure is kept in ``error`` and
+    ``on_error`` is called (the run stops the robot)."""
+
+    def __init__(self, job: _Job, robot, scanner, on_error):
+        super().__init__(name=f"sweep-{job.sweep_id}-recorder", daemon=True)
+        self.job, self.robot, self.scanner, self.on_error = job, robot, scanner, on_error
+        self.lock = threading.Lock()
+        self.error: BaseException | None = None
+        self._stop_at: float | None = None  # host wall time the data must reach before stopping
+        self._stopping = threading.Event()
+        self._unwrapped: int | None = None
+        self._first_counter: int | None = None
+        self._last_scan: tuple[int, float, int] | None = None  # (index, stamp_s, device us)
+        self._last_pose_s = -math.inf
+        self._periods: deque = deque(maxlen=PERIODS_KEPT)
+        self._unstamped0 = dict(getattr(scanner, "unstamped_reasons", None) or {})
+        self.last_scan_s = -math.inf  # newest stamps written, host wall s
+        now = time.monotonic()
+        self._scan_seen = self._pose_seen = now
+
+    # --- the thread ------------------------------------------------------------------------
+
+    def run(self) -> None:
+        o = self.job.options
+        next_progress = time.monotonic() + o.progress_s
+        try:
+            while True:
+                self.drain()
+                now = time.monotonic()
+                if self._stopping.is_set() and (self._caught_up() or now >= self._drain_deadline):
+                    self.drain()
+                    return
+                if now - self._scan_seen > o.scan_timeout_s:
+                    raise ScannerLinkLost(f"the scanner sent no scan for {o.scan_timeout_s:g} s during the sweep")
+                if now - self._pose_seen > o.pose_timeout_s:
+                    raise DriverConnectionError(f"the robot's pose stream sent no pose for {o.pose_timeout_s:g} s "
+                                                "during the sweep")
+                if now >= next_progress:
+                    next_progress = now + o.progress_s
+                    self.job.progress()
+                self._stopping.wait(o.poll_s)
+        except BaseException as e:  # the run must learn of any failure, and stop the robot
+            self.error = e
+            self.on_error(e)
+
+    def finish(self, settled_s: float | None, timeout_s: float) -> None:
+        """Stop once a scan and a pose measured at or after ``settled_s`` (host wall s) are
+        written, or after the options' drain_s; join (at most timeout_s)."""
+        self._stop_at = settled_s
+        self._drain_deadline = time.monotonic() + self.job.options.drain_s
+        self._stopping.set()
+        self.join(timeout_s)
+
+    def _caught_up(self) -> bool:
+        t = self._stop_at
+        return t is None or (self.last_scan_s >= t and self._last_pose_s >= t)
+
+    # --- draining --------------------------------------------------------------------------
+
+    def drain(self) -> None:
+        """Write what both buffers hold now. Raises ScannerLinkLost when the scanner's driver
+        reports its link down (with nothing buffered), what the writer raises otherwise."""
+        try:
+            batch = self.scanner.latest()
+        except DriverConnectionError as e:
+            raise ScannerLinkLost(f"the scanner link is lost: {e}") from e
+        poses = self.robot.poses.take()
+        c = self.job.counts
+        with self.lock:
+            for p in poses.scans:
+                self._add_pose(p, c)
+            _count(c.poses_dropped, "buffer_full", poses.dropped)
+            for s in batch.scans:
+                self._add_scan(s, c)
+            _count(c.scans_dropped, "buffer_full", batch.dropped)
+            self._unstamped(c)
+        if poses.scans or poses.dropped:
+            self._pose_seen = time.monotonic()
+        if batch.scans or batch.dropped:
+            self._scan_seen = time.monotonic()
+
+    def _add_pose(self, p, c: SweepCounts) -> None:
+        t = p.measured_stamp_s
+        if t is None or not math.isfinite(t):
+            _count(c.poses_dropped, "unstamped")
+            return
+        if not t > self._last_pose_s:
+            _count(c.poses_dropped, "not_increasing")
+            return
+        self.job.writer.add_pose(float(t), p.T_base_tool)
+        self._last_pose_s = float(t)
+        c.poses += 1
+
+    def _add_scan(self, s, c: SweepCounts) -> None:
+        t = float(s.scan_stamp_s)
+        if not math.isfinite(t) or t > s.receive_stamp_s:
+            _count(c.scans_dropped, "stamp_after_arrival" if math.isfinite(t) else "unstamped")
+            return
+        if self._first_counter is None:
+            self._first_counter = self._unwrapped = int(s.scan_counter)
+        else:
+            self._unwrapped = unwrap_counter(self._unwrapped, s.scan_counter, U16)
+        index = self._unwrapped - self._first_counter
+        last = self._last_scan
+        if last is not None and (index <= last[0] or not t > last[1]):
+            _count(c.scans_dropped, "not_increasing")
+            self._unwrapped = last[0] + self._first_counter  # a stale counter does not move the count
+            return
+        device_us = int(s.time_since_startup_us)
+        if last is not None:
+            c.scans_missed += index - last[0] - 1
+            self._periods.append(((device_us - last[2]) % U32) / (index - last[0]) * 1e-6)
+        dt = 0.0
+        period = statistics.median(self._periods) if self._periods else 0.0
+        if period > 0 and s.scan.n_beams >= 2:
+            dt = beam_dt_s(BeamModel(s.scan.start_angle_rad, s.scan.step_rad, s.scan.n_beams), 1.0 / period)
+        self.job.writer.add_scan(index, t, s.scan, dt)
+        self._last_scan = (index, t, device_us)
+        self.last_scan_s = t
+        c.scans += 1
+
+    def _unstamped(self, c: SweepCounts) -> None:
+        """The scans the driver refused to stamp since the sweep began, by its reason."""
+        now = getattr(self.scanner, "unstamped_reasons", None) or {}
+        c.unstamped = {r: d for r, n in now.items() if (d := int(n) - int(self._unstamped0.get(r, 0))) > 0}
+
+
+@dataclass
+class _Job:
+    sweep_id: str
+    directory: Path
+    T_from: np.ndarray
+    T_to: np.ndarray
+    options: SweepOptions
+    writer: SweepWriter
+    runner: SweepRunner
+    counts: SweepCounts = field(default_factory=SweepCounts)
+    abort: threading.Event = field(default_factory=threading.Event)
+    abort_reason: str | None = None
+    thread: threading.Thread | None = None
+    state: str = SweepState.RUNNING
+
+    def progress(self) -> None:
+        c = self.counts
+        self.runner.store.update_sweep(self.sweep_id, counts=c.to_json())
+        self.runner.events.publish(self.sweep_id, SweepProgress(scans=c.scans, poses=c.poses,
+                                                                scans_dropped=sum(c.dropped().values())))
+
+
+class SweepRunner:
+    """Runs sweeps on the cell's devices, one at a time and never beside a campaign.
+
+    ``store``: api.store.Store; ``devices``: robot() and scanner() as api.devices.Devices;
+    ``events``: the service's EventLog; ``settings``: api.settings.Settings (limits, models);
+    ``directory``: where sweep directories are made; ``campaigns``: the CampaignRunner whose
+    running campaign refuses a sweep (None: none)."""
+
+    def __init__(self, store, devices, events, settings, directory: Path, campaigns=None):
+        self.store, self.devices, self.events, self.settings = store, devices, events, settings
+        self.directory = Path(directory)
+        self.campaigns = campaigns
+        self._lock = threading.Lock()
+        self._job: _Job | None = None
+
+    @property
+    def job(self) -> _Job | None:
+        return self._job
+
+    def busy(self) -> bool:
+        j = self._job
+        return j is not None and j.thread is not None and j.thread.is_alive()
+
+    # --- start -----------------------------------------------------------------------------
+
+    def start(self, T_from, T_to, options: SweepOptions, target: dict, started_by: str) -> str:
+        """Check everything, then start a sweep from T_from to T_to ((4, 4) flange poses, base
+        frame, mm) and back as ``options`` says, looking at ``target`` (sweep.json's target
+        object); returns its id once it records on its thread. Raises before any motion:
+        RunnerBusy (a campaign or sweep runs), MotionRefused (not armed, a fault, a pose or the
+        speed outside the limits), DriverError (a device cannot be reached or will not stream),
+        DatasetError (the target is not one sweep.json takes)."""
+        T_from = np.asarray(T_from, dtype=float).reshape(4, 4)
+        T_to = np.asarray(T_to, dtype=float).reshape(4, 4)
+        with self._lock:
+            if self.busy():
+                raise RunnerBusy(f"sweep {self._job.sweep_id} is running; one sweep runs at a time")
+            if self.campaigns is not None and self.campaigns.busy():
+                raise RunnerBusy(f"campaign {self.campaigns.job.campaign_id} is {self.campaigns.job.state}; "
+                                 "a sweep waits until it ends")
+            robot = self.devices.robot()
+            st = robot.state()
+            if not st.connected or not st.armed or st.fault:
+                why = st.fault or ("not connected" if not st.connected else "not armed")
+                raise MotionRefused(f"sweep refused: the robot is {why}: motors on, automatic mode and the "
+                                    "program running are needed before a sweep moves it")
+            limits = limits_from_settings(self.settings)
+            for name, T in (("from", T_from), ("to", T_to)):
+                try:
+                    check_move(limits, T, options.speed_mm_s)
+                except MotionRefused as e:
+                    raise MotionRefused(f"sweep refused: pose {name!r}: {e}") from None
+            scanner = self.devices.scanner()
+            sweep_id = new_id("swp")
+            directory = self.directory / sweep_id
+            meta = self._meta(sweep_id, T_from, T_to, options, target, started_by)
+            writer = SweepWriter.create(directory, meta)
+            try:
+                robot.start_stream()
+            except BaseException:
+                writer.close()
+                raise
+            job = _Job(sweep_id, directory, T_from, T_to, options, writer, self)
+            self.store.add_sweep(sweep_id, directory, SweepState.RUNNING, job.counts.to_json(), meta)
+            self._job = job
+            job.thread = threading.Thread(target=self._run, args=(job, robot, scanner), name=f"sweep-{sweep_id}",
+                                          daemon=True)
+            job.thread.start()
+            return sweep_id
+
+    def _meta(self, sweep_id, T_from, T_to, options: SweepOptions, target: dict, started_by: str) -> dict:
+        r, s = self.settings.robot, self.settings.scanner
+        return {
+            "sweep_id": sweep_id, "acquired": "moving", "started_by": started_by, "created_s": time.time(),
+            "scanner": {"model": "SICK LMS4121R", **({"address": s.address} if s is not None else {})},
+            "robot": {"model": r.kind, "address": r.address, "tool": r.tool, "work_object": r.work_object}
+            if r is not None else {},
+            "target": dict(target),
+            "request": {"from": _pose_json(T_from), "to": _pose_json(T_to), "speed_mm_s": options.speed_mm_s,
+                        "passes": options.passes},
+        }
+
+    # --- control ---------------------------------------------------------------------------
+
+    def abort(self, sweep_id: str, reason: str) -> None:
+        """End the running sweep ``sweep_id`` as failed with ``reason``; the robot stops at once."""
+        j = self._job
+        if j is None or j.sweep_id != sweep_id or not self.busy():
+            raise RunnerBusy(f"sweep {sweep_id} is not running; cannot abort it")
+        j.abort_reason = reason
+        j.abort.set()
+        self._stop_robot()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until the current sweep's thread ends (True) or timeout_s passes."""
+        j = self._job
+        if j is None or j.thread is None:
+            return True
+        j.thread.join(timeout_s)
+        return not j.thread.is_alive()
+
+    def recover(self) -> list[str]:
+        """At service start: sweeps a dead service left running are marked failed, with the
+        scans and poses their directories hold; returns their ids."""
+        out = []
+        for rec in self.store.sweeps():
+            if rec.state != SweepState.RUNNING:
+                continue
+            counts = dict(rec.counts)
+            try:
+                sw = read_sweep(rec.directory)
+                counts.update(scans=len(sw.scans), poses=int(sw.pose_stamps_s.size))
+            except (CalibrationError, OSError) as e:
+                log.warning("sweep %s: its directory does not read: %s", rec.id, e)
+            self.store.update_sweep(rec.id, state=SweepState.FAILED, counts=counts, finished=True,
+                                    reason="the service stopped during the sweep (its data is kept)")
+            out.append(rec.id)
+        return out
+
+    def shutdown(self, timeout_s: float = 30.0) -> None:
+        """The service is stopping: a running sweep ends failed (the robot stopped, its data kept)."""
+        j = self._job
+        if j is None or not self.busy():
+            return
+        self.abort(j.sweep_id, "the service stopped during the sweep")
+        self.wait(timeout_s)
+
+    def _stop_robot(self) -> None:
+        try:
+            self.devices.robot().stop()
+        except DriverError as e:
+            log.warning("sweep: stopping the robot failed: %s", e)
+
+    # --- the run ---------------------------------------------------------------------------
+
+    def _run(self, job: _Job, robot, scanner) -> None:
+        recorder: _Recorder | None = None
+        reason = None
+        try:
+            robot.move_to(job.T_from, job.options.speed_mm_s, job.options.move_timeout_s(robot.pose().T_base_tool,
+                                                                                         job.T_from))
+            self._check_abort(job)
+            robot.poses.take()  # the approach is not part of the sweep
+            scanner.latest()
+            recorder = _Recorder(job, robot, scanner, lambda e: self._stop_robot())
+            recorder.start()
+            self.events.publish(job.sweep_id, SweepStarted(passes=job.options.passes, speed_mm_s=job.options.speed_mm_s))
+            settled = None
+            n = job.options.passes
+            for k in range(n):
+                toward, T = ("to", job.T_to) if k % 2 == 0 else ("from", job.T_from)
+                self.events.publish(job.sweep_id, SweepPassStarted(number=k + 1, of=n, toward=toward))
+                start = job.T_from if k % 2 == 0 else job.T_to
+                settled = robot.move_to(T, job.options.speed_mm_s, job.options.move_timeout_s(start, T))
+                self._check_abort(job, recorder)
+                job.counts.passes_done = k + 1
+                self.events.publish(job.sweep_id, SweepPassDone(number=k + 1, of=n, scans=job.counts.scans,
+                                                                poses=job.counts.poses))
+            stamp = None if settled is None else (settled.measured_stamp_s or settled.host_stamp_s)
+            recorder.finish(stamp, job.options.drain_s + 10.0)
+            self._check_abort(job, recorder)
+        except BaseException as e:  # the thread must leave a state behind, whatever happened
+            cause = recorder.error if recorder is not None and recorder.error is not None else e
+            reason = job.abort_reason if job.abort.is_set() and job.abort_reason else f"{type(cause).__name__}: {cause}"
+            if not isinstance(cause, (DriverError, DatasetError, OSError, _Aborted)):
+                log.error("sweep %s failed", job.sweep_id, exc_info=cause)
+            self._stop_robot()
+        finally:
+            self._end(job, robot, recorder, reason)
+
+    @staticmethod
+    def _check_abort(job: _Job, recorder: _Recorder | None = None) -> None:
+        if recorder is not None and recorder.error is not None:
+            raise recorder.error
+        if job.abort.is_set():
+            raise _Aborted(job.abort_reason or "aborted")
+
+    def _end(self, job: _Job, robot, recorder: _Recorder | None, reason: str | None) -> None:
+        """Stop recording, close the writer (everything written stays), store and publish the end."""
+        if recorder is not None and recorder.is_alive():
+            recorder.finish(None, job.options.drain_s + 10.0)  # one last drain: what arrived is kept
+        try:
+            robot.stop_stream()
+        except DriverError as e:
+            log.warning("sweep %s: stopping the pose stream: %s", job.sweep_id, e)
+        try:
+            job.writer.close()
+        except OSError as e:
+            reason = reason or f"{type(e).__name__}: {e}"
+        state = SweepState.FAILED if reason is not None else SweepState.DONE
+        job.state = state
+        c = job.counts
+        if state == SweepState.FAILED:
+            log.warning("sweep %s failed: %s (%d scans, %d poses kept)", job.sweep_id, reason, c.scans, c.poses)
+        self.events.publish(job.sweep_id, SweepFinished(state=state, scans=c.scans, poses=c.poses, reason=reason))
+        self.store.update_sweep(job.sweep_id, state=state, counts=c.to_json(), reason=reason, finished=True)
+
+
+class _Aborted(DriverError):
+    """The sweep was aborted (its reason is the message)."""

@@ -1,0 +1,306 @@
+"""Sweeps through the service (api/sweeps.py, api/routes/sweeps.py): the in-process simulated arm and
+scanner (drivers/sim/inprocess.py) share one world, so every scan is ray-cast from the arm's pose
+at that scan's time while it moves. A two-pass sweep over the corner is recorded and its cloud
+lies on the fixture's plates; refusals move nothing; a lost link ends the sweep failed with its
+data readable; the cloud, locate and picture endpoints on recorded and simulated sweeps."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from waiting import When, wait_until
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from fastapi.testclient import TestClient
+
+from api.app import create_app
+from api.cloudio import read_cloud
+from api.devices import Devices
+from api.events import SWEEP_EVENT_TYPES, SweepFinished, SweepPassDone, SweepPassStarted, SweepStarted
+from api.security import KeyRing, Principal, Role, hash_key
+from api.settings import limits_from_settings, settings_from_dict
+from api.simcell import TRUE_T_TOOL_LIDAR, cell_settings_dict, reference_pose
+from api.sse import read_events
+from api.store import Store
+from cellcal.geometry import T_to_xyz_quat
+from cellcal.sim import PAPER_T_BASE_CORNER
+from cellcal.simsweep import simulate_sweep, write_sim_sweep
+from cellcal.sweep import read_sweep
+from drivers.sim.inprocess import SimRobot, SimScanner
+
+KEYS = {"read": "k-read", "operate": "k-operate", "admin": "k-admin"}
+H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
+SPEED = 100.0  # mm/s
+HALF_MM = 75.0  # the sweep runs from the reference pose -75 mm to +75 mm along base x
+# Waits far beyond the normal time (a 2-pass sweep takes about 4 s on a loaded 2-core host).
+DEADLINE_S = 90.0
+
+
+def _keyring():
+    return KeyRing({hash_key(k): Principal(f"{role}-client", Role[role]) for role, k in KEYS.items()})
+
+
+def _pose(T) -> dict:
+    xyz, q = T_to_xyz_quat(T)
+    return {"xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()}
+
+
+def _shifted(dx_mm: float) -> np.ndarray:
+    T = reference_pose().copy()
+    T[0, 3] += dx_mm
+    return T
+
+
+def _body(**over) -> dict:
+    return {"from": _pose(_shifted(-HALF_MM)), "to": _pose(_shifted(HALF_MM)), "speed_mm_s": SPEED, "passes": 2,
+            **over}
+
+
+@pytest.fixture
+def cell(tmp_path):
+    """(client, app, drivers made {"robot", "scanner"}): the simulated cell's settings (its limits,
+    workspace box and speed cap) on an in-process arm and scanner of one world."""
+    name = f"sweeps-{tmp_path.name}"
+    raw = cell_settings_dict("abb", "127.0.0.1", ("127.0.0.1", 2112), rws_port=1, egm_port=1)
+    raw["service"] = {"data_dir": str(tmp_path / "data")}
+    settings = settings_from_dict(raw)
+    made = {}
+
+    def robot(s):
+        made["robot"] = SimRobot(name, limits_from_settings(s), T_home=reference_pose())
+        return made["robot"]
+
+    def scanner(s):
+        made["scanner"] = SimScanner(name, rate_hz=100.0)
+        return made["scanner"]
+
+    app = create_app(settings, keyring=_keyring(),
+                     devices=Devices(settings, robot_factory=robot, scanner_factory=scanner))
+    with TestClient(app) as client:
+        yield client, app, made
+
+
+def _start(client, **over) -> dict:
+    r = client.post("/v1/sweeps", json=_body(**over), headers=H["operate"])
+    assert r.status_code == 201, r.text
+    assert r.json()["state"] == "running"
+    return r.json()
+
+
+def _ended(client, sweep_id) -> dict:
+    def done():
+        s = client.get(f"/v1/sweeps/{sweep_id}", headers=H["read"]).json()
+        return s if s["state"] != "running" else None
+
+    return wait_until(done, DEADLINE_S, f"sweep {sweep_id} ends")
+
+
+def _activate(app, T_tool_lidar, tmp_path) -> str:
+    """Store a trusted calibration with T_tool_lidar and make it the cell's active one."""
+    store: Store = app.state.store
+    cmp = store.add_campaign(tmp_path / "calibration-campaign", "complete", 0, {})
+    cal = store.add_calibration(cmp.id, "joint", {}, T_tool_lidar, {}, trusted=True)
+    store.activate(app.state.settings.service.cell, cal.id, "test")
+    return cal.id
+
+
+def _off_plates_mm(points_mm: np.ndarray) -> np.ndarray:
+    """(K,) distance of base-frame points to the nearest of the inner corner's three plates (its
+    frame's coordinate planes), mm."""
+    P = (np.linalg.inv(PAPER_T_BASE_CORNER) @ np.c_[points_mm, np.ones(len(points_mm))].T).T[:, :3]
+    return np.min(np.abs(P), axis=1)
+
+
+# ------------------------------------------------------------------------------ a recorded sweep
+
+
+def test_a_two_pass_sweep_records_scans_and_poses_whose_cloud_lies_on_the_plates(cell, tmp_path):
+    client, app, made = cell
+    sweep_id = _start(client)["id"]
+    with client.stream("GET", f"/v1/sweeps/{sweep_id}/events", headers=H["read"]) as r:
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+        events = list(read_events(r))  # follows the sweep until it ends
+    s = _ended(client, sweep_id)
+    assert s["state"] == "done" and s["reason"] is None and s["passes_done"] == 2, s
+    assert s["scans_dropped"] == {} and s["poses_dropped"] == {} and s["scans_missed"] == 0, s
+    # 2 x 150 mm at 100 mm/s is 3 s: at 100 Hz about 300 scans; poses at 250 Hz, fewer on a busy host
+    assert s["scans"] >= 200 and s["poses"] >= 100, s
+
+    kinds = [e["type"] for e in events if e["type"] != "sweep_progress"]
+    assert kinds == [SweepStarted.kind, SweepPassStarted.kind, SweepPassDone.kind, SweepPassStarted.kind,
+                     SweepPassDone.kind, SweepFinished.kind]
+    assert {e["type"] for e in events} <= set(SWEEP_EVENT_TYPES)
+    assert [e["toward"] for e in events if e["type"] == SweepPassStarted.kind] == ["to", "from"]
+    assert events[-1]["state"] == "done" and events[-1]["scans"] == s["scans"]
+
+    sweep = read_sweep(s["directory"])
+    assert len(sweep.scans) == s["scans"] and sweep.pose_stamps_s.size == s["poses"]
+    stamps = sweep.scan_stamps_s()
+    assert np.all(np.diff(stamps) > 0) and np.all(np.diff([sc.index for sc in sweep.scans]) == 1)
+    assert np.all(np.diff(sweep.pose_stamps_s) > 0)
+    # the scans lie inside the pose stream but for the first and last few (they end together)
+    assert sweep.pose_stamps_s[0] - stamps[0] < 0.05 and stamps[-1] - sweep.pose_stamps_s[-1] < 0.05  # s
+    dx = sweep.T_base_tool[:, 0, 3] - reference_pose()[0, 3]
+    assert abs(dx.min() + HALF_MM) < 0.5 and abs(dx.max() - HALF_MM) < 0.5  # mm: both ends reached
+    assert sweep.meta["request"]["passes"] == 2 and sweep.meta["target"] == {"kind": "none"}
+    # the beam step's share of a 100 Hz mirror turn: 1/12 deg / 360 deg / 100 Hz = 2.31 us
+    assert sweep.scans[10].beam_dt_s == pytest.approx(1 / 12 / 360 / 100, rel=1e-3)
+
+    r = client.get(f"/v1/sweeps/{sweep_id}/cloud", params={"time_offset_ms": "0"}, headers=H["read"])
+    assert r.status_code == 409 and "no calibration is active" in r.json()["detail"]
+
+    cal_id = _activate(app, TRUE_T_TOOL_LIDAR, tmp_path)
+    r = client.get(f"/v1/sweeps/{sweep_id}/cloud", params={"format": "ply", "time_offset_ms": "0"}, headers=H["read"])
+    assert r.status_code == 200, r.text
+    assert float(r.headers["X-Cellcal-Time-Offset-Ms"]) == 0.0 and r.headers["X-Cellcal-Time-Offset-Sd-Ms"] == ""
+    (tmp_path / "c.ply").write_bytes(r.content)
+    cloud = read_cloud(tmp_path / "c.ply")
+    assert len(cloud) == int(r.headers["X-Cellcal-Points"]) > 50_000
+    off = _off_plates_mm(cloud.points_mm)
+    # Noise-free ranges: what is left is the fake casting a whole scan from its first beam's pose
+    # while the cloud maps each beam at its own time (up to 0.19 mm along the motion at 100 mm/s)
+    # and the float32 of the PLY. Measured: p99 0.19 mm, max 0.25 mm.
+    assert np.quantile(off, 0.99) < 0.6 and off.max() < 0.75, (np.quantile(off, 0.99), off.max())  # mm
+    # the same scans 20 ms late on the pose clock are 2 mm along the motion: off the slanted plates
+    r = client.get(f"/v1/sweeps/{sweep_id}/cloud", params={"time_offset_ms": "20"}, headers=H["read"])
+    (tmp_path / "late.ply").write_bytes(r.content)
+    late = _off_plates_mm(read_cloud(tmp_path / "late.ply").points_mm)
+    assert np.quantile(late, 0.99) > 1.0, np.quantile(late, 0.99)  # mm
+
+    r = client.get(f"/v1/sweeps/{sweep_id}/cloud", params={"format": "npz", "time_offset_ms": "0"}, headers=H["read"])
+    assert r.status_code == 200
+    (tmp_path / "c.npz").write_bytes(r.content)
+    assert len(read_cloud(tmp_path / "c.npz")) == len(cloud)
+
+    listed = client.get("/v1/sweeps", headers=H["read"]).json()
+    assert [x["id"] for x in listed] == [sweep_id]
+    assert cal_id
+
+
+# ------------------------------------------------------------------------------ refusals
+
+
+def _nothing_moved(client, made, T_home) -> None:
+    robot = made["robot"]
+    assert robot.moves == 0
+    assert np.allclose(robot.pose().T_base_tool, T_home, atol=1e-9)
+    assert client.get("/v1/sweeps", headers=H["read"]).json() == []
+
+
+@pytest.mark.parametrize("over, status, words", [
+    ({"to": _pose(_shifted(6000.0))}, 409, "pose 'to'"),  # beyond the workspace box
+    ({"speed_mm_s": 1500.0}, 409, "speed"),  # above the cell's 1000 mm/s cap
+    ({"passes": 0}, 422, "passes"),
+    ({"to": {"xyz_mm": [0, 0, 0], "quat_wxyz": [1, 1, 0, 0]}}, 422, "unit quaternion"),
+    ({"target": {"kind": "nozzle"}}, 422, "diameter_mm"),
+    ({"speed": 80}, 422, "speed"),  # an unknown key
+])
+def test_a_sweep_outside_the_limits_or_with_a_bad_body_is_refused_before_any_motion(cell, over, status, words):
+    client, app, made = cell
+    client.get("/v1/devices", params={"connect": "true"}, headers=H["read"])  # the drivers exist
+    T_home = made["robot"].pose().T_base_tool.copy()
+    r = client.post("/v1/sweeps", json=_body(**over), headers=H["operate"])
+    assert r.status_code == status and words in r.json()["detail"], r.text
+    _nothing_moved(client, made, T_home)
+
+
+def test_a_sweep_is_refused_before_motion_when_the_robot_is_not_armed_or_the_role_too_low(cell):
+    client, app, made = cell
+    client.get("/v1/devices", params={"connect": "true"}, headers=H["read"])
+    T_home = made["robot"].pose().T_base_tool.copy()
+    assert client.post("/v1/sweeps", json=_body(), headers=H["read"]).status_code == 403
+    made["robot"].disarm()
+    r = client.post("/v1/sweeps", json=_body(), headers=H["operate"])
+    assert r.status_code == 409 and "not armed" in r.json()["detail"], r.text
+    _nothing_moved(client, made, T_home)
+
+
+# ------------------------------------------------------------------------------ lost links
+
+
+@pytest.mark.parametrize("device, words", [("scanner", "ScannerLinkLost"), ("robot", "link lost")])
+def test_a_link_lost_mid_sweep_ends_it_failed_with_the_reason_and_its_data_kept(cell, device, words):
+    client, app, made = cell
+    sweep_id = _start(client)["id"]
+    runner = app.state.sweeps
+    # the link drops once the sweep has recorded scans, in its first pass
+    cut = When(lambda: runner.job is not None and runner.job.counts.scans > 30 and runner.job.counts.passes_done == 0,
+               lambda: made[device].lose_link(60.0), f"the {device} link drops mid-sweep", timeout_s=DEADLINE_S)
+    s = _ended(client, sweep_id)
+    cut.check()
+    assert s["state"] == "failed" and words in s["reason"] and s["passes_done"] == 0, s
+    assert s["finished"] is not None and s["scans"] > 30
+    sweep = read_sweep(s["directory"])  # what was written reads back, whole
+    assert len(sweep.scans) == s["scans"] and sweep.pose_stamps_s.size == s["poses"] > 0
+    assert not made["robot"].world.arm.moving()  # stopped, not left running to `to`
+    dx = sweep.T_base_tool[-1, 0, 3] - reference_pose()[0, 3]
+    assert dx < HALF_MM - 10.0  # mm: it never reached the end of the pass
+    ev = [e for e in app.state.events.since(0, sweep_id) if e["type"] == SweepFinished.kind]
+    assert len(ev) == 1 and ev[0]["state"] == "failed" and ev[0]["reason"] == s["reason"]
+    # the service goes on: the next request is answered
+    assert client.get(f"/v1/sweeps/{sweep_id}", headers=H["read"]).status_code == 200
+
+
+def test_a_sweep_left_running_by_a_dead_service_is_failed_at_the_next_start(tmp_path):
+    settings = settings_from_dict({"service": {"data_dir": str(tmp_path / "data")}})
+    sim = simulate_sweep(np.random.default_rng(1), target="inner-corner", rate_hz=100.0, noise_mm=0.0)
+    directory = write_sim_sweep(tmp_path / "data" / "sweeps" / "swp-dead", sim)
+    with Store(settings.service.database_path) as store:
+        store.add_sweep("swp-dead", directory, "running", {"scans": 0, "poses": 0}, {"target": {"kind": "none"}})
+    with TestClient(create_app(settings, keyring=_keyring())) as client:
+        s = client.get("/v1/sweeps/swp-dead", headers=H["read"]).json()
+    assert s["state"] == "failed" and "service stopped" in s["reason"] and s["finished"] is not None
+    assert s["scans"] == len(sim.scans) and s["poses"] == sim.pose_stamps_s.size
+
+
+# ------------------------------------------------------------------------------ unknown ids
+
+
+def test_an_unknown_sweep_is_404_on_every_route(cell):
+    client, _, _ = cell
+    for method, path in (("GET", ""), ("GET", "/events"), ("GET", "/cloud"), ("POST", "/locate"),
+                         ("GET", "/picture.png"), ("POST", "/abort")):
+        r = client.request(method, f"/v1/sweeps/swp-nope{path}", headers=H["operate"])
+        assert r.status_code == 404 and "swp-nope" in r.json()["detail"], (method, path, r.text)
+
+
+# ------------------------------------------------------------------------------ locate on a nozzle
+
+
+def _register(app, tmp_path, sim, sweep_id) -> str:
+    """A simulated sweep written to a directory and registered in the service's store as done."""
+    directory = write_sim_sweep(tmp_path / sweep_id, sim)
+    counts = {"scans": len(sim.scans), "poses": int(sim.pose_stamps_s.size)}
+    app.state.store.add_sweep(sweep_id, directory, "done", counts, read_sweep(directory).meta)
+    return sweep_id
+
+
+def test_locate_finds_the_nozzle_of_a_simulated_sweep_and_refuses_a_cloud_without_one(cell, tmp_path):
+    pytest.importorskip("cellcal.nozzle")
+    client, app, _ = cell
+    # two passes at 250 mm/s, scans at 200 Hz: a sparser cloud than the device's 600 Hz, quicker to test
+    nozzle = simulate_sweep(np.random.default_rng(4), target="nozzle", speed_mm_s=250.0, rate_hz=200.0,
+                            time_offset_s=0.006)
+    corner = simulate_sweep(np.random.default_rng(5), target="inner-corner", rate_hz=100.0)
+    _register(app, tmp_path, nozzle, "swp-nozzle")
+    _register(app, tmp_path, corner, "swp-corner")
+    T = read_sweep(tmp_path / "swp-nozzle").truth["T_tool_lidar"]
+    cal_id = _activate(app, T, tmp_path)
+
+    r = client.post("/v1/sweeps/swp-nozzle/locate", json={"time_offset_ms": 6.0}, headers=H["operate"])
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["calibration_id"] == cal_id and out["time_offset_source"] == "given" and out["time_offset_ms"] == 6.0
+    centre = np.array(read_sweep(tmp_path / "swp-nozzle").truth["center_mm"])
+    err = np.linalg.norm(np.array(out["center_mm"]) - centre)
+    assert err < 0.05, (err, out)  # mm; measured 0.012 mm with the true offset and calibration
+
+    r = client.post("/v1/sweeps/swp-corner/locate", json={"diameter_mm": 120.0, "time_offset_ms": 0.0},
+                    headers=H["operate"])
+    assert r.status_code == 422 and "no nozzle" in r.json()["detail"], r.text
+    r = client.post("/v1/sweeps/swp-corner/locate", json={}, headers=H["operate"])
+    assert r.status_code == 422 and "diameter_mm" in r.json()["detail"], r.text
