@@ -151,18 +151,27 @@ def _map_run(run, fans, X: np.ndarray, offset: float, parts: _Parts) -> None:
         parts.dropped[str(reason)] = parts.dropped.get(str(reason), 0) + 1
     parts.used += int(mapped.ok.sum())
     keep = valid & mapped.ok[:, None]
-    rows, beams = np.nonzero(keep)  # scan then beam order
-    if not rows.size:
+    count = int(keep.sum())
+    if not count:
         return
-    points = np.empty((rows.size, 3))
-    for c in range(3):
-        points[:, c] = mapped.points_mm[..., c][rows, beams]
-    parts.points.append(points)
-    parts.stamps.append(t0[rows] + beams * dt[rows])
+    k = np.arange(n)
+    points = np.empty((count, 3))
+    stamps = t0[:, None] + k * dt[:, None]  # (S, n) s
     idx = np.fromiter((s.index for s in run), dtype=np.int64, count=S)
-    parts.scans.append(idx[rows])
-    parts.beams.append(beams.astype(np.int64))
-    parts.rssi.append(_rssi(run, n)[rows, beams])
+    if count == keep.size:  # every beam returned: no selection
+        for c in range(3):
+            points[:, c] = mapped.points_mm[..., c].reshape(-1)
+        parts.stamps.append(stamps.reshape(-1))
+        parts.beams.append(np.tile(k, S))
+        parts.rssi.append(_rssi(run, n).reshape(-1))
+    else:
+        for c in range(3):
+            points[:, c] = mapped.points_mm[..., c][keep]
+        parts.stamps.append(stamps[keep])
+        parts.beams.append(np.broadcast_to(k, (S, n))[keep])
+        parts.rssi.append(_rssi(run, n)[keep])
+    parts.points.append(points)
+    parts.scans.append(np.repeat(idx, keep.sum(axis=1)))
 
 
 def _rssi(run, n: int) -> np.ndarray:

@@ -48,6 +48,7 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
+import orjson
 
 from cellcal.dataset import (
     TRUNCATED_TAIL,
@@ -60,6 +61,7 @@ from cellcal.dataset import (
     dumps,
     existing_directory,
     finite_number,
+    parse_json,
     parse_jsonl,
     pose_from_json,
     pose_to_json,
@@ -316,7 +318,7 @@ def _plain(value):
 def _read_scans(path: pathlib.Path) -> tuple[tuple[SweepScan, ...], bool]:
     scans = []
     previous: tuple[int, int] | None = None
-    for number, obj in parse_jsonl(path.read_bytes(), path, "scan"):
+    for number, obj in _scan_lines(path.read_bytes(), path):
         if obj is TRUNCATED_TAIL:
             return tuple(scans), True
         scan = _scan_from_line(obj, path, number)
@@ -324,6 +326,72 @@ def _read_scans(path: pathlib.Path) -> tuple[tuple[SweepScan, ...], bool]:
         previous = (scan.index, number)
         scans.append(scan)
     return tuple(scans), False
+
+
+def _scan_lines(data: bytes, path):
+    """parse_jsonl of scans.jsonl, line by line through _fast_scan_line where it can: the same
+    objects and, for a line it cannot take, the general reader's error or truncated tail."""
+    lines = data.split(b"\n")
+    terminated = lines[-1] == b""
+    if terminated:
+        lines.pop()
+    for number, raw in enumerate(lines, start=1):
+        obj = _fast_scan_line(raw)
+        if obj is None:
+            tail = number == len(lines) and not terminated
+            try:
+                ((_, obj),) = parse_jsonl(raw if tail else raw + b"\n", path, "scan")
+            except DatasetError as e:
+                raise DatasetError(e.file, number, e.field, e.reason) from None
+        yield number, obj
+
+
+# The arrays of a line as SweepWriter writes them, each replaced by a string in the rest of the line.
+_ARRAYS = ((b'"ranges_mm":[', "ranges_mm", b'"\\u0000r"', "\u0000r"), (b'"rssi":[', "rssi", b'"\\u0000s"', "\u0000s"))
+_NUMBER_BYTES = b"0123456789+-.eE, \t\r"
+
+
+def _fast_scan_line(raw: bytes):
+    """The parsed line, or None where this path cannot vouch for it (the caller then parses it
+    with the general reader).
+
+    json's decoder takes 0.3 ms a scan line, nearly all of it in the 1,700 numbers of its two
+    arrays; orjson (RFC 8259, floats correctly rounded as json's) parses them six times faster,
+    but cannot refuse a repeated key. So the arrays are cut out and parsed by orjson, and the
+    rest of the line, each array replaced by a string, goes through the general decoder with its
+    duplicate-key check. A cut array holds nothing but number characters, so it is a whole JSON
+    value with no key in it; the marker strings (a NUL escape) appear nowhere else in the line;
+    and the parsed rest must hold them exactly at scan.ranges_mm and scan.rssi."""
+    if b"\\u0000" in raw:
+        return None
+    rest, arrays = raw, {}
+    for key_bytes, key, marker_bytes, marker in _ARRAYS:
+        start = rest.find(key_bytes)
+        if start < 0:
+            continue
+        lo = start + len(key_bytes) - 1
+        hi = rest.find(b"]", lo)
+        if hi < 0 or rest[lo + 1:hi].translate(None, _NUMBER_BYTES):
+            return None
+        try:
+            arrays[key] = (orjson.loads(rest[lo:hi + 1]), marker)
+        except orjson.JSONDecodeError:
+            return None
+        rest = rest[:lo] + marker_bytes + rest[hi + 1:]
+    if "ranges_mm" not in arrays:
+        return None
+    try:
+        obj = parse_json(rest.decode("utf-8"), None, None)
+    except (UnicodeDecodeError, DatasetError):
+        return None
+    scan = obj.get("scan") if isinstance(obj, dict) else None
+    if not isinstance(scan, dict):
+        return None
+    for key, (values, marker) in arrays.items():
+        if scan.get(key) != marker:
+            return None
+        scan[key] = values
+    return obj
 
 
 def _read_poses(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray, bool]:

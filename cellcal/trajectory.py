@@ -64,7 +64,7 @@ _REASON_DTYPE = "<U13"
 # off the CPU time of 500k times against one pass over all of them.
 _CHUNK = 8192
 # Scans per pass of apply_fans: its (3, scans, beams) working arrays stay within a few hundred kB.
-_FAN_SCANS = 16
+_FAN_SCANS = 32
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,8 +85,8 @@ class TrackPoses:
 class FanPoints:
     """Scans' beams mapped at their own times (PoseTrack.apply_fans, PlannedTrack.apply_fans).
 
-    points_mm: (S, n, 3) base frame, mm; NaN rows for the scans not ok. A view of (3, S, n)
-               component planes: ``points_mm[..., c]`` is contiguous.
+    points_mm: (S, n, 3) base frame, mm; NaN rows for the scans not ok. A view of an (S, 3, n)
+               array: ``points_mm[s, :, c]`` (a scan's beams' component c) is contiguous.
     ok:        (S,) bool, True where every beam of the scan has a pose.
     reason:    (S,) str, "" where ok, else the reason (REASONS) of the scan's first beam without one.
     """
@@ -150,6 +150,10 @@ class PoseTrack:
         self.T_base_tool = T
         self.max_gap_s = float(max_gap_s)
         self._tables = _interval_tables(T)
+        R0, RK, RKK, p0, dp, self._theta = self._tables
+        # (M - 1, 3, 11) per interval: [R_i | R_i K_i | R_i K_i^2 | dp_i | p_i] (_fan's product).
+        self._fan_tables = np.concatenate([R0.reshape(-1, 3, 3), RK.reshape(-1, 3, 3), RKK.reshape(-1, 3, 3),
+                                           dp[:, :, None], p0[:, :, None]], axis=2)
         self._gap = step > self.max_gap_s  # (M - 1,) intervals not bridged
 
     @property
@@ -208,11 +212,11 @@ class PoseTrack:
         """
         t0, dt, r, D, tau = _fan_args(t0_s, dt_s, ranges_mm, directions, origin_mm)
         S, n = r.shape
-        out = np.full((3, S, n), np.nan)
+        out = np.empty((S, 3, n))
         ok = np.ones(S, dtype=bool)
         reason = np.full(S, "", dtype=_REASON_DTYPE)
         if S == 0 or n == 0:
-            return FanPoints(out.transpose(1, 2, 0), ok, reason)
+            return FanPoints(out.transpose(0, 2, 1), ok, reason)
         st = self.stamps_s
         tl = t0 + (n - 1) * dt
         i0, i1 = self._interval(t0), self._interval(tl)
@@ -233,7 +237,8 @@ class PoseTrack:
             part = rows[lo:lo + _FAN_SCANS]
             times = t0[part, None] + k * dt[part, None]  # (m, n) s
             a, b = i0.take(part), i1.take(part)
-            buf = self._fan(a, times, r[part], D, tau)
+            whole = part[-1] - part[0] + 1 == part.size  # consecutive rows: write in place
+            buf = self._fan(a, times, r[part], D, tau, out[part[0]:part[-1] + 1] if whole else None)
             for c in range(1, int((b - a).max()) + 1):
                 # Scans crossing c or more stamps: their beams after the c-th one, with the tables
                 # of the interval they lie in.
@@ -241,40 +246,41 @@ class PoseTrack:
                 j = a[sub] + c
                 later = times[sub] >= st.take(j)[:, None]
                 res = self._fan(j, times[sub], r[part[sub]], D, tau)
-                buf[:, sub] = np.where(later, res, buf[:, sub])
-            out[:, part] = buf
-        return FanPoints(out.transpose(1, 2, 0), ok, reason)
+                buf[sub] = np.where(later[:, None, :], res, buf[sub])
+            if not whole:
+                out[part] = buf
+        out[~ok] = np.nan
+        return FanPoints(out.transpose(0, 2, 1), ok, reason)
 
     def _interval(self, q: np.ndarray) -> np.ndarray:
         """(N,) interval index of times q as _locate gives it (the last stamp in the last interval)."""
         return np.clip(np.searchsorted(self.stamps_s, q, side="right") - 1, 0, self.stamps_s.size - 2)
 
-    def _fan(self, i: np.ndarray, times: np.ndarray, r: np.ndarray, D: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """(3, m, n) base-frame points of m scans' beams at times (m, n), each scan with the
-        tables of its interval i (m,): R(f) (r d + tau) + p_i + f dp_i with
-        R(f) = R_i + sin(f theta_i) R_i K_i + (1 - cos(f theta_i)) R_i K_i^2 (module docstring)."""
-        R0, RK, RKK, p0, dp, theta = self._tables
+    def _fan(self, i: np.ndarray, times: np.ndarray, r: np.ndarray, D: np.ndarray, tau: np.ndarray,
+             out: np.ndarray | None = None) -> np.ndarray:
+        """(m, 3, n) base-frame points of m scans' beams at times (m, n), each scan with the
+        tables of its interval i (m,): R(f) q + p_i + f dp_i, q = r d + tau the tool-frame point,
+        R(f) = R_i + sin(f theta_i) R_i K_i + (1 - cos(f theta_i)) R_i K_i^2 (module docstring),
+        as one (3, 11) x (11, n) product per scan: [R_i, R_i K_i, R_i K_i^2, dp_i, p_i] times
+        the rows [q, sin q, (1 - cos) q, f, 1]. Written into ``out`` if given."""
         st = self.stamps_s
         m, n = times.shape
         ts = st.take(i)
-        f = (times - ts[:, None]) / (st.take(i + 1) - ts)[:, None]  # (m, n)
-        phi = f * theta.take(i)[:, None]
-        sin, vers = np.sin(phi), np.cos(phi)
+        # Row-major over (row, scan, beam): every elementwise pass runs along whole (m, n) planes.
+        W = np.empty((11, m, n))
+        f = W[9]
+        np.subtract(times, ts[:, None], out=f)
+        f /= (st.take(i + 1) - ts)[:, None]
+        phi = f * self._theta.take(i)[:, None]  # (m, n) rad
+        q = W[0:3]
+        np.multiply(r, D[:, None, :], out=q)
+        q += tau[:, None, None]
+        np.multiply(q, np.sin(phi), out=W[3:6])
+        vers = np.cos(phi, out=phi)
         np.subtract(1.0, vers, out=vers)
-        mats = [M.take(i, axis=0).reshape(m, 3, 3) for M in (R0, RK, RKK)]
-        # (m, 3, 3) -> (3 m, 3) rows, one product with the fan's (3, n) directions for all m scans.
-        B0, B1, B2 = ((M.transpose(1, 0, 2).reshape(3 * m, 3) @ D).reshape(3, m, n) for M in mats)
-        C0, C1, C2 = (M @ tau for M in mats)  # (m, 3): the origin through each matrix
-        B1 *= sin
-        B2 *= vers
-        B0 += B1
-        B0 += B2
-        B0 *= r
-        B0 += (C0 + p0.take(i, axis=0)).T[:, :, None]
-        for vec, w in ((C1, sin), (C2, vers), (dp.take(i, axis=0), f)):
-            np.multiply(vec.T[:, :, None], w, out=B1)
-            B0 += B1
-        return B0
+        np.multiply(q, vers, out=W[6:9])
+        W[10] = 1.0
+        return np.matmul(self._fan_tables.take(i, axis=0), W.transpose(1, 0, 2), out=out)
 
     def _passes(self, q: np.ndarray, emit) -> tuple[np.ndarray, np.ndarray]:
         """(ok (N,), reason (N,)) of times q, calling emit(slice, (n, 9) rotations, (n, 3)
@@ -377,11 +383,11 @@ def apply_fans_by_beam(track, t0_s, dt_s, ranges_mm, directions, origin_mm) -> F
     -> TrackPoses`` and the product. Same arguments and result as PoseTrack.apply_fans."""
     t0, dt, r, D, tau = _fan_args(t0_s, dt_s, ranges_mm, directions, origin_mm)
     S, n = r.shape
-    out = np.full((3, S, n), np.nan)
+    out = np.full((S, n, 3), np.nan)
     ok = np.ones(S, dtype=bool)
     reason = np.full(S, "", dtype=_REASON_DTYPE)
     if S == 0 or n == 0:
-        return FanPoints(out.transpose(1, 2, 0), ok, reason)
+        return FanPoints(out, ok, reason)
     times = (t0[:, None] + np.arange(n) * dt[:, None]).reshape(-1)
     q = (r[:, None, :] * D[None] + tau[None, :, None]).transpose(0, 2, 1).reshape(-1, 3)  # (S n, 3) tool frame
     apply = getattr(track, "apply", None)
@@ -397,8 +403,8 @@ def apply_fans_by_beam(track, t0_s, dt_s, ranges_mm, directions, origin_mm) -> F
     ok[:] = beam_ok.all(axis=1)
     first = np.argmin(beam_ok, axis=1)
     reason[:] = np.where(ok, "", beam_reason.reshape(S, n)[np.arange(S), first])
-    out[:, ok] = points.reshape(S, n, 3)[ok].transpose(2, 0, 1)
-    return FanPoints(out.transpose(1, 2, 0), ok, reason)
+    out[ok] = points.reshape(S, n, 3)[ok]
+    return FanPoints(out, ok, reason)
 
 
 # ----------------------------------------------------------------------------- planned motion
