@@ -193,6 +193,11 @@ class FakeLMS4121R:
         if nozzle is not None and not np.allclose(nozzle.T_tool_lidar, self.cell.T_tool_lidar, atol=1e-9):
             raise ValueError("fake scanner: the nozzle scene's T_tool_lidar is not the cell's: one scanner sees both")
         self.nozzle = nozzle
+        self._beam_dirs = self.cell.beam.directions()  # (n, 3) unit, lidar frame
+        if nozzle is not None:
+            from cellcal.geometry import inv_T
+
+            self._T_nozzle_base = inv_T(nozzle.T_base_nozzle)
         self.clock_offset_s = float(clock_offset_s)
         self.clock_jitter_s = float(clock_jitter_s)
         # Per-scan stamp error, us (true first shot minus stamp), a table indexed by k mod its
@@ -471,8 +476,10 @@ class FakeLMS4121R:
         from cellcal.sim import range_noise
 
         beam = self.cell.beam
-        T = np.broadcast_to(np.asarray(T_base_tool, dtype=float), (beam.n_beams, 4, 4))
-        t_noz = self.nozzle.true_ranges_mm(T)
+        T = np.asarray(T_base_tool, dtype=float)
+        if not self._may_see_nozzle(T):
+            return ranges, cos
+        t_noz = self.nozzle.true_ranges_mm(np.broadcast_to(T, (beam.n_beams, 4, 4)))
         corner = np.where(corner_true_mm > 0, corner_true_mm, np.inf)
         near = np.isfinite(t_noz) & (t_noz < corner)
         if not near.any():
@@ -483,6 +490,19 @@ class FakeLMS4121R:
         ranges[near] = np.where(ok, reading, 0.0)
         cos[near] = 0.0
         return ranges, cos
+
+    def _may_see_nozzle(self, T_base_tool: np.ndarray) -> bool:
+        """False when no beam from T_base_tool (4, 4, base frame, mm) can meet the nozzle scene
+        within the working range: all of it lies on or above its bottom face's plane (nozzle
+        frame z >= 0), so a beam meets it no nearer than where it crosses that plane. Keeps the
+        corner's views at their cost (the nozzle's cast is about 1 ms more a scan)."""
+        T_nozzle_lidar = self._T_nozzle_base @ T_base_tool @ self.cell.T_tool_lidar
+        z0 = float(T_nozzle_lidar[2, 3])
+        if z0 >= 0.0:
+            return True
+        dz = self._beam_dirs @ T_nozzle_lidar[2, :3]
+        with np.errstate(divide="ignore"):
+            return bool(np.any((dz > 0) & (-z0 / dz <= self.cell.beam.max_range_mm)))
 
     # ------------------------------------------------------------------ faults
 
