@@ -196,12 +196,14 @@ def run(body: RunRequest, request: Request, store: Store = Depends(get_store), s
 def start_run(app, plan_id: str, started_by: str, *, scans_per_pose: int | None = None,
               settle_s: float | None = None) -> str:
     """Create a campaign for the stored plan ``plan_id`` and start it; returns its id. Refuses
-    (Conflict) when a campaign runs or the robot is not armed; DriverError when a device cannot
+    (Conflict) when a campaign or a sweep runs or the robot is not armed; DriverError when a device cannot
     be reached. Used by the REST route and the PLC."""
     store, settings, runner, devices = app.state.store, app.state.settings, app.state.runner, app.state.devices
     rec = store.plan(plan_id)
     if runner.busy():
         raise Conflict(f"campaign {runner.job.campaign_id} is {runner.job.state}; one campaign runs at a time")
+    if app.state.sweeps.busy():
+        raise Conflict(f"sweep {app.state.sweeps.job.sweep_id} is running; a campaign waits until it ends")
     st = devices.robot().state()
     if not st.armed or st.fault:
         raise NotArmed("the robot is not armed" + (f" ({st.fault})" if st.fault else "") +

@@ -219,6 +219,29 @@ def test_a_sweep_is_refused_before_motion_when_the_robot_is_not_armed_or_the_rol
     _nothing_moved(client, made, T_home)
 
 
+def test_one_sweep_at_a_time_no_campaign_beside_it_and_an_abort_stops_it_with_its_data_kept(cell):
+    client, app, made = cell
+    plan = client.post("/v1/plans", json={"n_poses": 6}, headers=H["operate"])
+    assert plan.status_code == 201, plan.text
+    sweep_id = _start(client, speed_mm_s=20.0)["id"]  # 7.5 s a pass: still running below
+    runner = app.state.sweeps
+    wait_until(lambda: runner.job.counts.scans > 20, DEADLINE_S, "the sweep records")
+    moves = made["robot"].moves
+    r = client.post("/v1/sweeps", json=_body(), headers=H["operate"])
+    assert r.status_code == 409 and f"sweep {sweep_id} is running" in r.json()["detail"], r.text
+    r = client.post("/v1/campaigns/run", json={"plan_id": plan.json()["id"]}, headers=H["operate"])
+    assert r.status_code == 409 and f"sweep {sweep_id} is running" in r.json()["detail"], r.text
+    assert made["robot"].moves == moves  # neither was handed a move
+    r = client.post(f"/v1/sweeps/{sweep_id}/abort", headers=H["operate"])
+    assert r.status_code == 200, r.text
+    s = r.json()
+    assert s["state"] == "failed" and s["reason"] == "aborted by operate-client" and s["passes_done"] == 0, s
+    assert not made["robot"].world.arm.moving()
+    assert len(read_sweep(s["directory"]).scans) == s["scans"] > 20
+    r = client.post(f"/v1/sweeps/{sweep_id}/abort", headers=H["operate"])
+    assert r.status_code == 409 and "not running" in r.json()["detail"]
+
+
 # ------------------------------------------------------------------------------ lost links
 
 
