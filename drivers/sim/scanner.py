@@ -196,8 +196,14 @@ class FakeLMS4121R:
         self._beam_dirs = self.cell.beam.directions()  # (n, 3) unit, lidar frame
         if nozzle is not None:
             from cellcal.geometry import inv_T
+            from cellcal.sim import plates_of
 
             self._T_nozzle_base = inv_T(nozzle.T_base_nozzle)
+            pl = plates_of(self.cell.fixture)
+            corners = np.concatenate([pl.origin, pl.origin + pl.e1, pl.origin + pl.e2, pl.origin + pl.e1 + pl.e2])
+            corners = corners @ self.cell.T_base_corner[:3, :3].T + self.cell.T_base_corner[:3, 3]  # base frame, mm
+            centre = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
+            self._corner_sphere = (centre, float(np.linalg.norm(corners - centre, axis=1).max()) + 1.0)
         self.clock_offset_s = float(clock_offset_s)
         self.clock_jitter_s = float(clock_jitter_s)
         # Per-scan stamp error, us (true first shot minus stamp), a table indexed by k mod its
@@ -450,10 +456,14 @@ class FakeLMS4121R:
         start = round(FAN.start_angle + sl.start * FAN.pitch)
         cfg = self.scan_config
         noise_mm = self.noise_mm if rng is not None else 0.0
-        sim = simulate_scan(self.cell, T_base_tool, rng, noise_mm=noise_mm)
-        ranges, cos = sim.scan.ranges_mm, np.nan_to_num(sim.cos_incidence, nan=0.0)
+        n = self.cell.beam.n_beams
+        if self.nozzle is None or self._may_see_corner(T_base_tool):
+            sim = simulate_scan(self.cell, T_base_tool, rng, noise_mm=noise_mm)
+            ranges, cos, corner_true = sim.scan.ranges_mm, np.nan_to_num(sim.cos_incidence, nan=0.0), sim.true_ranges_mm
+        else:
+            ranges, cos, corner_true = np.zeros(n), np.zeros(n), np.zeros(n)  # what simulate_scan would read
         if self.nozzle is not None:
-            ranges, cos = self._with_nozzle(T_base_tool, rng, noise_mm, sim.true_ranges_mm, ranges, cos)
+            ranges, cos = self._with_nozzle(T_base_tool, rng, noise_mm, corner_true, ranges, cos)
         ranges, cos = ranges[sl], cos[sl]
         dist = Channel("DIST1", 0.1, 0.0, start, FAN.step, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
         channels = [dist]
@@ -490,6 +500,22 @@ class FakeLMS4121R:
         ranges[near] = np.where(ok, reading, 0.0)
         cos[near] = 0.0
         return ranges, cos
+
+    def _may_see_corner(self, T_base_tool: np.ndarray) -> bool:
+        """False when no beam from T_base_tool (4, 4, base frame, mm) can meet the fixture
+        within the working range (a view under the nozzle: half the cost of its scan): no beam
+        passes within the radius of the fixture's bounding sphere at a distance inside the
+        range. A cell with clutter (floor, wall, posts everywhere) is always cast."""
+        if self.cell.clutter:
+            return True
+        c, r = self._corner_sphere
+        T = T_base_tool @ self.cell.T_tool_lidar
+        rel = (c - T[:3, 3]) @ T[:3, :3]  # sphere centre in the lidar frame, mm
+        along = self._beam_dirs @ rel
+        miss2 = float(rel @ rel) - along**2
+        near = (miss2 <= r * r) & (along + r >= 0) & (along - np.sqrt(np.maximum(r * r - miss2, 0.0))
+                                                       <= self.cell.beam.max_range_mm)
+        return bool(near.any())
 
     def _may_see_nozzle(self, T_base_tool: np.ndarray) -> bool:
         """False when no beam from T_base_tool (4, 4, base frame, mm) can meet the nozzle scene

@@ -60,8 +60,9 @@ def test_a_scan_under_the_nozzle_reads_its_bottom_face_and_side_where_the_truth_
 
 def test_without_the_nozzle_the_same_view_sees_nothing_and_a_corner_view_is_unchanged_with_it():
     scene, waypoints = cell_nozzle()
-    with FakeLMS4121R(port=0, T_base_tool=waypoints[0]) as fake:
-        assert not (_ranges_mm(fake) > 0).any()  # the corner is out of range from under the nozzle
+    for T in (waypoints[0], waypoints.mean(axis=0), waypoints[1]):
+        with FakeLMS4121R(port=0, T_base_tool=T) as fake:
+            assert not (_ranges_mm(fake) > 0).any()  # the corner is out of range from under the nozzle
     ref = reference_pose()
     with FakeLMS4121R(port=0, T_base_tool=ref) as plain, FakeLMS4121R(port=0, T_base_tool=ref, nozzle=scene) as both:
         np.testing.assert_array_equal(_ranges_mm(plain), _ranges_mm(both))
