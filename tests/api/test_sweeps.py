@@ -10,6 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
+from disk_full import disk_full_halfway
 
 from waiting import When, wait_until
 
@@ -245,17 +246,25 @@ def test_one_sweep_at_a_time_no_campaign_beside_it_and_an_abort_stops_it_with_it
 # ------------------------------------------------------------------------------ lost links
 
 
-@pytest.mark.parametrize("device, words", [("scanner", "ScannerLinkLost"), ("robot", "link lost")])
-def test_a_link_lost_mid_sweep_ends_it_failed_with_the_reason_and_its_data_kept(cell, device, words):
+def _in_first_pass(runner, scans: int = 30):
+    """A predicate: the sweep has recorded more than ``scans`` scans and is still in its first pass."""
+    return lambda: runner.job is not None and runner.job.counts.scans > scans and runner.job.counts.passes_done == 0
+
+
+@pytest.mark.parametrize("device, fault, words", [
+    ("scanner", "lose_link", ("ScannerLinkLost",)),
+    ("robot", "lose_link", ("link lost",)),
+    # the pose stream stops while the arm moves on: the recorder or the move's last pose read sees it
+    ("robot", "stall", ("pose stream sent no pose", "has not advanced")),
+])
+def test_a_link_lost_mid_sweep_ends_it_failed_with_the_reason_and_its_data_kept(cell, device, fault, words):
     client, app, made = cell
     sweep_id = _start(client)["id"]
-    runner = app.state.sweeps
-    # the link drops once the sweep has recorded scans, in its first pass
-    cut = When(lambda: runner.job is not None and runner.job.counts.scans > 30 and runner.job.counts.passes_done == 0,
-               lambda: made[device].lose_link(60.0), f"the {device} link drops mid-sweep", timeout_s=DEADLINE_S)
+    cut = When(_in_first_pass(app.state.sweeps), lambda: getattr(made[device], fault)(60.0),
+               f"the {device} {fault} mid-sweep", timeout_s=DEADLINE_S)
     s = _ended(client, sweep_id)
     cut.check()
-    assert s["state"] == "failed" and words in s["reason"] and s["passes_done"] == 0, s
+    assert s["state"] == "failed" and any(w in s["reason"] for w in words) and s["passes_done"] == 0, s
     assert s["finished"] is not None and s["scans"] > 30
     sweep = read_sweep(s["directory"])  # what was written reads back, whole
     assert len(sweep.scans) == s["scans"] and sweep.pose_stamps_s.size == s["poses"] > 0
@@ -266,6 +275,20 @@ def test_a_link_lost_mid_sweep_ends_it_failed_with_the_reason_and_its_data_kept(
     assert len(ev) == 1 and ev[0]["state"] == "failed" and ev[0]["reason"] == s["reason"]
     # the service goes on: the next request is answered
     assert client.get(f"/v1/sweeps/{sweep_id}", headers=H["read"]).status_code == 200
+
+
+def test_a_write_that_fails_mid_sweep_ends_it_failed_and_keeps_what_was_written(cell, monkeypatch):
+    client, app, made = cell
+    sweep_id = _start(client)["id"]
+    full = disk_full_halfway(monkeypatch)
+    cut = When(_in_first_pass(app.state.sweeps), full.__enter__, "the disk fills up mid-sweep", timeout_s=DEADLINE_S)
+    s = _ended(client, sweep_id)
+    cut.check()
+    full.__exit__(None, None, None)
+    assert s["state"] == "failed" and "No space left on device" in s["reason"], s
+    assert not made["robot"].world.arm.moving()
+    sweep = read_sweep(s["directory"])  # the half-written line is cut off; every whole line reads
+    assert len(sweep.scans) == s["scans"] > 30 and sweep.pose_stamps_s.size == s["poses"]
 
 
 def test_a_sweep_left_running_by_a_dead_service_is_failed_at_the_next_start(tmp_path):
@@ -327,3 +350,8 @@ def test_locate_finds_the_nozzle_of_a_simulated_sweep_and_refuses_a_cloud_withou
     assert r.status_code == 422 and "no nozzle" in r.json()["detail"], r.text
     r = client.post("/v1/sweeps/swp-corner/locate", json={}, headers=H["operate"])
     assert r.status_code == 422 and "diameter_mm" in r.json()["detail"], r.text
+
+    pytest.importorskip("api.cloudplot")
+    r = client.get("/v1/sweeps/swp-nozzle/picture.png", params={"time_offset_ms": "6"}, headers=H["read"])
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png", r.text
+    assert r.content[:8] == b"\x89PNG\r\n\x1a\n" and len(r.content) > 10_000
