@@ -38,7 +38,7 @@ from cellcal.dataset import pose_from_json, read_json_file, require_object
 from cellcal.errors import DatasetError
 from cellcal.geometry import is_rigid, rotation_error_deg, translation_error_mm
 
-__all__ = ["CLOUD_SUFFIXES", "write_cloud", "read_cloud", "read_calibration"]
+__all__ = ["CLOUD_SUFFIXES", "write_cloud", "read_cloud", "read_calibration", "replace_atomically"]
 
 CLOUD_SUFFIXES = (".ply", ".npz")
 
@@ -60,8 +60,9 @@ def _suffix(path: pathlib.Path) -> str:
     return s
 
 
-def _replace_atomically(path: pathlib.Path, write) -> None:
-    """Call write(binary file) on a temporary file beside path, fsync it, rename it over path."""
+def replace_atomically(path: pathlib.Path, write) -> None:
+    """Call write(binary file) on a temporary file beside path, fsync it, rename it over path
+    (a reader sees the old file or the whole new one; the temporary file is removed on failure)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -83,7 +84,7 @@ def write_cloud(path, cloud: Cloud) -> pathlib.Path:
     if kind == ".ply":
         element = plyfile.PlyElement.describe(_vertex_array(cloud), "vertex")
         data = plyfile.PlyData([element], text=False, byte_order="<", obj_info=_info_lines(cloud))
-        _replace_atomically(path, data.write)
+        replace_atomically(path, data.write)
     else:
         arrays = {
             "points_mm": cloud.points_mm, "stamp_s": cloud.stamp_s, "scan_index": cloud.scan_index,
@@ -91,7 +92,7 @@ def write_cloud(path, cloud: Cloud) -> pathlib.Path:
             "scans_dropped_json": np.str_(json.dumps(cloud.scans_dropped)),
             "time_offset_s": np.float64(cloud.time_offset_s),
         }
-        _replace_atomically(path, lambda fh: np.savez(fh, **arrays))
+        replace_atomically(path, lambda fh: np.savez(fh, **arrays))
     return path
 
 
