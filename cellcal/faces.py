@@ -5,6 +5,13 @@ points, not corners), so points are labelled one by one by their distance to the
 planes instead of by the scan's line segments (cellcal.features). A point is given the face
 whose plane it is near; a point near none, or near two (along an edge of the corner, where the
 estimate cannot tell the faces apart), or outside the fixture's extent gets -1 and is not used.
+
+Given the beams' directions, distances are measured along the beam (the range error that would
+put the point on the plane, cellcal.joint's residual), and whether a beam is near an edge is
+decided by where it meets the two planes, which the range noise does not move: a point's own
+noise then never decides whether it is used, so the points kept carry no selected noise (a
+rule on the noisy distances keeps, next to every edge, mostly the points whose noise moved them
+away from it, and biases the planes by a fraction of the noise).
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ def assign_faces(
     *,
     center_mm=None,
     radius_mm: float | None = None,
+    rays=None,
 ) -> np.ndarray:
     """(K,) int face index 0..2 of each (K, 3) base-frame point (mm), or NO_FACE (-1).
 
@@ -55,12 +63,32 @@ def assign_faces(
     at that tolerance), or, given center_mm (3,) and radius_mm, when the point is farther than
     radius_mm from center_mm (the planes run on beyond the fixture's plates; what lies on their
     extension is background). Non-finite points get NO_FACE.
+
+    rays: (K, 3) beam directions (base frame), optional: then the distance to plane j is taken
+    along the beam, r_j = (n_j . p - d_j) / (n_j . u) (mm), and a point is at an edge of faces
+    j and k when |r_j - r_k| <= 2 max_distance_mm (where its beam meets the two planes, free of
+    its range noise); a point is given face j when |r_j| <= max_distance_mm and it is at no
+    edge of j.
     """
     tol = float(max_distance_mm)
     if not (np.isfinite(tol) and tol > 0):
         raise CalibrationError(f"assign_faces: max_distance_mm {max_distance_mm!r} must be a finite number > 0")
-    near = np.abs(plane_distances(points_base_mm, planes)) <= tol  # NaN compares False
-    face = np.where(near.sum(axis=1) == 1, np.argmax(near, axis=1), NO_FACE)
+    dist = plane_distances(points_base_mm, planes)
+    if rays is None:
+        near = np.abs(dist) <= tol  # NaN compares False
+        face = np.where(near.sum(axis=1) == 1, np.argmax(near, axis=1), NO_FACE)
+    else:
+        u = np.asarray(rays, dtype=float)
+        if u.shape != dist.shape:
+            raise CalibrationError(f"assign_faces: rays must be (K, 3) like the points, got shape {u.shape}")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            along = dist / (u @ _planes(planes)[:, :3].T)  # (K, 3), NaN/inf for a beam along a plane
+        j = np.argmin(np.where(np.isfinite(along), np.abs(along), np.inf), axis=1)
+        rj = np.take_along_axis(along, j[:, None], axis=1)[:, 0]
+        apart = np.abs(along - rj[:, None])
+        apart[np.arange(j.size), j] = np.inf
+        edge = np.any(~(apart > 2.0 * tol), axis=1)
+        face = np.where((np.abs(rj) <= tol) & ~edge, j, NO_FACE)
     if center_mm is not None or radius_mm is not None:
         if center_mm is None or radius_mm is None:
             raise CalibrationError("assign_faces: center_mm and radius_mm go together")

@@ -16,7 +16,9 @@ the 3 x 3 of the planes and the offset (16 in all):
    .extract on a spread of the sweep's scans, each with its pose at mid-scan), a hand-eye start
    and a joint solve of those scans: T_tool_lidar and the planes within a fraction of a mm.
 2. Faces per point (cellcal.faces): every beam of every scan is labelled by the plane it lies
-   near under the current estimate, so scans that cut one or two faces count as well.
+   near under the current estimate (along its beam; near an edge by where the beam meets the
+   planes, so no point's own noise decides whether it is used), so scans that cut one or two
+   faces count as well.
 3. The 15 parameters of T_tool_lidar and the planes by cellcal.joint.solve_joint at the current
    offset (each point its own pose), then a Gauss-Newton step of the offset on the profile of
    that least squares: the offset's column of the Jacobian, d r / d offset, is the residual's
@@ -58,7 +60,7 @@ from .fixture import FixtureKind
 from .joint import N_PARAMS, _retract, _robust_weights, solve_joint, tangent_basis
 from .quality import uncertainty
 from .sweep import Sweep
-from .trajectory import PoseTrack
+from .trajectory import PoseTrack, track_of
 
 __all__ = [
     "HUBER_KURTOSIS",
@@ -252,17 +254,19 @@ class _Points:
         return int(self.k.size)
 
 
-def _points_base(pts: _Points, mo: _ScanMotion, X: np.ndarray) -> np.ndarray:
-    """(P, 3) base-frame points, mm, each with its own pose."""
+def _points_base(pts: _Points, mo: _ScanMotion, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((P, 3) base-frame points, mm, each with its own pose; (P, 3) their beam directions)."""
     # Per scan, the map of (x, y, 1) to the base frame and its rate: (N, 3, 3) each.
     Q = np.concatenate([mo.R @ X[:3, :2], (mo.R @ X[:3, 3] + mo.t)[:, :, None]], axis=2)
     dQ = np.concatenate([mo.dR @ X[:3, :2], (mo.dR @ X[:3, 3] + mo.dt)[:, :, None]], axis=2)
     out = np.empty((pts.size, 3))
+    ray = np.empty((pts.size, 3))
     for a in range(0, pts.size, _CHUNK):
         c = pts.take(slice(a, a + _CHUNK))
-        h = np.column_stack([c.x, c.y, np.ones(c.size)])
-        out[a:a + _CHUNK] = np.einsum("pij,pj->pi", Q[c.k] + c.delta[:, None, None] * dQ[c.k], h)
-    return out
+        M = Q[c.k] + c.delta[:, None, None] * dQ[c.k]
+        out[a:a + _CHUNK] = np.einsum("pij,pj->pi", M, np.column_stack([c.x, c.y, np.ones(c.size)]))
+        ray[a:a + _CHUNK] = np.einsum("pij,pj->pi", M[:, :, :2], np.column_stack([c.ux, c.uy]))
+    return out, ray
 
 
 @dataclass(frozen=True, eq=False)
@@ -283,7 +287,10 @@ class _Problem:
 def _prepare(pts: _Points) -> _Problem:
     gid = pts.k * 3 + pts.face
     order = np.argsort(gid, kind="stable")
-    ids, starts, counts = np.unique(gid[order], return_index=True, return_counts=True)
+    g = gid[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    counts = np.diff(np.r_[starts, g.size])
+    ids = g[starts]
     return _Problem(pts.take(order), ids // 3, ids % 3, starts, counts)
 
 
@@ -446,8 +453,8 @@ def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_
 def _select(faces: np.ndarray, max_points: int) -> np.ndarray:
     """Indices of the labelled points, evenly thinned to at most max_points."""
     on = np.flatnonzero(faces != NO_FACE)
-    if on.size > max_points:
-        on = on[np.unique(np.linspace(0, on.size - 1, max_points).round().astype(np.int64))]
+    if on.size > max_points:  # a step above 1: the rounded positions are distinct
+        on = on[np.linspace(0, on.size - 1, max_points).round().astype(np.int64)]
     return on
 
 
@@ -482,7 +489,7 @@ def solve_sweep(
     max_points = int(max_points)
     if max_points < 100:
         raise CalibrationError(f"solve_sweep: max_points {max_points} must be at least 100")
-    track = PoseTrack(sweep.pose_stamps_s, sweep.T_base_tool, max_gap_s=max_gap_s)
+    track = track_of(sweep, max_gap_s)
     offset = 0.0 if given is None else given
     usable, rejected = _usable_scans(sweep, track, offset)
     if usable.size < 2:
@@ -499,8 +506,8 @@ def solve_sweep(
     kurt = float("nan")
     converged = False
     for n_pass in range(1, _MAX_PASSES + 1):
-        P = _points_base(cand, _scan_motion(track, mid, offset), X)
-        faces = assign_faces(P, planes, tol, center_mm=vertex, radius_mm=radius)
+        P, rays = _points_base(cand, _scan_motion(track, mid, offset), X)
+        faces = assign_faces(P, planes, tol, center_mm=vertex, radius_mm=radius, rays=rays)
         sel = _select(faces, max_points)
         prob = _prepare(cand.labelled(faces).take(sel))
         pts = prob.pts
@@ -537,6 +544,9 @@ def solve_sweep(
         unc = replace(unc, warnings=(*unc.warnings, "the motion does not determine the clock offset: give it "
                                      "(time_offset) or sweep in more than one direction"))
     _, rejected = _usable_scans(sweep, track, offset)
+    # Faces each used scan has points on: most moving scans cut fewer than three.
+    seen = np.bincount(np.unique(pts.k * 3 + pts.face) // 3)
+    by_faces = np.bincount(seen[seen > 0], minlength=4)[1:4].tolist()
     dropped: dict[str, int] = {}
     for rj in rejected:
         dropped[rj.reason] = dropped.get(rj.reason, 0) + 1
@@ -555,12 +565,14 @@ def solve_sweep(
         sigma_hat_mm=fit.sigma_mm,
         extras={
             "input": "sweep",
+            "pose_source": getattr(track, "pose_source", "stream"),
             "loss": use_loss,
             "loss_requested": loss,
             "residual_kurtosis": kurt,
             "points_used": pts.size,
             "points_on_faces": int(np.count_nonzero(faces != NO_FACE)),
             "points_per_face": np.bincount(pts.face, minlength=3).tolist(),
+            "scans_by_faces_seen": {"1": by_faces[0], "2": by_faces[1], "3": by_faces[2]},
             "scans_total": len(sweep.scans),
             "scans_dropped": dict(sorted(dropped.items())),
         },

@@ -64,3 +64,28 @@ def test_bad_input_is_named(args, words):
 def test_extent_needs_both_values():
     with pytest.raises(CalibrationError, match="go together"):
         assign_faces(np.zeros((1, 3)), PLANES, 5.0, radius_mm=10.0)
+
+
+def test_along_the_beam_the_edge_rule_ignores_the_points_own_noise():
+    # Beams in the x = 100 plane, looking down at the floor near the x-z wall (y = 0): where a
+    # beam meets the floor and the wall plane is noise-free, so the same beam gets the same
+    # decision whatever its range error; the perpendicular rule's decision flips with it.
+    rng = np.random.default_rng(4)
+    origin = np.array([100.0, 300.0, 1000.0])
+    for y_hit, on_edge in ((2.5, True), (30.0, False)):  # the wall plane 8.9 and 115 mm up the beam
+        target = np.array([100.0, y_hit, 0.0])
+        u = (target - origin) / np.linalg.norm(target - origin)
+        noise = rng.uniform(-2.0, 2.0, 200)
+        P = target + noise[:, None] * u
+        face = assign_faces(P, PLANES, 5.0, rays=np.repeat(u[None], 200, axis=0))
+        np.testing.assert_array_equal(face, NO_FACE if on_edge else 0)
+    # The perpendicular rule near that edge: the decision depends on the noise drawn.
+    target = np.array([100.0, 5.5, 0.0])
+    u = (target - origin) / np.linalg.norm(target - origin)
+    P = target + rng.uniform(-2.0, 2.0, 200)[:, None] * u
+    assert len(set(assign_faces(P, PLANES, 5.0).tolist())) == 2
+
+
+def test_rays_must_match_the_points():
+    with pytest.raises(CalibrationError, match="rays must be"):
+        assign_faces(np.zeros((2, 3)), PLANES, 5.0, rays=np.zeros((3, 3)))
