@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 from fastapi import APIRouter, Depends, Header, Query, Request
-from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from cellcal.geometry import T_from_xyz_quat
@@ -292,25 +291,8 @@ async def events(campaign_id: str, request: Request, last_event_id: int | None =
                  follow: bool = Query(True, description="keep the stream open until the campaign ends"),
                  store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     await asyncio.to_thread(store.campaign, campaign_id)  # 404 before the stream starts
-    log = _runner(request).events
-    start = last_event_id if last_event_id is not None else after
-
-    async def stream():
-        last = start
-        yield sse.RETRY
-        while True:
-            for ev in log.since(last, campaign_id):
-                last = ev["id"]
-                yield sse.frame(ev)
-                if ev["type"] == StateChanged.kind and ev.get("state") in CampaignState.FINAL:
-                    return
-            if not follow or await request.is_disconnected():
-                return
-            if store.campaign(campaign_id).status in CampaignState.FINAL and not log.since(last, campaign_id):
-                return
-            if not await asyncio.to_thread(log.wait, log.last_id, 1.0):
-                yield sse.KEEP_ALIVE
-
-    return StreamingResponse(stream(), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    return sse.event_response(
+        request, _runner(request).events, campaign_id, last_event_id if last_event_id is not None else after,
+        follow=follow, is_last=lambda ev: ev["type"] == StateChanged.kind and ev.get("state") in CampaignState.FINAL,
+        has_ended=lambda: store.campaign(campaign_id).status in CampaignState.FINAL)
 

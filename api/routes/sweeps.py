@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request
-from fastapi.responses import Response, StreamingResponse
+from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from cellcal.dataset import read_json_file, write_json_atomic
@@ -180,27 +180,10 @@ async def sweep_events(sweep_id: str, request: Request, last_event_id: int | Non
                        follow: bool = Query(True, description="keep the stream open until the sweep ends"),
                        store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     await asyncio.to_thread(store.sweep, sweep_id)  # 404 before the stream starts
-    log = request.app.state.events
-    start = last_event_id if last_event_id is not None else after
-
-    async def stream():
-        last = start
-        yield sse.RETRY
-        while True:
-            for ev in log.since(last, sweep_id):
-                last = ev["id"]
-                yield sse.frame(ev)
-                if ev["type"] == SweepFinished.kind:
-                    return
-            if not follow or await request.is_disconnected():
-                return
-            if store.sweep(sweep_id).state in SweepState.FINAL and not log.since(last, sweep_id):
-                return
-            if not await asyncio.to_thread(log.wait, log.last_id, 1.0):
-                yield sse.KEEP_ALIVE
-
-    return StreamingResponse(stream(), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    return sse.event_response(
+        request, request.app.state.events, sweep_id, last_event_id if last_event_id is not None else after,
+        follow=follow, is_last=lambda ev: ev["type"] == SweepFinished.kind,
+        has_ended=lambda: store.sweep(sweep_id).state in SweepState.FINAL)
 
 
 # --- the cloud and what is found in it -------------------------------------------------------
