@@ -34,6 +34,9 @@ def _add_simulate_sweep_parser(sub) -> None:
                    help="hidden scanner clock offset, ms: true time = scan stamp + X (default 4)")
     w.add_argument("--noise-mm", type=float, default=2.0, help="range noise lambda of U[-l, l], mm (default 2.0)")
     w.add_argument("--seed", type=int, default=1)
+    w.add_argument("--poses", choices=("stream", "planned"), default="stream",
+                   help="stream: the controller's poses at 250 Hz in poses.jsonl; planned: no pose stream (an ABB "
+                        "without EGM), the planned MoveL segments in sweep.json's motion instead (default stream)")
     w.add_argument("--force", action="store_true", help="overwrite a sweep already in OUT_DIR")
     w.set_defaults(handler=_cmd_simulate_sweep)
 
@@ -57,14 +60,15 @@ def _cmd_simulate_sweep(a) -> int:
     sim = simulate_sweep(np.random.default_rng(a.seed), target=a.target, speed_mm_s=a.speed, passes=a.passes,
                          time_offset_s=a.offset_ms / 1000.0, noise_mm=a.noise_mm)
     try:
-        path = write_sim_sweep(a.out_dir, sim, exist_ok=a.force, seed=a.seed)
+        path = write_sim_sweep(a.out_dir, sim, poses=a.poses, exist_ok=a.force, seed=a.seed)
     except DatasetError as e:
         if a.force or "already holds a sweep" not in str(e):
             raise
         raise UsageError(f"{a.out_dir} already holds a sweep; pass --force to overwrite it") from None
     m = sim.motion
     passes = f"{m.passes} pass" + ("es" if m.passes > 1 else "")
-    print(f"wrote {len(sim.scans)} scans and {sim.pose_stamps_s.size} poses ({passes} at {m.speed_mm_s:g} mm/s, "
+    poses = f"{sim.pose_stamps_s.size} poses" if a.poses == "stream" else f"the plan of {m.segments} MoveL segments"
+    print(f"wrote {len(sim.scans)} scans and {poses} ({passes} at {m.speed_mm_s:g} mm/s, "
           f"{sim.meta['target']['kind']}, {m.duration_s:.2f} s, clock offset {a.offset_ms:g} ms) to {path}")
     return 0
 

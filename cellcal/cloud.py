@@ -97,7 +97,7 @@ def build_cloud(sweep, T_tool_lidar, time_offset_s: float = 0.0, *, max_gap_s: f
         track = track_of(sweep, max_gap_s)
     elif max_gap_s is not None:
         raise ValueError("max_gap_s is given with a track: the track has its own")
-    fans = getattr(track, "apply_fans", None) or partial(apply_fans_by_beam, track.at)
+    fans = getattr(track, "apply_fans", None) or partial(apply_fans_by_beam, track)
     parts = _Parts()
     for run in _fan_runs(sweep.scans):
         _map_run(run, fans, X, offset, parts)

@@ -63,8 +63,8 @@ from .sim import (
     simulate_scan,
 )
 from .simdata import scanner_meta
-from .sweep import FORMAT, Sweep, SweepScan, SweepWriter
-from .trajectory import PoseTrack
+from .sweep import FORMAT, Sweep, SweepScan, SweepWriter, planned_motion_to_json
+from .trajectory import PlannedSegment, PlannedTrack, trapezoid
 
 __all__ = [
     "MAX_DURATION_S",
@@ -119,18 +119,16 @@ class Motion:
     """Flange motion through ``waypoints`` (W, 4, 4) T_base_tool (base frame, mm), W >= 2: see
     the module docstring. speed_mm_s, accel_mm_s2 > 0; passes >= 1 (an odd number ends at the
     last waypoint, an even one back at the first); dwell_s >= 0 standing still at either end. Time 0 is
-    the start of the first dwell; ``duration_s`` the end of the last."""
+    the start of the first dwell; ``duration_s`` the end of the last. ``plan`` is the motion as
+    the robot would be told it: cellcal.trajectory.PlannedTrack of the segments back to back
+    (its trapezoid profile is the one this simulation moves by)."""
 
     waypoints: np.ndarray
     speed_mm_s: float = 80.0
     accel_mm_s2: float = 1000.0
     passes: int = 2
     dwell_s: float = 0.1
-    _track: PoseTrack = field(init=False, repr=False)
-    _start_s: np.ndarray = field(init=False, repr=False)  # (S,) segment start times
-    _length_mm: np.ndarray = field(init=False, repr=False)  # (S,)
-    _peak_mm_s: np.ndarray = field(init=False, repr=False)  # (S,) top speed of each segment
-    _dur_s: np.ndarray = field(init=False, repr=False)  # (S,)
+    plan: PlannedTrack = field(init=False, repr=False)
 
     def __post_init__(self):
         W = np.array(self.waypoints, dtype=float)
@@ -158,23 +156,18 @@ class Motion:
         W.flags.writeable = False
         order = [np.arange(W.shape[0]) if p % 2 == 0 else np.arange(W.shape[0])[::-1] for p in range(passes)]
         path = np.concatenate([order[0]] + [o[1:] for o in order[1:]])
-        lengths = np.linalg.norm(np.diff(W[path, :3, 3], axis=0), axis=1)
-        peak = np.minimum(v, np.sqrt(a * lengths))
-        dur = lengths / peak + peak / a
+        _, dur = trapezoid(np.linalg.norm(np.diff(W[path, :3, 3], axis=0), axis=1), v, a)
         start = dwell + np.concatenate([[0.0], np.cumsum(dur)[:-1]])
+        plan = PlannedTrack(PlannedSegment(W[path[k]], W[path[k + 1]], float(start[k]), v, a)
+                            for k in range(path.size - 1))
         for name, value in (("waypoints", W), ("speed_mm_s", v), ("accel_mm_s2", a), ("passes", passes),
-                            ("dwell_s", dwell), ("_start_s", start), ("_length_mm", lengths),
-                            ("_peak_mm_s", peak), ("_dur_s", dur)):
+                            ("dwell_s", dwell), ("plan", plan)):
             object.__setattr__(self, name, value)
-        # The path parameter k + s / L_k runs 0 .. S along the S segments; the waypoints are its
-        # poses at the integers, and the pose between is linear in position and slerped in
-        # orientation, which is cellcal.trajectory.PoseTrack's interpolation.
-        object.__setattr__(self, "_track", PoseTrack(np.arange(path.size, dtype=float), W[path], max_gap_s=1.5))
 
     @property
     def segments(self) -> int:
         """Number of straight segments over all passes."""
-        return int(self._length_mm.size)
+        return len(self.plan.segments)
 
     @property
     def segments_per_pass(self) -> int:
@@ -183,31 +176,16 @@ class Motion:
     @property
     def duration_s(self) -> float:
         """Time from the start of the first dwell to the end of the last, s."""
-        return float(self._start_s[-1] + self._dur_s[-1] + self.dwell_s)
-
-    def _progress(self, times_s) -> tuple[np.ndarray, np.ndarray]:
-        """((N,) path parameter in [0, S], (N,) segment index or -1 standing at either end)."""
-        t = np.asarray(times_s, dtype=float).reshape(-1)
-        k = np.clip(np.searchsorted(self._start_s, t, side="right") - 1, 0, self.segments - 1)
-        tau = t - self._start_s[k]
-        L, v, T = self._length_mm[k], self._peak_mm_s[k], self._dur_s[k]
-        a = self.accel_mm_s2
-        ta = v / a
-        s = np.where(tau < ta, 0.5 * a * tau**2,
-                     np.where(tau > T - ta, L - 0.5 * a * (T - tau) ** 2, 0.5 * a * ta**2 + v * (tau - ta)))
-        moving = (tau >= 0.0) & (tau <= T)
-        x = np.where(moving, k + np.clip(s / L, 0.0, 1.0), np.where(tau < 0.0, 0.0, float(self.segments)))
-        return x, np.where(moving, k, -1)
+        return self.plan.span_s[1] + self.dwell_s
 
     def pose_at(self, times_s) -> np.ndarray:
         """(N, 4, 4) T_base_tool (base frame, mm) at (N,) times, s (standing still outside the
         motion: the first waypoint before it, the last pose after it)."""
-        x, _ = self._progress(times_s)
-        return self._track.at(x).T_base_tool
+        return self.plan.at(np.clip(np.asarray(times_s, dtype=float).reshape(-1), *self.plan.span_s)).T_base_tool
 
     def pass_at(self, times_s) -> np.ndarray:
         """(N,) int: the pass (0-based) under way at each time, -1 while standing still at either end."""
-        _, k = self._progress(times_s)
+        k = self.plan.segment_at(times_s)
         return np.where(k >= 0, k // self.segments_per_pass, -1)
 
 
@@ -430,6 +408,7 @@ class SimSweep:
     true_scan_times_s: (N,) true time of beam 0 of each scan on the pose clock, s.
     scan_pass:         (N,) pass (0-based) under way at each scan's beam 0, -1 standing still.
     motion, scene:     what the sweep was made from.
+    start_s:           the pose clock's time at the start of the recording (Motion's time 0), s.
     """
 
     meta: dict
@@ -441,12 +420,30 @@ class SimSweep:
     scan_pass: np.ndarray
     motion: Motion
     scene: NozzleScene | CornerScene
+    start_s: float = 0.0
 
-    def sweep(self) -> Sweep:
+    def planned_motion(self) -> tuple[PlannedSegment, ...]:
+        """The motion's plan (Motion.plan) on the pose clock: what a controller without a pose
+        stream was told, its start times those of the true motion."""
+        return tuple(PlannedSegment(g.T_from, g.T_to, self.start_s + g.start_s, g.speed_mm_s, g.accel_mm_s2)
+                     for g in self.motion.plan.segments)
+
+    def meta_with(self, poses: str) -> dict:
+        """sweep.json's content (without "format") for ``poses`` "stream" (the recorded poses) or
+        "planned" (no poses; "motion" holds the plan, cellcal/sweep.py's planned motion)."""
+        if poses == "stream":
+            return dict(self.meta)
+        if poses != "planned":
+            raise CalibrationError(f"simulated sweep: poses {poses!r} is not 'stream' or 'planned'")
+        return {**self.meta, "motion": {**self.meta["motion"], **planned_motion_to_json(self.planned_motion())}}
+
+    def sweep(self, poses: str = "stream") -> Sweep:
         """The sweep as cellcal.sweep.read_sweep gives it back from write_sim_sweep's directory
-        (in memory: path None)."""
-        return Sweep({"format": FORMAT, **self.meta}, self.scans, self.pose_stamps_s.copy(),
-                     self.T_base_tool.copy(), dict(self.truth))
+        (in memory: path None); ``poses`` as meta_with (planned: no pose stream)."""
+        meta = {"format": FORMAT, **self.meta_with(poses)}
+        if poses == "planned":
+            return Sweep(meta, self.scans, np.zeros(0), np.zeros((0, 4, 4)), dict(self.truth))
+        return Sweep(meta, self.scans, self.pose_stamps_s.copy(), self.T_base_tool.copy(), dict(self.truth))
 
 
 def simulate_sweep(
@@ -556,21 +553,26 @@ def simulate_sweep(
     truth = {"T_tool_lidar": np.array(scene.T_tool_lidar, dtype=float), "time_offset_s": time_offset_s,
              "offset_jitter_s": offset_jitter_s, **scene.truth()}
     return SimSweep(meta, tuple(scans), start_s + pose_t, motion.pose_at(pose_t), truth,
-                    start_s + true_t, motion.pass_at(true_t), motion, scene)
+                    start_s + true_t, motion.pass_at(true_t), motion, scene, start_s)
 
 
-def write_sim_sweep(directory: str | Path, sim: SimSweep, *, exist_ok: bool = False, **meta_extra) -> Path:
+def write_sim_sweep(directory: str | Path, sim: SimSweep, *, poses: str = "stream", exist_ok: bool = False,
+                    **meta_extra) -> Path:
     """Write ``sim`` as a cellcal.sweep/1 directory (sweep.json with meta_extra added, scans and
-    poses in stamp order as they would stream, truth.json); returns the path."""
+    poses in stamp order as they would stream, truth.json); returns the path. ``poses``
+    "planned" writes no poses and the plan in sweep.json's "motion" instead (SimSweep.meta_with),
+    as a controller without a pose stream leaves it."""
     directory = Path(directory)
+    meta = sim.meta_with(poses)
     truth = dict(sim.truth)
     T_tool_lidar = truth.pop("T_tool_lidar")
     time_offset_s = truth.pop("time_offset_s")
     scan_stamps = np.array([s.scan_stamp_s for s in sim.scans])
+    pose_stamps = sim.pose_stamps_s if poses == "stream" else np.zeros(0)
     # Interleave the two streams by stamp (a scan first on a tie), as a recorder receives them.
-    order = np.argsort(np.concatenate([scan_stamps, sim.pose_stamps_s]), kind="stable")
+    order = np.argsort(np.concatenate([scan_stamps, pose_stamps]), kind="stable")
     n_scans = len(sim.scans)
-    with SweepWriter.create(directory, {**sim.meta, **meta_extra}, exist_ok=exist_ok) as w:
+    with SweepWriter.create(directory, {**meta, **meta_extra}, exist_ok=exist_ok) as w:
         for j in order:
             if j < n_scans:
                 s = sim.scans[j]

@@ -463,6 +463,9 @@ class PlannedSegment:
 # the robot got from one place to another.
 _JOIN_MM = 1e-3
 _JOIN_RAD = 1e-6
+# A segment may start this much before the one before it ends (s): the rounding of start times
+# written back to back.
+_JOIN_S = 1e-9
 
 
 class PlannedTrack:
@@ -506,7 +509,7 @@ class PlannedTrack:
         accel = np.array([float(s.accel_mm_s2) for s in segments])
         peak, dur = trapezoid(length, speed, accel)
         for j in range(1, len(segments)):
-            if start[j] < start[j - 1] + dur[j - 1]:
+            if start[j] < start[j - 1] + dur[j - 1] - _JOIN_S:
                 raise PlanError(f"segments[{j}].start_s", f"{start[j]!r} s is before segment {j - 1} ends "
                                 f"({start[j - 1] + dur[j - 1]!r} s)")
             step = np.linalg.norm(W[2 * j, :3, 3] - W[2 * j - 1, :3, 3])

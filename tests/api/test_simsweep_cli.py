@@ -3,6 +3,8 @@ one summary line; bad input exits 2 with one line naming the option."""
 
 import json
 
+import pytest
+
 from api.cli import main
 from cellcal.sweep import read_sweep
 
@@ -30,3 +32,17 @@ def test_cli_writes_a_sweep_and_refuses_bad_input(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and words in err
     assert not (tmp_path / "other").exists()
+
+
+def test_cli_writes_a_planned_sweep_without_poses(tmp_path, capsys):
+    out = tmp_path / "planned"
+    assert main(["simulate-sweep", str(out), "--speed", "250", "--poses", "planned", "--seed", "4"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert "the plan of 2 MoveL segments" in line and "poses (" not in line
+    assert (out / "poses.jsonl").read_bytes() == b""
+    sweep = read_sweep(out)
+    motion = json.loads((out / "sweep.json").read_text())["motion"]
+    assert motion["source"] == "planned" and len(motion["segments"]) == 2 and len(sweep.planned_motion) == 2
+    with pytest.raises(SystemExit) as e:
+        main(["simulate-sweep", str(tmp_path / "x"), "--poses", "guessed"])
+    assert e.value.code == 2 and "--poses" in capsys.readouterr().err

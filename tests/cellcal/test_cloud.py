@@ -9,6 +9,7 @@ import pytest
 from sweep_cases import POSE_RATE_HZ, T0, X_TRUE, pass_masks, plane_distance, plane_sweep
 
 from cellcal.cloud import build_cloud
+from cellcal.errors import CalibrationError
 from cellcal.scan import Scan
 from cellcal.sweep import Sweep, SweepScan
 from cellcal.trajectory import PoseTrack
@@ -164,3 +165,26 @@ def test_an_empty_sweep_and_bad_arguments():
         build_cloud(sw, bad)
     with pytest.raises(ValueError, match="time_offset_s nan is not finite"):
         build_cloud(sw, X_TRUE, float("nan"))
+
+
+
+def test_a_given_track_is_used_and_says_where_its_poses_come_from(sweep):
+    default = build_cloud(sweep, X_TRUE, 0.004)
+    assert default.pose_source == "stream"
+    track = PoseTrack(sweep.pose_stamps_s, sweep.T_base_tool)
+    given = build_cloud(sweep, X_TRUE, 0.004, track=track)
+    assert given.pose_source == "stream" and np.array_equal(given.points_mm, default.points_mm)
+    # Any object with at() and span_s: mapped beam by beam, the same cloud; it says "given".
+    foreign = type("Foreign", (), {"at": track.at, "span_s": track.span_s})()
+    other = build_cloud(sweep, X_TRUE, 0.004, track=foreign)
+    assert other.pose_source == "given" and other.scans_used == default.scans_used
+    assert np.abs(other.points_mm - default.points_mm).max() < 1e-9  # mm; measured 2e-12
+    assert np.array_equal(other.stamp_s, default.stamp_s) and np.array_equal(other.beam_index, default.beam_index)
+    with pytest.raises(ValueError, match="max_gap_s is given with a track"):
+        build_cloud(sweep, X_TRUE, 0.004, max_gap_s=0.05, track=track)
+
+
+def test_a_sweep_with_neither_poses_nor_a_plan_is_refused(sweep):
+    bare = Sweep(sweep.meta, sweep.scans, np.zeros(0), np.zeros((0, 4, 4)))
+    with pytest.raises(CalibrationError, match="poses.jsonl holds no poses and sweep.json no planned motion"):
+        build_cloud(bare, X_TRUE)

@@ -23,7 +23,7 @@ from cellcal.simsweep import (
     write_sim_sweep,
 )
 from cellcal.sweep import read_sweep
-from cellcal.trajectory import PoseTrack
+from cellcal.trajectory import PlannedSegment, PlannedTrack, PoseTrack
 
 SPEED = 250.0  # mm/s
 OFFSET_S = 0.008  # at 250 mm/s, 2 mm of smear when ignored
@@ -289,3 +289,75 @@ def test_bad_parameters_are_refused_naming_them(kw, words):
     with pytest.raises(CalibrationError, match="simulate_sweep: ") as e:
         simulate_sweep(np.random.default_rng(0), **args)
     assert words in str(e.value)
+
+
+
+# --- poses from the planned motion (no pose stream) ------------------------------------------
+
+
+def test_motion_is_its_plan_back_to_back():
+    _, waypoints = paper_nozzle(sweep_mm=120.0)
+    m = Motion(waypoints, speed_mm_s=250.0, accel_mm_s2=1000.0, passes=2, dwell_s=0.1)
+    segs = m.plan.segments
+    assert len(segs) == 2 and segs[0].start_s == 0.1 and segs[1].start_s == pytest.approx(0.1 + 0.73, abs=1e-12)
+    assert np.array_equal(segs[0].T_to, segs[1].T_from) and np.array_equal(segs[1].T_to, waypoints[0])
+    t = np.linspace(0.1, m.duration_s - 0.1, 999)
+    assert np.array_equal(m.pose_at(t), m.plan.at(t).T_base_tool)
+
+
+@pytest.fixture(scope="module")
+def exact():
+    """A noise-free, jitter-free two-pass nozzle sweep at 250 mm/s (the issue's nozzle case)."""
+    return small("nozzle", seed=8, offset_jitter_s=0.0)
+
+
+def common_beams(a, b):
+    """Row indices (ia, ib) of the beams both clouds hold."""
+    key_a, key_b = a.scan_index * 100_000 + a.beam_index, b.scan_index * 100_000 + b.beam_index
+    _, ia, ib = np.intersect1d(key_a, key_b, return_indices=True)
+    return ia, ib
+
+
+def test_a_planned_sweep_builds_the_streamed_cloud(tmp_path, exact):
+    write_sim_sweep(tmp_path / "p", exact, poses="planned")
+    planned = read_sweep(tmp_path / "p")
+    assert planned.pose_stamps_s.size == 0 and (tmp_path / "p" / "poses.jsonl").read_bytes() == b""
+    assert planned.meta["motion"]["source"] == "planned" and planned.meta["motion"]["passes"] == 2
+    X = exact.truth["T_tool_lidar"]
+    cloud = build_cloud(planned, X, OFFSET_S)
+    streamed = build_cloud(exact.sweep(), X, OFFSET_S)
+    assert cloud.pose_source == "planned" and streamed.pose_source == "stream"
+    # The plan covers the motion only: the scans of the dwells before and after are dropped.
+    dwell_scans = int(np.sum(exact.scan_pass < 0))
+    assert cloud.scans_used == len(exact.scans) - dwell_scans == streamed.scans_used - dwell_scans
+    assert set(cloud.scans_dropped) == {"before_stream", "after_stream"}
+    ia, ib = common_beams(cloud, streamed)
+    assert ia.size == len(cloud)
+    # The plan is the truth; the 250 Hz stream chords it by a dt^2 / 8 = 2 um while accelerating
+    # at 1000 mm/s^2 (measured 2.0e-3 mm).
+    assert np.abs(cloud.points_mm[ia] - streamed.points_mm[ib]).max() < 6e-3
+    assert np.max(exact.scene.distance_mm(cloud.points_mm)) <= HALF_STEP  # on the nozzle to the range rounding
+    in_memory = exact.sweep(poses="planned").planned_motion
+    assert [g.start_s for g in in_memory] == [g.start_s for g in planned.planned_motion]
+
+
+def test_a_plan_started_10_ms_late_moves_the_cruising_points_back_along_the_motion(exact):
+    X = exact.truth["T_tool_lidar"]
+    sweep = exact.sweep(poses="planned")
+    on_time = build_cloud(sweep, X, OFFSET_S)
+    late = tuple(PlannedSegment(g.T_from, g.T_to, g.start_s + 0.010, g.speed_mm_s, g.accel_mm_s2)
+                 for g in sweep.planned_motion)
+    shifted = build_cloud(sweep, X, OFFSET_S, track=PlannedTrack(late))
+    ia, ib = common_beams(on_time, shifted)
+    # While cruising on both plans (0.25 s ramps at 1000 mm/s^2 to 250 mm/s), a beam's pose is
+    # the one 10 ms earlier on the path: 2.5 mm back along the pass, the orientation unchanged.
+    m = exact.motion
+    tau = on_time.stamp_s[ia] - exact.start_s
+    seg = m.plan.segment_at(tau)
+    since = tau - np.array([g.start_s for g in m.plan.segments])[seg]
+    cruising = (seg >= 0) & (since > 0.25 + 0.010) & (since < 120.0 / 250.0)
+    assert cruising.sum() > 10_000
+    move = shifted.points_mm[ib] - on_time.points_mm[ia]
+    direction = np.where(seg == 0, 1.0, -1.0)[cruising]  # pass 0 runs +x, pass 1 back
+    assert np.abs(move[cruising, 0] + 2.5 * direction).max() < 1e-6  # mm
+    assert np.abs(move[cruising, 1:]).max() < 1e-6

@@ -20,8 +20,11 @@ from cellcal.sweep import (
     Sweep,
     SweepScan,
     SweepWriter,
+    _fast_scan_line,
+    planned_motion_to_json,
     read_sweep,
 )
+from cellcal.trajectory import PlannedSegment, PlannedTrack
 
 META = {"target": {"kind": "nozzle", "diameter_mm": 120}, "scanner": {"model": "LMS4121R"},
         "robot": {"model": "IRB 4600"}}
@@ -431,3 +434,136 @@ def test_a_sweep_in_memory_needs_matching_pose_arrays():
         Sweep({"format": FORMAT, "target": {"kind": "none"}}, (), np.zeros(3), np.tile(np.eye(4), (2, 1, 1)))
     empty = Sweep({"format": FORMAT, "target": {"kind": "none"}}, (), [], np.zeros((0, 4, 4)))
     assert empty.pose_stamps_s.shape == (0,) and empty.scan_stamps_s().shape == (0,)
+
+
+# ----------------------------------------------------------------------------- fast scan lines
+
+
+def compact(obj) -> str:
+    return json.dumps(obj, separators=(",", ":"))
+
+
+@pytest.mark.parametrize("case", sorted(k for k, v in BAD_LINES.items() if v[0] == "scans.jsonl"))
+def test_malformed_lines_as_the_writer_lays_them_out_are_named_alike(tmp_path, case):
+    # The writer's compact lines go through the reader's orjson path (cellcal/sweep.py
+    # _fast_scan_line); its refusals must be the general reader's, word for word.
+    name, edit, fld, reason = BAD_LINES[case]
+    write_sweep(tmp_path / "s", np.random.default_rng(9))
+    path = tmp_path / "s" / name
+    objs = lines_of(path)
+    edit(objs[2])
+    path.write_text("".join(compact(o) + "\n" for o in objs))
+    with pytest.raises(DatasetError) as e:
+        read_sweep(tmp_path / "s")
+    assert e.value.file == str(path) and e.value.line == 3 and e.value.field == fld and reason in e.value.reason
+
+
+def test_fast_and_general_scan_lines_read_the_same(tmp_path):
+    """Numbers that parsers are known to disagree on, a key named like the array in a nested
+    object, the marker text in a string, and spaced-out JSON: the same scans either way."""
+    write_sweep(tmp_path / "s", np.random.default_rng(13), n_scans=6)
+    path = tmp_path / "s" / "scans.jsonl"
+    objs = lines_of(path)
+    tricky = [0, -0.0, 1e-300, 5e-324, 1.7976931348623157e308, 2**53 + 1, 10**22, 123456789012345678901234567890,
+              0.1, 2.675, 1e16, 9007199254740993.0]
+    objs[0]["scan"]["ranges_mm"] = [abs(x) for x in tricky]
+    objs[0]["scan"]["rssi"] = [-x if isinstance(x, float) else x for x in tricky]
+    objs[0]["scan"]["rssi"][1] = -0.0
+    objs[1]["scan"]["note"] = {"ranges_mm": [1, 2, 3]}  # meta before the real array
+    objs[1]["scan"] = {"note": objs[1]["scan"].pop("note"), **objs[1]["scan"]}
+    objs[2]["scan"]["label"] = "\u0000r"
+    text = [compact(o) for o in objs]
+    text[3] = json.dumps(objs[3], indent=None)  # spaced: the general path
+    text[4] = text[4].replace('"ranges_mm":[', '"ranges_mm":[ ', 1)  # a space is a number character too
+    path.write_text("".join(t + "\n" for t in text))
+    # Which lines take which path (the rest of this test holds both to the same result).
+    assert [_fast_scan_line(t.encode()) is not None for t in text] == [True, False, False, False, True, True]
+    got = read_sweep(tmp_path / "s").scans
+    for obj, scan in zip(objs, got):
+        want = obj["scan"]
+        assert np.array_equal(scan.scan.ranges_mm, np.array(want["ranges_mm"], dtype=float))
+        assert np.array_equal(scan.scan.rssi, np.array(want["rssi"], dtype=float)) if "rssi" in want else scan.scan.rssi is None
+        assert scan.scan_stamp_s == obj["scan_stamp_s"] and scan.index == obj["index"]
+    assert got[1].scan.meta == {"note": {"ranges_mm": [1, 2, 3]}} and got[2].scan.meta == {"label": "\x00r"}
+    assert np.signbit(got[0].scan.rssi[1]) and got[0].scan.ranges_mm[3] == 5e-324
+    # A repeated key inside the scan object, compact: refused as by the general reader.
+    objs[5]["scan"]["step_deg"] = 1.0
+    text[5] = compact(objs[5]).replace('"step_deg":1.0', '"step_deg":1.0,"step_deg":2.0')
+    path.write_text("".join(t + "\n" for t in text))
+    with pytest.raises(DatasetError) as e:
+        read_sweep(tmp_path / "s")
+    assert e.value.line == 6 and e.value.field == "step_deg" and "duplicate key" in e.value.reason
+
+
+def test_a_truncated_compact_last_line_is_ignored(tmp_path):
+    write_sweep(tmp_path / "s", np.random.default_rng(14), n_scans=5)
+    path = tmp_path / "s" / "scans.jsonl"
+    data = path.read_bytes()
+    path.write_bytes(data[: data.rindex(b"]", 0, len(data) - 40)])  # cut inside the last line's rssi
+    got = read_sweep(tmp_path / "s")
+    assert len(got.scans) == 4 and got.truncated == ("scans.jsonl",)
+
+
+# ----------------------------------------------------------------------------- planned motion
+
+
+def plan(rng, start=T0 + 0.05):
+    A, B = random_T(rng), random_T(rng)
+    out_s = float(np.linalg.norm(B[:3, 3] - A[:3, 3])) / 250.0 + 250.0 / 2000.0
+    return (PlannedSegment(A, B, start, 250.0, 2000.0), PlannedSegment(B, A, start + out_s + 0.2, 250.0, 2000.0))
+
+
+def test_a_planned_motion_stands_in_for_an_empty_pose_stream(tmp_path):
+    rng = np.random.default_rng(15)
+    segments = plan(rng)
+    meta = {**META, "motion": {**planned_motion_to_json(segments), "passes": 2}}
+    with SweepWriter.create(tmp_path / "s", meta) as w:
+        w.add_scan(0, T0 + 0.1, make_scan(rng), BEAM_DT_S)
+    got = read_sweep(tmp_path / "s")
+    assert got.pose_stamps_s.size == 0 and got.meta["motion"]["passes"] == 2
+    back = got.planned_motion
+    assert len(back) == 2
+    for x, y in zip(back, segments):
+        assert x.start_s == y.start_s and x.speed_mm_s == 250.0 and x.accel_mm_s2 == 2000.0
+        assert np.abs(x.T_from - y.T_from).max() < POSE_ATOL and np.abs(x.T_to - y.T_to).max() < POSE_ATOL
+    t = np.linspace(*PlannedTrack(segments).span_s, 50)
+    assert np.abs(PlannedTrack(back).at(t).T_base_tool - PlannedTrack(segments).at(t).T_base_tool).max() < 1e-9
+    # A motion object that only describes (no source) is kept and means no plan.
+    assert Sweep({"format": FORMAT, **META, "motion": {"passes": 2}}, (), [], np.zeros((0, 4, 4))).planned_motion is None
+
+
+def _motion(rng, edit):
+    motion = json.loads(json.dumps(planned_motion_to_json(plan(rng))))
+    edit(motion)
+    return {"format": FORMAT, "target": {"kind": "none"}, "motion": motion}
+
+
+BAD_PLANS = {
+    "unknown source": (lambda m: m.update(source="guessed"), "motion.source", "allowed: stream, planned"),
+    "no segments": (lambda m: m.pop("segments"), "motion.segments", "missing"),
+    "empty segments": (lambda m: m.update(segments=[]), "motion.segments", "non-empty list"),
+    "segment not object": (lambda m: m["segments"].__setitem__(1, 3), "motion.segments[1]", "needs an object"),
+    "unknown segment key": (lambda m: m["segments"][0].update(zone="z10"), "motion.segments[0].zone", "unknown key"),
+    "no start": (lambda m: m["segments"][1].pop("start_s"), "motion.segments[1].start_s", "missing"),
+    "speed zero": (lambda m: m["segments"][0].update(speed_mm_s=0), "motion.segments[0].speed_mm_s", "not > 0"),
+    "bad pose": (lambda m: m["segments"][0]["to"].update(quat_wxyz=[1, 1, 0, 0]),
+                 "motion.segments[0].to.quat_wxyz", "not 1"),
+    "overlap": (lambda m: m["segments"][1].update(start_s=m["segments"][0]["start_s"] + 0.01),
+                "motion.segments[1].start_s", "before segment 0 ends"),
+    "jump": (lambda m: m["segments"][1]["from"]["xyz_mm"].__setitem__(0, m["segments"][1]["from"]["xyz_mm"][0] + 1.0),
+             "motion.segments[1].from", "must be continuous"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_PLANS))
+def test_a_plan_that_cannot_be_followed_is_refused_naming_the_field(tmp_path, case):
+    edit, fld, reason = BAD_PLANS[case]
+    meta = _motion(np.random.default_rng(16), edit)
+    SweepWriter.create(tmp_path / "s", META).close()
+    (tmp_path / "s" / "sweep.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError) as e:
+        read_sweep(tmp_path / "s")
+    assert e.value.field == fld and reason in e.value.reason and "sweep.json" in e.value.file, str(e.value)
+    with pytest.raises(DatasetError) as e:
+        SweepWriter.create(tmp_path / "w", meta)
+    assert e.value.field == fld

@@ -8,7 +8,15 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from cellcal.errors import CalibrationError
 from cellcal.geometry import exp_so3, make_T
-from cellcal.trajectory import GAP_PERIODS, PoseTrack
+from cellcal.trajectory import (
+    GAP_PERIODS,
+    PlanError,
+    PlannedSegment,
+    PlannedTrack,
+    PoseTrack,
+    apply_fans_by_beam,
+    track_of,
+)
 
 T0 = 1_700_000_000.0  # host epoch seconds
 PERIOD_S = 1 / 250  # EGM's pose rate
@@ -177,3 +185,143 @@ def test_apply_maps_tool_points_as_the_poses_do():
     assert np.isnan(mapped.points_mm[~mapped.ok]).all()
     with pytest.raises(CalibrationError, match=r"points_tool_mm has shape \(19999, 3\), needs \(20000, 3\)"):
         track.apply(q, x[1:])
+
+
+# --- apply_fans: whole scans, each beam at its own time ------------------------------------
+
+
+def fan_case(rng, n_scans=400, n_beams=120, period=PERIOD_S):
+    """A random rigid stream (turning faster from pose to pose, up to 15 rad a period), and
+    scans of n_beams beams 0 to 50 us apart (up to 6 ms a scan, more than a 250 Hz period:
+    scans cross 0, 1 or 2 stamps) with a (3, n) fan of directions, an origin and ranges up to
+    2.5 m, tool frame."""
+    stamps = T0 + np.cumsum(rng.uniform(0.8, 1.2, 60)) * period
+    T = np.stack([make_T(exp_so3(rng.normal(size=3) * 0.3 * k), rng.uniform(-1000, 1000, 3)) for k in range(60)])
+    track = PoseTrack(stamps, T)
+    t0 = rng.uniform(stamps[0] - 0.01, stamps[-1] + 0.005, n_scans)
+    dts = rng.uniform(0.0, 5e-5, n_scans)
+    D = exp_so3([0.1, 0.2, 0.3])[:, :2] @ np.stack([np.cos(np.linspace(-2, 2, n_beams)), np.sin(np.linspace(-2, 2, n_beams))])
+    origin = np.array([40.0, -25.0, 120.0])
+    ranges = rng.uniform(0.0, 2500.0, (n_scans, n_beams))
+    return track, t0, dts, ranges, D, origin
+
+
+def test_apply_fans_is_the_track_applied_beam_by_beam():
+    rng = np.random.default_rng(21)
+    track, t0, dt, ranges, D, origin = fan_case(rng)
+    got = track.apply_fans(t0, dt, ranges, D, origin)
+    n = ranges.shape[1]
+    times = t0[:, None] + np.arange(n) * dt[:, None]
+    crossed = np.searchsorted(track.stamps_s, times[:, -1]) - np.searchsorted(track.stamps_s, times[:, 0])
+    inside = (times[:, 0] >= track.stamps_s[0]) & (times[:, -1] <= track.stamps_s[-1])
+    assert {0, 1, 2} <= set(crossed[inside].tolist())  # scans inside one interval and across one or two stamps
+    q = ranges[:, :, None] * D.T[None] + origin  # (S, n, 3) tool frame
+    want = track.apply(times.reshape(-1), q.reshape(-1, 3))
+    beam_ok = want.ok.reshape(-1, n)
+    assert np.array_equal(got.ok, beam_ok.all(axis=1))
+    assert 0 < got.ok.sum() < got.ok.size
+    # The same rotation formula, rearranged: measured 1.4e-12 mm at 2.5 m.
+    assert np.abs(got.points_mm[got.ok] - want.points_mm.reshape(-1, n, 3)[got.ok]).max() < 1e-9
+    assert np.isnan(got.points_mm[~got.ok]).all()
+    # A scan refused names its first beam without a pose.
+    first = np.argmin(beam_ok, axis=1)
+    reasons = want.reason.reshape(-1, n)[np.arange(len(t0)), first]
+    assert got.reason[~got.ok].tolist() == reasons[~got.ok].tolist()
+    assert {"before_stream", "after_stream"} <= set(got.reason.tolist())
+    # The by-beam route of any other track gives the same, at() and apply() alike.
+    for wrapped in (track, type("AtOnly", (), {"at": track.at, "span_s": track.span_s})()):
+        by_beam = apply_fans_by_beam(wrapped, t0, dt, ranges, D, origin)
+        assert np.array_equal(by_beam.ok, got.ok) and np.array_equal(by_beam.reason, got.reason)
+        assert np.abs(by_beam.points_mm[got.ok] - got.points_mm[got.ok]).max() < 1e-9
+
+
+def test_apply_fans_refuses_a_scan_in_a_gap_but_not_one_ending_on_its_stamp():
+    stamps, T = stream(line([80.0, 0.0, 0.0]), n=40)
+    keep = np.ones(40, bool)
+    keep[10:14] = False  # a hole between stamps 9 and 14
+    track = PoseTrack(stamps[keep], T[keep])
+    dt = PERIOD_S / 10
+    t0 = np.array([stamps[9] - 9 * dt, stamps[9] - 5 * dt, stamps[14], stamps[20]])  # the first ends on stamp 9
+    D = np.tile(R_MOUNT.T[:, :1], (1, 10))  # along base x
+    got = track.apply_fans(t0, np.full(4, dt), np.full((4, 10), 1000.0), D, np.zeros(3))
+    assert got.ok.tolist() == [True, False, True, True] and got.reason.tolist() == ["", "gap", "", ""]
+    beam_x = P0[0] + 1000.0 + 80.0 * (t0[:, None] + np.arange(10) * dt - T0)
+    assert np.abs(got.points_mm[got.ok][..., 0] - beam_x[got.ok]).max() < 1e-9  # mm, a line is exact
+
+
+def test_apply_fans_refuses_bad_arguments_naming_them():
+    track = PoseTrack([0.0, 1.0], np.tile(np.eye(4), (2, 1, 1)))
+    good = dict(t0_s=[0.1], dt_s=[1e-6], ranges_mm=np.ones((1, 3)), directions=np.ones((3, 3)), origin_mm=np.zeros(3))
+    for key, value, words in (("dt_s", [1e-6, 1e-6], "dt_s has shape"), ("directions", np.ones((3, 2)), "directions"),
+                              ("ranges_mm", np.full((1, 3), np.nan), "ranges_mm holds a value that is not finite"),
+                              ("dt_s", [-1e-6], "negative beam spacing"), ("origin_mm", np.zeros(2), "origin_mm")):
+        with pytest.raises(CalibrationError, match=words):
+            track.apply_fans(**{**good, key: value})
+
+
+# --- PlannedTrack: the planned MoveLs, without a pose stream -------------------------------
+
+
+def plan_segments(start=10.0, speed=100.0, accel=1000.0, wait=0.5):
+    """Out 200 mm along x turning 20 deg about z, a wait of ``wait`` s, and back."""
+    A = make_T(R_MOUNT, P0)
+    B = make_T(exp_so3([0.0, 0.0, np.radians(20.0)]) @ R_MOUNT, P0 + [200.0, 0.0, 0.0])
+    out_s = 200.0 / speed + speed / accel
+    return [PlannedSegment(A, B, start, speed, accel), PlannedSegment(B, A, start + out_s + wait, speed, accel)]
+
+
+def test_planned_track_moves_by_the_trapezoid_and_turns_with_the_distance():
+    track = PlannedTrack(plan_segments())
+    assert track.pose_source == "planned"
+    # 200 mm at 100 mm/s with 1000 mm/s^2 ramps: 0.1 s up, 1.9 s cruising... 2.1 s a segment.
+    assert track.span_s == pytest.approx((10.0, 10.0 + 2.1 + 0.5 + 2.1), abs=1e-12)
+    tau = np.array([0.0, 0.05, 0.1, 1.0, 2.0, 2.05, 2.1, 2.3, 2.6])
+    got = track.at(10.0 + tau)
+    s = np.array([0.0, 1.25, 5.0, 95.0, 195.0, 198.75, 200.0, 200.0, 200.0])  # mm: a t^2 / 2, cruise, ramp down, wait
+    assert got.ok.all()
+    assert np.abs(got.T_base_tool[:, 0, 3] - (P0[0] + s)).max() < 1e-9
+    turned = Rotation.from_matrix(np.einsum("ji,njk->nik", R_MOUNT, got.T_base_tool[:, :3, :3])).magnitude()
+    assert np.abs(turned - np.radians(20.0) * s / 200.0).max() < 1e-12  # slerp by the distance travelled
+    back = track.at([10.0 + 2.6 + 0.1])  # 5 mm into the way back
+    assert back.T_base_tool[0, 0, 3] == pytest.approx(P0[0] + 195.0, abs=1e-9)
+    assert track.segment_at(10.0 + np.array([-0.1, 1.0, 2.3, 3.0, 4.7, 4.8])).tolist() == [-1, 0, -1, 1, 1, -1]
+
+
+def test_planned_track_refuses_times_outside_the_plan_and_maps_points():
+    track = PlannedTrack(plan_segments())
+    got = track.at([9.99, 14.71, 12.0])
+    assert got.reason.tolist() == ["before_stream", "after_stream", ""] and np.isnan(got.T_base_tool[:2]).all()
+    x = np.array([[10.0, 20.0, 30.0]] * 3)
+    mapped = track.apply([9.99, 14.71, 12.0], x)
+    assert mapped.ok.tolist() == [False, False, True] and np.isnan(mapped.points_mm[:2]).all()
+    T = got.T_base_tool[2]
+    assert np.abs(mapped.points_mm[2] - (T[:3, :3] @ x[2] + T[:3, 3])).max() < 1e-9
+
+
+@pytest.mark.parametrize("change, field", [
+    (lambda s: [s[0], PlannedSegment(s[1].T_from, s[1].T_to, s[0].start_s + 1.0, 100.0, 1000.0)], "segments[1].start_s"),
+    (lambda s: [s[0], PlannedSegment(make_T(R_MOUNT, P0 + [200.0, 0.01, 0.0]), s[1].T_to, s[1].start_s, 100.0, 1000.0)],
+     "segments[1].from"),
+    (lambda s: [PlannedSegment(s[0].T_from, s[0].T_from, 10.0, 100.0, 1000.0)], "segments[0].to"),
+    (lambda s: [PlannedSegment(s[0].T_from, s[0].T_to, 10.0, 0.0, 1000.0)], "segments[0].speed_mm_s"),
+    (lambda s: [], "segments"),
+])
+def test_a_plan_that_cannot_be_followed_is_refused_naming_the_field(change, field):
+    with pytest.raises(PlanError) as e:
+        PlannedTrack(change(plan_segments()))
+    assert e.value.field == field and field in str(e.value)
+
+
+def test_track_of_takes_the_stream_else_the_plan_else_refuses():
+    stamps, T = stream(line([80.0, 0.0, 0.0]), n=20)
+    plan = tuple(plan_segments())
+    with_stream = type("S", (), {"pose_stamps_s": stamps, "T_base_tool": T, "planned_motion": plan, "path": None})()
+    assert isinstance(track_of(with_stream), PoseTrack)
+    assert track_of(with_stream, max_gap_s=0.5).max_gap_s == 0.5
+    planned = type("S", (), {"pose_stamps_s": np.zeros(0), "T_base_tool": np.zeros((0, 4, 4)),
+                             "planned_motion": plan, "path": None})()
+    assert isinstance(track_of(planned), PlannedTrack)
+    neither = type("S", (), {"pose_stamps_s": np.zeros(0), "T_base_tool": np.zeros((0, 4, 4)),
+                             "planned_motion": None, "path": "/data/sweep-7"})()
+    with pytest.raises(CalibrationError, match="sweep /data/sweep-7: poses.jsonl holds no poses and sweep.json no planned"):
+        track_of(neither)
