@@ -27,10 +27,13 @@ from api.settings import limits_from_settings, settings_from_dict
 from api.simcell import TRUE_T_TOOL_LIDAR, cell_settings_dict, reference_pose
 from api.sse import read_events
 from api.store import Store
+from api.sweeps import SweepCounts, SweepOptions, _Job, _Recorder
 from cellcal.geometry import T_to_xyz_quat
+from cellcal.scan import Scan
 from cellcal.sim import PAPER_T_BASE_CORNER
 from cellcal.simsweep import simulate_sweep, write_sim_sweep
-from cellcal.sweep import read_sweep
+from cellcal.sweep import SweepWriter, read_sweep
+from drivers.base import ScanBatch, StampedPose, StampedScan
 from drivers.sim.inprocess import SimRobot, SimScanner
 
 KEYS = {"read": "k-read", "operate": "k-operate", "admin": "k-admin"}
@@ -301,6 +304,63 @@ def test_a_sweep_left_running_by_a_dead_service_is_failed_at_the_next_start(tmp_
         s = client.get("/v1/sweeps/swp-dead", headers=H["read"]).json()
     assert s["state"] == "failed" and "service stopped" in s["reason"] and s["finished"] is not None
     assert s["scans"] == len(sim.scans) and s["poses"] == sim.pose_stamps_s.size
+
+
+# ------------------------------------------------------------------------------ what is dropped
+
+
+class _Feed:
+    """A scanner and a robot stand-in for the recorder: latest() and poses.take() hand out the
+    batches given, the driver's unstamped counts as given."""
+
+    def __init__(self, batches, poses, unstamped):
+        self.batches, self.unstamped_reasons = list(batches), unstamped[0]
+        self.later_unstamped = unstamped[1]
+        self.poses = self
+        self._poses = list(poses)
+
+    def latest(self):
+        self.unstamped_reasons = self.later_unstamped
+        return self.batches.pop(0)
+
+    def take(self):
+        return self._poses.pop(0)
+
+
+def test_the_recorder_drops_and_counts_what_cannot_be_stamped_and_keeps_the_counter_gaps(tmp_path):
+    period_us, t0 = 1667, 1000.0
+    scan = Scan(np.full(841, 1500.0), np.radians(-35.0), np.radians(1 / 12))
+
+    def stamped(counter, k, late=0.0):
+        t = t0 + k * period_us * 1e-6
+        return StampedScan(scan, t + late, t + 0.002, counter, counter, 10_000 + k * period_us, 0)
+
+    # counters wrap after 65535; 0 never comes; 1 comes twice; 2 is stamped after it arrived
+    scans = [stamped(65534, 0), stamped(65535, 1), stamped(1, 3), stamped(1, 3), stamped(2, 4, late=0.01),
+             stamped(3, 5)]
+    T = np.eye(4)
+    poses = [StampedPose(T, 1.0, 0.0, t0), StampedPose(T, 1.0, None, None), StampedPose(T, 1.0, 0.0, t0),
+             StampedPose(T, 1.0, 0.0, t0 + 0.004)]
+    feed = _Feed([ScanBatch(scans[:3], 0), ScanBatch(scans[3:], 2)],
+                 [ScanBatch(poses[:2], 0), ScanBatch(poses[2:], 1)],
+                 ({"clock_not_ready": 5}, {"clock_not_ready": 7}))
+    writer = SweepWriter.create(tmp_path / "s", {"target": {"kind": "none"}})
+    job = _Job("swp-x", tmp_path / "s", T, T, SweepOptions(), writer, runner=None)
+    rec = _Recorder(job, feed, feed, on_error=None)
+    rec.drain()
+    rec.drain()
+    writer.close()
+    assert job.counts.to_json() == SweepCounts(
+        scans=4, poses=2, scans_missed=2, poses_dropped={"unstamped": 1, "not_increasing": 1, "buffer_full": 1},
+        scans_dropped={"not_increasing": 1, "stamp_after_arrival": 1, "buffer_full": 2},
+        unstamped={"clock_not_ready": 2}).to_json()
+    sweep = read_sweep(tmp_path / "s")
+    assert [s.index for s in sweep.scans] == [0, 1, 3, 5]  # the unwrapped counter from the first scan
+    assert [s.scan_stamp_s for s in sweep.scans] == [scans[k].scan_stamp_s for k in (0, 1, 2, 5)]
+    # beam 0 to 1: the 1/12 deg step's share of the 1667 us the device clock measured a scan to take
+    assert sweep.scans[-1].beam_dt_s == pytest.approx(period_us * 1e-6 / 360 / 12, rel=1e-12)
+    assert sweep.scans[0].beam_dt_s == 0.0  # no period known yet
+    assert sweep.pose_stamps_s.tolist() == [t0, t0 + 0.004]
 
 
 # ------------------------------------------------------------------------------ unknown ids
