@@ -157,6 +157,8 @@ class _Recorder(threading.Thread):
         self._last_scan: tuple[int, float, int] | None = None  # (index, stamp_s, device us)
         self._last_pose_s = -math.inf
         self._periods: deque = deque(maxlen=PERIODS_KEPT)
+        self._dt_key: tuple | None = None
+        self._dt = 0.0
         self._unstamped0 = dict(getattr(scanner, "unstamped_reasons", None) or {})
         self.last_scan_s = -math.inf  # newest stamps written, host wall s
         now = time.monotonic()
@@ -254,14 +256,21 @@ class _Recorder(threading.Thread):
         if last is not None:
             c.scans_missed += index - last[0] - 1
             self._periods.append(((device_us - last[2]) % U32) / (index - last[0]) * 1e-6)
-        dt = 0.0
-        period = statistics.median(self._periods) if self._periods else 0.0
-        if period > 0 and s.scan.n_beams >= 2:
-            dt = beam_dt_s(BeamModel(s.scan.start_angle_rad, s.scan.step_rad, s.scan.n_beams), 1.0 / period)
-        self.job.writer.add_scan(index, t, s.scan, dt)
+        self.job.writer.add_scan(index, t, s.scan, self._beam_dt(s.scan))
         self._last_scan = (index, t, device_us)
         self.last_scan_s = t
         c.scans += 1
+
+    def _beam_dt(self, scan) -> float:
+        """Time between beams of ``scan``, s: 0 until a scan period is measured."""
+        period = statistics.median(self._periods) if self._periods else 0.0
+        key = (scan.start_angle_rad, scan.step_rad, scan.n_beams, period)
+        if key != self._dt_key:  # the same fan and period scan after scan: computed once
+            self._dt_key = key
+            self._dt = 0.0
+            if period > 0 and scan.n_beams >= 2:
+                self._dt = beam_dt_s(BeamModel(scan.start_angle_rad, scan.step_rad, scan.n_beams), 1.0 / period)
+        return self._dt
 
     def _unstamped(self, c: SweepCounts) -> None:
         """The scans the driver refused to stamp since the sweep began, by its reason."""
