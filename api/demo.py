@@ -6,10 +6,15 @@
    drivers pointed at the fakes;
 3. over REST: generate a 30-pose plan, start the automated stop-and-scan campaign, follow its
    server-sent events with a progress bar, calibrate the campaign (joint method);
-4. print the result against the cell's hidden truth.
+4. print the result against the cell's hidden truth;
+5. with ``--sweep``: a two-pass sweep under the cell's nozzle with that calibration, the clock
+   offset estimated and the nozzle located, against the truth (api/demo_sweep.py).
 
 ``--json`` prints the same object as the core's demo (the result with ``T_tool_lidar``,
-``error_rot_deg``, ``error_trans_mm``) plus ``robot``, ``campaign_id``, ``timing_s``.
+``error_rot_deg``, ``error_trans_mm``) plus ``robot``, ``campaign_id``, ``timing_s``; with
+``--sweep`` also ``sweep_id``, ``time_offset_ms`` (and ``_sd_ms``, ``_source``,
+``_error_ms``), ``nozzle_center_mm`` (and ``_sd_mm``, ``_error_mm``), ``nozzle_axis_error_deg``,
+``truth``, ``sweep``, ``nozzle`` and ``picture_png`` (api.demo_sweep.run_sweep).
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from .runner import CampaignState
 from .simcell import TRUE_T_TOOL_LIDAR, SimCellProcesses
 from .sse import read_events
 
-__all__ = ["run_demo", "ServiceThread", "DemoError"]
+__all__ = ["run_demo", "ServiceThread", "DemoError", "check_response"]
 
 
 class DemoError(RuntimeError):
@@ -74,7 +79,8 @@ def _bar(done: int, total: int, width: int = 30) -> str:
     return "[" + "#" * k + "." * (width - k) + f"] {done}/{total}"
 
 
-def _check(r: httpx.Response, what: str) -> dict:
+def check_response(r: httpx.Response, what: str) -> dict:
+    """The JSON body of ``r``, or DemoError naming ``what`` and the service's detail."""
     if r.status_code >= 400:
         try:
             detail = r.json().get("detail", r.text)
@@ -91,7 +97,7 @@ def _follow(client: httpx.Client, campaign_id: str, total: int, progress) -> dic
     with client.stream("GET", f"/v1/campaigns/{campaign_id}/events", timeout=httpx.Timeout(30.0, read=120.0)) as r:
         if r.status_code >= 400:
             r.read()
-            _check(r, "events")
+            check_response(r, "events")
         for published in read_events(r):
             ev = event_from_dict(published)
             if isinstance(ev, SampleStored):
@@ -110,8 +116,9 @@ def _follow(client: httpx.Client, campaign_id: str, total: int, progress) -> dic
 
 
 def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: bool = False,
-             data_dir: str | None = None) -> dict:
-    """Run the demo; returns the result object (see the module docstring)."""
+             data_dir: str | None = None, sweep: bool = False, out_dir: str | Path = "cellcal-demo") -> dict:
+    """Run the demo; returns the result object (see the module docstring). ``sweep``: step 5,
+    its picture written into ``out_dir``."""
     from .app import create_app
     from .settings import settings_from_dict
 
@@ -141,7 +148,8 @@ def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: boo
             service = ServiceThread(app).start()
             timing["start_s"] = time.monotonic() - t0
             try:
-                result = _drive(service.url, keys[0], n_poses, robot, say, progress, timing, t0)
+                result = _drive(service.url, keys[0], n_poses, robot, say, progress, timing, t0,
+                                Path(out_dir) if sweep else None)
             except httpx.HTTPError as e:
                 raise DemoError(f"the service at {service.url} did not answer: {type(e).__name__}: {e}") from e
             finally:
@@ -151,7 +159,8 @@ def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: boo
            "error_trans_mm": translation_error_mm(result["T"], TRUE_T_TOOL_LIDAR)}
     timing["total_s"] = time.monotonic() - t0
     out = {**result["doc"], **err, "robot": robot, "campaign_id": result["campaign_id"],
-           "calibration_id": result["calibration_id"], "samples": result["samples"], "timing_s": timing}
+           "calibration_id": result["calibration_id"], "samples": result["samples"], "timing_s": timing,
+           **result.get("sweep", {})}
     return out
 
 
@@ -159,42 +168,49 @@ def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: boo
 LONG_WORK_TIMEOUT = httpx.Timeout(30.0, read=600.0)
 
 
-def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: dict, t0: float) -> dict:
+def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: dict, t0: float,
+           sweep_dir: Path | None) -> dict:
     with httpx.Client(base_url=url, headers={"X-API-Key": key}, timeout=60.0) as c:
-        dev = _check(c.get("/v1/devices", params={"connect": "true"}), "device status")
+        dev = check_response(c.get("/v1/devices", params={"connect": "true"}), "device status")
         for name in ("robot", "scanner"):
             if not dev[name]["connected"]:
                 raise DemoError(f"the {name} did not connect: {dev[name].get('error')}")
         say(f"service up; robot {dev['robot']['kind']} at {dev['robot']['address']} "
             f"(armed: {dev['robot']['armed']}), scanner at {dev['scanner']['address']}")
         if not dev["robot"]["armed"]:
-            st = _check(c.post("/v1/devices/robot/arm"), "arm the robot")
+            st = check_response(c.post("/v1/devices/robot/arm"), "arm the robot")
             say(f"robot armed remotely (mode {st['mode']})")
         say(f"planning {n_poses} poses around the taught reference ...")
-        plan = _check(c.post("/v1/plans", json={"n_poses": n_poses}, timeout=LONG_WORK_TIMEOUT), "plan")
+        plan = check_response(c.post("/v1/plans", json={"n_poses": n_poses}, timeout=LONG_WORK_TIMEOUT), "plan")
         p = plan["plan"]
         say(f"plan {plan['id']}: predicted sd {max(p['sd_rot_deg']):.4f} deg / {max(p['sd_trans_mm']):.3f} mm, "
             f"condition {p['condition_number']:.1f}, travel {p['travel_mm'] / 1000:.1f} m")
         timing["plan_s"] = time.monotonic() - t0
-        camp = _check(c.post("/v1/campaigns/run", json={"plan_id": plan["id"]}), "start campaign")
+        camp = check_response(c.post("/v1/campaigns/run", json={"plan_id": plan["id"]}), "start campaign")
         cid = camp["id"]
         say(f"campaign {cid}: move, settle, scan, persist ...")
         last = _follow(c, cid, n_poses, progress)
-        prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
+        prog = check_response(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
         end = time.monotonic() + 120.0
         while prog["status"] not in CampaignState.ENDED and time.monotonic() < end:  # a stream cut short: ask
             time.sleep(0.2)
-            prog = _check(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
+            prog = check_response(c.get(f"/v1/campaigns/{cid}/progress"), "progress")
         timing["campaign_s"] = time.monotonic() - t0
         if prog["status"] != CampaignState.DONE:
             raise DemoError(f"campaign {cid} ended {prog['status']}: {prog.get('error')}")
         last = {**last, "samples": prog["samples"]}
         say("calibrating (joint estimator) ...")
-        cal = _check(c.post(f"/v1/campaigns/{cid}/calibrate", json={}, timeout=LONG_WORK_TIMEOUT), "calibrate")
+        cal = check_response(c.post(f"/v1/campaigns/{cid}/calibrate", json={}, timeout=LONG_WORK_TIMEOUT), "calibrate")
         timing["calibrate_s"] = time.monotonic() - t0
         T = np.asarray(cal["T_tool_lidar"]["matrix"], dtype=float)
-        return {"T": T, "doc": cal["result"], "campaign_id": cid, "calibration_id": cal["id"],
-                "samples": last.get("samples")}
+        out = {"T": T, "doc": cal["result"], "campaign_id": cid, "calibration_id": cal["id"],
+               "samples": last.get("samples")}
+        if sweep_dir is not None:
+            from .demo_sweep import run_sweep
+
+            out["sweep"] = run_sweep(c, cal["id"], sweep_dir, say, progress)
+            timing["sweep_s"] = time.monotonic() - t0
+        return out
 
 
 def summary(out: dict) -> str:
@@ -210,5 +226,9 @@ def summary(out: dict) -> str:
     ]
     if u:
         lines.append(f"reported sd: {max(u['sd_rot_deg']):.4f} deg, {max(u['sd_trans_mm']):.3f} mm (largest axis)")
+    if "sweep_id" in out:
+        from .demo_sweep import sweep_summary
+
+        lines.append(sweep_summary(out))
     lines.append(f"took {out['timing_s']['total_s']:.1f} s")
     return "\n".join(lines)
