@@ -52,7 +52,7 @@ def _build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("solve", help="calibrate a campaign directory")
     v.add_argument("dir", metavar="DIR")
     v.add_argument("--method", default="joint", help="joint (default), paper, carlson, or handeye (the start only)")
-    v.add_argument("--loss", default="linear", help="joint only: linear (default) or huber (robust to outlier points)")
+    v.add_argument("--loss", default="auto", help="auto (default: huber when the residuals show outliers, else linear), linear or huber (joint only)")
     v.add_argument("--no-trust-check", action="store_true", help="return the result even if its uncertainty is too large")
     v.add_argument("--holdout", type=int, default=0, metavar="K", help="keep K scans out of the solve to validate it")
     v.add_argument("--iterations", type=int, default=None,
@@ -69,6 +69,11 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--offline", action="store_true",
                    help="no devices, no service: simulate a campaign in memory and calibrate it (about 1 s)")
     d.add_argument("--keep", metavar="DIR", help="--offline: keep the simulated campaign in DIR")
+    d.add_argument("--sweep", action="store_true",
+                   help="then a two-pass sweep at 80 mm/s under the cell's nozzle: the clock offset (auto) and the "
+                        "nozzle's bottom centre against the hidden truth, and the cloud's picture")
+    d.add_argument("--out", metavar="DIR", default="cellcal-demo",
+                   help="--sweep: the directory the sweep's picture goes to (default ./cellcal-demo)")
 
     r = sub.add_parser("reproduce", help="rerun the paper's simulation experiments (Fig. 6, Tables 1-2): report and plots")
     r.add_argument("--quick", action="store_true", help="fewer draws (about a minute) instead of the paper's counts")
@@ -80,6 +85,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from api.cli_sweep import add_sweep_parsers
 
     add_sweep_parsers(sub)
+    from api.cli_locate import add_locate_parser
+
+    add_locate_parser(sub)
     from api.cli_cell import add_robot_parser
 
     add_robot_parser(sub)
@@ -178,6 +186,8 @@ def _cmd_solve(a) -> int:
     from cellcal.calibrate import TrustLimits, solve
     from cellcal.dataset import read_campaign
 
+    if (Path(a.dir) / "sweep.json").is_file():
+        return _solve_sweep(a)
     campaign = read_campaign(a.dir)
     result = solve(
         campaign, method=a.method, iterations=a.iterations, handeye_method=a.handeye, holdout=a.holdout,
@@ -194,6 +204,37 @@ def _cmd_solve(a) -> int:
     return 0
 
 
+def _solve_sweep(a) -> int:
+    """solve on a sweep directory: cellcal.sweepcal.solve_sweep (joint, clock offset estimated)."""
+    from cellcal.calibrate import TrustLimits
+    from cellcal.sweep import read_sweep
+    from cellcal.sweepcal import solve_sweep
+
+    for flag, value, default in (("--method", a.method, "joint"), ("--holdout", a.holdout, 0),
+                                 ("--iterations", a.iterations, None), ("--handeye", a.handeye, "shah")):
+        if value != default:
+            raise UsageError(f"{flag} {value}: a sweep is solved by the joint estimator only, "
+                             f"with its own start; leave {flag} out")
+    sweep = read_sweep(a.dir)
+    result = solve_sweep(sweep, loss=a.loss, trust=None if a.no_trust_check else TrustLimits())
+    truth = sweep.truth or {}
+    errors = {}
+    if "T_tool_lidar" in truth:
+        errors = _errors(result.T_tool_lidar, truth["T_tool_lidar"])
+        if "time_offset_s" in truth:
+            errors["error_time_offset_ms"] = 1e3 * (result.time_offset_s - float(truth["time_offset_s"]))
+    if a.json:
+        print(json.dumps({**result.to_json(), **errors}))
+    else:
+        print(_summary(result, truth.get("T_tool_lidar")))
+        sd = result.time_offset_sd_s
+        print(f"clock offset     {1e3 * result.time_offset_s:.3f} ms" + ("" if sd is None else f" (sd {1e3 * sd:.3f} ms)")
+              + f", {result.extras['points_used']} points on the faces used, loss {result.extras['loss']}")
+        if "error_time_offset_ms" in errors:
+            print(f"offset vs truth  {errors['error_time_offset_ms']:+.3f} ms")
+    return 0
+
+
 def _cmd_demo(a) -> int:
     if not a.offline:
         from api.cli_cell import cmd_demo
@@ -205,6 +246,8 @@ def _cmd_demo(a) -> int:
         if a.poses < 6:
             raise UsageError(f"--poses {a.poses}: at least 6 are needed")
         return cmd_demo(a)
+    if a.sweep:
+        raise UsageError("--sweep needs the simulated cell's devices and service: it does not work with --offline")
     a.poses = 50 if a.poses is None else a.poses
     a.seed = 1 if a.seed is None else a.seed
     from cellcal.calibrate import solve

@@ -8,7 +8,7 @@ unless too few remain.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,7 @@ from .errors import CalibrationError, FeatureError, UntrustedResultError
 from .features import CornerFeature, FeatureParams, extract_corner
 from .geometry import T_to_xyz_quat, consensus_pose, rotation_angles_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
-from .joint import fit_planes_tls, jacobian, range_residuals, solve_joint
+from .joint import fit_planes_tls, jacobian, range_residuals, robust_tail, solve_joint
 from .labelling import resolve_labelling_arrays
 from .observations import PlaneObservations
 from .quality import Uncertainty, fixed_point_uncertainty, uncertainty
@@ -37,7 +37,14 @@ METHODS = ("joint", "paper", "carlson", "handeye")
 # refinement uses 10 (its own setting) and is within a third of a sd of its fixed point by then;
 # Carlson's alternation contracts by only ~0.85-0.9 per iteration and needs 60-120.
 DEFAULT_ITERATIONS = {"joint": 10, "paper": 10, "carlson": 200, "handeye": 0}
-LOSSES = ("linear", "huber")
+LOSSES = ("auto", "linear", "huber")
+# loss="auto": the joint solve is redone with the Huber loss when more than this fraction of the
+# linear solve's range residuals lie beyond AUTO_TAIL_SD robust sd (cellcal.joint.robust_tail).
+# Gaussian noise puts 6.3e-5 there (0.6 of 10,000 points), uniform noise none: 1e-3 is 16 times
+# the Gaussian share, so clean data stay linear, while 5 % of returns read 5-8 mm long (multipath
+# under 2 mm noise) put ~2 % there.
+AUTO_TAIL_SD = 4.0
+AUTO_TAIL_FRACTION = 1e-3
 MIN_SCANS = 3
 # A scan whose corner pose, mapped to the base with the AX = XB estimate, is this far from the
 # consensus fixture pose is not the same fixture reading as the others (wrong segments, a
@@ -79,6 +86,8 @@ class CalibrationResult:
     uncertainty: the covariance of T_tool_lidar (cellcal.quality.Uncertainty): for joint from
     its range information, for paper and carlson by the delta method at their iteration's fixed
     point; None for handeye, with uncertainty_note saying why (such a result is never trusted).
+    loss: the loss solved with, and for loss="auto" why, e.g. "huber (auto: 2.1 % of points
+    beyond 4 sd)".
     """
 
     T_tool_lidar: np.ndarray
@@ -97,6 +106,7 @@ class CalibrationResult:
     sigma_hat_mm: float | None = None
     extras: dict = field(default_factory=dict)
     uncertainty_note: str | None = None
+    loss: str = "linear"
 
     def plane_angles_deg(self) -> list[float] | None:
         """Dihedral angles (deg) between the fitted faces: (floor, x-z), (floor, y-z), (x-z, y-z).
@@ -115,6 +125,7 @@ class CalibrationResult:
             "T_tool_lidar": {"matrix": self.T_tool_lidar.tolist(), "xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()},
             "method": self.method,
             "handeye_method": self.handeye_method,
+            "loss": self.loss,
             "iterations": int(self.iterations),
             "converged": bool(self.converged),
             "scans_used": len(self.scans_used),
@@ -433,7 +444,7 @@ def solve(
     method: str = "joint",
     iterations: int | None = None,
     *,
-    loss: str = "linear",
+    loss: str = "auto",
     trust: TrustLimits | None = TrustLimits(),
     handeye_method: str = "shah",
     holdout: int = 0,
@@ -457,8 +468,10 @@ def solve(
     alternating methods, whose result after a few iterations depends on the start, and off for
     joint, whose optimum does not (measured identical to 1e-8 deg / 3e-7 mm; it takes ~0.4 more
     iterations). progress(stage, done, total)
-    is called as work proceeds. loss: "linear" or "huber" (joint only: robust to outlier
-    points). trust: limits on the result's standard deviations; None returns any result.
+    is called as work proceeds. loss: "auto" (default: joint solves linear, then again with
+    Huber when more than AUTO_TAIL_FRACTION of its residuals lie beyond AUTO_TAIL_SD robust sd;
+    the other methods have no robust loss and solve linear), "linear" or "huber" (joint only:
+    robust to outlier points); result.loss says which was used and, for auto, why. trust: limits on the result's standard deviations; None returns any result.
     Every result carries its validation and, except handeye's, its uncertainty (the covariance of
     that method's estimator, scaled by the residual variance, with observability warnings);
     a result without an honest uncertainty is never trusted.
@@ -472,7 +485,7 @@ def solve(
     iterations = check_iterations(iterations)
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}: choose one of {', '.join(LOSSES)}")
-    if loss != "linear" and method != "joint":
+    if loss == "huber" and method != "joint":
         raise ValueError(f"loss {loss!r} is the joint estimator's; method {method!r} has no robust loss")
     if handeye_method not in HANDEYE_METHODS:
         raise ValueError(f"unknown hand-eye method {handeye_method!r}: choose one of {', '.join(HANDEYE_METHODS)}")
@@ -491,8 +504,11 @@ def solve(
     )
     obs = _subset(ex.obs, train)
     cb = (lambda k, T: progress("refine", k, iterations)) if progress else None
+    used_loss = "linear" if loss == "auto" else loss
     if method == "joint":
-        j = solve_joint(obs, X0, loss=loss, iterations=iterations, callback=cb)
+        j = solve_joint(obs, X0, loss=used_loss, iterations=iterations, callback=cb)
+        if loss == "auto":
+            j, used_loss = _auto_loss(obs, j, iterations)
         X, planes, n_it, conv, hist = j.T_tool_lidar, j.planes, j.iterations, j.converged, j.history
         unc, sigma = uncertainty(j), j.sigma_hat_mm
     else:
@@ -515,11 +531,24 @@ def solve(
     result = CalibrationResult(
         T_tool_lidar=X, iterations=n_it, converged=conv, planes=planes, rms_mm=_rms(obs, val, used), history=hist,
         validation=val, uncertainty=unc, sigma_hat_mm=sigma, uncertainty_note=HANDEYE_NOTE if unc is None else None,
-        **common,
+        loss=used_loss, **common,
     )
     if trust is not None:
         _check_trust(result, trust)
     return result
+
+
+def _auto_loss(obs: PlaneObservations, linear, iterations: int):
+    """(JointResult, loss text) for loss="auto" from the linear joint solve: that one when its
+    residuals have no heavy tail, else the Huber solve started from it (history and iteration
+    count then run on from the linear solve's)."""
+    tail, _ = robust_tail(linear.residuals_mm, AUTO_TAIL_SD)
+    why = f"auto: {100.0 * tail:.2g} % of points beyond {AUTO_TAIL_SD:g} sd"
+    if not tail > AUTO_TAIL_FRACTION:
+        return linear, f"linear ({why})"
+    h = solve_joint(obs, linear.T_tool_lidar, linear.planes, loss="huber", iterations=iterations)
+    h = replace(h, iterations=linear.iterations + h.iterations, history=linear.history + h.history[1:])
+    return h, f"huber ({why})"
 
 
 def _check_trust(result: CalibrationResult, trust: TrustLimits) -> None:

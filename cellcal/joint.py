@@ -35,14 +35,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import median_abs_deviation
 
 from cellcal.errors import RefinementError
 from cellcal.geometry import exp_so3, is_rigid
 from cellcal.observations import PlaneObservations
 from cellcal.refine import check_iterations
 
-__all__ = ["LOSSES", "N_PARAMS", "JointResult", "fit_planes_tls", "jacobian", "range_residuals", "solve_joint", "tangent_basis"]
+__all__ = [
+    "LOSSES", "N_PARAMS", "JointResult", "fit_planes_tls", "jacobian", "range_residuals", "robust_tail", "solve_joint",
+    "tangent_basis",
+]
 
 N_FACES = 3
 N_PARAMS = 6 + 3 * N_FACES
@@ -58,6 +60,8 @@ MAX_CONDITION = 1e12
 # A beam this close to parallel to its plane gives no usable range residual.
 MIN_ABS_COS = 1e-9
 _LAMBDA0 = 1e-6
+# The median of |z| for standard normal z (scipy.special.ndtri(0.75)).
+_NORMAL_MAD = 0.6744897501960817
 _LAMBDA_MAX = 1e10
 _LAMBDA_MIN = 1e-12
 
@@ -440,14 +444,23 @@ def _scale(r: np.ndarray, sigma_mm: float | None, loss: str) -> float:
         return sigma_mm
     if loss == "linear":
         return 1.0  # least squares does not depend on it
-    mad = float(median_abs_deviation(r, center=_zero_centre, scale="normal"))
+    # The normal-consistent median absolute deviation about zero (where a fit puts residuals),
+    # as scipy.stats.median_abs_deviation(r, center=0, scale="normal") computes it.
+    mad = float(np.median(np.abs(r))) / _NORMAL_MAD
     # A fit so good that half the residuals vanish would make every other point an outlier.
     return mad if mad > 0 else max(float(np.sqrt(np.mean(r * r))), 1e-12)
 
 
-def _zero_centre(r: np.ndarray, axis) -> float:
-    """The centre median_abs_deviation measures residuals from: zero, where a fit puts them."""
-    return 0.0
+def robust_tail(residuals_mm: np.ndarray, k_sd: float = 4.0) -> tuple[float, float]:
+    """(fraction of the residuals beyond k_sd robust sd, that robust sd in mm).
+
+    residuals_mm: (P,) range residuals of a fit, mm. The sd is the normal-consistent MAD about
+    zero (the scale the Huber loss whitens by), so outliers do not inflate it; Gaussian noise
+    puts 6.3e-5 of its residuals beyond 4 sd, uniform noise none.
+    """
+    r = np.asarray(residuals_mm, dtype=float)
+    sd = _scale(r, None, "huber")
+    return float(np.count_nonzero(np.abs(r) > k_sd * sd)) / max(r.size, 1), sd
 
 
 def _retract(X: np.ndarray, planes: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -211,24 +211,63 @@ def test_an_untrusted_result_is_refused_not_returned():
     assert r.uncertainty.sd_rot_deg.max() > 1e-4
 
 
-def test_huber_loss_resists_outlier_points():
-    c = campaign(seed=33)
-    rng = np.random.default_rng(1)
+def with_multipath(c: Campaign, rng: np.random.Generator) -> Campaign:
+    """c with 5 % of each scan's returns read 5-8 mm long (e.g. multipath): inside the
+    extractor's band, so they reach the estimator, and one-sided, so they bias least squares."""
     samples = []
     for s in c.samples:
         r = s.scan.ranges_mm.copy()
         hit = np.flatnonzero(r > 0)
-        # 5 % of the returns read 5-8 mm long (e.g. multipath): inside the extractor's band, so
-        # they reach the estimator, and one-sided, so they bias a least-squares fit.
         wild = rng.choice(hit, size=hit.size // 20, replace=False)
         r[wild] += rng.uniform(5, 8, wild.size)
         samples.append(type(s)(index=s.index, T_base_tool=s.T_base_tool, scan=Scan(r, s.scan.start_angle_rad, s.scan.step_rad)))
-    bad = Campaign(None, c.meta, tuple(samples), c.truth_T_tool_lidar)
+    return Campaign(None, c.meta, tuple(samples), c.truth_T_tool_lidar)
+
+
+def test_huber_loss_resists_outlier_points():
+    c = campaign(seed=33)
+    bad = with_multipath(c, np.random.default_rng(1))
     e_l = errors(solve(bad, loss="linear").T_tool_lidar, c.truth_T_tool_lidar)
     e_h = errors(solve(bad, loss="huber").T_tool_lidar, c.truth_T_tool_lidar)
     assert e_h[1] < 0.6 * e_l[1] and e_h[0] < e_l[0]  # measured 0.09 vs 0.22 mm, 0.003 vs 0.006 deg
     with pytest.raises(ValueError, match="unknown loss"):
         solve(c, loss="cauchy")
+
+
+@pytest.mark.parametrize("seed", [40, 41, 42])
+def test_auto_loss_picks_huber_when_the_residuals_show_outliers(seed):
+    c = campaign(seed=seed, n=30)
+    bad = with_multipath(c, np.random.default_rng(seed))
+    auto = solve(bad, trust=None)  # loss="auto" is the default
+    assert auto.loss.startswith("huber (auto: ") and auto.loss.endswith("% of points beyond 4 sd)")
+    share = float(auto.loss.split(": ")[1].split(" %")[0])
+    assert 1.0 < share < 5.0  # % beyond 4 robust sd; measured 2.1-2.5 % (5 % of returns 5-8 mm long)
+    assert auto.to_json()["loss"] == auto.loss
+    huber = solve(bad, loss="huber", trust=None)
+    # The same optimum as a Huber solve from the hand-eye start (measured 3e-8 deg, 5e-7 mm apart).
+    assert rotation_error_deg(auto.T_tool_lidar, huber.T_tool_lidar) < 1e-7  # deg
+    assert translation_error_mm(auto.T_tool_lidar, huber.T_tool_lidar) < 2e-6  # mm
+    linear = solve(bad, loss="linear", trust=None)
+    assert errors(auto.T_tool_lidar, c.truth_T_tool_lidar)[1] < errors(linear.T_tool_lidar, c.truth_T_tool_lidar)[1]
+
+
+@pytest.mark.parametrize("clutter, noise, seed", [(False, "uniform", 43), (False, "gauss", 44), (True, "uniform", 45)])
+def test_auto_loss_stays_linear_on_clean_residuals(clutter, noise, seed):
+    """Uniform noise leaves no residual beyond 4 sd, Gaussian noise 6e-5 of them, and the
+    simulated clutter's returns do not reach the estimator (measured <= 0.01 %): linear."""
+    cell = paper_cell(clutter=clutter)
+    c = sim_to_campaign(simulate_campaign(cell, 30, np.random.default_rng(seed), noise_mm=2.0, noise=noise))
+    auto = solve(c, trust=None)
+    assert auto.loss.startswith("linear (auto: ")
+    np.testing.assert_array_equal(auto.T_tool_lidar, solve(c, loss="linear", trust=None).T_tool_lidar)
+    assert solve(c, loss="linear", trust=None).loss == "linear"
+
+
+def test_auto_loss_is_linear_for_the_methods_without_a_robust_loss():
+    c = campaign(seed=46, n=20)
+    assert solve(c, method="paper").loss == "linear"
+    with pytest.raises(ValueError, match="loss 'huber' is the joint estimator's"):
+        solve(c, method="paper", loss="huber")
 
 
 def test_each_method_gets_its_own_iteration_limit_by_default():

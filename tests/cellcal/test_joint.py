@@ -411,3 +411,16 @@ def test_poses_of_one_orientation_are_reported_singular():
     obs = observations(cell, shifted, rng, noise_mm=LAMBDA_MM)
     with pytest.raises(RefinementError, match=r"normal equations are singular \(condition number .*\)"):
         solve_joint(obs, np.array(cell.T_tool_lidar))
+
+
+def test_robust_tail_counts_the_points_beyond_k_robust_sd():
+    from cellcal.joint import robust_tail
+
+    rng = np.random.default_rng(7)
+    r = rng.normal(0.0, 2.0, 200_000)  # mm
+    share, sd = robust_tail(r)
+    assert abs(sd - 2.0) < 0.02  # mm: the MAD scale of N(0, 2 mm)
+    assert share < 2e-4  # Gaussian: 6.3e-5 beyond 4 sd
+    r[:4000] = rng.choice([-1.0, 1.0], 4000) * rng.uniform(10.0, 30.0, 4000)  # 2 % far outliers
+    share, sd = robust_tail(r)
+    assert abs(share - 0.02) < 0.002 and abs(sd - 2.0) < 0.1  # the outliers do not inflate sd
