@@ -277,17 +277,16 @@ class _Model:
         a = self.frame[2] + x[3] * self.frame[0] + x[4] * self.frame[1]
         return a / np.linalg.norm(a)
 
-    def parts(self, x, radius=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def radial(self, x, points: np.ndarray) -> np.ndarray:
+        """(N,) distance of points (N, 3) from the axis, mm."""
+        d = points - x[:3]
+        h = d @ self.axis(x)
+        return np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d) - h * h, 0.0))
+
+    def parts(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(disc heights over the bottom face, side radial errors, edge radial errors), mm."""
-        c, a = x[:3], self.axis(x)
-
-        def radial(p):
-            d = p - c
-            h = d @ a
-            return np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d) - h * h, 0.0))
-
-        R = self.R if radius is None else radius
-        return (self.disc - c) @ a, radial(self.side) - R, radial(self.edge) - x[5]
+        return ((self.disc - x[:3]) @ self.axis(x), self.radial(x, self.side) - self.R,
+                self.radial(x, self.edge) - x[5])
 
     def residuals(self, x) -> np.ndarray:
         return np.concatenate([r / s for r, s in zip(self.parts(x), self.sd)])
@@ -342,9 +341,9 @@ def _fit_candidate(P: np.ndarray, patch: _Patch, D: float, plates: np.ndarray) -
         raise TargetNotFound(f"the disc at z {patch.level_mm:.0f} mm does not fix the nozzle's pose") from None
     # Neighbouring points share errors the residuals do not show as such (a scan's stamp, the
     # beams' fixed angles): the jackknife over blocks of consecutive points sees them.
-    cov_jk = np.maximum(_jackknife(model, x), _jackknife(model, x, 'height'))
-    sd = np.sqrt(np.maximum(np.clip(np.diag(cov), 0, None), np.clip(np.diag(cov_jk), 0, None)))
-    tilt_var = max(np.linalg.eigvalsh(cov[3:5, 3:5])[-1], np.linalg.eigvalsh(cov_jk[3:5, 3:5])[-1], 0.0)
+    covs = [cov] + [_jackknife(model, x, sol.jac, sol.fun, order) for order in ("cloud", "height")]
+    sd = np.sqrt(np.max([np.clip(np.diag(C), 0, None) for C in covs], axis=0))
+    tilt_var = max(max(np.linalg.eigvalsh(C[3:5, 3:5])[-1] for C in covs), 0.0)
     axis = model.axis(x)
     tilt_sd = math.degrees(math.sqrt(tilt_var))
     radius = _free_radius(model, x)
@@ -359,23 +358,27 @@ def _fit_candidate(P: np.ndarray, patch: _Patch, D: float, plates: np.ndarray) -
                      side_points=int(model.side.shape[0]), rms_mm=rms)
 
 
-def _jackknife(model: _Model, x: np.ndarray, order: str = "cloud") -> np.ndarray:
-    """(6, 6) delete-a-block jackknife covariance of the plain fit's parameters: each surface's
-    points (in the cloud's order: consecutive scans) cut into _JACKKNIFE_BLOCKS blocks, the fit
-    repeated without each block in turn."""
+def _jackknife(model: _Model, x: np.ndarray, jac: np.ndarray, fun: np.ndarray, order: str) -> np.ndarray:
+    """(6, 6) delete-a-block jackknife covariance of the plain fit's parameters x, from its
+    Jacobian jac (m, 6) and residuals fun (m,) at x: each surface's points cut into
+    _JACKKNIFE_BLOCKS blocks, in the cloud's order (order "cloud": runs of consecutive scans) or,
+    for the side, by height along the axis ("height": the same beams of every scan together);
+    the fit without each block is one Gauss-Newton step from x (the blocks are small, so the
+    step is as good as a refit)."""
     parts = (model.disc, model.side, model.edge)
+    starts = np.cumsum([0] + [p.shape[0] for p in parts])
     blocks = [np.array_split(np.arange(p.shape[0]), _JACKKNIFE_BLOCKS) for p in parts]
     if order == "height":
         h = (model.side - x[:3]) @ model.axis(x)
         blocks[1] = np.array_split(np.argsort(h), _JACKKNIFE_BLOCKS)
-    xs = []
+    A, grad = jac.T @ jac, jac.T @ fun
+    steps = []
     for g in range(_JACKKNIFE_BLOCKS):
-        kept = [np.delete(p, b[g], axis=0) for p, b in zip(parts, blocks)]
-        sub = _Model(model.frame, model.R, *kept)
-        sub.sd = model.sd
-        xs.append(least_squares(sub.residuals, x, x_scale=np.r_[1, 1, 1, 1e-3, 1e-3, 1]).x)
-    xs = np.array(xs)
-    d = xs - xs.mean(axis=0)
+        rows = np.concatenate([s + b[g] for s, b in zip(starts, blocks)])
+        Jg, rg = jac[rows], fun[rows]
+        steps.append(-np.linalg.solve(A - Jg.T @ Jg, grad - Jg.T @ rg))
+    d = np.array(steps)
+    d -= d.mean(axis=0)
     return d.T @ d * (_JACKKNIFE_BLOCKS - 1) / _JACKKNIFE_BLOCKS
 
 
@@ -385,6 +388,6 @@ def _free_radius(model: _Model, x: np.ndarray) -> float:
         return float(x[5])
 
     def res(y):
-        return model.parts(np.r_[y[:5], x[5]], radius=y[5])[1]
+        return model.radial(y, model.side) - y[5]
 
     return float(least_squares(res, np.r_[x[:5], model.R], x_scale=np.r_[1, 1, 1, 1e-3, 1e-3, 1]).x[5])
