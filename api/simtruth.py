@@ -36,7 +36,7 @@ from .runner import CampaignState
 from .simcell import TRUE_T_TOOL_LIDAR, SimCellProcesses
 from .sse import aread_events
 
-__all__ = ["Hogs", "run_campaign_under_load", "main"]
+__all__ = ["Hogs", "control_command", "run_campaign_under_load", "main"]
 
 class Hogs:
     """``n`` busy-loop processes (each ends by itself after ``max_s`` at the latest); stopped
@@ -87,7 +87,8 @@ def _check(r: httpx.Response, what: str) -> dict:
     return r.json()
 
 
-def _control(address: tuple[str, int], msg: dict, timeout_s: float = 10.0) -> dict:
+def control_command(address: tuple[str, int], msg: dict, timeout_s: float = 10.0) -> dict:
+    """One JSON command to a fake's control port (drivers/sim/control.py) and its JSON reply."""
     with socket.create_connection(address, timeout=timeout_s) as s:
         s.sendall((json.dumps(msg) + "\n").encode())
         return json.loads(s.makefile("rb").readline() or b"{}")
@@ -152,7 +153,7 @@ def run_campaign_under_load(robot: str = "abb", *, hogs: int = 4, pollers: int =
                     out["state"], out["error"] = prog["status"], prog.get("error")
                     out["samples"] = prog.get("samples")
                     out["rejected"] = prog.get("rejected")
-                    out["scanner"] = _control(cell.scanner_control, {"cmd": "status"})
+                    out["scanner"] = control_command(cell.scanner_control, {"cmd": "status"})
                     out["devices"] = c.get("/v1/devices").json()
                     directory = _check(c.get(f"/v1/campaigns/{cid}"), "campaign")["directory"]
                     out["directory"] = directory
