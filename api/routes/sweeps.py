@@ -29,11 +29,12 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from cellcal.dataset import read_json_file, write_json_atomic
 from cellcal.geometry import T_from_xyz_quat
-from cellcal.sweep import TARGET_KINDS, read_sweep
+from cellcal.sweep import POSES_FILE, SCANS_FILE, SWEEP_FILE, TARGET_KINDS, read_sweep
 
 from .. import sse
 from ..errors import BadRequest, Conflict
 from ..events import SweepFinished
+from ..filecache import StatCache
 from ..security import Principal, Role, require
 from ..settings import Settings
 from ..store import Store, SweepRecord
@@ -46,6 +47,9 @@ __all__ = ["router"]
 
 #: the last locate result of a sweep, kept in its directory beside the dataset's files
 LOCATED_FILE = "located.json"
+#: offsets estimated from a sweep's files with a calibration (seconds of work each): the cloud,
+#: locate and picture of one sweep share one estimate while its files are unchanged
+ESTIMATES = StatCache(capacity=32)
 
 
 class _Request(BaseModel):
@@ -220,7 +224,8 @@ def _cloud(sweep_id: str, offset_ms: float | Literal["auto"], store: Store, sett
     if not sweep.scans:
         raise Conflict(f"sweep {sweep_id} holds no scans ({rec.state})")
     if offset_ms == "auto":
-        est = estimate_time_offset(sweep, cal.T_tool_lidar)
+        files = tuple(Path(rec.directory) / name for name in (SWEEP_FILE, SCANS_FILE, POSES_FILE))
+        est = ESTIMATES.get(f"{rec.directory}\n{cal.id}", files, lambda: estimate_time_offset(sweep, cal.T_tool_lidar))
     else:
         est = OffsetEstimate.given(offset_ms / 1000.0)
     cloud = build_cloud(sweep, cal.T_tool_lidar, est.offset_s)

@@ -22,6 +22,7 @@ from api.app import create_app
 from api.cloudio import read_cloud
 from api.devices import Devices
 from api.events import SWEEP_EVENT_TYPES, SweepFinished, SweepPassDone, SweepPassStarted, SweepStarted
+from api.routes.sweeps import ESTIMATES
 from api.security import KeyRing, Principal, Role, hash_key
 from api.settings import limits_from_settings, settings_from_dict
 from api.simcell import TRUE_T_TOOL_LIDAR, cell_settings_dict, reference_pose
@@ -386,24 +387,36 @@ def _register(app, tmp_path, sim, sweep_id) -> str:
 
 
 def test_locate_finds_the_nozzle_of_a_simulated_sweep_and_refuses_a_cloud_without_one(cell, tmp_path):
-    pytest.importorskip("cellcal.nozzle")
     client, app, _ = cell
-    # two passes at 250 mm/s, scans at 200 Hz: a sparser cloud than the device's 600 Hz, quicker to test
-    nozzle = simulate_sweep(np.random.default_rng(4), target="nozzle", speed_mm_s=250.0, rate_hz=200.0,
+    # the paper's nozzle, two 160 mm passes at 250 mm/s, 600 scans/s, the scanner clock 6 ms behind
+    nozzle = simulate_sweep(np.random.default_rng(4), target="nozzle", speed_mm_s=250.0, sweep_mm=160.0,
                             time_offset_s=0.006)
     corner = simulate_sweep(np.random.default_rng(5), target="inner-corner", rate_hz=100.0)
     _register(app, tmp_path, nozzle, "swp-nozzle")
     _register(app, tmp_path, corner, "swp-corner")
-    T = read_sweep(tmp_path / "swp-nozzle").truth["T_tool_lidar"]
-    cal_id = _activate(app, T, tmp_path)
+    truth = read_sweep(tmp_path / "swp-nozzle").truth
+    cal_id = _activate(app, truth["T_tool_lidar"], tmp_path)
+    centre = np.array(truth["center_mm"])
 
     r = client.post("/v1/sweeps/swp-nozzle/locate", json={"time_offset_ms": 6.0}, headers=H["operate"])
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["calibration_id"] == cal_id and out["time_offset_source"] == "given" and out["time_offset_ms"] == 6.0
-    centre = np.array(read_sweep(tmp_path / "swp-nozzle").truth["center_mm"])
     err = np.linalg.norm(np.array(out["center_mm"]) - centre)
-    assert err < 0.05, (err, out)  # mm; measured 0.012 mm with the true offset and calibration
+    assert err < 0.05, (err, out)  # mm; measured 0.006 mm with the true offset and calibration
+
+    # the offset estimated from the two directions of motion (cellcal.timeoffset), as the default
+    out = client.post("/v1/sweeps/swp-nozzle/locate", json={}, headers=H["operate"]).json()
+    assert out["time_offset_source"] == "auto" and out["time_offset_sd_ms"] is not None, out
+    assert abs(out["time_offset_ms"] - 6.0) < 0.5, out  # ms, issue 12's bound; measured 0.03 ms off
+    err = np.linalg.norm(np.array(out["center_mm"]) - centre)
+    assert err < 0.5, (err, out)  # mm, issue 12's bound; measured 0.006 mm
+    hits = ESTIMATES.hits
+    r = client.get("/v1/sweeps/swp-nozzle/cloud", headers=H["read"])  # auto by default
+    assert ESTIMATES.hits == hits + 1  # the estimate of the same files and calibration, not a new one
+    assert r.status_code == 200 and r.headers["X-Cellcal-Time-Offset-Source"] == "auto"
+    assert float(r.headers["X-Cellcal-Time-Offset-Ms"]) == pytest.approx(out["time_offset_ms"], abs=1e-9)
+    assert float(r.headers["X-Cellcal-Time-Offset-Sd-Ms"]) == pytest.approx(out["time_offset_sd_ms"], abs=1e-9)
 
     r = client.post("/v1/sweeps/swp-corner/locate", json={"diameter_mm": 120.0, "time_offset_ms": 0.0},
                     headers=H["operate"])
@@ -411,7 +424,6 @@ def test_locate_finds_the_nozzle_of_a_simulated_sweep_and_refuses_a_cloud_withou
     r = client.post("/v1/sweeps/swp-corner/locate", json={}, headers=H["operate"])
     assert r.status_code == 422 and "diameter_mm" in r.json()["detail"], r.text
 
-    pytest.importorskip("api.cloudplot")
     r = client.get("/v1/sweeps/swp-nozzle/picture.png", params={"time_offset_ms": "6"}, headers=H["read"])
     assert r.status_code == 200 and r.headers["content-type"] == "image/png", r.text
     assert r.content[:8] == b"\x89PNG\r\n\x1a\n" and len(r.content) > 10_000
