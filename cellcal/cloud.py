@@ -63,15 +63,26 @@ class Cloud:
         return int(self.points_mm.shape[0])
 
 
-@dataclass
-class _Parts:
-    points: list = field(default_factory=list)
-    stamps: list = field(default_factory=list)
-    scans: list = field(default_factory=list)
-    beams: list = field(default_factory=list)
-    rssi: list = field(default_factory=list)
-    used: int = 0
-    dropped: dict = field(default_factory=dict)
+class _Out:
+    """The cloud's arrays, allocated once for the most points the sweep can give (its returns)
+    and filled run by run, in scan then beam order; ``fill`` points are written."""
+
+    def __init__(self, capacity: int):
+        self.points = np.empty((capacity, 3))
+        self.stamps = np.empty(capacity)
+        self.scans = np.empty(capacity, dtype=np.int64)
+        self.beams = np.empty(capacity, dtype=np.int64)
+        self.rssi = np.empty(capacity)
+        self.fill = 0
+        self.used = 0
+        self.dropped: dict[str, int] = {}
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(points, stamps, scans, beams, rssi) of the points written (views where most were)."""
+        n = self.fill
+        full = (self.points, self.stamps, self.scans, self.beams, self.rssi)
+        # Scans dropped leave room unused: copy out when that is more than a tenth.
+        return tuple(a[:n] if n * 10 >= 9 * len(self.stamps) else a[:n].copy() for a in full)
 
 
 def build_cloud(sweep, T_tool_lidar, time_offset_s: float = 0.0, *, max_gap_s: float | None = None,
@@ -98,17 +109,15 @@ def build_cloud(sweep, T_tool_lidar, time_offset_s: float = 0.0, *, max_gap_s: f
     elif max_gap_s is not None:
         raise ValueError("max_gap_s is given with a track: the track has its own")
     fans = getattr(track, "apply_fans", None) or partial(apply_fans_by_beam, track)
-    parts = _Parts()
+    runs = []
     for run in _fan_runs(sweep.scans):
-        _map_run(run, fans, X, offset, parts)
-    if parts.points:
-        cat = np.concatenate
-        points, stamps = cat(parts.points), cat(parts.stamps)
-        scans, beams, rssi = cat(parts.scans), cat(parts.beams), cat(parts.rssi)
-    else:
-        points, stamps = np.zeros((0, 3)), np.zeros(0)
-        scans, beams, rssi = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0)
-    return Cloud(points, stamps, scans, beams, rssi, parts.used, dict(sorted(parts.dropped.items())), offset,
+        ranges = np.stack([s.scan.ranges_mm for s in run]) if run[0].scan.n_beams else np.zeros((len(run), 0))
+        valid = np.isfinite(ranges) & (ranges > 0)
+        runs.append((run, ranges, valid))
+    out = _Out(sum(int(np.count_nonzero(v)) for _, _, v in runs))
+    for run, ranges, valid in runs:
+        _map_run(run, ranges, valid, fans, X, offset, out)
+    return Cloud(*out.arrays(), out.used, dict(sorted(out.dropped.items())), offset,
                  str(getattr(track, "pose_source", "given")))
 
 
@@ -131,47 +140,44 @@ def _fan_runs(scans):
         yield run
 
 
-def _map_run(run, fans, X: np.ndarray, offset: float, parts: _Parts) -> None:
-    """Map one run of same-fan scans into ``parts``, in scan then beam order, through
-    ``fans`` (a track's apply_fans)."""
+def _map_run(run, ranges: np.ndarray, valid: np.ndarray, fans, X: np.ndarray, offset: float, out: _Out) -> None:
+    """Map one run of same-fan scans (ranges (S, n) mm, valid (S, n) their returns) into
+    ``out``, in scan then beam order, through ``fans`` (a track's apply_fans)."""
     first = run[0].scan
-    n = first.n_beams
-    S = len(run)
+    S, n = ranges.shape
     if n == 0:
-        parts.used += S
+        out.used += S
         return
-    ranges = np.stack([s.scan.ranges_mm for s in run])  # (S, n) mm
-    valid = np.isfinite(ranges) & (ranges > 0)
     t0 = np.fromiter((s.scan_stamp_s for s in run), dtype=float, count=S) + offset
     dt = np.fromiter((s.beam_dt_s for s in run), dtype=float, count=S)
     # Each beam's tool-frame point is r * a[:, k] + tau: the lidar points have z = 0.
     a = X[:3, :2] @ first.directions().T  # (3, n)
     mapped = fans(t0, dt, np.where(valid, ranges, 0.0), a, X[:3, 3])
     for reason in mapped.reason[~mapped.ok]:
-        parts.dropped[str(reason)] = parts.dropped.get(str(reason), 0) + 1
-    parts.used += int(mapped.ok.sum())
+        out.dropped[str(reason)] = out.dropped.get(str(reason), 0) + 1
+    out.used += int(mapped.ok.sum())
     keep = valid & mapped.ok[:, None]
-    count = int(keep.sum())
+    count = int(np.count_nonzero(keep))
     if not count:
         return
     k = np.arange(n)
-    points = np.empty((count, 3))
-    stamps = t0[:, None] + k * dt[:, None]  # (S, n) s
     idx = np.fromiter((s.index for s in run), dtype=np.int64, count=S)
+    rows = slice(out.fill, out.fill + count)
+    out.fill += count
+    stamps = t0[:, None] + k * dt[:, None]  # (S, n) s
     if count == keep.size:  # every beam returned: no selection
         for c in range(3):
-            points[:, c] = mapped.points_mm[..., c].reshape(-1)
-        parts.stamps.append(stamps.reshape(-1))
-        parts.beams.append(np.tile(k, S))
-        parts.rssi.append(_rssi(run, n).reshape(-1))
+            out.points[rows, c].reshape(S, n)[...] = mapped.points_mm[..., c]
+        out.stamps[rows] = stamps.reshape(-1)
+        out.beams[rows].reshape(S, n)[...] = k
+        out.rssi[rows] = _rssi(run, n).reshape(-1)
     else:
         for c in range(3):
-            points[:, c] = mapped.points_mm[..., c][keep]
-        parts.stamps.append(stamps[keep])
-        parts.beams.append(np.broadcast_to(k, (S, n))[keep])
-        parts.rssi.append(_rssi(run, n)[keep])
-    parts.points.append(points)
-    parts.scans.append(np.repeat(idx, keep.sum(axis=1)))
+            out.points[rows, c] = mapped.points_mm[..., c][keep]
+        out.stamps[rows] = stamps[keep]
+        out.beams[rows] = np.broadcast_to(k, (S, n))[keep]
+        out.rssi[rows] = _rssi(run, n)[keep]
+    out.scans[rows] = np.repeat(idx, keep.sum(axis=1))
 
 
 def _rssi(run, n: int) -> np.ndarray:

@@ -17,10 +17,14 @@ than ``max_gap_s`` (a lost stretch of the stream, where the robot may have done 
 no pose: it is refused with its reason, never extrapolated or bridged.
 
 Scans (``PoseTrack.apply_fans``): a scan's beams are evenly timed over a fraction of a
-millisecond, inside one pose interval or across a stamp or two. Per scan and interval the three
-matrices R_i, R_i K_i, R_i K_i^2 go once through a matrix product with the fan's beam
-directions (one BLAS product for many scans), and each beam then takes its own sin and cos: the
-same formula as ``at``, rearranged, so it agrees with ``at`` per beam to rounding.
+millisecond, inside one pose interval or across a stamp or two. Along one interval the angle
+about its axis is linear in the beam number, so per scan the rotation of beam k is the scan's
+first rotation times exp(u x K) (u = k / (n - 1), x the turn over the scan, 1e-4 rad for a robot
+turning 0.3 rad/s); with sin and 1 - cos as their series in u x, cut below 1e-16, every beam is
+a sum of fixed vectors (powers of u times the beam directions) weighted by per-scan matrices:
+two BLAS products for many scans, no trigonometry per beam. It is ``at``'s formula to rounding
+(the tests hold them within 1e-9 mm at 2.5 m); a scan turning more than 0.5 rad takes sin and
+cos per beam instead.
 
 Without a pose stream (an ABB without the EGM option) the pose comes from the planned motion
 (docs/protocols/moving-scans.md, "What the paper did"): ``PlannedTrack``, straight MoveL
@@ -64,7 +68,7 @@ _REASON_DTYPE = "<U13"
 # off the CPU time of 500k times against one pass over all of them.
 _CHUNK = 8192
 # Scans per pass of apply_fans: its (3, scans, beams) working arrays stay within a few hundred kB.
-_FAN_SCANS = 32
+_FAN_SCANS = 48
 
 
 @dataclass(frozen=True, eq=False)
@@ -232,20 +236,22 @@ class PoseTrack:
             first = np.argmin(beam_ok, axis=1)
             reason[suspect] = np.where(ok[suspect], "", beam_reason.reshape(suspect.size, n)[np.arange(suspect.size), first])
         rows = np.flatnonzero(ok)
-        k = np.arange(n, dtype=float)
+        basis = _FanBasis(D, tau)
         for lo in range(0, rows.size, _FAN_SCANS):
             part = rows[lo:lo + _FAN_SCANS]
-            times = t0[part, None] + k * dt[part, None]  # (m, n) s
             a, b = i0.take(part), i1.take(part)
             whole = part[-1] - part[0] + 1 == part.size  # consecutive rows: write in place
-            buf = self._fan(a, times, r[part], D, tau, out[part[0]:part[-1] + 1] if whole else None)
-            for c in range(1, int((b - a).max()) + 1):
+            buf = self._scan_fan(a, t0[part], dt[part], r[part], basis, out[part[0]:part[-1] + 1] if whole else None)
+            crossings = int((b - a).max())
+            if crossings:
+                times = t0[part, None] + np.arange(n) * dt[part, None]  # (m, n) s
+            for c in range(1, crossings + 1):
                 # Scans crossing c or more stamps: their beams after the c-th one, with the tables
-                # of the interval they lie in.
+                # of the interval they lie in (which beam lies in which interval as in at()).
                 sub = np.flatnonzero(b - a >= c)
                 j = a[sub] + c
                 later = times[sub] >= st.take(j)[:, None]
-                res = self._fan(j, times[sub], r[part[sub]], D, tau)
+                res = self._scan_fan(j, t0[part[sub]], dt[part[sub]], r[part[sub]], basis)
                 buf[sub] = np.where(later[:, None, :], res, buf[sub])
             if not whole:
                 out[part] = buf
@@ -255,6 +261,66 @@ class PoseTrack:
     def _interval(self, q: np.ndarray) -> np.ndarray:
         """(N,) interval index of times q as _locate gives it (the last stamp in the last interval)."""
         return np.clip(np.searchsorted(self.stamps_s, q, side="right") - 1, 0, self.stamps_s.size - 2)
+
+    def _scan_fan(self, i: np.ndarray, t0: np.ndarray, dt: np.ndarray, r: np.ndarray, basis: _FanBasis,
+                  out: np.ndarray | None = None) -> np.ndarray:
+        """(m, 3, n) base-frame points of m scans (beam k at t0 + k dt, s; ranges r (m, n) mm),
+        every beam on the interpolation of its scan's interval i (m,), written into ``out`` if
+        given. Beam k lies at the fraction u = k / (n - 1) of its scan, where the interval's
+        fraction is f0 + u g and the rotation angle along the interval's axis phi0 + u x
+        (x = theta g). With R_s = R(phi0) (the rotation at beam 0) the rotation at beam k is
+        R_s exp(u x K) = R_s + sin(u x) R_s K + (1 - cos(u x)) R_s K^2, and the position is
+        p_s + u g dp. sin and 1 - cos are their Taylor series in u x, cut where the next term
+        is below 1e-16 (a picometre at 10 m; x is the rotation over a scan, 1e-4 rad for a
+        robot turning 0.3 rad/s under a 0.32 ms scan): every beam is then a sum over the powers
+        u^p of per-scan (3, 3) matrices times fixed vectors u^p d_k, u^p, which is two matrix
+        products for all m scans, and r times one plus the other. A chunk turning more than
+        _SERIES_RAD over a scan goes through _fan (sin and cos per beam)."""
+        st = self.stamps_s
+        R0, RK, RKK, p0, dp, _ = self._tables
+        m, n = r.shape
+        ts = st.take(i)
+        span = st.take(i + 1) - ts
+        f0 = (t0 - ts) / span
+        g = (n - 1) * dt / span
+        theta = self._theta.take(i)
+        x = theta * g
+        order = _series_order(float(np.max(np.abs(x))) if m else 0.0)
+        if order is None:
+            times = t0[:, None] + np.arange(n) * dt[:, None]
+            return self._fan(i, times, r, basis.directions, basis.origin, out)
+        phi0 = theta * f0
+        s0 = np.sin(phi0)[:, None]
+        v0 = (1.0 - np.cos(phi0))[:, None]
+        R0, RK, RKK = R0.take(i, axis=0), RK.take(i, axis=0), RKK.take(i, axis=0)  # (m, 9)
+        # R_s, R_s K, R_s K^2 from R_i, R_i K, R_i K^2 (K^3 = -K for a unit axis).
+        Rs = R0 + s0 * RK + v0 * RKK
+        RsK = RK + s0 * RKK - v0 * RK
+        RsKK = RKK - s0 * RK - v0 * RKK
+        # C_p, the matrix of u^p: x^p / p! with the signs of sin (odd p) and 1 - cos (even p > 0).
+        C = np.empty((m, order + 1, 9))
+        C[:, 0] = Rs
+        coef = np.ones(m)
+        for p in range(1, order + 1):
+            coef = coef * x / p
+            sign = 1.0 if p % 4 in (1, 2) else -1.0
+            np.multiply((sign * coef)[:, None], RsK if p % 2 else RsKK, out=C[:, p])
+        C = C.reshape(m, order + 1, 3, 3)
+        # (m, 3, 3 (P + 1)): row c holds C_p[c, :] for p = 0..P, against basis rows u^p d_k.
+        G = C.transpose(0, 2, 1, 3).reshape(3 * m, 3 * (order + 1))
+        H = np.einsum("mpcj,j->mcp", C, basis.origin)  # (m, 3, P + 1): C_p tau
+        H[:, :, 0] += p0.take(i, axis=0) + f0[:, None] * dp.take(i, axis=0)
+        H[:, :, 1] += g[:, None] * dp.take(i, axis=0)
+        E, F = basis.powers(order, n)
+        A = np.empty((3 * m, n))
+        rows = 3 * max(1, _GEMM_SIZE // (3 * E.size))
+        for lo in range(0, 3 * m, rows):
+            np.matmul(G[lo:lo + rows], E, out=A[lo:lo + rows])
+        A = A.reshape(m, 3, n)
+        A *= r[:, None, :]
+        res = np.matmul(H, F, out=out)
+        res += A
+        return res
 
     def _fan(self, i: np.ndarray, times: np.ndarray, r: np.ndarray, D: np.ndarray, tau: np.ndarray,
              out: np.ndarray | None = None) -> np.ndarray:
@@ -351,6 +417,46 @@ def _interval_tables(T: np.ndarray) -> tuple[np.ndarray, ...]:
     xyz = T[:, :3, 3]
     return (R0.reshape(n, 9), RK.reshape(n, 9), (RK @ K).reshape(n, 9),
             xyz[:-1].copy(), xyz[1:] - xyz[:-1], theta)
+
+
+# Largest matrix product (rows x inner x columns) _scan_fan hands to BLAS at once: beyond about
+# 1e6 OpenBLAS splits a product over threads, which on a loaded machine costs several times the
+# CPU time it saves (measured: 40 scans at once ran 8x slower than 32).
+_GEMM_SIZE = 900_000
+#: The rotation over a scan, rad, up to which _scan_fan sums series (beyond it, sin and cos per beam).
+_SERIES_RAD = 0.5
+# The largest series term left out, rad: below 1e-15 mm at 10 m.
+_SERIES_CUT = 1e-16
+
+
+def _series_order(x: float) -> int | None:
+    """The highest power of the series of sin and 1 - cos in u x (u in [0, 1]) that _scan_fan
+    needs for x (rad), the first term left out being below _SERIES_CUT; None beyond _SERIES_RAD."""
+    if not x <= _SERIES_RAD:
+        return None
+    term, p = x, 1
+    while term * x / (p + 1) > _SERIES_CUT:
+        p += 1
+        term = term * x / p
+    return max(p, 1)
+
+
+class _FanBasis:
+    """A fan's fixed rows for _scan_fan: directions (3, n) and origin (3,) (tool frame, mm),
+    and per series order P the (3 (P + 1), n) rows u^p d_k and the (P + 1, n) rows u^p."""
+
+    def __init__(self, directions: np.ndarray, origin: np.ndarray):
+        self.directions = directions
+        self.origin = origin
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def powers(self, order: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        if order not in self._cache:
+            u = np.arange(n) / max(n - 1, 1)
+            F = u[None, :] ** np.arange(order + 1)[:, None]  # (P + 1, n)
+            E = (F[:, None, :] * self.directions[None]).reshape(3 * (order + 1), n)
+            self._cache[order] = (E, F)
+        return self._cache[order]
 
 
 def _fan_args(t0_s, dt_s, ranges_mm, directions, origin_mm):

@@ -49,7 +49,7 @@ def test_each_beam_has_its_own_time_and_pose():
     j = len(cloud) // 2
     s = by_index[int(cloud.scan_index[j])]
     assert cloud.stamp_s[j] == pytest.approx(s.scan_stamp_s + cloud.beam_index[j] * 2e-5 + 0.004, abs=1e-12)
-    assert np.max(np.abs(plane_distance(cloud))) < 2e-11  # mm; measured 6.7e-12
+    assert np.max(np.abs(plane_distance(cloud))) < 1e-10  # mm; measured 2.5e-11 (rounding of the series in cellcal/trajectory.py)
     # The same data recorded without beam timing (all beams at the scan's stamp) is off the plane.
     flat = build_cloud(plane_sweep(rng, yaw_rate=0.5, beam_dt_s=2e-5, recorded_beam_dt_s=0.0), X_TRUE, 0.004)
     assert np.max(np.abs(plane_distance(flat))) > 2.0  # mm; measured 6.7

@@ -245,7 +245,9 @@ def test_apply_fans_refuses_a_scan_in_a_gap_but_not_one_ending_on_its_stamp():
     D = np.tile(R_MOUNT.T[:, :1], (1, 10))  # along base x
     got = track.apply_fans(t0, np.full(4, dt), np.full((4, 10), 1000.0), D, np.zeros(3))
     assert got.ok.tolist() == [True, False, True, True] and got.reason.tolist() == ["", "gap", "", ""]
-    beam_x = P0[0] + 1000.0 + 80.0 * (t0[:, None] + np.arange(10) * dt - T0)
+    # Beam times relative to T0 (at 1.7e9 s a stamp itself is only good to 2.4e-7 s, 2e-5 mm at
+    # 80 mm/s; apply_fans takes the beams' offsets from beam 0 as exactly).
+    beam_x = P0[0] + 1000.0 + 80.0 * ((t0 - T0)[:, None] + np.arange(10) * dt)
     assert np.abs(got.points_mm[got.ok][..., 0] - beam_x[got.ok]).max() < 1e-9  # mm, a line is exact
 
 
