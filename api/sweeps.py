@@ -287,6 +287,8 @@ class _Job:
     options: SweepOptions
     writer: SweepWriter
     runner: SweepRunner
+    #: the robot driver the sweep moves (stopped directly: a lost link is not connected again to stop it)
+    robot: object = None
     counts: SweepCounts = field(default_factory=SweepCounts)
     abort: threading.Event = field(default_factory=threading.Event)
     abort_reason: str | None = None
@@ -362,7 +364,7 @@ class SweepRunner:
             except BaseException:
                 writer.close()
                 raise
-            job = _Job(sweep_id, directory, T_from, T_to, options, writer, self)
+            job = _Job(sweep_id, directory, T_from, T_to, options, writer, self, robot)
             self.store.add_sweep(sweep_id, directory, SweepState.RUNNING, job.counts.to_json(), meta)
             self._job = job
             job.thread = threading.Thread(target=self._run, args=(job, robot, scanner), name=f"sweep-{sweep_id}",
@@ -391,7 +393,7 @@ class SweepRunner:
             raise RunnerBusy(f"sweep {sweep_id} is not running; cannot abort it")
         j.abort_reason = reason
         j.abort.set()
-        self._stop_robot()
+        self._stop_robot(j)
 
     def wait(self, timeout_s: float) -> bool:
         """Block until the current sweep's thread ends (True) or timeout_s passes."""
@@ -427,9 +429,10 @@ class SweepRunner:
         self.abort(j.sweep_id, "the service stopped during the sweep")
         self.wait(timeout_s)
 
-    def _stop_robot(self) -> None:
+    @staticmethod
+    def _stop_robot(job: _Job) -> None:
         try:
-            self.devices.robot().stop()
+            job.robot.stop()
         except DriverError as e:
             log.warning("sweep: stopping the robot failed: %s", e)
 
@@ -444,7 +447,7 @@ class SweepRunner:
             self._check_abort(job)
             robot.poses.take()  # the approach is not part of the sweep
             scanner.latest()
-            recorder = _Recorder(job, robot, scanner, lambda e: self._stop_robot())
+            recorder = _Recorder(job, robot, scanner, lambda e: self._stop_robot(job))
             recorder.start()
             self.events.publish(job.sweep_id, SweepStarted(passes=job.options.passes, speed_mm_s=job.options.speed_mm_s))
             settled = None
@@ -466,7 +469,7 @@ class SweepRunner:
             reason = job.abort_reason if job.abort.is_set() and job.abort_reason else f"{type(cause).__name__}: {cause}"
             if not isinstance(cause, (DriverError, DatasetError, OSError, _Aborted)):
                 log.error("sweep %s failed", job.sweep_id, exc_info=cause)
-            self._stop_robot()
+            self._stop_robot(job)
         finally:
             self._end(job, robot, recorder, reason)
 
