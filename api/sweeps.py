@@ -67,7 +67,7 @@ __all__ = ["SweepState", "SweepOptions", "SweepRunner", "SweepCounts"]
 
 log = logging.getLogger("cellcal.sweeps")
 
-U16 = 16  # bits of the scanner's scan counter
+COUNTER_BITS = 16  # the scanner's scan counter is a u16
 U32 = 1 << 32  # the scanner's device clock (time_since_startup_us) wraps here
 #: scan periods (device clock) the beam_dt_s estimate is the median of
 PERIODS_KEPT = 64
@@ -177,7 +177,10 @@ class _Recorder(threading.Thread):
                     self.drain()
                     return
                 if now - self._scan_seen > o.scan_timeout_s:
-                    raise ScannerLinkLost(f"the scanner sent no scan for {o.scan_timeout_s:g} s during the sweep")
+                    refused = self.job.counts.unstamped
+                    why = (" (its driver refused to stamp " + ", ".join(f"{n} {r}" for r, n in refused.items()) + ")"
+                           if refused else "")
+                    raise ScannerLinkLost(f"the scanner sent no scan for {o.scan_timeout_s:g} s during the sweep{why}")
                 if now - self._pose_seen > o.pose_timeout_s:
                     raise DriverConnectionError(f"the robot's pose stream sent no pose for {o.pose_timeout_s:g} s "
                                                 "during the sweep")
@@ -245,7 +248,7 @@ class _Recorder(threading.Thread):
         if self._first_counter is None:
             self._first_counter = self._unwrapped = int(s.scan_counter)
         else:
-            self._unwrapped = unwrap_counter(self._unwrapped, s.scan_counter, U16)
+            self._unwrapped = unwrap_counter(self._unwrapped, s.scan_counter, COUNTER_BITS)
         index = self._unwrapped - self._first_counter
         last = self._last_scan
         if last is not None and (index <= last[0] or not t > last[1]):
