@@ -4,8 +4,8 @@ recorded into a sweep directory (cellcal.sweep/1; issue 12 part 4, docs/protocol
 A sweep is started by :meth:`SweepRunner.start` (``POST /v1/sweeps``). Before anything moves it
 checks, in the caller's thread, that no campaign or other sweep runs, that the robot is connected,
 armed and without fault, that both poses and the speed are inside the configured motion limits
-(drivers.limits.check_move, the drivers' own check; the straight line between two poses inside the
-box stays inside it), that the scanner streams, and that the pose stream starts; any refusal
+(cellcal.limits.MotionLimits, the check the drivers' move_to makes again; the straight line
+between two poses inside the box stays inside it), that the scanner streams, and that the pose stream starts; any refusal
 raises before motion (MotionRefused, RunnerBusy, DriverError). Then, on a worker thread:
 
 1. ``robot.move_to(from)`` (stop and go), then what both buffers hold is discarded;
@@ -56,7 +56,6 @@ from cellcal.simsweep import beam_dt_s
 from cellcal.sweep import SweepWriter, read_sweep
 from cellcal.timesync import unwrap_counter
 from drivers.errors import DriverConnectionError, DriverError, MotionRefused
-from drivers.limits import check_move
 
 from .events import SweepFinished, SweepPassDone, SweepPassStarted, SweepProgress, SweepStarted
 from .runner import RunnerBusy, ScannerLinkLost
@@ -352,11 +351,10 @@ class SweepRunner:
                 raise MotionRefused(f"sweep refused: the robot is {why}: motors on, automatic mode and the "
                                     "program running are needed before a sweep moves it")
             limits = limits_from_settings(self.settings)
-            for name, T in (("from", T_from), ("to", T_to)):
-                try:
-                    check_move(limits, T, options.speed_mm_s)
-                except MotionRefused as e:
-                    raise MotionRefused(f"sweep refused: pose {name!r}: {e}") from None
+            problems = limits.speed_problems(options.speed_mm_s) + [
+                f"pose {name!r}: {p}" for name, T in (("from", T_from), ("to", T_to)) for p in limits.pose_problems(T)]
+            if problems:
+                raise MotionRefused("sweep refused: " + "; ".join(problems))
             scanner = self.devices.scanner()
             sweep_id = new_id("swp")
             directory = self.directory / sweep_id

@@ -197,8 +197,8 @@ def _nothing_moved(client, made, T_home) -> None:
 
 
 @pytest.mark.parametrize("over, status, words", [
-    ({"to": _pose(_shifted(6000.0))}, 409, "pose 'to'"),  # beyond the workspace box
-    ({"speed_mm_s": 1500.0}, 409, "speed"),  # above the cell's 1000 mm/s cap
+    ({"to": _pose(_shifted(6000.0))}, 409, "sweep refused: pose 'to': x "),  # beyond the workspace box
+    ({"speed_mm_s": 1500.0}, 409, "sweep refused: speed 1500 mm/s exceeds the cap"),  # the cell's 1000 mm/s
     ({"passes": 0}, 422, "passes"),
     ({"to": {"xyz_mm": [0, 0, 0], "quat_wxyz": [1, 1, 0, 0]}}, 422, "unit quaternion"),
     ({"target": {"kind": "nozzle"}}, 422, "diameter_mm"),
