@@ -14,6 +14,9 @@ Rows:
              clock and by this process's CPU time (what one core would do alone; on a loaded
              machine the wall figure is that divided by the process's share of a core), and
              CPU ns per point.
+  plan       the same at 250 Hz, 100 %, with the poses from a planned MoveL (cellcal.trajectory.
+             PlannedTrack, one segment over the sweep) instead of the stream: beam by beam, the
+             way a sweep without a pose stream (an ABB without EGM) is mapped.
   write      cellcal.sweep.SweepWriter writing the sweep (scans.jsonl + poses.jsonl), once.
   read       cellcal.sweep.read_sweep of that directory (best of --repeat; the files are in
              the page cache after the write): issue 12 asks a 10 s sweep in under 2 s.
@@ -41,6 +44,7 @@ from cellcal.geometry import make_T
 from cellcal.scan import Scan
 from cellcal.scanner_model import LMS4121R
 from cellcal.sweep import Sweep, SweepScan, SweepWriter, read_sweep
+from cellcal.trajectory import PlannedSegment, PlannedTrack
 
 SCAN_RATE_HZ = 600.0
 BEAM_DT_S = 1.0 / 864_000  # the LMS4000's measurement frequency (docs/protocols/sick.md)
@@ -98,8 +102,15 @@ def main(argv=None) -> int:
             print(f"{'build':6} {pose_rate:8.0f} {returns:7.0%} {len(sweep.scans):6d} {len(cloud):9d} {dt:7.3f} "
                   f"{rate:8.0f} {rate / SCAN_RATE_HZ:7.1f} {cpu:7.3f} {cpu_rate:11.0f} {cpu_rate / SCAN_RATE_HZ:7.1f} "
                   f"{cpu / max(len(cloud), 1) * 1e9:8.0f}")
+    sweep = make_sweep(a.seconds, 250.0, 1.0, rng)
+    plan = PlannedTrack([PlannedSegment(sweep.T_base_tool[0], sweep.T_base_tool[-1], float(sweep.pose_stamps_s[0]),
+                                        SPEED_MM_S, 1e6)])
+    dt, cpu, cloud = best_of(a.repeat, lambda: build_cloud(sweep, X, track=plan))
+    rate, cpu_rate = len(sweep.scans) / dt, len(sweep.scans) / cpu
+    print(f"{'plan':6} {'':>8} {1.0:7.0%} {len(sweep.scans):6d} {len(cloud):9d} {dt:7.3f} "
+          f"{rate:8.0f} {rate / SCAN_RATE_HZ:7.1f} {cpu:7.3f} {cpu_rate:11.0f} {cpu_rate / SCAN_RATE_HZ:7.1f} "
+          f"{cpu / max(len(cloud), 1) * 1e9:8.0f}")
     with tempfile.TemporaryDirectory(prefix="bench-cloud-") as tmp:
-        sweep = make_sweep(a.seconds, 250.0, 1.0, rng)
         d = Path(tmp) / "sweep"
         t = time.perf_counter()
         with SweepWriter.create(d, {"target": {"kind": "none"}}) as w:

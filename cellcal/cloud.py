@@ -164,20 +164,28 @@ def _map_run(run, ranges: np.ndarray, valid: np.ndarray, fans, X: np.ndarray, of
     idx = np.fromiter((s.index for s in run), dtype=np.int64, count=S)
     rows = slice(out.fill, out.fill + count)
     out.fill += count
-    stamps = t0[:, None] + k * dt[:, None]  # (S, n) s
     if count == keep.size:  # every beam returned: no selection
         for c in range(3):
             out.points[rows, c].reshape(S, n)[...] = mapped.points_mm[..., c]
-        out.stamps[rows] = stamps.reshape(-1)
+        np.add(t0[:, None], k * dt[:, None], out=out.stamps[rows].reshape(S, n))
         out.beams[rows].reshape(S, n)[...] = k
         out.rssi[rows] = _rssi(run, n).reshape(-1)
-    else:
-        for c in range(3):
-            out.points[rows, c] = mapped.points_mm[..., c][keep]
-        out.stamps[rows] = stamps[keep]
-        out.beams[rows] = np.broadcast_to(k, (S, n))[keep]
-        out.rssi[rows] = _rssi(run, n)[keep]
-    out.scans[rows] = np.repeat(idx, keep.sum(axis=1))
+        out.scans[rows].reshape(S, n)[...] = idx[:, None]
+        return
+    # Gathers by flat index, over the kept beams only (a nozzle returns a third of them).
+    flat = np.flatnonzero(keep)  # scan then beam order
+    scan, beam = np.divmod(flat, n)
+    out.stamps[rows] = t0.take(scan) + beam * dt.take(scan)
+    out.beams[rows] = beam
+    out.scans[rows] = idx.take(scan)
+    out.rssi[rows] = _rssi(run, n).reshape(-1).take(flat)
+    # mapped.points_mm is a view of an (S, 3, n) array: component c of beam (s, k) at
+    # s 3n + c n + k = flat + 2 n s + c n.
+    base = mapped.points_mm.transpose(0, 2, 1)
+    where = flat + 2 * n * scan if base.flags.c_contiguous else None
+    for c in range(3):
+        out.points[rows, c] = (base.reshape(-1).take(where + c * n) if where is not None
+                               else mapped.points_mm[..., c].reshape(-1).take(flat))
 
 
 def _rssi(run, n: int) -> np.ndarray:
