@@ -1,9 +1,9 @@
 """How close is the located nozzle to the truth, and how long does locating take? (a script, not a test)
 
-    python benchmarks/bench_locate.py [--seeds 3] [--speeds 250 80] [--offset-ms 6]
+    python benchmarks/bench_locate.py [--seeds 3] [--speeds 250 80] [--offset-ms 6] [--passes 2]
 
 Simulated sweeps of the paper's nozzle (cellcal/simsweep.py: 120 mm, 2.5 m above the scanner,
-the default 300 mm path, two passes, U[-2, 2] mm range noise, a hidden clock offset of
+the default 300 mm path, --passes passes (forward and back), U[-2, 2] mm range noise, a hidden clock offset of
 --offset-ms with 50 us jitter) are built into clouds with the true calibration and
 
   true   the truth's clock offset,
@@ -44,14 +44,15 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--speeds", type=float, nargs="+", default=[250.0, 80.0])
     ap.add_argument("--offset-ms", type=float, default=6.0)
+    ap.add_argument("--passes", type=int, default=2)
     a = ap.parse_args()
-    print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}")
+    print(f"{a.passes} pass(es), hidden clock offset {a.offset_ms:g} ms; load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}")
     print(f"{'speed':>6} {'offset':>7} {'used ms':>8} {'|err| x y z (mm)':>26} {'|err|/sd max':>12} "
           f"{'axis deg':>9} {'points':>9} {'locate CPU s':>12}")
     for speed in a.speeds:
         rows: dict[str, list] = {}
         for seed in range(1, a.seeds + 1):
-            sim = simulate_sweep(np.random.default_rng(seed), target="nozzle", speed_mm_s=speed, passes=2,
+            sim = simulate_sweep(np.random.default_rng(seed), target="nozzle", speed_mm_s=speed, passes=a.passes,
                                  time_offset_s=a.offset_ms / 1e3)
             sweep, X = sim.sweep(), sim.truth["T_tool_lidar"]
             offsets = {"true": sim.truth["time_offset_s"], "none": 0.0}

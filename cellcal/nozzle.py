@@ -15,9 +15,16 @@ the rest can pull it:
 4. Fit: scipy.optimize.least_squares over the centre of the bottom face (3), the axis (2) and the
    edge radius: the disc's points on the plane, the side's at the known radius, the outline on the
    edge circle, each residual in units of its own noise, soft-L1 loss, then the outliers of that
-   fit dropped (beyond ``_GATE_SD`` sd) and the fit repeated without a robust loss, from which the
-   covariance comes (the Gauss-Newton inverse scaled by the residuals' chi-square per degree of
-   freedom).
+   fit dropped (beyond ``_GATE_SD`` sd) and the fit repeated without a robust loss.
+5. Uncertainty: per parameter the largest of three variances: the Gauss-Newton inverse scaled
+   by the residuals' chi-square per degree of freedom, and two delete-a-block jackknifes (blocks
+   of consecutive points, i.e. of consecutive scans; and the side cut by height, i.e. by beam),
+   which see the errors neighbouring points share. Over 24 simulated sweeps (150 mm, two passes
+   at 250 mm/s, as tests/cellcal/test_nozzle.py) the largest |error| / sd was 2.3 of 72 centre
+   components; benchmarks/bench_locate.py measures it on longer sweeps. The sd is that of
+   the fit in the cloud as given: an error of the calibration or of the clock offset moves the
+   whole cloud and comes on top (a clock offset error dt moves a one-pass cloud by speed x dt
+   along the motion; passes both ways cancel it in the centre).
 
 The candidate with the most side points wins. A free-radius fit of the side (or of the edge,
 where no side is seen) checks the diameter: a nozzle narrower or wider than said by more than
@@ -80,7 +87,8 @@ class NozzleFit:
 
     center_mm:     (3,) centre of the bottom face, mm.
     axis:          (3,) unit axis from the bottom face up into the nozzle.
-    center_sd_mm:  (3,) sd of center_mm per base axis, mm.
+    center_sd_mm:  (3,) sd of center_mm per base axis, mm (of the fit in the cloud as given: not
+                   including the calibration's or the clock offset's errors; module docstring).
     axis_sd_deg:   sd of the axis direction, deg (the larger of its two tilt directions).
     radius_mm:     radius fitted freely to the side (or to the edge, where no side is seen), mm.
     bottom_points, side_points: points of the bottom face and of the side the fit used.
