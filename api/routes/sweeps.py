@@ -121,6 +121,7 @@ class LocateOut(BaseModel):
     time_offset_sd_ms: float | None
     time_offset_source: str
     calibration_id: str = Field(description="the active calibration the cloud was built with")
+    pose_source: str = Field(description='where the poses came from: "stream" (measured) or "planned" (sweep.json)')
 
 
 def _url(sweep_id: str) -> str:
@@ -241,12 +242,14 @@ def _offset_headers(est, cloud) -> dict:
     return {"X-Cellcal-Time-Offset-Ms": repr(j["time_offset_ms"]),
             "X-Cellcal-Time-Offset-Sd-Ms": "" if sd is None else repr(sd),
             "X-Cellcal-Time-Offset-Source": j["time_offset_source"],
-            "X-Cellcal-Points": str(len(cloud)), "X-Cellcal-Scans-Used": str(cloud.scans_used)}
+            "X-Cellcal-Points": str(len(cloud)), "X-Cellcal-Scans-Used": str(cloud.scans_used),
+            "X-Cellcal-Pose-Source": cloud.pose_source}
 
 
 @router.get("/sweeps/{sweep_id}/cloud", summary="the sweep's points in the robot's base frame (mm), built with the "
             "active calibration: binary PLY (x y z stamp_s scan_index beam_index rssi) or npz; the headers "
-            "X-Cellcal-Time-Offset-Ms, X-Cellcal-Time-Offset-Sd-Ms and X-Cellcal-Points say what was used",
+            "X-Cellcal-Time-Offset-Ms, X-Cellcal-Time-Offset-Sd-Ms, X-Cellcal-Points and X-Cellcal-Pose-Source "
+            "(stream or planned) say what was used",
             response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}})
 def sweep_cloud(sweep_id: str, format: Literal["ply", "npz"] = Query("ply", description="file format"),
                 time_offset_ms: str = Query("auto", description="scan clock to pose clock offset, ms, or auto"),
@@ -282,7 +285,7 @@ def locate(sweep_id: str, body: LocateRequest | None = None, store: Store = Depe
     j = est.to_json()
     out = LocateOut(sweep_id=sweep_id, **fit.to_json(), points=len(cloud), time_offset_ms=j["time_offset_ms"],
                     time_offset_sd_ms=j["time_offset_sd_ms"], time_offset_source=j["time_offset_source"],
-                    calibration_id=cal.id)
+                    calibration_id=cal.id, pose_source=cloud.pose_source)
     write_json_atomic(Path(rec.directory) / LOCATED_FILE, out.model_dump())
     return out
 

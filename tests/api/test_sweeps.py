@@ -162,6 +162,7 @@ def test_a_two_pass_sweep_records_scans_and_poses_whose_cloud_lies_on_the_plates
     r = client.get(f"/v1/sweeps/{sweep_id}/cloud", params={"format": "ply", "time_offset_ms": "0"}, headers=H["read"])
     assert r.status_code == 200, r.text
     assert float(r.headers["X-Cellcal-Time-Offset-Ms"]) == 0.0 and r.headers["X-Cellcal-Time-Offset-Sd-Ms"] == ""
+    assert r.headers["X-Cellcal-Pose-Source"] == "stream"
     (tmp_path / "c.ply").write_bytes(r.content)
     cloud = read_cloud(tmp_path / "c.ply")
     assert len(cloud) == int(r.headers["X-Cellcal-Points"]) > 50_000
@@ -402,6 +403,7 @@ def test_locate_finds_the_nozzle_of_a_simulated_sweep_and_refuses_a_cloud_withou
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["calibration_id"] == cal_id and out["time_offset_source"] == "given" and out["time_offset_ms"] == 6.0
+    assert out["pose_source"] == "stream"
     err = np.linalg.norm(np.array(out["center_mm"]) - centre)
     assert err < 0.05, (err, out)  # mm; measured 0.006 mm with the true offset and calibration
 
