@@ -5,7 +5,7 @@
                        (--config cell.toml | --box XMIN YMIN ZMIN XMAX YMAX ZMAX --speed-cap C)
     cellcal sim robot --kind abb [--host H] [--rws-port P] [--egm-port Q] ...
     cellcal sim robot --kind ur [--host H] ...
-    cellcal demo [--robot abb|ur] [--poses N] [--json] [--offline]
+    cellcal demo [--robot abb|ur] [--poses N] [--json] [--offline | --sweep [--out DIR]]
     cellcal serve --sim [--robot abb|ur] ...
 
 Exit status as in api.cli: 2 bad input, 4 device error or refused move.
@@ -174,11 +174,12 @@ def _cmd_sim_robot(a) -> int:
 
 
 def cmd_demo(a) -> int:
-    """The real demo (api.demo); --offline runs the core-only demo of api.cli."""
+    """The real demo (api.demo; --sweep adds api/demo_sweep.py); --offline runs the core-only
+    demo of api.cli."""
     from api.demo import DemoError, run_demo, summary
 
     try:
-        out = run_demo(a.robot, n_poses=a.poses, seed=a.seed, quiet=a.json)
+        out = run_demo(a.robot, n_poses=a.poses, seed=a.seed, quiet=a.json, sweep=a.sweep, out_dir=a.out)
     except DemoError as e:
         print(f"cellcal demo: {e}", file=sys.stderr)
         return EXIT_DEVICE
