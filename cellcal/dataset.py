@@ -180,7 +180,15 @@ def _number_array(value, file, line, fld, n: int | None = None) -> np.ndarray:
 
     The happy path is vectorised: the element types are collected in C (set(map(type, ...)))
     and numpy converts and checks finiteness; only a bad list is walked to name the element.
+    A (m,) float64 array stands for a list already known to hold numbers only (cellcal/sweep.py
+    parses a scan line's arrays with orjson from number characters alone).
     """
+    if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.ndim == 1:
+        value = value if np.all(np.isfinite(value)) else value.tolist()
+        if isinstance(value, np.ndarray):
+            if n is not None and value.size != n:
+                raise DatasetError(file, line, fld, f"needs {n} numbers, got {value.size}")
+            return value
     if not isinstance(value, list):
         want = f"{n} numbers" if n is not None else "a list of numbers"
         raise DatasetError(file, line, fld, f"needs {want}, got {type_name(value)}")

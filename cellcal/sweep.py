@@ -361,7 +361,8 @@ def _fast_scan_line(raw: bytes):
     rest of the line, each array replaced by a string, goes through the general decoder with its
     duplicate-key check. A cut array holds nothing but number characters, so it is a whole JSON
     value with no key in it; the marker strings (a NUL escape) appear nowhere else in the line;
-    and the parsed rest must hold them exactly at scan.ranges_mm and scan.rssi."""
+    and the parsed rest must hold them exactly at scan.ranges_mm and scan.rssi. The arrays come
+    back as float64 arrays, which cellcal.dataset takes as numbers checked already."""
     if b"\\u0000" in raw:
         return None
     rest, arrays = raw, {}
@@ -374,8 +375,8 @@ def _fast_scan_line(raw: bytes):
         if hi < 0 or rest[lo + 1:hi].translate(None, _NUMBER_BYTES):
             return None
         try:
-            arrays[key] = (orjson.loads(rest[lo:hi + 1]), marker)
-        except orjson.JSONDecodeError:
+            arrays[key] = (np.asarray(orjson.loads(rest[lo:hi + 1]), dtype=float), marker)
+        except (orjson.JSONDecodeError, OverflowError):
             return None
         rest = rest[:lo] + marker_bytes + rest[hi + 1:]
     if "ranges_mm" not in arrays:
