@@ -1119,19 +1119,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def serve(a, out=sys.stdout) -> int:
-    """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``."""
-    nozzle = None
-    if a.nozzle is not None:
-        from cellcal.geometry import make_T
-        from cellcal.sim import PAPER_T_TOOL_LIDAR
-        from cellcal.simsweep import NozzleScene
+    """Run the fake until SIGTERM or SIGINT; prints the addresses, then ``ready``. Options the
+    fake refuses: one line on stderr naming what, exit status 2."""
+    try:
+        nozzle = None
+        if a.nozzle is not None:
+            from cellcal.geometry import make_T
+            from cellcal.sim import PAPER_T_TOOL_LIDAR
+            from cellcal.simsweep import NozzleScene
 
-        nozzle = NozzleScene(make_T(np.eye(3), np.array(a.nozzle)), a.nozzle_diameter_mm, a.nozzle_length_mm,
-                             PAPER_T_TOOL_LIDAR)
-    fake = FakeLMS4121R(a.host, a.port, control_port=None if a.control_port < 0 else a.control_port,
-                        rate_hz=a.rate_hz, noise_mm=a.noise_mm, seed=a.seed, dialect=a.dialect,
-                        clock_start_us=a.clock_start_us, counter_start=a.counter_start, send_log=a.send_log,
-                        nozzle=nozzle, clock_offset_s=a.clock_offset_ms * 1e-3, clock_jitter_s=a.clock_jitter_us * 1e-6)
+            nozzle = NozzleScene(make_T(np.eye(3), np.array(a.nozzle)), a.nozzle_diameter_mm, a.nozzle_length_mm,
+                                 PAPER_T_TOOL_LIDAR)
+        fake = FakeLMS4121R(a.host, a.port, control_port=None if a.control_port < 0 else a.control_port,
+                            rate_hz=a.rate_hz, noise_mm=a.noise_mm, seed=a.seed, dialect=a.dialect,
+                            clock_start_us=a.clock_start_us, counter_start=a.counter_start, send_log=a.send_log,
+                            nozzle=nozzle, clock_offset_s=a.clock_offset_ms * 1e-3,
+                            clock_jitter_s=a.clock_jitter_us * 1e-6)
+    except ValueError as e:  # cellcal's CalibrationError too
+        print(e, file=sys.stderr)  # it names the option's value: "fake scanner: ..." or "nozzle scene: ..."
+        return 2
 
     def line(f) -> str:
         ctl = f.control_address

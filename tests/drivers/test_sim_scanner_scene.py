@@ -5,6 +5,8 @@ lag the true measuring times by the hidden offset with its jitter."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -86,6 +88,15 @@ def test_a_nozzle_seen_by_another_scanner_is_refused():
         FakeLMS4121R(port=0, nozzle=other)
     with pytest.raises(ValueError, match="clock_jitter_s"):
         FakeLMS4121R(port=0, clock_jitter_s=-1e-6)
+
+
+@pytest.mark.parametrize("args, what", [(["--nozzle", "0", "0", "3000", "--nozzle-diameter-mm", "-1"], "diameter_mm -1"),
+                                        (["--clock-jitter-us", "5000"], "clock_jitter_s 0.005")])
+def test_the_fake_process_refuses_a_bad_scene_or_clock_in_one_line(args, what):
+    p = subprocess.run([sys.executable, "-m", "drivers.sim.scanner", "--port", "0", *args], capture_output=True,
+                       text=True, timeout=300)  # s: a bound, not a wait
+    assert p.returncode == 2 and what in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "ready" not in p.stdout
 
 
 def test_the_first_shot_stamps_lag_the_true_times_by_the_hidden_offset_and_jitter(tmp_path):
