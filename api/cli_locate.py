@@ -24,7 +24,8 @@ def add_locate_parser(sub) -> None:
     p.add_argument("--diameter-mm", type=float, required=True, metavar="D", help="the nozzle's outer diameter, mm")
     p.add_argument("--png", metavar="FILE",
                    help="where to draw the picture (default: CLOUD with .png); 'none' draws none")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--json", action="store_true", help="print one JSON object: the fit (center_mm, axis, center_sd_mm, "
+                   "axis_sd_deg, radius_mm, bottom_points, side_points, rms_mm), cloud, points, cloud_time_offset_ms, png")
     p.set_defaults(handler=_cmd_locate)
 
 
@@ -53,11 +54,12 @@ def _cmd_locate(a) -> int:
                         window_mm=_PICTURE_WINDOW_DIAMETERS * D)
     if a.json:
         print(json.dumps({**fit.to_json(), "cloud": str(cloud_path), "points": len(cloud),
-                          "png": None if png is None else str(png)}))
+                          "cloud_time_offset_ms": cloud.time_offset_s * 1e3, "png": None if png is None else str(png)}))
     else:
         c, s, ax = fit.center_mm, fit.center_sd_mm, fit.axis
         print(f"nozzle bottom centre {c[0]:.2f} {c[1]:.2f} {c[2]:.2f} mm (sd {s[0]:.3f} {s[1]:.3f} {s[2]:.3f}), "
               f"axis {ax[0]:.4f} {ax[1]:.4f} {ax[2]:.4f} (sd {fit.axis_sd_deg:.3f} deg), "
               f"diameter {2 * fit.radius_mm:.1f} mm; {fit.bottom_points} bottom and {fit.side_points} side points, "
-              f"rms {fit.rms_mm:.2f} mm" + (f"; picture {png}" if png is not None else ""))
+              f"rms {fit.rms_mm:.2f} mm; cloud built with a clock offset of {cloud.time_offset_s * 1e3:g} ms"
+              + (f"; picture {png}" if png is not None else ""))
     return 0

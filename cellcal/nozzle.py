@@ -68,6 +68,10 @@ _GATE_SD = 4.0
 _MIN_SD_MM = 0.1
 # Largest difference between the free radius of the side (or edge) and the given one, mm.
 _RADIUS_TOL_MM = 3.0
+# Largest robust sd of a patch's outline (convex hull) about its circle, mm: a disc's is the
+# sampling's (0.04 to 0.1 mm measured, 0.5 mm with a clock offset of 6 ms left
+# out at 250 mm/s); a 100 mm square's 4.0 mm.
+_ROUND_TOL_MM = 1.0
 # Points the final fit uses at most per surface: evenly strided beyond this.
 _MAX_FIT_POINTS = 200_000
 # Blocks of the jackknife behind the sd.
@@ -309,6 +313,11 @@ def _fit_candidate(P: np.ndarray, patch: _Patch, D: float, plates: np.ndarray) -
     if hull.shape[0] < 8:
         raise TargetNotFound(f"the {patch.width_mm:.0f} mm patch at z {patch.level_mm:.0f} mm has no outline")
     centre_uv, r_edge = _circle(hull, uv_patch.mean(axis=0), R, max(sd_disc, 1.0))
+    off = np.hypot(*(hull - centre_uv).T) - r_edge
+    round_sd = 1.4826 * float(np.median(np.abs(off - np.median(off))))
+    if round_sd > _ROUND_TOL_MM:
+        raise TargetNotFound(f"the {patch.width_mm:.0f} x {patch.depth_mm:.0f} mm patch at z {patch.level_mm:.0f} mm "
+                             f"is not round: its outline is {round_sd:.1f} mm (sd) off a circle")
     c0 = frame[:2].T @ centre_uv + d * n
     rel = P - c0
     h = rel @ n

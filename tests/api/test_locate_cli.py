@@ -44,10 +44,11 @@ def test_locate_json_finds_the_centre_and_draws_the_picture(made, capsys):
     assert code == 0, err
     doc = json.loads(out)
     assert set(doc) >= {"center_mm", "axis", "center_sd_mm", "axis_sd_deg", "radius_mm", "bottom_points",
-                        "side_points", "rms_mm", "cloud", "points", "png"}
+                        "side_points", "rms_mm", "cloud", "points", "cloud_time_offset_ms", "png"}
     assert np.all(np.abs(np.array(doc["center_mm"]) - truth["center_mm"]) <= 0.05)
     assert np.degrees(np.arccos(min(1.0, np.dot(doc["axis"], truth["axis"])))) <= 0.012
     assert doc["cloud"] == str(root / "c.ply") and doc["points"] > 100_000
+    assert doc["cloud_time_offset_ms"] == pytest.approx(OFFSET_MS, abs=1e-9)  # from the PLY's header
     assert doc["png"] == str(root / "c.png")
     image = mpimg.imread(root / "c.png")
     assert image.shape == (550, 1200, 4) and float(image[..., :3].std()) > 0.04
@@ -58,6 +59,7 @@ def test_locate_text_npz_and_png_options(made, capsys, tmp_path):
     code, out, _ = run(capsys, "locate", root / "n.npz", "--diameter-mm", "120", "--png", tmp_path / "p.png")
     assert code == 0
     assert out.count("\n") == 1 and out.startswith("nozzle bottom centre ") and f"picture {tmp_path / 'p.png'}" in out
+    assert "cloud built with a clock offset of 6 ms" in out
     centre = np.array(out.split("centre ")[1].split(" mm")[0].split(), dtype=float)
     assert np.all(np.abs(centre - truth["center_mm"]) <= 0.05)  # printed to 0.01 mm
     assert (tmp_path / "p.png").is_file() and not (root / "n.npz").with_suffix(".png").exists()

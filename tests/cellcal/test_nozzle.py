@@ -115,6 +115,15 @@ def test_the_plate_alone_is_no_nozzle(fast):
     assert f"among {plate.shape[0]:,} points" in str(e.value)
 
 
+def test_a_square_plate_of_about_that_size_is_no_nozzle(fast):
+    points = fast[0]
+    rng = np.random.default_rng(1)
+    square = np.column_stack([rng.uniform(-50, 50, (40_000, 2)) + [1600, 100], rng.uniform(-2, 2, 40_000) + 3000])
+    # measured: its outline 4.0 mm (sd) off a circle, a disc's 0.04 to 0.1 mm
+    with pytest.raises(TargetNotFound, match=r"the 10\d x 10\d mm patch at z 299\d mm is not round"):
+        locate_nozzle(np.vstack([square, points[points[:, 2] > 3500.0]]), D)
+
+
 def test_background_alone_is_no_nozzle():
     scattered = np.random.default_rng(3).uniform([1000, -1000, 2000], [2000, 1000, 4000], (30_000, 3))
     with pytest.raises(TargetNotFound, match="no horizontal patch at all"):
