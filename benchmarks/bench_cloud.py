@@ -15,8 +15,9 @@ Rows:
              machine the wall figure is that divided by the process's share of a core), and
              CPU ns per point.
   plan       the same at 250 Hz, 100 %, with the poses from a planned MoveL (cellcal.trajectory.
-             PlannedTrack, one segment over the sweep) instead of the stream: beam by beam, the
-             way a sweep without a pose stream (an ABB without EGM) is mapped.
+             PlannedTrack, one segment over the sweep, 0.25 ms ramps) instead of the stream, as
+             a sweep without a pose stream (an ABB without EGM) is mapped: cruising scans by the
+             fan path, the ramps beam by beam.
   write      cellcal.sweep.SweepWriter writing the sweep (scans.jsonl + poses.jsonl), once.
   read       cellcal.sweep.read_sweep of that directory (best of --repeat; the files are in
              the page cache after the write): issue 12 asks a 10 s sweep in under 2 s.

@@ -659,9 +659,36 @@ class PlannedTrack:
         return TrackPoints(points, ok, reason)
 
     def apply_fans(self, t0_s, dt_s, ranges_mm, directions, origin_mm) -> FanPoints:
-        """As PoseTrack.apply_fans, beam by beam (the speed changes along a scan while the robot
-        accelerates, so a scan is no single interpolation interval)."""
-        return apply_fans_by_beam(self, t0_s, dt_s, ranges_mm, directions, origin_mm)
+        """As PoseTrack.apply_fans. A scan whose beams all lie where the path parameter is
+        linear in time (cruising on one segment, or standing between two) is its waypoint
+        track's fan at that parameter rate; the others (on a ramp, across a phase) go beam by
+        beam."""
+        t0, dt, r, D, tau = _fan_args(t0_s, dt_s, ranges_mm, directions, origin_mm)
+        S, n = r.shape
+        if S == 0 or n == 0:
+            return apply_fans_by_beam(self, t0, dt, r, D, tau)
+        tl = t0 + (n - 1) * dt
+        start, dur = self._start, self._dur
+        j = np.clip(np.searchsorted(start, t0, side="right") - 1, 0, start.size - 1)
+        a, b = t0 - start[j], tl - start[j]
+        ramp = self._peak[j] / self._accel[j]
+        cruising = (a >= ramp) & (b <= dur[j] - ramp)
+        end = np.append(start[1:], np.inf)[j]  # the next segment's start
+        standing = (a > dur[j]) & (tl < end) & (j < start.size - 1)
+        linear = np.flatnonzero((t0 >= start[0]) & (cruising | standing))
+        other = np.setdiff1d(np.arange(S), linear)
+        out = np.empty((S, n, 3))
+        ok = np.ones(S, dtype=bool)
+        reason = np.full(S, "", dtype=_REASON_DTYPE)
+        if linear.size:
+            x0, _, _ = self._parameter(t0[linear])
+            rate = np.where(cruising[linear], self._peak[j[linear]] / self._length[j[linear]], 0.0)  # per s
+            res = self._path.apply_fans(x0, rate * dt[linear], r[linear], D, tau)
+            out[linear], ok[linear], reason[linear] = res.points_mm, res.ok, res.reason
+        if other.size:
+            res = apply_fans_by_beam(self, t0[other], dt[other], r[other], D, tau)
+            out[other], ok[other], reason[other] = res.points_mm, res.ok, res.reason
+        return FanPoints(out, ok, reason)
 
     def _parameter(self, times_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((N,) path parameter, (N,) ok, (N,) reason) of times."""

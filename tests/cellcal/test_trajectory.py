@@ -327,3 +327,23 @@ def test_track_of_takes_the_stream_else_the_plan_else_refuses():
                              "planned_motion": None, "path": "/data/sweep-7"})()
     with pytest.raises(CalibrationError, match="sweep /data/sweep-7: poses.jsonl holds no poses and sweep.json no planned"):
         track_of(neither)
+
+
+def test_planned_fans_are_the_plan_applied_beam_by_beam():
+    # Scans everywhere: before, on the ramps, cruising, standing between the segments, across
+    # phases, after. Cruising and standing scans take the waypoint track's fan path.
+    track = PlannedTrack(plan_segments())
+    rng = np.random.default_rng(22)
+    n = 200
+    t0 = np.sort(rng.uniform(9.9, 14.8, 3000))
+    dt = np.full(t0.size, 2e-6)
+    D = exp_so3([0.2, -0.1, 0.4])[:, :2] @ np.stack([np.cos(np.linspace(-1, 1, n)), np.sin(np.linspace(-1, 1, n))])
+    ranges = rng.uniform(0.0, 2500.0, (t0.size, n))
+    got = track.apply_fans(t0, dt, ranges, D, np.array([40.0, -25.0, 120.0]))
+    want = apply_fans_by_beam(track, t0, dt, ranges, D, np.array([40.0, -25.0, 120.0]))
+    assert np.array_equal(got.ok, want.ok) and np.array_equal(got.reason, want.reason)
+    assert {"before_stream", "after_stream", ""} == set(got.reason.tolist())
+    assert np.abs(got.points_mm[got.ok] - want.points_mm[got.ok]).max() < 1e-9  # mm; measured 2e-12
+    assert np.isnan(got.points_mm[~got.ok]).all()
+    seg = track.segment_at(t0)
+    assert (seg == -1).sum() > 100 and (seg == 0).sum() > 1000 and (seg == 1).sum() > 1000  # standing and moving
