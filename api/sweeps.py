@@ -55,7 +55,7 @@ from cellcal.scanner_model import BeamModel
 from cellcal.simsweep import beam_dt_s
 from cellcal.sweep import SweepWriter, read_sweep
 from cellcal.timesync import unwrap_counter
-from drivers.errors import DriverConnectionError, DriverError, MotionRefused
+from drivers.errors import DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, MotionRefused
 
 from .events import SweepFinished, SweepPassDone, SweepPassStarted, SweepProgress, SweepStarted
 from .runner import RunnerBusy, ScannerLinkLost
@@ -334,7 +334,8 @@ class SweepRunner:
         frame, mm) and back as ``options`` says, looking at ``target`` (sweep.json's target
         object); returns its id once it records on its thread. Raises before any motion:
         RunnerBusy (a campaign or sweep runs), MotionRefused (not armed, a fault, a pose or the
-        speed outside the limits), DriverError (a device cannot be reached or will not stream),
+        speed outside the limits), DeviceStateError (a pose stream without the controller's
+        time), DriverError (a device cannot be reached or will not stream),
         DatasetError (the target is not one sweep.json takes)."""
         T_from = np.asarray(T_from, dtype=float).reshape(4, 4)
         T_to = np.asarray(T_to, dtype=float).reshape(4, 4)
@@ -356,14 +357,14 @@ class SweepRunner:
             if problems:
                 raise MotionRefused("sweep refused: " + "; ".join(problems))
             scanner = self.devices.scanner()
+            self._start_stream(robot, options)
             sweep_id = new_id("swp")
             directory = self.directory / sweep_id
             meta = self._meta(sweep_id, T_from, T_to, options, target, started_by)
-            writer = SweepWriter.create(directory, meta)
             try:
-                robot.start_stream()
+                writer = SweepWriter.create(directory, meta)
             except BaseException:
-                writer.close()
+                robot.stop_stream()
                 raise
             job = _Job(sweep_id, directory, T_from, T_to, options, writer, self, robot)
             self.store.add_sweep(sweep_id, directory, SweepState.RUNNING, job.counts.to_json(), meta)
@@ -372,6 +373,24 @@ class SweepRunner:
                                           daemon=True)
             job.thread.start()
             return sweep_id
+
+    @staticmethod
+    def _start_stream(robot, options: SweepOptions) -> None:
+        """Start the pose stream and check that its poses carry the controller's measured time;
+        DeviceStateError (the stream stopped again) for a stream without it, whose poses the
+        sweep could only drop (an ABB without EGM polls RWS poses stamped on arrival)."""
+        robot.start_stream()
+        try:
+            first = robot.poses.get(options.pose_timeout_s + 1.0)
+        except DriverTimeout as e:
+            robot.stop_stream()
+            raise DriverTimeout(f"sweep refused: the robot's pose stream sent no pose within "
+                                f"{options.pose_timeout_s + 1.0:g} s of its start") from e
+        if first.measured_stamp_s is None:
+            robot.stop_stream()
+            raise DeviceStateError("sweep refused: the robot's pose stream gives no measured time (the "
+                                   "controller's clock) for its poses, so no pose can be put beside a scan; "
+                                   "an ABB needs its EGM stream for sweeps (egm_port in [robot])")
 
     def _meta(self, sweep_id, T_from, T_to, options: SweepOptions, target: dict, started_by: str) -> dict:
         r, s = self.settings.robot, self.settings.scanner

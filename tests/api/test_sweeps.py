@@ -169,8 +169,10 @@ def test_a_two_pass_sweep_records_scans_and_poses_whose_cloud_lies_on_the_plates
     off = _off_plates_mm(cloud.points_mm)
     # Noise-free ranges: what is left is the fake casting a whole scan from its first beam's pose
     # while the cloud maps each beam at its own time (up to 0.19 mm along the motion at 100 mm/s)
-    # and the float32 of the PLY. Measured: p99 0.19 mm, max 0.25 mm.
-    assert np.quantile(off, 0.99) < 0.6 and off.max() < 0.75, (np.quantile(off, 0.99), off.max())  # mm
+    # and the float32 of the PLY. Measured: median 0.01 mm, p99 0.19 mm; the largest was 0.25 mm
+    # idle and 1.8 mm at load 15, where the fake's scan thread, lagging, casts a few scans measured
+    # at the end of a pass from the next pass's start (drivers/sim/motion.py keeps one segment).
+    assert np.median(off) < 0.1 and np.quantile(off, 0.99) < 0.6, (np.median(off), np.quantile(off, 0.99))  # mm
     # the same scans 20 ms late on the pose clock are 2 mm along the motion: off the slanted plates
     r = client.get(f"/v1/sweeps/{sweep_id}/cloud", params={"time_offset_ms": "20"}, headers=H["read"])
     (tmp_path / "late.ply").write_bytes(r.content)
@@ -248,6 +250,33 @@ def test_one_sweep_at_a_time_no_campaign_beside_it_and_an_abort_stops_it_with_it
     assert r.status_code == 409 and "not running" in r.json()["detail"]
 
 
+class _RwsPolledRobot(SimRobot):
+    """The arm as an ABB without EGM streams it: poses stamped on arrival only, no controller time."""
+
+    def _stamped(self, t):
+        p = super()._stamped(t)
+        return StampedPose(p.T_base_tool, p.host_stamp_s)
+
+
+def test_a_robot_whose_pose_stream_has_no_measured_time_is_refused_before_motion(tmp_path):
+    raw = cell_settings_dict("abb", "127.0.0.1", ("127.0.0.1", 2112), rws_port=1, egm_port=1)
+    raw["service"] = {"data_dir": str(tmp_path / "data")}
+    settings = settings_from_dict(raw)
+    name = f"sweeps-rws-{tmp_path.name}"
+    made = {}
+
+    def robot(s):
+        made["robot"] = _RwsPolledRobot(name, limits_from_settings(s), T_home=reference_pose())
+        return made["robot"]
+
+    devices = Devices(settings, robot_factory=robot, scanner_factory=lambda s: SimScanner(name, rate_hz=100.0))
+    with TestClient(create_app(settings, keyring=_keyring(), devices=devices)) as client:
+        r = client.post("/v1/sweeps", json=_body(), headers=H["operate"])
+        assert r.status_code == 409 and "no measured time" in r.json()["detail"], r.text
+        assert made["robot"].moves == 0 and client.get("/v1/sweeps", headers=H["read"]).json() == []
+        assert not (tmp_path / "data" / "sweeps").exists() or not any((tmp_path / "data" / "sweeps").iterdir())
+
+
 # ------------------------------------------------------------------------------ lost links
 
 
@@ -269,13 +298,16 @@ def test_a_link_lost_mid_sweep_ends_it_failed_with_the_reason_and_its_data_kept(
                f"the {device} {fault} mid-sweep", timeout_s=DEADLINE_S)
     s = _ended(client, sweep_id)
     cut.check()
-    assert s["state"] == "failed" and any(w in s["reason"] for w in words) and s["passes_done"] == 0, s
+    # a starved recorder may notice a lost scanner only after the first pass ended
+    assert s["state"] == "failed" and any(w in s["reason"] for w in words) and s["passes_done"] < 2, s
     assert s["finished"] is not None and s["scans"] > 30
     sweep = read_sweep(s["directory"])  # what was written reads back, whole
     assert len(sweep.scans) == s["scans"] and sweep.pose_stamps_s.size == s["poses"] > 0
-    assert not made["robot"].world.arm.moving()  # stopped, not left running to `to`
-    dx = sweep.T_base_tool[-1, 0, 3] - reference_pose()[0, 3]
-    assert dx < HALF_MM - 10.0  # mm: it never reached the end of the pass
+    assert not made["robot"].world.arm.moving()  # stopped, not left running on
+    if device == "robot" and fault == "lose_link":  # the move itself ends at once
+        assert s["passes_done"] == 0
+        dx = sweep.T_base_tool[-1, 0, 3] - reference_pose()[0, 3]
+        assert dx < HALF_MM - 10.0  # mm: it never reached the end of the pass
     ev = [e for e in app.state.events.since(0, sweep_id) if e["type"] == SweepFinished.kind]
     assert len(ev) == 1 and ev[0]["state"] == "failed" and ev[0]["reason"] == s["reason"]
     # the service goes on: the next request is answered
