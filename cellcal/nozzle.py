@@ -30,7 +30,8 @@ The candidate with the most side points wins. A free-radius fit of the side (or 
 where no side is seen) checks the diameter: a nozzle narrower or wider than said by more than
 ``_RADIUS_TOL_MM`` is refused, not fitted.
 
-Pure numpy/scipy, no I/O. Base frame, mm; base z is up.
+Pure numpy/scipy, no I/O. Base frame, mm; base z is up, and the nozzle's axis within
+``_MAX_TILT_DEG`` of it (a tilted one is refused, naming its tilt).
 """
 
 from __future__ import annotations
@@ -68,6 +69,9 @@ _GATE_SD = 4.0
 _MIN_SD_MM = 0.1
 # Largest difference between the free radius of the side (or edge) and the given one, mm.
 _RADIUS_TOL_MM = 3.0
+# Largest tilt of the axis from base z, deg: the level search slices the bottom face by height,
+# which holds to here (10 deg: 0.01 mm off measured; 15 deg: 0.2 mm, 3 sd).
+_MAX_TILT_DEG = 10.0
 # Largest robust sd of a patch's outline (convex hull) about its circle, mm: a disc's is the
 # sampling's (0.04 to 0.1 mm measured, 0.5 mm with a clock offset of 6 ms left
 # out at 250 mm/s); a 100 mm square's 4.0 mm.
@@ -363,6 +367,10 @@ def _fit_candidate(P: np.ndarray, patch: _Patch, D: float, plates: np.ndarray) -
     tilt_var = max(max(np.linalg.eigvalsh(C[3:5, 3:5])[-1] for C in covs), 0.0)
     axis = model.axis(x)
     tilt_sd = math.degrees(math.sqrt(tilt_var))
+    tilt_deg = math.degrees(math.acos(min(1.0, abs(float(axis[2])))))
+    if tilt_deg > _MAX_TILT_DEG:
+        raise TargetNotFound(f"the disc at z {patch.level_mm:.0f} mm is tilted {tilt_deg:.1f} deg from vertical; "
+                             f"a nozzle's axis is looked for within {_MAX_TILT_DEG:g} deg of base z")
     radius = _free_radius(model, x)
     if abs(radius - R) > _RADIUS_TOL_MM:
         seen = "side" if model.side.shape[0] else "edge"

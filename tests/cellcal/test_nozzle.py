@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from cellcal.cloud import build_cloud
 from cellcal.errors import CalibrationError
+from cellcal.geometry import make_T
 from cellcal.nozzle import NozzleFit, TargetNotFound, locate_nozzle
-from cellcal.simsweep import paper_nozzle, simulate_sweep
+from cellcal.simsweep import NozzleScene, paper_nozzle, simulate_sweep
 
 D = 120.0
 CENTRE_TOL_MM = 0.05
@@ -103,6 +105,27 @@ def test_seen_from_straight_below_the_edge_alone_fixes_it():
     # measured: 0.008, 0.047, 0.001 mm off, sd 0.019, 0.043, 0.012 mm
     assert np.all(np.abs(err) <= 0.15)
     assert np.all(np.abs(err) <= 3.0 * f.center_sd_mm)
+
+
+def tilted_cloud(tilt_deg: float):
+    """(points, scene) of a sweep under the nozzle tilted tilt_deg from vertical (about x and y)."""
+    scene, waypoints = paper_nozzle(sweep_mm=150.0)
+    R = Rotation.from_euler("xy", [0.6 * tilt_deg, 0.8 * tilt_deg], degrees=True).as_matrix()
+    tilted = NozzleScene(make_T(R, scene.center_mm), scene.diameter_mm, scene.length_mm, scene.T_tool_lidar, scene.beam)
+    sim = simulate_sweep(np.random.default_rng(3), target="nozzle", speed_mm_s=250.0, scene=tilted, waypoints=waypoints)
+    return build_cloud(sim.sweep(), sim.truth["T_tool_lidar"], sim.truth["time_offset_s"]).points_mm, tilted
+
+
+def test_a_tilted_nozzle_within_10_deg_is_located_and_beyond_refused():
+    points, scene = tilted_cloud(6.0)
+    f = locate_nozzle(points, D)
+    # measured: 0.001, 0.007, 0.0003 mm and 0.0008 deg off (at 10 deg: 0.011 mm, 0.005 deg)
+    assert np.all(np.abs(f.center_mm - scene.center_mm) <= CENTRE_TOL_MM)
+    assert axis_error_deg(f, scene.axis) <= AXIS_TOL_DEG
+    points, _ = tilted_cloud(15.0)
+    with pytest.raises(TargetNotFound, match=r"is tilted 1\d\.\d deg from vertical; a nozzle's axis is looked for "
+                                             r"within 10 deg of base z"):
+        locate_nozzle(points, D)
 
 
 def test_the_plate_alone_is_no_nozzle(fast):
