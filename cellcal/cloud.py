@@ -45,8 +45,9 @@ class Cloud:
                    ("before_stream", "after_stream", "gap").
     time_offset_s: the offset added to the scan clock to reach the pose clock, s.
     pose_source:   where the poses came from: "stream" (the controller's measured poses),
-                   "planned" (the planned motion, sweep.json's "motion"), or "given" (a track
-                   of the caller's that does not say).
+                   "planned" (the planned motion, sweep.json's "motion"), "given" (a track of
+                   the caller's that does not say), or "unknown" (a cloud made elsewhere, e.g.
+                   read from a file that does not record it).
     """
 
     points_mm: np.ndarray
@@ -57,7 +58,7 @@ class Cloud:
     scans_used: int
     scans_dropped: dict[str, int] = field(default_factory=dict)
     time_offset_s: float = 0.0
-    pose_source: str = "stream"
+    pose_source: str = "unknown"
 
     def __len__(self) -> int:
         return int(self.points_mm.shape[0])
