@@ -18,8 +18,8 @@ time estimated as the MoveL time through the poses in nearest-neighbour order at
 and acceleration (cellcal.simsweep.Motion; turns taken as free, so this underestimates it) plus,
 per pose, api/runner.py's defaults: settle_s 0.05 s and scans_per_pose 5 scans at 600 Hz.
 
-Scale: one sweep of --scale-passes passes (10,000+ scans) solved with the default point budget
-and with every point on a face.
+Scale: one sweep of --scale-passes passes (20,000+ scans) solved with the default point budget
+and with a million points; the process's peak memory.
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def main() -> None:
         sweep = sim.sweep()
         print(f"\nScale: one sweep of {a.scale_passes} passes, {len(sweep.scans)} scans, "
               f"{sim.motion.duration_s:.1f} s of robot time")
-        for label, kw in (("default point budget", {}), ("every face point", {"max_points": 10**8})):
+        for label, kw in (("default point budget", {}), ("a million points", {"max_points": 1_000_000})):
             r, wall, cpu = solve_timed(sweep, **kw)
             dw, dt = errors(r.T_tool_lidar, sim.truth["T_tool_lidar"])
             print(f"  {label}: {r.extras['points_used']} points, wall {wall:.2f} s, cpu {cpu:.2f} s, "

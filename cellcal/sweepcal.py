@@ -26,8 +26,8 @@ the 3 x 3 of the planes and the offset (16 in all):
    and the step is -g / s with g its gradient and s the Schur complement of the 16 x 16
    information. Repeat 2-3 until the offset's step is below a thousandth of its sd and the faces
    no longer change.
-4. Loss "auto": least squares, unless the residuals' kurtosis shows outliers (above
-   HUBER_KURTOSIS: a Gaussian has 3, the uniform noise of the paper's lambda 1.8), then Huber.
+4. Loss "auto": least squares, unless the residuals have a heavy tail (the stop-and-scan rule,
+   cellcal.calibrate's AUTO_TAIL_FRACTION beyond AUTO_TAIL_SD robust sd), then Huber.
 5. Uncertainty: the 16 x 16 information (residuals whitened with the fitted sigma) gives the
    covariance; T_tool_lidar's is reported as for stop-and-scan (cellcal.quality) with the
    planes and the offset marginalised out, and the offset's sd with it. Trust: the stop-and-scan
@@ -43,9 +43,10 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.stats import kurtosis, median_abs_deviation
 
 from .calibrate import (
+    AUTO_TAIL_FRACTION,
+    AUTO_TAIL_SD,
     CalibrationResult,
     RejectedScan,
     TrustLimits,
@@ -57,13 +58,13 @@ from .dataset import Campaign, Sample
 from .errors import CalibrationError, UntrustedResultError
 from .faces import NO_FACE, assign_faces
 from .fixture import FixtureKind
-from .joint import N_PARAMS, _retract, _robust_weights, solve_joint, tangent_basis
+from .joint import N_PARAMS, _retract, _robust_weights, robust_tail, solve_joint, tangent_basis
 from .quality import uncertainty
 from .sweep import Sweep
 from .trajectory import PoseTrack, track_of
 
 __all__ = [
-    "HUBER_KURTOSIS",
+    "OFFSET_RANGE_S",
     "MAX_POINTS",
     "SweepCalibrationResult",
     "solve_sweep",
@@ -71,12 +72,10 @@ __all__ = [
 
 #: Points the solve uses at most (evenly spread over the sweep's face points).
 MAX_POINTS = 400_000
-#: Residual kurtosis (Pearson's, a Gaussian's is 3) above which loss "auto" takes Huber.
-HUBER_KURTOSIS = 4.0
 #: Scans the start's stop-and-scan extraction looks at (spread evenly over the sweep).
 START_SCANS = 120
 # Beams looked at per point kept: the candidates the faces are assigned among.
-_CANDIDATES_PER_POINT = 2.5
+_CANDIDATES_PER_POINT = 1.5
 # Passes of face assignment and solve at most; a pass ends when fewer than this share of the
 # points changed face.
 _MAX_PASSES = 5
@@ -91,6 +90,10 @@ _CHUNK = 1 << 15
 # Half-width of the central difference of the pose track, s (the pose period is ~4 ms: a
 # difference across an interval boundary averages the two intervals' velocities).
 _DT_S = 1e-3
+#: How far the clock offset may move from its start (0 or the given value), s: a scan this near
+#: the pose stream's ends (or a gap) is dropped, since at some offset within reach it has no pose.
+OFFSET_RANGE_S = 0.05
+_GRID_S = 2e-3
 # Face assignment: the first pass's tolerance (mm) and later ones' in fitted sigmas.
 _FIRST_TOL_MM = 10.0
 _TOL_SIGMAS = 5.0
@@ -137,16 +140,29 @@ def _check_offset(time_offset) -> float | None:
     return v
 
 
-def _usable_scans(sweep: Sweep, track: PoseTrack, offset_s: float) -> tuple[np.ndarray, list[RejectedScan]]:
-    """Positions of the scans whose beams have a pose at offset_s (with the velocity difference's
-    margin either side), and the others with PoseTrack's reason."""
+def _usable_scans(sweep: Sweep, track, offset_s: float) -> tuple[np.ndarray, list[RejectedScan]]:
+    """Positions of the scans that have a pose for every beam at any offset within
+    OFFSET_RANGE_S of offset_s (and the velocity difference's margin), and the others with
+    PoseTrack's reason for the first time in that window without one."""
     n = np.array([s.scan.n_beams for s in sweep.scans])
-    t0 = sweep.scan_stamps_s() + offset_s - _DT_S
-    t1 = t0 + np.array([s.beam_dt_s for s in sweep.scans]) * (n - 1) + 2.0 * _DT_S
+    margin = OFFSET_RANGE_S + _DT_S
+    t0 = sweep.scan_stamps_s() + offset_s - margin
+    t1 = t0 + np.array([s.beam_dt_s for s in sweep.scans]) * (n - 1) + 2.0 * margin
+    # A time grid finer than any gap PoseTrack refuses (> max_gap_s, at least 2 pose periods),
+    # so a window holds a grid time without a pose exactly when some time in it has none.
+    step = min(_GRID_S, 0.5 * getattr(track, "max_gap_s", _GRID_S))
+    grid = np.arange(t0.min(), t1.max() + step, step)
+    on = track.at(grid)
+    bad = np.r_[0, np.cumsum(~on.ok)]
+    i0 = np.searchsorted(grid, t0, side="left")
+    i1 = np.searchsorted(grid, t1, side="right")
     first, last = track.at(t0), track.at(t1)
-    ok = first.ok & last.ok
-    reason = np.where(first.ok, last.reason, first.reason)
-    rejected = [RejectedScan(int(sweep.scans[i].index), str(reason[i])) for i in np.flatnonzero(~ok)]
+    ok = (bad[i1] == bad[i0]) & first.ok & last.ok
+    rejected = []
+    for i in np.flatnonzero(~ok):
+        inside = [str(r) for r in on.reason[i0[i]:i1[i]] if r]
+        why = first.reason[i] or (inside[0] if inside else "") or last.reason[i]
+        rejected.append(RejectedScan(int(sweep.scans[i].index), str(why)))
     return np.flatnonzero(ok), rejected
 
 
@@ -207,10 +223,13 @@ def _rigid(T) -> np.ndarray:
 # beam's pose is its scan's pose at mid-scan plus delta = t_i - t_mid times the scan's rate of
 # change: three pose look-ups per scan instead of one per beam, exact to far below the noise.
 # Then, as in cellcal.joint, everything about a point is affine within its (scan, face) group,
-# here in phi = (x, y, 1, delta x, delta y, delta): s = phi . S_g, c = (u_x, u_y, 0, delta u_x,
-# delta u_y, 0) . S_g, and the Jacobian row of r = s / |c| is phi' W_g / |c| with phi' at the
-# point moved along its beam onto the plane (W_g: (6, 16) per group). So the normal equations
-# need only each group's moments of phi', and each point costs a few vector multiplies.
+# here in (x, y, 1, delta x, delta y, delta): s = (x, y, 1) . (S_0 + delta S_1) and c = (u_x, u_y)
+# . (S_0 + delta S_1)[:2], with S_0, S_1 (3,) per group, so a residual costs a few vector
+# multiplies. The Jacobian row of r = s / |c| is (x', y', 1) W_g / |c| with (x', y') the point
+# moved along its beam onto the plane and W_g (3, 16) per group: the derivative of the delta
+# terms is left out of it (delta <= 0.16 ms: they change a row by ~3e-5 of itself, which moves
+# neither the Gauss-Newton steps' fixed point, where the residuals' gradient is exactly zero, nor
+# the covariance noticeably), so the normal equations need each group's moments of (x', y', 1).
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,7 +314,7 @@ def _prepare(pts: _Points) -> _Problem:
 
 
 def _groups(prob: _Problem, mo: _ScanMotion, X: np.ndarray, planes: np.ndarray, with_jacobian: bool):
-    """(S (G, 6), W (G, 6, 16) or None): see the comment above."""
+    """(S (G, 6): S_0 then S_1, W (G, 3, 16) or None): see the comment above."""
     a1, a2, t0 = X[:3, 0], X[:3, 1], X[:3, 3]
     R, dR = mo.R[prob.g_scan], mo.dR[prob.g_scan]
     t, dt = mo.t[prob.g_scan], mo.dt[prob.g_scan]
@@ -307,24 +326,20 @@ def _groups(prob: _Problem, mo: _ScanMotion, X: np.ndarray, planes: np.ndarray, 
     if not with_jacobian:
         return S, None
     G = prob.g_scan.size
-    W = np.zeros((G, 6, N_PARAMS + 1))
-    # d s / d dw = (R0 p) x m, R0 p = x a1 + y a2; d s / d dt = m.
+    W = np.zeros((G, 3, N_PARAMS + 1))
+    # d s / d dw = (R0 p) x m with R0 p = x a1 + y a2; d s / d dt = m.
     W[:, 0, 0:3], W[:, 1, 0:3] = np.cross(a1, m), np.cross(a2, m)
-    W[:, 3, 0:3], W[:, 4, 0:3] = np.cross(a1, dm), np.cross(a2, dm)
-    W[:, 2, 3:6], W[:, 5, 3:6] = m, dm
-    # Normal tilts: d s / d a_k = e_k . P' (base frame).
+    W[:, 2, 3:6] = m
+    # Normal tilts: d s / d a_k = e_k . P' (base frame), P' = R (x' a1 + y' a2 + t0) + t.
     E = np.stack([tangent_basis(nj) for nj in planes[:, :3]])[prob.g_face]  # (G, 2, 3)
     e = np.einsum("gji,gkj->gki", R, E)
-    de = np.einsum("gji,gkj->gki", dR, E)
     rows = np.arange(G)[:, None]
     cols = 6 + 3 * prob.g_face[:, None] + np.arange(2)
     W[rows, 0, cols], W[rows, 1, cols] = e @ a1, e @ a2
     W[rows, 2, cols] = e @ t0 + np.einsum("gkj,gj->gk", E, t)
-    W[rows, 3, cols], W[rows, 4, cols] = de @ a1, de @ a2
-    W[rows, 5, cols] = de @ t0 + np.einsum("gkj,gj->gk", E, dt)
     W[np.arange(G), 2, 8 + 3 * prob.g_face] = -1.0
-    # The offset: d s / d offset = n . (dR q + dt), its rate's own change (second order) left out.
-    W[:, 0:3, N_PARAMS] = S[:, 3:6]
+    # The offset: d s / d offset = n . (dR (x' a1 + y' a2 + t0) + dt) = (x', y', 1) . S_1.
+    W[:, :, N_PARAMS] = S[:, 3:6]
     return S, W
 
 
@@ -353,28 +368,26 @@ def _evaluate(prob: _Problem, mo: _ScanMotion, X, planes, with_jacobian: bool) -
     return _Eval(W, s, c, r, p.x - along * p.ux, p.y - along * p.uy)
 
 
-# (i, j) of the 21 distinct moments of phi' phi'^T, and where each lands in the 6 x 6.
-_IU = np.triu_indices(6)
-
-
 def _normal_equations(prob: _Problem, ev: _Eval, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(16, 16) J^T W J and (16,) J^T W r, residuals in mm (per unit range variance)."""
-    dl = prob.pts.delta
-    phi = np.stack([ev.xp, ev.yp, np.ones_like(dl), dl * ev.xp, dl * ev.yp, dl])  # (6, P)
+    """(16, 16) J^T W J and (16,) J^T W r, residuals in mm (per unit range variance): each
+    group's weighted moments of (x', y', 1) through its W_g (cellcal.joint's construction)."""
     omega = w / (ev.c * ev.c)
-    feats = np.empty((_IU[0].size + 6, dl.size))
-    phio = phi * omega
-    np.multiply(phio[_IU[0]], phi[_IU[1]], out=feats[:_IU[0].size])
-    np.multiply(phio, ev.s, out=feats[_IU[0].size:])
-    sums = np.add.reduceat(feats, prob.starts, axis=1).T  # (G, 27)
-    G = sums.shape[0]
-    M = np.zeros((G, 6, 6))
-    M[:, _IU[0], _IU[1]] = sums[:, :_IU[0].size]
-    M[:, _IU[1], _IU[0]] = sums[:, :_IU[0].size]
+    xo, yo = omega * ev.xp, omega * ev.yp
+    feats = np.empty((9, ev.s.size))
+    np.multiply(xo, ev.xp, out=feats[0])
+    np.multiply(xo, ev.yp, out=feats[1])
+    np.multiply(yo, ev.yp, out=feats[2])
+    feats[3], feats[4], feats[5] = xo, yo, omega
+    np.multiply(xo, ev.s, out=feats[6])
+    np.multiply(yo, ev.s, out=feats[7])
+    np.multiply(omega, ev.s, out=feats[8])
+    S = np.add.reduceat(feats, prob.starts, axis=1).T  # (G, 9)
+    M = S[:, [0, 1, 3, 1, 2, 4, 3, 4, 5]].reshape(-1, 3, 3)
     W = ev.W
+    G = W.shape[0]
     WtM = np.einsum("gki,gkl->gil", W, M)
-    H = WtM.transpose(1, 0, 2).reshape(N_PARAMS + 1, 6 * G) @ W.reshape(6 * G, N_PARAMS + 1)
-    g = np.einsum("gki,gk->i", W, sums[:, _IU[0].size:])
+    H = WtM.transpose(1, 0, 2).reshape(N_PARAMS + 1, 3 * G) @ W.reshape(3 * G, N_PARAMS + 1)
+    g = np.einsum("gki,gk->i", W, S[:, 6:9])
     return 0.5 * (H + H.T), g
 
 
@@ -383,12 +396,8 @@ def _weights(r: np.ndarray, loss: str) -> tuple[np.ndarray, float]:
     about zero) and that scale (mm); all 1 (scale 1) for least squares."""
     if loss == "linear":
         return np.ones_like(r), 1.0
-    scale = float(median_abs_deviation(r, center=_zero, scale="normal")) or 1e-12
+    scale = robust_tail(r)[1]
     return _robust_weights(r / scale, loss, HUBER_K), scale
-
-
-def _zero(r, axis) -> float:
-    return 0.0
 
 
 def _objective(r: np.ndarray, loss: str, scale: float) -> float:
@@ -414,9 +423,10 @@ class _Fit:
 
 
 def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_s: float, loss: str,
-         free_offset: bool) -> _Fit:
+         free_offset: bool, offset0: float) -> _Fit:
     """Levenberg-Marquardt over the 16 parameters (15 with the offset held) on labelled points;
-    a step is kept only if the objective goes down (cellcal.joint's rule)."""
+    a step is kept only if the objective goes down (cellcal.joint's rule) and leaves the offset
+    within OFFSET_RANGE_S of offset0 (s)."""
     mo = _scan_motion(track, mid_s, offset_s)
     ev = _evaluate(prob, mo, X, planes, True)
     n_free = N_PARAMS + (1 if free_offset else 0)
@@ -432,9 +442,12 @@ def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_
             delta = np.linalg.solve(H + lam * D, -g)
             X_try, planes_try = _retract(X, planes, delta[:N_PARAMS])
             off_try = offset_s + (float(delta[N_PARAMS]) if free_offset else 0.0)
-            mo_try = _scan_motion(track, mid_s, off_try) if free_offset else mo
-            ev_try = _evaluate(prob, mo_try, X_try, planes_try, True)
-            obj_try = _objective(ev_try.r, loss, scale)
+            if abs(off_try - offset0) > OFFSET_RANGE_S:  # beyond the scans' pose margin
+                obj_try = np.inf
+            else:
+                mo_try = _scan_motion(track, mid_s, off_try) if free_offset else mo
+                ev_try = _evaluate(prob, mo_try, X_try, planes_try, True)
+                obj_try = _objective(ev_try.r, loss, scale)
             if obj_try <= obj:
                 X, planes, offset_s, mo, ev = X_try, planes_try, off_try, mo_try, ev_try
                 converged = (obj - obj_try) <= _REL_TOL * obj_try
@@ -490,7 +503,7 @@ def solve_sweep(
     if max_points < 100:
         raise CalibrationError(f"solve_sweep: max_points {max_points} must be at least 100")
     track = track_of(sweep, max_gap_s)
-    offset = 0.0 if given is None else given
+    offset = start_offset = 0.0 if given is None else given
     usable, rejected = _usable_scans(sweep, track, offset)
     if usable.size < 2:
         raise CalibrationError(f"{_name(sweep)}: {usable.size} of {len(sweep.scans)} scans lie inside the pose "
@@ -503,7 +516,7 @@ def solve_sweep(
     tol = _FIRST_TOL_MM
     history = [X_init, X]
     faces_prev = None
-    kurt = float("nan")
+    why = ""
     converged = False
     for n_pass in range(1, _MAX_PASSES + 1):
         P, rays = _points_base(cand, _scan_motion(track, mid, offset), X)
@@ -514,16 +527,16 @@ def solve_sweep(
         if np.bincount(pts.face, minlength=3).min() < 3:
             raise CalibrationError(f"{_name(sweep)}: the scans show fewer than 3 points on face "
                                    f"{int(np.argmin(np.bincount(pts.face, minlength=3)))} of the corner")
-        fit = _fit(prob, track, mid, X, planes, offset, use_loss, free)
+        fit = _fit(prob, track, mid, X, planes, offset, use_loss, free, start_offset)
         passes = n_pass
         X, planes, offset = fit.X, fit.planes, fit.offset_s
         history.append(X)
-        _, scale = _weights(fit.r, "huber")
+        tail, scale = robust_tail(fit.r, AUTO_TAIL_SD)
         tol = max(_TOL_SIGMAS * scale, _MIN_TOL_MM)
         switched = False
-        if use_loss == "linear":
-            kurt = float(kurtosis(fit.r, fisher=False))
-            if loss == "auto" and kurt > HUBER_KURTOSIS:
+        if use_loss == "linear" and loss == "auto":
+            why = f"auto: {100.0 * tail:.2g} % of points beyond {AUTO_TAIL_SD:g} sd"
+            if tail > AUTO_TAIL_FRACTION:
                 use_loss, switched = "huber", True
         changed = 1.0 if faces_prev is None else float(np.mean(faces_prev != faces))
         faces_prev = faces
@@ -543,7 +556,9 @@ def solve_sweep(
     if offset_sd is not None and not math.isfinite(offset_sd):
         unc = replace(unc, warnings=(*unc.warnings, "the motion does not determine the clock offset: give it "
                                      "(time_offset) or sweep in more than one direction"))
-    _, rejected = _usable_scans(sweep, track, offset)
+    if free and abs(offset - start_offset) > 0.99 * OFFSET_RANGE_S:
+        raise CalibrationError(f"{_name(sweep)}: the clock offset ran to {1e3 * offset:.1f} ms, the edge of the "
+                               f"+-{1e3 * OFFSET_RANGE_S:g} ms it may take: the data do not place it")
     # Faces each used scan has points on: most moving scans cut fewer than three.
     seen = np.bincount(np.unique(pts.k * 3 + pts.face) // 3)
     by_faces = np.bincount(seen[seen > 0], minlength=4)[1:4].tolist()
@@ -553,6 +568,7 @@ def solve_sweep(
     result = SweepCalibrationResult(
         T_tool_lidar=X,
         method="joint",
+        loss=f"{use_loss} ({why})" if why else use_loss,
         iterations=passes,
         converged=converged,
         scans_used=tuple(int(sweep.scans[usable[k]].index) for k in np.unique(pts.k)),
@@ -566,9 +582,6 @@ def solve_sweep(
         extras={
             "input": "sweep",
             "pose_source": getattr(track, "pose_source", "stream"),
-            "loss": use_loss,
-            "loss_requested": loss,
-            "residual_kurtosis": kurt,
             "points_used": pts.size,
             "points_on_faces": int(np.count_nonzero(faces != NO_FACE)),
             "points_per_face": np.bincount(pts.face, minlength=3).tolist(),
