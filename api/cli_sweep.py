@@ -82,10 +82,11 @@ def _add_cloud_parser(sub) -> None:
     c.add_argument("--calibration", required=True, metavar="FILE",
                    help="JSON holding T_tool_lidar as `cellcal solve --json` prints it (matrix, or xyz_mm and "
                         "quat_wxyz), e.g. a calibration's JSON export")
-    c.add_argument("--time-offset-ms", default="0", metavar="X",
+    c.add_argument("--time-offset-ms", default="0", metavar="auto|X",
                    help="scan clock to pose clock offset, ms (default 0): a beam measured at scan time t is at "
-                        "t + X on the pose clock. A number only: estimating it from the data (auto) is not "
-                        "implemented yet")
+                        "t + X on the pose clock. auto estimates it from the sweep (cellcal/timeoffset.py): it "
+                        "needs surfaces seen while moving in two directions (a pass forward and one back); a "
+                        "sweep in one direction only says so and uses 0")
     c.add_argument("--out", required=True, metavar="FILE.ply|FILE.npz", help="output file; replaced if it exists")
     c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(handler=_cmd_cloud)
@@ -97,14 +98,17 @@ def _cmd_cloud(a) -> int:
     from api.cloudio import read_calibration, write_cloud
     from cellcal.cloud import build_cloud
     from cellcal.sweep import read_sweep
+    from cellcal.timeoffset import OffsetEstimate, estimate_time_offset
+    from cellcal.trajectory import track_of
 
-    try:
-        offset_ms = float(a.time_offset_ms)
-    except ValueError:
-        hint = " (estimating the offset is not implemented yet)" if a.time_offset_ms.strip().lower() == "auto" else ""
-        raise UsageError(f"--time-offset-ms {a.time_offset_ms!r}: needs a number of ms{hint}") from None
-    if not math.isfinite(offset_ms):
-        raise UsageError(f"--time-offset-ms {a.time_offset_ms}: must be finite")
+    auto = a.time_offset_ms.strip().lower() == "auto"
+    if not auto:
+        try:
+            offset_ms = float(a.time_offset_ms)
+        except ValueError:
+            raise UsageError(f"--time-offset-ms {a.time_offset_ms!r}: needs a number of ms or auto") from None
+        if not math.isfinite(offset_ms):
+            raise UsageError(f"--time-offset-ms {a.time_offset_ms}: must be finite")
     out = Path(a.out)
     if out.suffix.lower() not in (".ply", ".npz"):
         raise UsageError(f"--out {a.out}: a cloud file ends in .ply or .npz")
@@ -114,7 +118,9 @@ def _cmd_cloud(a) -> int:
     sweep = read_sweep(a.sweep_dir)
     if not sweep.scans:
         raise UsageError(f"{a.sweep_dir}: the sweep holds no scans")
-    cloud = build_cloud(sweep, T, offset_ms / 1000.0)
+    track = track_of(sweep)
+    offset = estimate_time_offset(sweep, T, track=track) if auto else OffsetEstimate.given(offset_ms / 1000.0)
+    cloud = build_cloud(sweep, T, offset.offset_s, track=track)
     if cloud.scans_used == 0:
         p = np.asarray(sweep.pose_stamps_s)
         span = f"{p[0]:.3f}..{p[-1]:.3f} s" if p.size else "empty"
@@ -123,13 +129,20 @@ def _cmd_cloud(a) -> int:
     write_cloud(out, cloud)
     dropped = sum(cloud.scans_dropped.values())
     if a.json:
-        print(json.dumps({
-            "points": len(cloud), "scans_used": cloud.scans_used, "scans_dropped": cloud.scans_dropped,
-            "time_offset_ms": offset_ms, "time_offset_sd_ms": None, "time_offset_source": "given", "out": str(out),
-        }))
+        print(json.dumps({"points": len(cloud), "scans_used": cloud.scans_used, "scans_dropped": cloud.scans_dropped,
+                          **offset.to_json(), "out": str(out)}))
     else:
         why = ", ".join(f"{n} {r}" for r, n in cloud.scans_dropped.items())
         print(f"wrote {len(cloud)} points of {cloud.scans_used} scans to {out}"
-              + (f"; {dropped} scans dropped ({why})" if dropped else "")
-              + f"; time offset {offset_ms:g} ms (given)")
+              + (f"; {dropped} scans dropped ({why})" if dropped else "") + f"; {_offset_text(offset)}")
     return 0
+
+
+def _offset_text(offset) -> str:
+    """The text line's account of the time offset (a cellcal.timeoffset.OffsetEstimate)."""
+    ms = offset.offset_s * 1e3
+    if offset.source == "given":
+        return f"time offset {ms:g} ms (given)"
+    if offset.source == "auto":
+        return f"time offset {ms:.2f} ms (auto, sd {offset.sd_s * 1e3:.2f} ms, {offset.points} points)"
+    return f"time offset {ms:g} ms (auto-unresolved: {offset.message})"

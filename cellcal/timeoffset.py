@@ -66,7 +66,9 @@ _SPACING_MM = 0.4
 # Neighbours of a local plane: of a query's plane among the other directions' points, and of the
 # planes that classify the points (more: a level surface must not look tilted by the noise).
 _K = 10
-_K_CLASSIFY = 10
+_K_CLASSIFY = 30
+# The local planes that classify the points are fitted on every this many (thinned) scans.
+_CLASSIFY_EVERY = 4
 # Neighbours farther than this are not of the same surface patch, mm.
 _RADIUS_MM = 20.0
 # A query's surface normal has at least this component along its motion's direction...
@@ -115,8 +117,9 @@ class OffsetEstimate:
     def to_json(self) -> dict:
         """{"time_offset_ms", "time_offset_sd_ms", "time_offset_source", "time_offset_note"}."""
         return {
-            "time_offset_ms": self.offset_s * 1e3,
-            "time_offset_sd_ms": None if self.sd_s is None else self.sd_s * 1e3,
+            # Rounded to the nanosecond: a given 3.3 ms prints as 3.3, not 3.3000000000000003.
+            "time_offset_ms": round(self.offset_s * 1e3, 6),
+            "time_offset_sd_ms": None if self.sd_s is None else round(self.sd_s * 1e3, 6),
             "time_offset_source": self.source,
             "time_offset_note": self.message,
         }
@@ -417,9 +420,14 @@ def _every(sweep: Sweep, moving: np.ndarray, motion: _Motion) -> int:
 
 
 def _classify(sweep: Sweep, scans: list, sdir: np.ndarray, X: np.ndarray, track, motion: _Motion, offset0: float):
-    """Flags of the beams of ``scans`` (directions sdir): (query (T, n), reference for each
-    direction (D, T, n)), from each direction's own local planes (module docstring); None when
-    the scans do not share one fan size or hold no point."""
+    """Flags of the beams of ``scans`` (directions sdir): (query (S, n), reference for each
+    direction (D, S, n), unit normal (S, n, 3)), from each direction's own local planes (module
+    docstring); None when the scans do not share one fan size or hold no point.
+
+    The planes are fitted at the beams of every _CLASSIFY_EVERY-th scan (among all the points of
+    its direction); a beam of the scans between takes the plane of the same beam of the nearest
+    fitted scan of its direction (the sweep is an image, scans x beams, and neighbouring scans
+    lie a fraction of a millimetre apart)."""
     n = scans[0].scan.n_beams if scans else 0
     if n == 0 or any(s.scan.n_beams != n for s in scans):
         return None
@@ -427,36 +435,42 @@ def _classify(sweep: Sweep, scans: list, sdir: np.ndarray, X: np.ndarray, track,
                         track=track)
     if len(cloud) == 0:
         return None
-    pos_of = {s.index: j for j, s in enumerate(scans)}
-    rows = np.fromiter((pos_of[int(s)] for s in cloud.scan_index), dtype=np.int64, count=len(cloud))
+    S, D = len(scans), motion.n_directions
+    idx = np.fromiter((s.index for s in scans), dtype=np.int64, count=S)  # increasing
+    rows = np.searchsorted(idx, cloud.scan_index)
+    beams = cloud.beam_index
     pdir = sdir[rows]
-    D = motion.n_directions
-    facing = np.zeros((D, len(cloud)))  # |n . u_d| of each point's own-direction normal
-    planar = np.zeros(len(cloud), dtype=bool)
-    normals = np.zeros((len(cloud), 3))
+    normal = np.zeros((S, n, 3))
+    planar = np.zeros((S, n), dtype=bool)
+    fitted = rows % _CLASSIFY_EVERY == 0
     for d in range(D):
-        m = np.flatnonzero(pdir == d)
-        if m.size < _K_CLASSIFY:
+        mine = pdir == d
+        if mine.sum() < _K_CLASSIFY:
             continue
-        pts = cloud.points_mm[m]
-        nrm, _, pl, ok = _local_planes(pts, cKDTree(pts), pts, _K_CLASSIFY)
-        planar[m] = ok & (pl < _PLANAR)
-        normals[m] = nrm
-        facing[:, m] = np.where(ok, np.abs(nrm @ motion.units.T).T, 0.0)
+        pts = cloud.points_mm[mine]
+        at = np.flatnonzero(mine & fitted)
+        nrm, _, pl, ok = _local_planes(pts, cKDTree(pts), cloud.points_mm[at], _K_CLASSIFY)
+        normal[rows[at], beams[at]] = nrm
+        planar[rows[at], beams[at]] = ok & (pl < _PLANAR)
+    rep = np.minimum((rows + _CLASSIFY_EVERY // 2) // _CLASSIFY_EVERY * _CLASSIFY_EVERY,
+                     (S - 1) // _CLASSIFY_EVERY * _CLASSIFY_EVERY)
+    same = sdir[rep] == pdir
+    nrm = normal[rep, beams]  # (K, 3)
+    flat = planar[rep, beams] & same
+    facing = np.abs(nrm @ motion.units.T).T  # (D, K): |n . u_d|
     own = facing[pdir, np.arange(len(cloud))]
-    query = planar & (own >= _FACING)
-    ref_for = (facing >= _REF_FACING) & planar[None, :] & (pdir[None, :] != np.arange(D)[:, None])
+    query = flat & (own >= _FACING)
+    ref_for = (facing >= _REF_FACING) & flat[None, :] & (pdir[None, :] != np.arange(D)[:, None])
     for d in range(D):
         if not ref_for[d].any():  # a direction's queries need the others' surfaces
             query &= pdir != d
-    T = len(scans)
-    q = np.zeros((T, n), dtype=bool)
-    q[rows, cloud.beam_index] = query
-    r = np.zeros((D, T, n), dtype=bool)
-    r[:, rows, cloud.beam_index] = ref_for
-    nrm_tn = np.zeros((T, n, 3))
-    nrm_tn[rows, cloud.beam_index] = normals
-    return q, r, nrm_tn
+    q = np.zeros((S, n), dtype=bool)
+    q[rows, beams] = query
+    r = np.zeros((D, S, n), dtype=bool)
+    r[:, rows, beams] = ref_for
+    out = np.zeros((S, n, 3))
+    out[rows, beams] = nrm
+    return q, r, out
 
 
 def _blanked(scans, scan_index: np.ndarray, beam_index: np.ndarray, sweep: Sweep) -> Sweep:

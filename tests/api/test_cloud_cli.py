@@ -162,7 +162,8 @@ def test_cloud_command_writes_ply_and_reports_json(tmp_path, capsys, sweep_dir, 
     assert code == 0 and err == ""
     obj = json.loads(out)
     assert obj == {"points": len(cloud), "scans_used": cloud.scans_used, "scans_dropped": {}, "time_offset_ms": 4.0,
-                   "time_offset_sd_ms": None, "time_offset_source": "given", "out": str(tmp_path / "c.ply")}
+                   "time_offset_sd_ms": None, "time_offset_source": "given",
+                   "time_offset_note": "time offset 4 ms as given", "out": str(tmp_path / "c.ply")}
     back = read_cloud(tmp_path / "c.ply")
     # The dataset round trip and float32: every point within 3e-5 mm of the plane (measured 7e-6).
     assert np.max(np.abs(back.points_mm @ NORMAL)) < 3e-5
@@ -199,9 +200,8 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, sweep_dir, sweep):
     cal = calibration_file(tmp_path / "cal.json")
     out = tmp_path / "c.ply"
     err = bad(capsys, "cloud", sweep_dir, "--calibration", cal, "--time-offset-ms", "x", "--out", out)
-    assert err == "cellcal cloud: --time-offset-ms 'x': needs a number of ms\n"
-    err = bad(capsys, "cloud", sweep_dir, "--calibration", cal, "--time-offset-ms", "auto", "--out", out)
-    assert "--time-offset-ms 'auto': needs a number of ms (estimating the offset is not implemented yet)" in err
+    assert err == "cellcal cloud: --time-offset-ms 'x': needs a number of ms or auto\n"
+    assert "needs a number of ms or auto" in err
     assert "must be finite" in bad(capsys, "cloud", sweep_dir, "--calibration", cal, "--time-offset-ms", "inf",
                                    "--out", out)
     assert "--out c.txt: a cloud file ends in .ply or .npz" in bad(capsys, "cloud", sweep_dir, "--calibration", cal,
@@ -253,3 +253,37 @@ def test_a_simulated_corner_sweep_lies_on_its_planes_with_the_true_offset(tmp_pa
         spread[offset_ms] = np.min(np.abs(p @ planes[:, :3].T - planes[:, 3]), axis=1)
     assert np.max(spread["6"]) < 0.2  # mm; measured 0.061
     assert np.median(spread["0"]) > 0.3  # mm; measured 0.42 (6 ms at 250 mm/s is 1.5 mm along the motion)
+
+
+def test_auto_time_offset_recovers_the_hidden_offset_of_a_nozzle_sweep(tmp_path, capsys):
+    # Two passes at 250 mm/s, 8 ms hidden: the estimate (cellcal/timeoffset.py) is within 0.05 ms
+    # over 20 seeds in benchmarks/bench_time_offset.py; 0.15 ms here.
+    d = tmp_path / "nozzle"
+    assert run(capsys, "simulate-sweep", d, "--target", "nozzle", "--speed", "250", "--offset-ms", "8",
+               "--seed", "5")[0] == 0
+    code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", "auto",
+                       "--out", tmp_path / "c.npz", "--json")
+    assert code == 0
+    obj = json.loads(out)
+    assert obj["time_offset_source"] == "auto"
+    assert abs(obj["time_offset_ms"] - 8.0) < 0.15
+    assert 0 < obj["time_offset_sd_ms"] < 0.15
+    assert "2 directions of motion" in obj["time_offset_note"]
+    # The cloud written is built with the estimate.
+    assert read_cloud(tmp_path / "c.npz").time_offset_s == pytest.approx(obj["time_offset_ms"] / 1e3, abs=1e-9)
+
+
+def test_auto_time_offset_of_a_one_way_sweep_says_it_cannot_tell(tmp_path, capsys):
+    d = tmp_path / "corner"
+    assert run(capsys, "simulate-sweep", d, "--target", "corner", "--speed", "250", "--passes", "1",
+               "--offset-ms", "6", "--seed", "2")[0] == 0
+    code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", "auto",
+                       "--out", tmp_path / "c.ply")
+    assert code == 0
+    assert "time offset 0 ms (auto-unresolved:" in out and "moves in one direction only" in out
+    code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", "auto",
+                       "--out", tmp_path / "c.ply", "--json")
+    obj = json.loads(out)
+    assert obj["time_offset_source"] == "auto-unresolved"
+    assert obj["time_offset_ms"] == 0.0 and obj["time_offset_sd_ms"] is None
+    assert "the offset cannot be told from it; using 0 ms" in obj["time_offset_note"]
