@@ -44,7 +44,7 @@ import statistics
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -282,10 +282,14 @@ class _Recorder(threading.Thread):
 
 @dataclass
 class _Job:
+    """path: (P + 1, 4, 4) flange poses, base frame, mm: the start, then where each of the P
+    passes (MoveL) ends; names: what each pose is called in events ("to", "from", "waypoint 3");
+    on_end: called with (state, counts, reason) once the sweep ended (a sweep campaign's record)."""
+
     sweep_id: str
     directory: Path
-    T_from: np.ndarray
-    T_to: np.ndarray
+    path: np.ndarray
+    names: tuple
     options: SweepOptions
     writer: SweepWriter
     runner: SweepRunner
@@ -296,6 +300,7 @@ class _Job:
     abort_reason: str | None = None
     thread: threading.Thread | None = None
     state: str = SweepState.RUNNING
+    on_end: object = None
 
     def progress(self) -> None:
         c = self.counts
@@ -339,6 +344,30 @@ class SweepRunner:
         DatasetError (the target is not one sweep.json takes)."""
         T_from = np.asarray(T_from, dtype=float).reshape(4, 4)
         T_to = np.asarray(T_to, dtype=float).reshape(4, 4)
+        path = np.stack([T_from if k % 2 == 0 else T_to for k in range(options.passes + 1)])
+        names = tuple("from" if k % 2 == 0 else "to" for k in range(options.passes + 1))
+        request = {"from": _pose_json(T_from), "to": _pose_json(T_to), "speed_mm_s": options.speed_mm_s,
+                   "passes": options.passes}
+        return self._begin(path, names, options, target, started_by, request)
+
+    def start_path(self, waypoints, options: SweepOptions, target: dict, started_by: str, *,
+                   extra_meta: dict | None = None, on_created=None, on_end=None) -> str:
+        """As :meth:`start`, along ``waypoints`` ((P + 1, 4, 4) flange poses, base frame, mm):
+        to the first (stop and go), then P straight passes through the others; options.passes
+        is ignored. ``extra_meta`` goes into sweep.json; ``on_created(sweep_id, directory,
+        meta)`` runs before the sweep's thread starts (a failure there starts nothing),
+        ``on_end(state, counts, reason)`` once it ended (the sweep campaign's record,
+        api/routes/acquisition.py)."""
+        path = np.asarray(waypoints, dtype=float)
+        if path.ndim != 3 or path.shape[1:] != (4, 4) or len(path) < 2:
+            raise MotionRefused(f"sweep refused: waypoints must be at least 2 poses (4, 4), got shape {path.shape}")
+        names = tuple(f"waypoint {k}" for k in range(len(path)))
+        request = {"waypoints": [_pose_json(T) for T in path], "speed_mm_s": options.speed_mm_s,
+                   "passes": len(path) - 1, **(extra_meta or {})}
+        return self._begin(path, names, options, target, started_by, request, on_created=on_created, on_end=on_end)
+
+    def _begin(self, path, names, options: SweepOptions, target: dict, started_by: str, request: dict, *,
+               on_created=None, on_end=None) -> str:
         with self._lock:
             if self.busy():
                 raise RunnerBusy(f"sweep {self._job.sweep_id} is running; one sweep runs at a time")
@@ -352,22 +381,32 @@ class SweepRunner:
                 raise MotionRefused(f"sweep refused: the robot is {why}: motors on, automatic mode and the "
                                     "program running are needed before a sweep moves it")
             limits = limits_from_settings(self.settings)
+            seen = set()
             problems = limits.speed_problems(options.speed_mm_s) + [
-                f"pose {name!r}: {p}" for name, T in (("from", T_from), ("to", T_to)) for p in limits.pose_problems(T)]
+                f"pose {name!r}: {p}" for name, T in zip(names, path, strict=True)
+                if not (name in seen or seen.add(name)) for p in limits.pose_problems(T)]
             if problems:
                 raise MotionRefused("sweep refused: " + "; ".join(problems))
             scanner = self.devices.scanner()
             self._start_stream(robot, options)
             sweep_id = new_id("swp")
             directory = self.directory / sweep_id
-            meta = self._meta(sweep_id, T_from, T_to, options, target, started_by)
+            meta = self._meta(sweep_id, request, target, started_by)
             try:
                 writer = SweepWriter.create(directory, meta)
             except BaseException:
                 robot.stop_stream()
                 raise
-            job = _Job(sweep_id, directory, T_from, T_to, options, writer, self, robot)
-            self.store.add_sweep(sweep_id, directory, SweepState.RUNNING, job.counts.to_json(), meta)
+            job = _Job(sweep_id, directory, path, names, replace(options, passes=len(path) - 1), writer, self, robot,
+                       on_end=on_end)
+            try:
+                self.store.add_sweep(sweep_id, directory, SweepState.RUNNING, job.counts.to_json(), meta)
+                if on_created is not None:
+                    on_created(sweep_id, directory, meta)
+            except BaseException:
+                writer.close()
+                robot.stop_stream()
+                raise
             self._job = job
             job.thread = threading.Thread(target=self._run, args=(job, robot, scanner), name=f"sweep-{sweep_id}",
                                           daemon=True)
@@ -392,7 +431,7 @@ class SweepRunner:
                                    "controller's clock) for its poses, so no pose can be put beside a scan; "
                                    "an ABB needs its EGM stream for sweeps (egm_port in [robot])")
 
-    def _meta(self, sweep_id, T_from, T_to, options: SweepOptions, target: dict, started_by: str) -> dict:
+    def _meta(self, sweep_id, request: dict, target: dict, started_by: str) -> dict:
         r, s = self.settings.robot, self.settings.scanner
         return {
             "sweep_id": sweep_id, "acquired": "moving", "started_by": started_by, "created_s": time.time(),
@@ -400,8 +439,7 @@ class SweepRunner:
             "robot": {"model": r.kind, "address": r.address, "tool": r.tool, "work_object": r.work_object}
             if r is not None else {},
             "target": dict(target),
-            "request": {"from": _pose_json(T_from), "to": _pose_json(T_to), "speed_mm_s": options.speed_mm_s,
-                        "passes": options.passes},
+            "request": request,
         }
 
     # --- control ---------------------------------------------------------------------------
@@ -462,8 +500,8 @@ class SweepRunner:
         recorder: _Recorder | None = None
         reason = None
         try:
-            robot.move_to(job.T_from, job.options.speed_mm_s, job.options.move_timeout_s(robot.pose().T_base_tool,
-                                                                                         job.T_from))
+            robot.move_to(job.path[0], job.options.speed_mm_s, job.options.move_timeout_s(robot.pose().T_base_tool,
+                                                                                          job.path[0]))
             self._check_abort(job)
             robot.poses.take()  # the approach is not part of the sweep
             scanner.latest()
@@ -473,10 +511,9 @@ class SweepRunner:
             settled = None
             n = job.options.passes
             for k in range(n):
-                toward, T = ("to", job.T_to) if k % 2 == 0 else ("from", job.T_from)
-                self.events.publish(job.sweep_id, SweepPassStarted(number=k + 1, of=n, toward=toward))
-                start = job.T_from if k % 2 == 0 else job.T_to
-                settled = robot.move_to(T, job.options.speed_mm_s, job.options.move_timeout_s(start, T))
+                T = job.path[k + 1]
+                self.events.publish(job.sweep_id, SweepPassStarted(number=k + 1, of=n, toward=job.names[k + 1]))
+                settled = robot.move_to(T, job.options.speed_mm_s, job.options.move_timeout_s(job.path[k], T))
                 self._check_abort(job, recorder)
                 job.counts.passes_done = k + 1
                 self.events.publish(job.sweep_id, SweepPassDone(number=k + 1, of=n, scans=job.counts.scans,
@@ -519,6 +556,11 @@ class SweepRunner:
             log.warning("sweep %s failed: %s (%d scans, %d poses kept)", job.sweep_id, reason, c.scans, c.poses)
         self.events.publish(job.sweep_id, SweepFinished(state=state, scans=c.scans, poses=c.poses, reason=reason))
         self.store.update_sweep(job.sweep_id, state=state, counts=c.to_json(), reason=reason, finished=True)
+        if job.on_end is not None:
+            try:
+                job.on_end(state, c, reason)
+            except Exception:  # the sweep's own record is stored; its campaign's must not end the thread silently
+                log.exception("sweep %s: recording its end in its campaign failed", job.sweep_id)
 
 
 class _Aborted(DriverError):

@@ -379,7 +379,7 @@ def test_the_recorder_drops_and_counts_what_cannot_be_stamped_and_keeps_the_coun
                  [ScanBatch(poses[:2], 0), ScanBatch(poses[2:], 1)],
                  ({"clock_not_ready": 5}, {"clock_not_ready": 7}))
     writer = SweepWriter.create(tmp_path / "s", {"target": {"kind": "none"}})
-    job = _Job("swp-x", tmp_path / "s", T, T, SweepOptions(), writer, runner=None)
+    job = _Job("swp-x", tmp_path / "s", np.stack([T, T]), ("from", "to"), SweepOptions(), writer, runner=None)
     rec = _Recorder(job, feed, feed, on_error=None)
     rec.drain()
     rec.drain()
