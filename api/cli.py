@@ -229,7 +229,7 @@ def _solve_sweep(a) -> int:
         print(_summary(result, truth.get("T_tool_lidar")))
         sd = result.time_offset_sd_s
         print(f"clock offset     {1e3 * result.time_offset_s:.3f} ms" + ("" if sd is None else f" (sd {1e3 * sd:.3f} ms)")
-              + f", {result.extras['points_used']} points on the faces used, loss {result.extras['loss']}")
+              + f", {result.extras['points_used']} points on the faces used, loss {result.loss}")
         if "error_time_offset_ms" in errors:
             print(f"offset vs truth  {errors['error_time_offset_ms']:+.3f} ms")
     return 0

@@ -1,0 +1,64 @@
+"""`cellcal solve SWEEP_DIR` (api/cli.py over cellcal/sweepcal.py): a directory holding sweep.json
+is calibrated on the move; --json prints a campaign's object plus the clock offset and its sd;
+what cannot be solved exits 2 with one line naming the sweep and why."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from api.cli import main
+from cellcal.sim import paper_cell
+from cellcal.simsweep import CornerScene, simulate_sweep, write_sim_sweep
+from cellcal.sweepplan import corner_segments
+
+OFFSET_S = 0.005
+
+
+@pytest.fixture(scope="module")
+def sim():
+    # The figure's path and noise at a quarter of the scan rate (tests/cellcal/test_sweepcal.py).
+    cell = paper_cell("inner-corner")
+    rng = np.random.default_rng(11)
+    return simulate_sweep(rng, target="inner-corner", scene=CornerScene(cell), waypoints=corner_segments(cell, rng),
+                          speed_mm_s=120.0, passes=1, time_offset_s=OFFSET_S, noise_mm=2.0, rate_hz=150.0)
+
+
+def test_solve_json_on_a_sweep(tmp_path, capsys, sim):
+    path = write_sim_sweep(tmp_path / "sweep", sim)
+    assert main(["solve", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("T_tool_lidar", "uncertainty", "scans_used", "scans_rejected", "rms_mm", "plane_angles_deg",
+                "sigma_hat_mm", "loss", "points_used", "scans_dropped", "scans_by_faces_seen"):
+        assert key in out
+    assert out["time_offset_source"] == "auto" and 0 < out["time_offset_sd_ms"] < 0.07  # measured 0.023
+    # Against truth.json, measured: 0.0026 deg, 0.035 mm, +0.0068 ms (400,000 points).
+    assert abs(out["error_time_offset_ms"]) < 0.025 and out["time_offset_ms"] == pytest.approx(5.0, abs=0.025)
+    assert out["error_rot_deg"] < 0.008 and out["error_trans_mm"] < 0.11
+    assert out["loss"].startswith("linear") and out["points_used"] == 400_000
+    assert out["uncertainty"]["sd_trans_mm"] and max(out["uncertainty"]["sd_trans_mm"]) < 0.5
+
+    assert main(["solve", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "clock offset" in text and "offset vs truth" in text and "T_tool_lidar (mm)" in text
+
+
+def test_what_cannot_be_solved_exits_2_in_one_line(tmp_path, capsys, sim):
+    blank = dataclasses.replace(sim, scans=tuple(
+        dataclasses.replace(s, scan=dataclasses.replace(s.scan, ranges_mm=np.zeros(s.scan.n_beams))) for s in sim.scans))
+    path = write_sim_sweep(tmp_path / "blank", blank)
+    assert main(["solve", str(path), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"sweep {path}: too few scans cut all three faces" in err
+
+    nozzle = simulate_sweep(np.random.default_rng(2), target="nozzle", passes=1, speed_mm_s=250.0, rate_hz=50.0)
+    path = write_sim_sweep(tmp_path / "nozzle", nozzle)
+    assert main(["solve", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "target 'nozzle' is not a corner fixture" in err
+
+    good = write_sim_sweep(tmp_path / "good", sim)
+    assert main(["solve", str(good), "--method", "paper"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--method paper: a sweep is solved by the joint estimator only" in err
