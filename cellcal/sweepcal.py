@@ -19,13 +19,12 @@ the 3 x 3 of the planes and the offset (16 in all):
    near under the current estimate (along its beam; near an edge by where the beam meets the
    planes, so no point's own noise decides whether it is used), so scans that cut one or two
    faces count as well.
-3. The 15 parameters of T_tool_lidar and the planes by cellcal.joint.solve_joint at the current
-   offset (each point its own pose), then a Gauss-Newton step of the offset on the profile of
-   that least squares: the offset's column of the Jacobian, d r / d offset, is the residual's
-   change with the tool's motion at the point's time (a central difference of the pose track),
-   and the step is -g / s with g its gradient and s the Schur complement of the 16 x 16
-   information. Repeat 2-3 until the offset's step is below a thousandth of its sd and the faces
-   no longer change.
+3. Levenberg-Marquardt over all 16 on those points, each with its own pose (cellcal.joint's
+   parameters, residual and step rule, plus the offset, whose Jacobian column is the residual's
+   change with the tool's motion at the point's time: the pose track's central difference).
+   Repeat 2-3 until fewer than 0.1 % of the points change face (at most _MAX_PASSES passes).
+   The offset stays within OFFSET_RANGE_S of its start; scans that could leave the pose stream
+   within that range are dropped and counted up front.
 4. Loss "auto": least squares, unless the residuals have a heavy tail (the stop-and-scan rule,
    cellcal.calibrate's AUTO_TAIL_FRACTION beyond AUTO_TAIL_SD robust sd), then Huber.
 5. Uncertainty: the 16 x 16 information (residuals whitened with the fitted sigma) gives the
@@ -58,7 +57,7 @@ from .dataset import Campaign, Sample
 from .errors import CalibrationError, UntrustedResultError
 from .faces import NO_FACE, assign_faces
 from .fixture import FixtureKind
-from .joint import N_PARAMS, _retract, _robust_weights, robust_tail, solve_joint, tangent_basis
+from .joint import N_PARAMS, _objective, _retract, _robust_weights, robust_tail, solve_joint, tangent_basis
 from .quality import uncertainty
 from .sweep import Sweep
 from .trajectory import PoseTrack, track_of
@@ -400,16 +399,6 @@ def _weights(r: np.ndarray, loss: str) -> tuple[np.ndarray, float]:
     return _robust_weights(r / scale, loss, HUBER_K), scale
 
 
-def _objective(r: np.ndarray, loss: str, scale: float) -> float:
-    """2 sum rho(r / scale): least squares' sum r^2, or Huber's."""
-    if not np.all(np.isfinite(r)):
-        return np.inf
-    if loss == "linear":
-        return float(r @ r)
-    a = np.abs(r) / scale
-    return float(np.sum(np.where(a <= HUBER_K, a * a, 2.0 * HUBER_K * a - HUBER_K * HUBER_K)))
-
-
 @dataclass(frozen=True, eq=False)
 class _Fit:
     X: np.ndarray
@@ -434,12 +423,16 @@ def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_
     while k < _ITERATIONS and not converged:
         k += 1
         w, scale = _weights(ev.r, loss)
-        obj = _objective(ev.r, loss, scale)
+        obj = _objective(ev.r / scale, loss, HUBER_K)
         H, g = _normal_equations(prob, ev, w)
         H, g = H[:n_free, :n_free], g[:n_free]
         D = np.diag(np.diag(H))
         while True:
-            delta = np.linalg.solve(H + lam * D, -g)
+            try:
+                delta = np.linalg.solve(H + lam * D, -g)
+            except np.linalg.LinAlgError:
+                raise CalibrationError("sweep solve: the normal equations are singular: the sweep does not "
+                                       "determine every parameter") from None
             X_try, planes_try = _retract(X, planes, delta[:N_PARAMS])
             off_try = offset_s + (float(delta[N_PARAMS]) if free_offset else 0.0)
             if abs(off_try - offset0) > OFFSET_RANGE_S:  # beyond the scans' pose margin
@@ -447,7 +440,7 @@ def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_
             else:
                 mo_try = _scan_motion(track, mid_s, off_try) if free_offset else mo
                 ev_try = _evaluate(prob, mo_try, X_try, planes_try, True)
-                obj_try = _objective(ev_try.r, loss, scale)
+                obj_try = _objective(ev_try.r / scale, loss, HUBER_K)
             if obj_try <= obj:
                 X, planes, offset_s, mo, ev = X_try, planes_try, off_try, mo_try, ev_try
                 converged = (obj - obj_try) <= _REL_TOL * obj_try
