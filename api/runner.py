@@ -67,6 +67,7 @@ from .events import (
     StateChanged,
     TargetRejected,
 )
+from .planning import SWEEP_MODE
 
 __all__ = ["CampaignState", "RunOptions", "CampaignRunner", "RunnerBusy", "ScannerLinkLost", "median_scan",
            "device_after", "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
@@ -266,10 +267,15 @@ class CampaignRunner:
 
     def recover(self) -> list[str]:
         """At service start: campaigns left running or paused by a dead service are marked
-        interrupted (their samples are on disk); returns their ids."""
+        interrupted (their samples are on disk), sweep campaigns failed; returns their ids."""
         out = []
         for rec in self.store.campaigns():
-            if rec.status in CampaignState.ACTIVE:
+            if rec.status in CampaignState.ACTIVE and rec.meta.get("mode") == SWEEP_MODE:
+                # A sweep campaign (api/sweep_campaigns.py) is not resumed: its sweep record says
+                # why it ended (api.sweeps.SweepRunner.recover), its data stays solvable.
+                self.store.update_campaign(rec.id, status=CampaignState.FAILED)
+                out.append(rec.id)
+            elif rec.status in CampaignState.ACTIVE:
                 n = len(read_campaign(rec.directory).samples)
                 self.store.update_campaign(rec.id, status=CampaignState.INTERRUPTED, sample_count=n)
                 self.events.publish(rec.id, CampaignInterrupted(samples=n))

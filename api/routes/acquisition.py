@@ -3,10 +3,12 @@
     GET  /v1/devices                        robot and scanner status (read; a stalled or recovering
                                             scanner is not connected)
     POST /v1/devices/robot/arm              arm the robot where the controller allows it remotely (admin)
-    POST /v1/plans                          generate a plan from the configured cell (operate)
+    POST /v1/plans                          generate a plan from the configured cell (operate);
+                                            {"mode": "sweep"}: a sweep plan (api/sweep_campaigns.py)
     POST /v1/plans/check                    check an uploaded list of targets; stored if it passes (operate)
     GET  /v1/plans, /v1/plans/{id}          stored plans (read)
-    POST /v1/campaigns/run                  start a campaign on a stored plan (operate, robot armed)
+    POST /v1/campaigns/run                  start a campaign on a stored plan (operate, robot armed);
+                                            {"mode": "sweep"} runs a sweep plan on the move
     POST /v1/campaigns/{id}/pause|resume|abort|start   control it (operate); start resumes a
                                             campaign that was interrupted, failed or aborted
     GET  /v1/campaigns/{id}/progress        where it is (read)
@@ -22,6 +24,7 @@ import asyncio
 import json
 import math
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Header, Query, Request
@@ -32,11 +35,12 @@ from cellcal.geometry import T_from_xyz_quat
 from .. import sse
 from ..errors import BadRequest, Conflict
 from ..events import StateChanged
-from ..planning import plan_request, settings_problems
-from ..runner import PLAN_FILE, REJECTED_FILE, CampaignState, RunOptions, create_campaign
+from ..planning import SWEEP_MODE, SWEEP_SPEED_MM_S, plan_request, settings_problems, sweep_plan
+from ..runner import PLAN_FILE, REJECTED_FILE, CampaignState, RunnerBusy, RunOptions, create_campaign
 from ..security import Principal, Role, require
 from ..settings import Settings
 from ..store import Store
+from ..sweep_campaigns import is_sweep_campaign, start_sweep_campaign
 from .campaigns import CACHE, CampaignSummary, _summary
 from .deps import get_settings, get_store
 
@@ -69,9 +73,15 @@ class Pose(_Request):
 
 
 class PlanGenerate(_Request):
-    n_poses: int | None = Field(None, ge=3, le=500, description="targets (default [plan].n_poses)")
-    speed_mm_s: float | None = Field(None, gt=0, le=2000, description="TCP speed (default [plan].speed_mm_s)")
+    mode: Literal["stop", "sweep"] = Field("stop", description="stop: stop-and-scan targets; sweep: waypoints of "
+                                           "MoveL segments scanned on the move")
+    n_poses: int | None = Field(None, ge=3, le=500, description="targets (default [plan].n_poses); mode stop")
+    speed_mm_s: float | None = Field(None, gt=0, le=2000, description="TCP speed (default [plan].speed_mm_s; "
+                                     f"mode sweep: {SWEEP_SPEED_MM_S:g} mm/s), capped by the robot's speed cap")
     seed: int | None = Field(None, ge=0, le=2**31 - 1)
+    segments: int | None = Field(None, ge=1, le=50, description="mode sweep: MoveL segments (default 8)")
+    length_mm: float | None = Field(None, gt=0, le=1000, description="mode sweep: each segment's length, mm (default 120)")
+    turn_deg: float | None = Field(None, ge=0, le=45, description="mode sweep: each segment's turn, deg (default 10)")
 
 
 class PlanCheck(_Request):
@@ -89,6 +99,8 @@ class PlanOut(BaseModel):
 
 class RunRequest(_Request):
     plan_id: str = Field(min_length=1)
+    mode: Literal["stop", "sweep"] = Field("stop", description="stop: stop-and-scan; sweep: the sweep plan's "
+                                           "segments scanned on the move (api/sweep_campaigns.py)")
     scans_per_pose: int | None = Field(None, ge=1, le=100)
     settle_s: float | None = Field(None, ge=0, le=10)
 
@@ -144,6 +156,16 @@ def generate(body: PlanGenerate | None = None, store: Store = Depends(get_store)
     problems = settings_problems(settings)
     if problems:
         raise BadRequest("cannot plan: " + "; ".join(problems))
+    if body.mode == SWEEP_MODE:
+        if body.n_poses is not None:
+            raise BadRequest("n_poses: a sweep plan has segments, not poses (give segments)")
+        sweep = {k: v for k, v in body.model_dump(include={"segments", "length_mm", "turn_deg"}).items() if v is not None}
+        pj = sweep_plan(settings, speed_mm_s=body.speed_mm_s, seed=body.seed, **sweep)
+        rec = store.add_plan(pj, "generated", len(pj["targets"]))
+        return _plan_out(rec.id, "generated", pj, [])
+    extra = [k for k in ("segments", "length_mm", "turn_deg") if getattr(body, k) is not None]
+    if extra:
+        raise BadRequest(f"{', '.join(extra)}: only a sweep plan (mode \"sweep\") takes these")
     req = plan_request(settings, n_poses=body.n_poses, speed_mm_s=body.speed_mm_s, seed=body.seed)
     plan = generate_plan(req)  # CalibrationError -> 422 with what limited it
     pj = plan.to_json()
@@ -188,6 +210,14 @@ def _targets(plan_json: dict) -> np.ndarray:
              summary="start an automated stop-and-scan campaign on a stored plan (the robot must be armed)")
 def run(body: RunRequest, request: Request, store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
         who: Principal = Depends(require(Role.operate))):
+    if body.mode == SWEEP_MODE:
+        extra = [k for k in ("scans_per_pose", "settle_s") if getattr(body, k) is not None]
+        if extra:
+            raise BadRequest(f"{', '.join(extra)}: a sweep campaign scans on the move and takes neither")
+        if request.app.state.runner.busy():
+            job = request.app.state.runner.job
+            raise Conflict(f"campaign {job.campaign_id} is {job.state}; one campaign runs at a time")
+        return _summary(store.campaign(start_sweep_campaign(request.app, store.plan(body.plan_id), who.name)))
     cid = start_run(request.app, body.plan_id, who.name, scans_per_pose=body.scans_per_pose, settle_s=body.settle_s)
     return _summary(store.campaign(cid))
 
@@ -199,6 +229,8 @@ def start_run(app, plan_id: str, started_by: str, *, scans_per_pose: int | None 
     be reached. Used by the REST route and the PLC."""
     store, settings, runner, devices = app.state.store, app.state.settings, app.state.runner, app.state.devices
     rec = store.plan(plan_id)
+    if (rec.plan or {}).get("mode") == SWEEP_MODE:
+        raise Conflict(f"plan {plan_id} is a sweep plan; run it with mode \"sweep\"")
     if runner.busy():
         raise Conflict(f"campaign {runner.job.campaign_id} is {runner.job.state}; one campaign runs at a time")
     if app.state.sweeps.busy():
@@ -232,9 +264,19 @@ class NotArmed(Conflict):
     kind = "not_armed"
 
 
-def _control(request: Request, campaign_id: str, action: str, store: Store):
+def _control(request: Request, campaign_id: str, action: str, store: Store, who: Principal):
     runner = _runner(request)
-    store.campaign(campaign_id)  # 404 for an unknown id
+    rec = store.campaign(campaign_id)  # 404 for an unknown id
+    if is_sweep_campaign(rec.meta):
+        if action != "abort":
+            raise Conflict(f"campaign {campaign_id} is a sweep campaign: it cannot {action} (a sweep runs "
+                           "without stopping); abort it, or run its plan again")
+        try:
+            request.app.state.sweeps.abort(campaign_id, f"aborted by {who.name}")
+        except RunnerBusy as e:
+            raise Conflict(str(e)) from None
+        request.app.state.sweeps.wait(30.0)
+        return _summary(store.campaign(campaign_id))
     if action == "start":
         runner.start(campaign_id)
     else:
@@ -250,8 +292,8 @@ for _action, _doc in (("pause", "pause after the current pose"), ("resume", "res
                       ("start", "resume an interrupted, failed or aborted campaign where it stopped")):
     def _make(action):
         def handler(campaign_id: str, request: Request, store: Store = Depends(get_store),
-                    _: Principal = Depends(require(Role.operate))):
-            return _control(request, campaign_id, action, store)
+                    who: Principal = Depends(require(Role.operate))):
+            return _control(request, campaign_id, action, store, who)
         handler.__name__ = f"campaign_{action}"
         return handler
 

@@ -29,6 +29,7 @@ from ..errors import BadRequest, Conflict, NotFound, UntrustedResult
 from ..security import Principal, Role, require
 from ..settings import Settings
 from ..store import ActivationRecord, CalibrationRecord, Store
+from ..sweep_campaigns import SWEEP_METHOD, is_sweep_campaign, solve_sweep_campaign
 from .campaigns import campaign_url
 from .deps import get_settings, get_store
 
@@ -205,19 +206,25 @@ def calibrate(campaign_id: str, body: CalibrateRequest | None = None, store: Sto
 
 def calibrate_campaign(store: Store, settings: Settings, campaign_id: str, body: CalibrateRequest | None = None):
     """Solve a stored campaign and store the result (trusted or not): (calibration record, the
-    active calibration it was compared with, or None). Used by the REST route and the PLC."""
+    active calibration it was compared with, or None). A sweep campaign is solved on the move
+    (api/sweep_campaigns.py; stored with method "sweep"). Used by the REST route and the PLC."""
     body = body or CalibrateRequest()
     if body.iterations is None:  # stored with the limit the method really ran with
         body = body.model_copy(update={"iterations": DEFAULT_ITERATIONS[body.method]})
     rec = store.campaign(campaign_id)
-    campaign = read_campaign(rec.directory)
-    result, trusted, reason = _solve(campaign, body)
-    doc = _finite_json(result.to_json())
-    if campaign.truth_T_tool_lidar is not None:
-        doc["error_vs_truth"] = _truth_errors(result.T_tool_lidar, campaign.truth_T_tool_lidar)
+    method = body.method
+    if is_sweep_campaign(rec.meta):  # calibration on the move (api/sweep_campaigns.py)
+        result, trusted, reason = solve_sweep_campaign(rec, body)
+        doc, method = _finite_json(result.to_json()), SWEEP_METHOD
+    else:
+        campaign = read_campaign(rec.directory)
+        result, trusted, reason = _solve(campaign, body)
+        doc = _finite_json(result.to_json())
+        if campaign.truth_T_tool_lidar is not None:
+            doc["error_vs_truth"] = _truth_errors(result.T_tool_lidar, campaign.truth_T_tool_lidar)
     active = store.active(settings.service.cell)
     cal = store.add_calibration(
-        campaign_id, body.method, body.model_dump(), result.T_tool_lidar, doc, trusted=trusted,
+        campaign_id, method, body.model_dump(), result.T_tool_lidar, doc, trusted=trusted,
         untrusted_reason=reason, drift=drift(result.T_tool_lidar, active),
     )
     return cal, active
