@@ -16,7 +16,7 @@ scans gave a feature (ok) or a FeatureError (rej), and how many the fast pass an
 (fast) or left to the careful pass (fallbk).
 
 --module FILE times a single-file features.py on the same scans, e.g. one from a revision
-where cellcal.features was one module (the package cellcal/features/ splits it by pass):
+that holds cellcal/features.py as one module (the package cellcal/features/ splits it by pass):
     git show REV:cellcal/features.py > /tmp/features_rev.py
     python benchmarks/bench_features.py --module /tmp/features_rev.py
 (its path columns read "-" when it has no fast pass). --against FILE times such a file beside

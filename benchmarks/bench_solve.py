@@ -3,7 +3,7 @@
     python benchmarks/bench_solve.py [--repeats 15]
 
 Rows: the whole solve (extraction + corner poses + reading + hand-eye start + refinement) per
-method, and the extraction's share of it; one refinement iteration per method; and the joint objective solved by
+method (with the default loss "auto"; joint also with loss "linear"), and the extraction's share of it; one refinement iteration per method; and the joint objective solved by
 scipy.optimize.least_squares (finite-difference Jacobian, the generic baseline) against
 cellcal.joint.solve_joint on the same data and start, as a ratio. Medians over repeats, on
 whatever machine runs it (the targets are for 2 cores: whole solve <= 30 ms, one joint
@@ -56,6 +56,8 @@ def main() -> None:
     for method, its in (("joint", 10), ("paper", 10), ("carlson", 10), ("handeye", 0)):
         med, p90 = timed(lambda method=method, its=its: solve(campaign, method, its, trust=None), a.repeats)
         rows.append((f"whole 50-scan solve, {method}" + (f" ({its} it)" if its else ""), med, p90))
+    # loss="auto" (the default) adds the residuals' tail test to the linear solve.
+    rows.append(("whole 50-scan solve, joint, loss linear", *timed(lambda: solve(campaign, loss="linear", trust=None), a.repeats)))
     rows.append(("  of which extraction + reading + start", *timed(lambda: start_estimate(extract(campaign)), a.repeats)))
     rows.append(("  of which extract (features, corner, reading, check)", *timed(lambda: extract(campaign), a.repeats)))
     kind = campaign.fixture_kind

@@ -18,6 +18,7 @@ from .corner import FLOOR, WALL_XZ, WALL_YZ, corner_poses_planes, corner_reading
 from .dataset import Campaign, read_campaign
 from .errors import CalibrationError, FeatureError, UntrustedResultError
 from .features import CornerFeature, FeatureParams, extract_corner
+from .features.fast import beam_trig
 from .geometry import T_to_xyz_quat, consensus_pose, rotation_angles_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .joint import fit_planes_tls, jacobian, range_residuals, robust_tail, solve_joint
@@ -279,15 +280,25 @@ class _Beams:
     def of(cls, feats: list[CornerFeature], scans: list) -> _Beams:
         if not feats:
             return cls(0, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 2)))
-        labels = np.concatenate([f.labels for f in feats])
-        on = np.flatnonzero(labels >= 0)  # take() with indices is several times faster than a mask
-        scan = np.repeat(np.arange(len(feats)), [f.labels.size for f in feats])
+        # Per scan its labelled beams only (take() with indices is several times faster than a
+        # mask): the arrays are as long as the points, not as all the beams of all the scans.
+        ons = [(f.labels >= 0).nonzero()[0] for f in feats]
+        scan = np.repeat(np.arange(len(feats)), [o.size for o in ons])
+        line = np.concatenate([f.labels.take(o) for f, o in zip(feats, ons)])
+        geometry = {(float(s.start_angle_rad), float(s.step_rad), s.n_beams) for s in scans}
+        if len(geometry) == 1:
+            # One beam table for all scans, with the values Scan.points_xy and Scan.directions give.
+            cos, sin = beam_trig(*geometry.pop())
+            beam = np.concatenate(ons)
+            ray = np.stack([cos.take(beam), sin.take(beam)], axis=1)
+            r = np.concatenate([s.ranges_mm.take(o) for s, o in zip(scans, ons)])
+            return cls(len(feats), scan, line, ray * r[:, None], ray)
         return cls(
             len(feats),
-            scan.take(on),
-            labels.take(on),
-            np.concatenate([s.points_xy() for s in scans]).take(on, axis=0),
-            np.concatenate([s.directions() for s in scans]).take(on, axis=0),
+            scan,
+            line,
+            np.concatenate([s.points_xy().take(o, axis=0) for s, o in zip(scans, ons)]),
+            np.concatenate([s.directions().take(o, axis=0) for s, o in zip(scans, ons)]),
         )
 
     def line_sums(self) -> tuple[np.ndarray, np.ndarray]:

@@ -317,15 +317,13 @@ def _normal_equations(prob: _Problem, ev: _Eval, omega: np.ndarray) -> tuple[np.
     ds at the projected point, J^T W J = sum omega W^T q' q'^T W and J^T W z = sum omega s W^T q'.
     """
     xo, yo = omega * ev.xp, omega * ev.yp
-    feats = np.empty((9, prob.n_points))
-    np.multiply(xo, ev.xp, out=feats[0])
-    np.multiply(xo, ev.yp, out=feats[1])
-    np.multiply(yo, ev.yp, out=feats[2])
-    feats[3], feats[4], feats[5] = xo, yo, omega
-    np.multiply(xo, ev.s, out=feats[6])
-    np.multiply(yo, ev.s, out=feats[7])
-    np.multiply(omega, ev.s, out=feats[8])
-    S = prob.group_sums(feats).T  # (G, 9)
+    # One per-point row at a time into the (G, 9) group sums: a (9, P) block of them would be
+    # the solve's largest allocation (250 MB at 3.5 million points).
+    S = np.empty((prob.starts.size, 9))
+    tmp = np.empty(prob.n_points)
+    for k, (a, b) in enumerate(((xo, ev.xp), (xo, ev.yp), (yo, ev.yp), (xo, None), (yo, None), (omega, None),
+                                (xo, ev.s), (yo, ev.s), (omega, ev.s))):
+        S[:, k] = np.add.reduceat(a if b is None else np.multiply(a, b, out=tmp), prob.starts)
     M = S[:, [0, 1, 3, 1, 2, 4, 3, 4, 5]].reshape(-1, 3, 3)
     W = ev.groups.W
     G = W.shape[0]

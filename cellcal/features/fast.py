@@ -27,7 +27,7 @@ from .feature import LINE_OF_PIECE, PATTERN, CornerFeature, FeatureParams
 from .lines import Line2D
 from .returns import Returns, valid_returns
 
-__all__ = ["fast_extract"]
+__all__ = ["beam_trig", "fast_extract"]
 
 _PIECE_IDS = np.arange(4)[:, None]  # one-hot rows of the chain's pieces
 _LOP = {kind: np.array(lop) for kind, lop in LINE_OF_PIECE.items()}
@@ -56,7 +56,7 @@ def fast_extract(scan: Scan, kind: FixtureKind, p: FeatureParams, returns: Retur
 
 
 @lru_cache(maxsize=32)
-def _beam_trig(start_angle_rad: float, step_rad: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+def beam_trig(start_angle_rad: float, step_rad: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(n,) cos and (n,) sin of the beam angles, computed as Scan.directions() does (so the
     points are bit for bit those of Scan.points_xy); read-only, shared between scans."""
     a = start_angle_rad + step_rad * np.arange(n)
@@ -135,7 +135,7 @@ def _fast_points(scan: Scan, ret: Returns, p: FeatureParams) -> _Pts | None:
     m = beams.size
     if m < 3 * p.min_points_per_face:
         return None
-    cos, sin = _beam_trig(float(scan.start_angle_rad), float(scan.step_rad), scan.n_beams)
+    cos, sin = beam_trig(float(scan.start_angle_rad), float(scan.step_rad), scan.n_beams)
     A = np.empty((7, m))
     x, y = A[_X], A[_Y]
     np.multiply(cos[beams], r, out=x)

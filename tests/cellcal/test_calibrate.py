@@ -283,3 +283,23 @@ def test_each_method_gets_its_own_iteration_limit_by_default():
     r = solve(campaign, method="carlson")
     assert r.converged and 10 < r.iterations <= DEFAULT_ITERATIONS["carlson"]
     assert solve(campaign, method="joint").iterations <= DEFAULT_ITERATIONS["joint"]
+
+
+@pytest.mark.parametrize("mixed", [False, True], ids=["one-beam-table", "mixed-beam-tables"])
+def test_extraction_points_are_the_scans_own_points(mixed):
+    """The labelled beams' points and rays, built from one shared beam table (or per scan when
+    the scans' beam geometry differs), are exactly what Scan.points_xy and Scan.directions give."""
+    from cellcal.calibrate import _Beams
+    from cellcal.features import extract_corner
+
+    c = campaign(seed=47, n=12, clutter=True)
+    scans = [s.scan for s in c.samples]
+    if mixed:
+        scans[3] = Scan(scans[3].ranges_mm, scans[3].start_angle_rad + 1e-4, scans[3].step_rad)
+    feats = [extract_corner(s) for s in scans]
+    b = _Beams.of(feats, scans)
+    on = [np.flatnonzero(f.labels >= 0) for f in feats]
+    np.testing.assert_array_equal(b.xy, np.concatenate([s.points_xy()[o] for s, o in zip(scans, on)]))
+    np.testing.assert_array_equal(b.ray, np.concatenate([s.directions()[o] for s, o in zip(scans, on)]))
+    np.testing.assert_array_equal(b.line, np.concatenate([f.labels[o] for f, o in zip(feats, on)]))
+    np.testing.assert_array_equal(b.scan, np.repeat(np.arange(len(feats)), [o.size for o in on]))
