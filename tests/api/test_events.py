@@ -14,6 +14,7 @@ from api import sse
 from api.events import (
     ENVELOPE,
     EVENT_TYPES,
+    SWEEP_EVENT_TYPES,
     CampaignInterrupted,
     Event,
     EventLog,
@@ -115,3 +116,9 @@ def test_the_readme_lists_the_event_kinds_from_the_code():
     table = markdown_table()
     assert all(f"| `{kind}` |" in table for kind in EVENT_TYPES)
     assert table in (ROOT / "README.md").read_text(), "README.md: paste api.events.markdown_table()"
+
+
+def test_the_readme_lists_the_sweep_event_kinds_from_the_code():
+    table = markdown_table(SWEEP_EVENT_TYPES)
+    assert all(f"| `{kind}` |" in table for kind in SWEEP_EVENT_TYPES) and "sweep id" in table
+    assert table in (ROOT / "README.md").read_text(), "README.md: paste api.events.markdown_table(SWEEP_EVENT_TYPES)"
