@@ -2,14 +2,15 @@
 
     python benchmarks/bench_solve_scale.py [--sizes 100 1000 3000 10000] [--seed 0] [--noise-mm 2]
 
-Table 1, one fresh subprocess per size (so the peak memory is that size's alone): a simulated
-campaign of the paper's cell (cellcal.sim.simulate_campaign, inner corner, U[-noise, noise] mm
-range noise) solved with the defaults of cellcal.calibrate.solve (joint, shah start). Columns:
-the time to simulate the campaign (its pose sampler's rejection sampling: not part of a solve),
-the solve's wall time, its extraction part (features, corner poses, reading, consistency check),
-the process's peak resident memory (ru_maxrss: simulation and solve together), the peak of the
-solve's own allocations (tracemalloc, in a second, untimed solve), and the rotation (deg) and
-translation (mm) error of the result against the simulation's truth.
+Table 1, per size: a simulated campaign of the paper's cell (cellcal.sim.simulate_campaign,
+inner corner, U[-noise, noise] mm range noise) written to a temporary campaign directory by one
+subprocess, then read and solved with the defaults of cellcal.calibrate.solve (joint, shah
+start, loss auto) by a fresh one, so that its peak memory is the solve's alone. Columns: the time
+to simulate the campaign (its pose sampler's rejection sampling: not part of a solve), the
+solve's wall time, its extraction part (features, corner poses, reading, consistency check),
+the solving process's peak resident memory (ru_maxrss: interpreter, campaign read, solve), the
+peak of the solve's own allocations (tracemalloc, in a second, untimed solve), and the rotation
+(deg) and translation (mm) error of the result against the simulation's truth.
 
 Table 2: the AX = XB hand-eye starts (cellcal.handeye.solve_axxb, tsai / park / daniilidis)
 from every pose pair against the spread pairs of cellcal.handeye.pair_indices, on the same
@@ -25,6 +26,7 @@ import json
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
@@ -34,21 +36,30 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellcal.calibrate import extract, solve
+from cellcal.dataset import read_campaign
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.handeye import AXXB_METHODS, pair_indices, solve_axxb
 from cellcal.sim import paper_cell, simulate_campaign
-from cellcal.simdata import sim_to_campaign
+from cellcal.simdata import sim_to_campaign, write_sim_campaign
 
 
 def campaign_of(n: int, seed: int, noise_mm: float):
     return sim_to_campaign(simulate_campaign(paper_cell(), n, np.random.default_rng(seed), noise_mm=noise_mm))
 
 
-def one_size(n: int, seed: int, noise_mm: float) -> dict:
-    """Measure one size in this process; returns the row as a dict."""
+def simulate_to(directory: str, n: int, seed: int, noise_mm: float) -> dict:
+    """Simulate one size's campaign into directory; returns the simulation's wall time."""
     t0 = time.perf_counter()
-    campaign = campaign_of(n, seed, noise_mm)
+    sim = simulate_campaign(paper_cell(), n, np.random.default_rng(seed), noise_mm=noise_mm)
     t_sim = time.perf_counter() - t0
+    write_sim_campaign(directory, sim, exist_ok=True)
+    return {"sim_s": t_sim}
+
+
+def solve_dir(directory: str) -> dict:
+    """Read and solve the campaign in directory in this process; returns the row as a dict."""
+    campaign = read_campaign(directory)
+    n = len(campaign.samples)
     t0 = time.perf_counter()
     r = solve(campaign, trust=None)
     t_solve = time.perf_counter() - t0
@@ -62,7 +73,7 @@ def one_size(n: int, seed: int, noise_mm: float) -> dict:
     tracemalloc.stop()
     truth = campaign.truth_T_tool_lidar
     return {
-        "scans": n, "used": len(r.scans_used), "sim_s": t_sim, "solve_s": t_solve, "extract_s": t_extract,
+        "scans": n, "used": len(r.scans_used), "solve_s": t_solve, "extract_s": t_extract,
         "rss_mb": rss_mb, "traced_mb": traced_mb,
         "rot_deg": rotation_error_deg(r.T_tool_lidar, truth), "trans_mm": translation_error_mm(r.T_tool_lidar, truth),
     }
@@ -90,20 +101,27 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 3000, 10000])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise-mm", type=float, default=2.0)
-    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # the subprocess's own size
+    ap.add_argument("--simulate", nargs=2, metavar=("N", "DIR"), help=argparse.SUPPRESS)  # a subprocess's task
+    ap.add_argument("--solve", metavar="DIR", help=argparse.SUPPRESS)  # another's
     ap.add_argument("--no-pairs", action="store_true", help="skip table 2")
     a = ap.parse_args()
-    if a.one is not None:
-        print(json.dumps(one_size(a.one, a.seed, a.noise_mm)))
+    if a.simulate is not None:
+        print(json.dumps(simulate_to(a.simulate[1], int(a.simulate[0]), a.seed, a.noise_mm)))
+        return
+    if a.solve is not None:
+        print(json.dumps(solve_dir(a.solve)))
         return
     print(f"{'scans':>6s} {'used':>6s} {'sim s':>7s} {'solve s':>8s} {'extract s':>10s} {'peak RSS MB':>12s} "
           f"{'solve alloc MB':>15s} {'rot err deg':>12s} {'trans err mm':>13s}")
+    def run(*args) -> dict:
+        out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
     for n in a.sizes:
-        out = subprocess.run(
-            [sys.executable, __file__, "--one", str(n), "--seed", str(a.seed), "--noise-mm", str(a.noise_mm)],
-            capture_output=True, text=True, check=True,
-        )
-        r = json.loads(out.stdout.strip().splitlines()[-1])
+        with tempfile.TemporaryDirectory() as tmp:
+            directory = str(Path(tmp) / "campaign")
+            r = run("--simulate", str(n), directory, "--seed", str(a.seed), "--noise-mm", str(a.noise_mm))
+            r.update(run("--solve", directory))
         print(f"{r['scans']:6d} {r['used']:6d} {r['sim_s']:7.1f} {r['solve_s']:8.2f} {r['extract_s']:10.2f} "
               f"{r['rss_mb']:12.0f} {r['traced_mb']:15.0f} {r['rot_deg']:12.5f} {r['trans_mm']:13.4f}", flush=True)
     if not a.no_pairs:
