@@ -108,7 +108,7 @@ class SweepCalibrationResult(CalibrationResult):
     """A CalibrationResult (see there) from a sweep, with the clock offset estimated with it.
 
     time_offset_s: added to the scan clock to reach the pose clock, s (the given value when it
-    was not estimated). time_offset_sd_s: its standard deviation, s (None when given).
+    is held). time_offset_sd_s: its standard deviation, s (None when given).
     time_offset_source: "auto" (estimated) or "given".
     """
 
