@@ -58,6 +58,9 @@ def _build_parser() -> argparse.ArgumentParser:
     v.add_argument("--iterations", type=int, default=None,
                    help="iteration limit (default per method: joint and paper 10, carlson 200; joint converges in ~3-5)")
     v.add_argument("--handeye", default="shah", help="initial estimate: shah (robot-world AX = ZB, default), or AX = XB by tsai, park, daniilidis")
+    v.add_argument("--time-offset-ms", default=None, metavar="auto|X",
+                   help="a sweep only: scan clock to pose clock offset, ms. auto (default) estimates it with "
+                        "T_tool_lidar and reports its sd; a number is held fixed")
     v.add_argument("--json", action="store_true", help="print one JSON object")
 
     d = sub.add_parser("demo", help="the simulated cell end to end: fakes, service, a 30-pose automated campaign over "
@@ -188,6 +191,9 @@ def _cmd_solve(a) -> int:
 
     if (Path(a.dir) / "sweep.json").is_file():
         return _solve_sweep(a)
+    if a.time_offset_ms is not None:
+        raise UsageError(f"--time-offset-ms {a.time_offset_ms}: {a.dir} is a stop-and-scan campaign, which has "
+                         "no clock offset to solve; leave it out")
     campaign = read_campaign(a.dir)
     result = solve(
         campaign, method=a.method, iterations=a.iterations, handeye_method=a.handeye, holdout=a.holdout,
@@ -205,7 +211,10 @@ def _cmd_solve(a) -> int:
 
 
 def _solve_sweep(a) -> int:
-    """solve on a sweep directory: cellcal.sweepcal.solve_sweep (joint, clock offset estimated)."""
+    """solve on a sweep directory: cellcal.sweepcal.solve_sweep (joint; the clock offset estimated, or held
+    at --time-offset-ms)."""
+    import math
+
     from cellcal.calibrate import TrustLimits
     from cellcal.sweep import read_sweep
     from cellcal.sweepcal import solve_sweep
@@ -215,8 +224,17 @@ def _solve_sweep(a) -> int:
         if value != default:
             raise UsageError(f"{flag} {value}: a sweep is solved by the joint estimator only, "
                              f"with its own start; leave {flag} out")
+    text = "auto" if a.time_offset_ms is None else a.time_offset_ms.strip().lower()
+    offset = "auto"
+    if text != "auto":
+        try:
+            offset = float(text) / 1000.0
+        except ValueError:
+            raise UsageError(f"--time-offset-ms {a.time_offset_ms}: needs a number of ms or auto") from None
+        if not math.isfinite(offset):
+            raise UsageError(f"--time-offset-ms {a.time_offset_ms}: must be finite")
     sweep = read_sweep(a.dir)
-    result = solve_sweep(sweep, loss=a.loss, trust=None if a.no_trust_check else TrustLimits())
+    result = solve_sweep(sweep, time_offset=offset, loss=a.loss, trust=None if a.no_trust_check else TrustLimits())
     truth = sweep.truth or {}
     errors = {}
     if "T_tool_lidar" in truth:

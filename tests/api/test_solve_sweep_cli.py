@@ -62,3 +62,28 @@ def test_what_cannot_be_solved_exits_2_in_one_line(tmp_path, capsys, sim):
     assert main(["solve", str(good), "--method", "paper"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--method paper: a sweep is solved by the joint estimator only" in err
+
+
+def test_a_given_time_offset_is_held(tmp_path, capsys, sim):
+    path = write_sim_sweep(tmp_path / "sweep", sim)
+    assert main(["solve", str(path), "--json", "--time-offset-ms", "5"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["time_offset_source"] == "given" and out["time_offset_ms"] == 5.0 and out["time_offset_sd_ms"] is None
+    assert out["error_time_offset_ms"] == pytest.approx(0.0, abs=1e-9) and out["error_trans_mm"] < 0.11
+    # Held at 0 instead of the true 5 ms, every point moves 0.6 mm along the motion, and the
+    # translation takes it (tests/cellcal/test_sweepcal.py measured 2.28 mm).
+    assert main(["solve", str(path), "--json", "--time-offset-ms", "0", "--no-trust-check"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["time_offset_ms"] == 0.0 and out["time_offset_source"] == "given" and out["error_trans_mm"] > 0.8
+    for value, words in (("soon", "needs a number of ms or auto"), ("nan", "must be finite")):
+        assert main(["solve", str(path), "--time-offset-ms", value]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"--time-offset-ms {value}" in err and words in err
+
+
+def test_a_time_offset_on_a_campaign_is_refused(tmp_path, capsys):
+    assert main(["simulate", str(tmp_path / "c"), "--poses", "10"]) == 0
+    capsys.readouterr()
+    assert main(["solve", str(tmp_path / "c"), "--time-offset-ms", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is a stop-and-scan campaign, which has no clock offset" in err
