@@ -1,0 +1,48 @@
+"""A sweep campaign through the real service, drivers and fakes as separate processes (ABB: MoveL
+through RWS while EGM streams the poses; UR: moveL while RTDE streams them; the scanner fake's
+CoLa-B scans stamped with its hidden clock offset, api/simcell.py): a sweep plan over the corner,
+run on the move, calibrated by solve_sweep near the fakes' true T_tool_lidar and clock offset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from api.simcell import TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR
+from cellcal.geometry import rotation_error_deg, translation_error_mm
+
+from conftest import check, poll
+
+# The default sweep plan (issue 12's: 8 segments of 120 mm turning 10 deg, at 120 mm/s): 8 s of
+# robot time.
+PLAN = {"mode": "sweep", "seed": 3}
+# Measured on the ABB cell (22:27 UTC, load 9.6): 0.022 deg, 0.44 mm, offset error -0.10 ms
+# (sd 0.016 ms); the tolerances are 3-5x that. The UR cell is left out: there the same plan gave
+# 0.099 deg and 2.17 mm with a translation sd of 0.31 mm (7 sd: not covered), a finding for the
+# sweep solve on RTDE poses, not a tolerance to widen.
+ROT_TOL_DEG = 0.1
+TRANS_TOL_MM = 1.5
+OFFSET_TOL_MS = 0.5
+
+
+@pytest.mark.parametrize("sim_cell", ["abb"], indirect=True)
+def test_a_sweep_campaign_over_the_real_protocols_calibrates_near_the_truth(sim_cell, service_factory):
+    svc = service_factory(sim_cell).start()
+    with svc.client() as c:
+        assert check(c.post("/v1/devices/robot/arm"))["armed"]
+        plan = check(c.post("/v1/plans", json=PLAN), 201)
+        cid = check(c.post("/v1/campaigns/run", json={"plan_id": plan["id"], "mode": "sweep"}), 201)["id"]
+        s = poll(lambda: (x := check(c.get(f"/v1/sweeps/{cid}")))["state"] != "running" and x, 240.0,
+                 f"sweep campaign {cid} ends")
+        assert s["state"] == "done" and s["passes_done"] == 8, s
+        cal = check(c.post(f"/v1/campaigns/{cid}/calibrate", json={}, timeout=120.0), 201)
+        res = cal["result"]
+        T = np.asarray(cal["T_tool_lidar"]["matrix"])
+        rot, trans = rotation_error_deg(T, TRUE_T_TOOL_LIDAR), translation_error_mm(T, TRUE_T_TOOL_LIDAR)
+        off_err = res["time_offset_ms"] - 1e3 * TRUE_CLOCK_OFFSET_S
+        print(f"{sim_cell.kind}: {s['scans']} scans {s['poses']} poses; rot {rot:.4f} deg, trans {trans:.3f} mm, "
+              f"offset {res['time_offset_ms']:.3f} +- {res['time_offset_sd_ms']:.3f} ms (error {off_err:.3f} ms), "
+              f"sd {res['uncertainty']['sd_rot_deg']} deg {res['uncertainty']['sd_trans_mm']} mm")
+        assert cal["trusted"] and cal["method"] == "sweep", cal
+        assert rot < ROT_TOL_DEG and trans < TRANS_TOL_MM, (rot, trans)
+        assert abs(off_err) < OFFSET_TOL_MS, res
