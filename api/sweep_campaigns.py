@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 
 from cellcal.calibrate import TrustLimits
-from cellcal.errors import CalibrationError, UntrustedResultError
 from cellcal.fixture import FixtureKind
 from cellcal.sweep import read_sweep
 from cellcal.sweepcal import solve_sweep
@@ -76,10 +75,10 @@ def start_sweep_campaign(app, plan_rec, started_by: str) -> str:
 
 
 def solve_sweep_campaign(rec, body):
-    """(result, trusted, reason) of the sweep campaign ``rec`` (api.store.CampaignRecord) under
+    """The SweepCalibrationResult of the sweep campaign ``rec`` (api.store.CampaignRecord) under
     the calibrate request ``body`` (api.routes.calibrations.CalibrateRequest): solve_sweep with
-    the request's loss when given, else "auto". An untrusted result is returned, not raised.
-    Conflict while it records; BadRequest for options a sweep solve does not take."""
+    the request's loss when given, else "auto"; raises as solve_sweep does (UntrustedResultError
+    with the result). Conflict while it records; BadRequest for options a sweep solve does not take."""
     if rec.status in CampaignState.ACTIVE:
         raise Conflict(f"sweep campaign {rec.id} is still recording; calibrate it once it ended")
     if body.method != "joint":
@@ -88,12 +87,4 @@ def solve_sweep_campaign(rec, body):
     if body.holdout:
         raise BadRequest("holdout: a sweep campaign has no held-out scans; give holdout 0")
     loss = body.loss if "loss" in body.model_fields_set else "auto"
-    try:
-        result = solve_sweep(read_sweep(rec.directory), loss=loss, trust=TrustLimits())
-        return result, True, None
-    except UntrustedResultError as e:
-        if e.result is None:
-            raise
-        return e.result, False, str(e)
-    except CalibrationError:
-        raise
+    return solve_sweep(read_sweep(rec.directory), loss=loss, trust=TrustLimits())

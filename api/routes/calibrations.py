@@ -175,12 +175,11 @@ def _truth_errors(T_est: np.ndarray, T_true: np.ndarray) -> dict:
     }
 
 
-def _solve(campaign, body: CalibrateRequest):
-    """(result, trusted, reason). An untrusted result is returned, not raised: it is stored."""
+def _solve(run):
+    """(result, trusted, reason) of ``run()`` (a solve). An untrusted result is returned, not
+    raised: it is stored."""
     try:
-        result = solve(campaign, method=body.method, iterations=body.iterations, loss=body.loss, trust=TrustLimits(),
-                       handeye_method=body.handeye, holdout=body.holdout)
-        return result, True, None
+        return run(), True, None
     except UntrustedResultError as e:
         if e.result is None:
             raise
@@ -214,11 +213,13 @@ def calibrate_campaign(store: Store, settings: Settings, campaign_id: str, body:
     rec = store.campaign(campaign_id)
     method = body.method
     if is_sweep_campaign(rec.meta):  # calibration on the move (api/sweep_campaigns.py)
-        result, trusted, reason = solve_sweep_campaign(rec, body)
+        result, trusted, reason = _solve(lambda: solve_sweep_campaign(rec, body))
         doc, method = _finite_json(result.to_json()), SWEEP_METHOD
     else:
         campaign = read_campaign(rec.directory)
-        result, trusted, reason = _solve(campaign, body)
+        result, trusted, reason = _solve(lambda: solve(
+            campaign, method=body.method, iterations=body.iterations, loss=body.loss, trust=TrustLimits(),
+            handeye_method=body.handeye, holdout=body.holdout))
         doc = _finite_json(result.to_json())
         if campaign.truth_T_tool_lidar is not None:
             doc["error_vs_truth"] = _truth_errors(result.T_tool_lidar, campaign.truth_T_tool_lidar)

@@ -6,25 +6,15 @@ Refusals come before any motion; mode values are validated."""
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
-from test_sweeps import DEADLINE_S, H, _keyring
+from test_sweeps import DEADLINE_S, H, sim_service
 
-from waiting import When, wait_until
-
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")
-    from fastapi.testclient import TestClient
-
-from api.app import create_app
-from api.devices import Devices
-from api.settings import limits_from_settings, settings_from_dict
-from api.simcell import TRUE_T_TOOL_LIDAR, cell_settings_dict, reference_pose
+from api.simcell import TRUE_T_TOOL_LIDAR
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.sweep import read_sweep
-from drivers.sim.inprocess import SimRobot, SimScanner
+
+from waiting import When, wait_until
 
 NOISE_MM = 2.0  # the paper's range noise (uniform, drivers/sim/inprocess.py)
 # A short plan keeps the test's robot time near 6 s: 6 segments of 100 mm at 120 mm/s.
@@ -33,26 +23,10 @@ PLAN = {"mode": "sweep", "segments": 6, "length_mm": 100.0, "seed": 3}
 
 @pytest.fixture
 def cell(tmp_path):
-    """(client, app, drivers made): the simulated cell's settings on an in-process arm and a
-    noisy scanner of one world."""
-    name = f"sweep-campaign-{tmp_path.name}"
-    raw = cell_settings_dict("abb", "127.0.0.1", ("127.0.0.1", 2112), rws_port=1, egm_port=1)
-    raw["service"] = {"data_dir": str(tmp_path / "data")}
-    settings = settings_from_dict(raw)
-    made = {}
-
-    def robot(s):
-        made["robot"] = SimRobot(name, limits_from_settings(s), T_home=reference_pose())
-        return made["robot"]
-
-    def scanner(s):
-        made["scanner"] = SimScanner(name, rate_hz=100.0, noise_mm=NOISE_MM, seed=5)
-        return made["scanner"]
-
-    app = create_app(settings, keyring=_keyring(),
-                     devices=Devices(settings, robot_factory=robot, scanner_factory=scanner))
-    with TestClient(app) as client:
-        yield client, app, made
+    """(client, app, drivers made): the simulated cell's service on an in-process arm and a noisy
+    scanner of one world."""
+    with sim_service(tmp_path, f"sweep-campaign-{tmp_path.name}", noise_mm=NOISE_MM, seed=5) as made:
+        yield made
 
 
 def _plan(client, **over) -> dict:

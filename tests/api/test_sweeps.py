@@ -6,6 +6,7 @@ data readable; the cloud, locate and picture endpoints on recorded and simulated
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 
 import numpy as np
@@ -65,11 +66,11 @@ def _body(**over) -> dict:
             **over}
 
 
-@pytest.fixture
-def cell(tmp_path):
+@contextlib.contextmanager
+def sim_service(tmp_path, name: str, **scanner):
     """(client, app, drivers made {"robot", "scanner"}): the simulated cell's settings (its limits,
-    workspace box and speed cap) on an in-process arm and scanner of one world."""
-    name = f"sweeps-{tmp_path.name}"
+    workspace box and speed cap) on an in-process arm and scanner (SimScanner options
+    ``scanner``, 100 Hz unless given) of one world named ``name``."""
     raw = cell_settings_dict("abb", "127.0.0.1", ("127.0.0.1", 2112), rws_port=1, egm_port=1)
     raw["service"] = {"data_dir": str(tmp_path / "data")}
     settings = settings_from_dict(raw)
@@ -79,14 +80,21 @@ def cell(tmp_path):
         made["robot"] = SimRobot(name, limits_from_settings(s), T_home=reference_pose())
         return made["robot"]
 
-    def scanner(s):
-        made["scanner"] = SimScanner(name, rate_hz=100.0)
+    def make_scanner(s):
+        made["scanner"] = SimScanner(name, **{"rate_hz": 100.0, **scanner})
         return made["scanner"]
 
     app = create_app(settings, keyring=_keyring(),
-                     devices=Devices(settings, robot_factory=robot, scanner_factory=scanner))
+                     devices=Devices(settings, robot_factory=robot, scanner_factory=make_scanner))
     with TestClient(app) as client:
         yield client, app, made
+
+
+@pytest.fixture
+def cell(tmp_path):
+    """sim_service's (client, app, drivers made) for one test."""
+    with sim_service(tmp_path, f"sweeps-{tmp_path.name}") as made:
+        yield made
 
 
 def _start(client, **over) -> dict:
