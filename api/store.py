@@ -388,7 +388,7 @@ class Store:
 
     def _parsed(self, row: sqlite3.Row) -> CalibrationRecord:
         # A calibration row never changes once written, so its parsed record is kept: reading
-        # the result JSON again on every poll was most of a read request's cost.
+        # the result JSON again on every poll would be most of a read request's cost.
         rec = self._calibration_cache.get(row["id"])
         if rec is None:
             rec = _calibration(row)
