@@ -19,18 +19,19 @@ others:
   itself tells nothing (docs/DESIGN.md's known finding on the nozzle's bottom face) and is
   skipped. Only scans holding such points are rebuilt, with the other beams blanked, and at most
   ``_MAX_QUERIES`` queries are kept (every m-th): a 10 s sweep is estimated in a few seconds.
-- Cost: for an offset, the cloud of those beams is built with cellcal.cloud.build_cloud (the
-  one pose interpolation of the project); each query's distance to the plane fitted (PCA, the
-  ``_K`` nearest) to the OTHER directions' reference points, through the bounded loss
-  r^2 / (r^2 + c^2) (a point without a surface of the other passes near it costs 1, as an
-  outlier, whatever the offset).
-- Search: a grid over +-search_s whose step moves the passes apart by about a third of c, then a
-  parabola through a finer grid around the best grid point, re-centred until its vertex lies
-  inside. c is 3x the robust spread of the residuals at the current best offset.
+- Residual: for an offset, the kept beams are mapped with cellcal.cloud.build_cloud (the one
+  pose interpolation of the project); a query's residual is its distance, along its own normal,
+  to the centroid of its ``_K`` nearest reference points of the OTHER directions.
+- Search: a grid over +-search_s whose step moves the passes apart by about a quarter of c, on
+  the bounded loss r^2 / (r^2 + c^2) (a query without reference points near costs 1, as an
+  outlier, whatever the offset; c is 3x the robust spread of the residuals); from its best point
+  Gauss-Newton with Cauchy weights, the neighbours held fixed within a step and the residuals'
+  derivative by a finite difference of ``_DIFF_S``.
 - sd: a delete-a-group jackknife. Queries are binned in ``_CELL_MM`` cubes and the cubes dealt to
-  ``_GROUPS`` groups; the cost is a sum over groups, so the parabola of the cost without group g
-  is the total's minus g's, and its vertex is the estimate without g. The spread of those
-  vertices is the sd (checked against the truth over seeded simulated sweeps in
+  ``_GROUPS`` groups; the last Gauss-Newton step's sums are sums over groups, so the step
+  without group g, and so the estimate without it, follows from them. The spread of those
+  estimates, with a floor of ``_SD_FLOOR_S`` added in quadrature for the small bias seen on
+  simulated sweeps, is the sd (checked against the truth over seeded simulated sweeps in
   tests/cellcal/test_timeoffset.py and benchmarks/bench_time_offset.py).
 
 A sweep that moves in one direction only, or sees no surface facing its motion, cannot tell the
@@ -86,6 +87,10 @@ _CELL_MM = 15.0
 _MAX_GRID = 41
 # The smallest loss scale c, mm.
 _MIN_C_MM = 0.3
+# Added (in quadrature) to the jackknife's sd, s: over seeded simulated sweeps (nozzle and corner,
+# 250 mm/s, benchmarks/bench_time_offset.py) the estimate sits 0.02-0.05 ms low on average, a bias
+# the jackknife cannot see (alone it covered 35 % of the nozzle's errors at 2 sd).
+_SD_FLOOR_S = 50e-6
 # Points a resolved estimate needs.
 _MIN_QUERIES = 200
 # Gauss-Newton: most rounds, the step of the offset's finite difference, and the step that ends it, s.
@@ -395,7 +400,8 @@ class _Problem:
             if abs(move) < _TOL_S:
                 break
         loo = x_prev - (grad.sum() - grad) / (H - hess)
-        sd = math.sqrt((_GROUPS - 1) / _GROUPS * float(np.sum((loo - loo.mean()) ** 2)))
+        sd_groups = math.sqrt((_GROUPS - 1) / _GROUPS * float(np.sum((loo - loo.mean()) ** 2)))
+        sd = math.hypot(sd_groups, _SD_FLOOR_S)
         n = int(good.sum())
         return OffsetEstimate(x, sd, "auto", self.n_directions, n,
                               f"time offset {x * 1e3:.2f} ms (sd {sd * 1e3:.2f} ms) from {n} points on "

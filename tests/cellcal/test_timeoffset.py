@@ -26,19 +26,52 @@ def nozzle_8ms():
     return _sim(11, time_offset_s=0.008)
 
 
-def test_recovers_the_offset_of_a_nozzle_sweep_forward_and_back(nozzle_8ms):
-    sim = nozzle_8ms
-    est = estimate_time_offset(sim.sweep(), sim.truth["T_tool_lidar"])
+@pytest.fixture(scope="module")
+def nozzle_estimate(nozzle_8ms):
+    return estimate_time_offset(nozzle_8ms.sweep(), nozzle_8ms.truth["T_tool_lidar"])
+
+
+def test_recovers_the_offset_of_a_nozzle_sweep_forward_and_back(nozzle_estimate):
+    est = nozzle_estimate
     assert est.source == "auto"
     assert est.directions == 2
-    # Measured errors over seeds are within 0.03 ms at 250 mm/s (issue 12 asks 0.5 ms).
-    assert abs(est.offset_s - 0.008) < 0.1e-3
-    assert est.sd_s is not None and 0 < est.sd_s < 0.1e-3
+    # Measured |errors| over 20 seeds are within 0.084 ms at 250 mm/s (issue 12 asks 0.5 ms).
+    assert abs(est.offset_s - 0.008) < 0.2e-3
+    # The sd: the jackknife's (about 0.02 ms) with the 0.05 ms floor in quadrature.
+    assert est.sd_s is not None and 0.05e-3 <= est.sd_s < 0.1e-3
     assert est.points >= 500
     j = est.to_json()
-    assert j["time_offset_source"] == "auto" and j["time_offset_ms"] == pytest.approx(est.offset_s * 1e3)
-    assert j["time_offset_sd_ms"] == pytest.approx(est.sd_s * 1e3)
+    assert j["time_offset_source"] == "auto" and j["time_offset_ms"] == pytest.approx(est.offset_s * 1e3, abs=1e-6)
+    assert j["time_offset_sd_ms"] == pytest.approx(est.sd_s * 1e3, abs=1e-6)
     assert "ms" in j["time_offset_note"]
+
+
+@pytest.fixture(scope="module")
+def corner_estimates():
+    """(true offset s, estimate) of corner sweeps forward and back at 250 mm/s, seeds 1 and 2."""
+    out = []
+    for seed, offset in ((1, -0.005), (2, 0.006)):
+        sim = _sim(seed, target="inner-corner", time_offset_s=offset)
+        out.append((offset, estimate_time_offset(sim.sweep(), sim.truth["T_tool_lidar"])))
+    return out
+
+
+def test_recovers_a_negative_offset_on_the_corner(corner_estimates):
+    # The corner's slanted faces; seed 1 has the scanner's clock 5 ms ahead of the poses'.
+    offset, est = corner_estimates[0]
+    assert offset < 0
+    assert est.source == "auto" and est.directions == 2
+    assert abs(est.offset_s - offset) < 0.15e-3  # ms: measured |error| <= 0.055 ms over 8 seeds
+
+
+def test_the_sd_covers_the_error_over_seeds(corner_estimates, nozzle_estimate):
+    # |error| <= 2 sd held for 8 of 8 corner seeds at 250 mm/s and for every nozzle seed with the
+    # floor (benchmarks/bench_time_offset.py has the larger runs); here three sweeps, each must
+    # hold, and the sd must stay useful (below 0.1 ms).
+    for offset, est in [*corner_estimates, (0.008, nozzle_estimate)]:
+        assert est.source == "auto"
+        assert abs(est.offset_s - offset) <= 2.0 * est.sd_s, est
+        assert est.sd_s < 0.1e-3
 
 
 def test_one_direction_only_is_unresolved_and_uses_the_fallback():
