@@ -11,9 +11,11 @@ others:
   ``_VELOCITY_H_S``); scans slower than ``_MOVING_FRACTION`` of the sweep's top speed carry
   next to no offset (standing still: none) and are left out. Scans are grouped into directions
   whose velocity directions lie within ``_DIRECTION_DEG`` of each other.
+- Thinning: every m-th moving scan, m such that they lie about ``_SPACING_MM`` apart.
 - Informative points: on each direction's own cloud (which a wrong offset moves rigidly, so its
-  shape does not depend on the offset), a local plane by PCA of each point's ``_K`` nearest
-  neighbours (scipy.spatial.cKDTree). A point is a query when its surface faces the motion
+  shape does not depend on the offset), a local plane by PCA of a point's ``_K_CLASSIFY``
+  nearest neighbours (scipy.spatial.cKDTree), fitted at every ``_CLASSIFY_EVERY``-th scan and
+  taken over by the same beam of the scans between. A point is a query when its surface faces the motion
   (|n . v| >= ``_FACING`` of the speed) and is planar there; a point is a reference for the
   other directions when its surface faces their motion at all. A level surface swept along
   itself tells nothing (docs/DESIGN.md's known finding on the nozzle's bottom face) and is
@@ -64,8 +66,8 @@ _DIRECTION_DEG = 5.0
 # Scans are thinned to about this spacing along the motion before anything else, mm: a sweep's
 # 0.1-0.4 mm between scans is far denser than a local plane needs.
 _SPACING_MM = 0.4
-# Neighbours of a local plane: of a query's plane among the other directions' points, and of the
-# planes that classify the points (more: a level surface must not look tilted by the noise).
+# Neighbours of a query among the other directions' points, and of the planes that classify the
+# points (more: noisy normals tilt a level surface towards the motion and bias the estimate).
 _K = 10
 _K_CLASSIFY = 30
 # The local planes that classify the points are fitted on every this many (thinned) scans.
