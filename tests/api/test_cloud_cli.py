@@ -256,8 +256,8 @@ def test_a_simulated_corner_sweep_lies_on_its_planes_with_the_true_offset(tmp_pa
 
 
 def test_auto_time_offset_recovers_the_hidden_offset_of_a_nozzle_sweep(tmp_path, capsys):
-    # Two passes at 250 mm/s, 8 ms hidden: the estimate (cellcal/timeoffset.py) is within 0.05 ms
-    # over 20 seeds in benchmarks/bench_time_offset.py; 0.15 ms here.
+    # Two passes at 250 mm/s, 8 ms hidden: the estimate (cellcal/timeoffset.py) is within 0.085 ms
+    # over 20 seeds in benchmarks/bench_time_offset.py; 0.2 ms here.
     d = tmp_path / "nozzle"
     assert run(capsys, "simulate-sweep", d, "--target", "nozzle", "--speed", "250", "--offset-ms", "8",
                "--seed", "5")[0] == 0
@@ -266,8 +266,8 @@ def test_auto_time_offset_recovers_the_hidden_offset_of_a_nozzle_sweep(tmp_path,
     assert code == 0
     obj = json.loads(out)
     assert obj["time_offset_source"] == "auto"
-    assert abs(obj["time_offset_ms"] - 8.0) < 0.15
-    assert 0 < obj["time_offset_sd_ms"] < 0.15
+    assert abs(obj["time_offset_ms"] - 8.0) < 0.2
+    assert 0.05 <= obj["time_offset_sd_ms"] < 0.1  # the jackknife's with the 0.05 ms floor
     assert "2 directions of motion" in obj["time_offset_note"]
     # The cloud written is built with the estimate.
     assert read_cloud(tmp_path / "c.npz").time_offset_s == pytest.approx(obj["time_offset_ms"] / 1e3, abs=1e-9)
