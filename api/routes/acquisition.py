@@ -304,6 +304,17 @@ for _action, _doc in (("pause", "pause after the current pose"), ("resume", "res
 def progress_of(request: Request, campaign_id: str, store: Store) -> Progress:
     rec = store.campaign(campaign_id)
     runner = _runner(request)
+    if is_sweep_campaign(rec.meta):  # its targets are the segments, its samples the scans
+        sweeps, sw = request.app.state.sweeps, store.sweep(campaign_id)
+        job = sweeps.job if sweeps.job is not None and sweeps.job.sweep_id == campaign_id and sweeps.busy() else None
+        n, done = int(sw.meta.get("request", {}).get("passes", 0)), int(sw.counts.get("passes_done", 0))
+        if job is not None:
+            done = job.counts.passes_done
+        return Progress(campaign_id=campaign_id, status=rec.status, running=job is not None, targets=n,
+                        current_target=done if job is not None else None,
+                        samples=job.counts.scans if job is not None else rec.sample_count, rejected=0,
+                        progress_percent=round(100.0 * done / n, 1) if n else 0.0, error=sw.reason,
+                        last_event_id=runner.events.last_id)
     job = runner.job if runner.job is not None and runner.job.campaign_id == campaign_id else None
     d = Path(rec.directory)
 

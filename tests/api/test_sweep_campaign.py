@@ -62,7 +62,11 @@ def test_a_sweep_campaign_runs_its_plan_on_the_move_and_calibrates_near_the_trut
     assert r.status_code == 201, r.text
     cid = r.json()["id"]
     assert r.json()["status"] == "running"
+    p = client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()
+    assert p["targets"] == 6 and p["rejected"] == 0 and p["error"] is None, p
     s = _ended(client, cid)
+    p = client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()
+    assert (p["status"], p["running"], p["samples"], p["progress_percent"]) == ("done", False, s["scans"], 100.0), p
     assert s["state"] == "done" and s["passes_done"] == 6 and s["scans"] > 300, s
     mine = [c for c in client.get("/v1/campaigns", headers=H["read"]).json() if c["id"] == cid]
     assert mine and mine[0]["status"] == "done" and mine[0]["sample_count"] == s["scans"], mine
@@ -158,5 +162,7 @@ def test_a_link_lost_mid_run_fails_the_campaign_with_the_reason_and_keeps_its_da
     assert len(read_sweep(s["directory"]).scans) == s["scans"] > 50
     rec = app.state.store.campaign(cid)
     assert rec.status == "failed" and rec.sample_count == s["scans"]
+    p = client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()
+    assert p["status"] == "failed" and p["error"] == s["reason"] and p["progress_percent"] < 100.0, p
     r = client.post(f"/v1/campaigns/{cid}/calibrate", json={"method": "paper"}, headers=H["operate"])
     assert r.status_code == 422 and "method" in r.json()["detail"], r.text
