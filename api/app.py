@@ -19,6 +19,7 @@ from fastapi import FastAPI
 
 from cellcal import __version__
 
+from .blas import limit_blas_threads
 from .devices import Devices
 from .errors import install_error_handlers
 from .events import EventLog
@@ -83,6 +84,7 @@ def create_app(settings: Settings, *, keyring: KeyRing | None = None, store: Sto
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        limit_blas_threads()
         modbus = start_modbus(app)
         if settings.service.resume_interrupted:
             # Connecting can take seconds: not in the way of the service answering.

@@ -549,7 +549,14 @@ def main(argv: list[str] | None = None) -> int:
         return code
     parser = _build_parser()
     args = parser.parse_args(argv)
+    from api.blas import limit_blas_threads
     from cellcal.errors import CalibrationError, UntrustedResultError
+
+    try:
+        limit_blas_threads()
+    except ValueError as e:
+        print(f"cellcal {args.command}: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
     handlers = {"simulate": _cmd_simulate, "solve": _cmd_solve, "demo": _cmd_demo, "reproduce": _cmd_reproduce}
     handlers["scanner"] = _cmd_scanner

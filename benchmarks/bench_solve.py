@@ -1,23 +1,28 @@
 """Speed of the calibration on a 50-scan simulated campaign: prints a table.
 
-    python benchmarks/bench_solve.py [--repeats 15]
+    python benchmarks/bench_solve.py [--repeats 15] [--blas-threads N|default]
 
 Rows: the whole solve (extraction + corner poses + reading + hand-eye start + refinement) per
 method (with the default loss "auto"; joint also with loss "linear"), and the extraction's share of it; one refinement iteration per method; and the joint objective solved by
 scipy.optimize.least_squares (finite-difference Jacobian, the generic baseline) against
 cellcal.joint.solve_joint on the same data and start, as a ratio. Medians over repeats, on
 whatever machine runs it (the targets are for 2 cores: whole solve <= 30 ms, one joint
-iteration <= 2 ms, joint >= 5x faster than the baseline).
+iteration <= 2 ms, joint >= 5x faster than the baseline). BLAS threads as the CLI and the
+service set them (api/blas.py: 1 unless CELLCAL_BLAS_THREADS says otherwise); --blas-threads
+default measures OpenBLAS's own thread count.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
 from scipy.optimize import least_squares
+from threadpoolctl import threadpool_info
 
+from api.blas import BLAS_THREADS_ENV, limit_blas_threads
 from cellcal.calibrate import extract, solve, start_estimate
 from cellcal.carlson import refine_carlson
 from cellcal.features import extract_corner
@@ -44,7 +49,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--blas-threads", default=None, help="N or 'default' (default: as the CLI, api/blas.py)")
     a = ap.parse_args()
+    env = dict(os.environ) if a.blas_threads is None else {BLAS_THREADS_ENV: a.blas_threads}
+    limit_blas_threads(env)
+    blas = sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+    print(f"BLAS threads: {blas} ({env.get(BLAS_THREADS_ENV) or 'CLI default'}); load {os.getloadavg()[0]:.2f}\n")
 
     cell = paper_cell()
     campaign = sim_to_campaign(simulate_campaign(cell, 50, np.random.default_rng(a.seed), noise_mm=2.0))
