@@ -1,6 +1,7 @@
 """How the stop-and-scan solve grows with the number of scans: prints two tables.
 
     python benchmarks/bench_solve_scale.py [--sizes 100 1000 3000 10000] [--seed 0] [--noise-mm 2]
+                                           [--blas-threads N|default]
 
 Table 1, per size: a simulated campaign of the paper's cell (cellcal.sim.simulate_campaign,
 inner corner, U[-noise, noise] mm range noise) written to a temporary campaign directory by one
@@ -17,12 +18,16 @@ from every pose pair against the spread pairs of cellcal.handeye.pair_indices, o
 corner poses of campaigns of 300 and 1,000 scans: error against the truth and wall time.
 The solve's own result does not depend on the pairs (the default shah start is per pose and the
 joint optimum does not depend on its start), so this is where accuracy could be lost.
+
+The solving process limits BLAS threads as the CLI and the service do (api/blas.py: 1 unless
+CELLCAL_BLAS_THREADS or --blas-threads says otherwise; "default" leaves OpenBLAS's own count).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -35,6 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from api.blas import BLAS_THREADS_ENV, limit_blas_threads
 from cellcal.calibrate import extract, solve
 from cellcal.dataset import read_campaign
 from cellcal.geometry import rotation_error_deg, translation_error_mm
@@ -104,13 +110,16 @@ def main() -> None:
     ap.add_argument("--simulate", nargs=2, metavar=("N", "DIR"), help=argparse.SUPPRESS)  # a subprocess's task
     ap.add_argument("--solve", metavar="DIR", help=argparse.SUPPRESS)  # another's
     ap.add_argument("--no-pairs", action="store_true", help="skip table 2")
+    ap.add_argument("--blas-threads", default=None, help="N or 'default' (default: as the CLI, api/blas.py)")
     a = ap.parse_args()
+    limit_blas_threads(dict(os.environ) if a.blas_threads is None else {BLAS_THREADS_ENV: a.blas_threads})
     if a.simulate is not None:
         print(json.dumps(simulate_to(a.simulate[1], int(a.simulate[0]), a.seed, a.noise_mm)))
         return
     if a.solve is not None:
         print(json.dumps(solve_dir(a.solve)))
         return
+    print(f"load {os.getloadavg()[0]:.2f}; BLAS threads {a.blas_threads or os.environ.get(BLAS_THREADS_ENV) or 1}")
     print(f"{'scans':>6s} {'used':>6s} {'sim s':>7s} {'solve s':>8s} {'extract s':>10s} {'peak RSS MB':>12s} "
           f"{'solve alloc MB':>15s} {'rot err deg':>12s} {'trans err mm':>13s}")
     def run(*args) -> dict:
@@ -121,7 +130,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             directory = str(Path(tmp) / "campaign")
             r = run("--simulate", str(n), directory, "--seed", str(a.seed), "--noise-mm", str(a.noise_mm))
-            r.update(run("--solve", directory))
+            r.update(run("--solve", directory, *([] if a.blas_threads is None else ["--blas-threads", a.blas_threads])))
         print(f"{r['scans']:6d} {r['used']:6d} {r['sim_s']:7.1f} {r['solve_s']:8.2f} {r['extract_s']:10.2f} "
               f"{r['rss_mb']:12.0f} {r['traced_mb']:15.0f} {r['rot_deg']:12.5f} {r['trans_mm']:13.4f}", flush=True)
     if not a.no_pairs:

@@ -1,6 +1,6 @@
-"""BLAS threads in the processes that solve (api/blas.py): the ``cellcal`` CLI's process runs
-with BLAS limited to one thread, CELLCAL_BLAS_THREADS overrides the count or lifts the limit,
-and a bad value is refused in one line (exit 2)."""
+"""BLAS threads in the processes that solve (api/blas.py): the ``cellcal`` CLI's process and
+the service's run with BLAS limited to one thread, CELLCAL_BLAS_THREADS overrides the count or
+lifts the limit, and a bad value is refused in one line (exit 2)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,20 @@ from threadpoolctl import threadpool_info
 print(json.dumps({"code": code, "blas": [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]}))
 """
 
+# The service: its startup (api/app.py lifespan) applies the limit before the first request.
+_SERVICE_PROBE = """
+import json, sys
+from fastapi.testclient import TestClient
+from api.app import create_app
+from api.security import KeyRing
+from api.settings import settings_from_dict
+from threadpoolctl import threadpool_info
+settings = settings_from_dict({"service": {"data_dir": sys.argv[1]}})
+with TestClient(create_app(settings, keyring=KeyRing({}))) as c:
+    assert c.get("/v1/health").status_code == 200
+    print(json.dumps([i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]))
+"""
+
 
 def _probe(tmp_path, value: str | None) -> dict:
     env = {k: v for k, v in os.environ.items() if k != BLAS_THREADS_ENV}
@@ -39,6 +53,15 @@ def test_cli_process_runs_blas_on_one_thread(tmp_path):
     assert out["code"] == 0
     assert out["blas"], "numpy/scipy loaded no BLAS that threadpoolctl sees"
     assert out["blas"] == [1] * len(out["blas"])
+
+
+def test_service_runs_blas_on_one_thread(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != BLAS_THREADS_ENV}
+    p = subprocess.run([sys.executable, "-c", _SERVICE_PROBE, str(tmp_path / "data")], capture_output=True,
+                       text=True, env=env, timeout=300)  # s: a bound, not a measure
+    assert p.returncode == 0, p.stderr
+    blas = json.loads(p.stdout.strip().splitlines()[-1])
+    assert blas and blas == [1] * len(blas)
 
 
 def test_env_sets_the_count(tmp_path):
