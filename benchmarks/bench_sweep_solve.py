@@ -1,7 +1,7 @@
 """Calibration on the move against stop-and-scan: accuracy, coverage, robot time and solve time.
 
-    python benchmarks/bench_sweep_solve.py [--seeds 8] [--passes 2] [--campaign-poses 20,50,100,200]
-                                           [--scale-passes 4]
+    python benchmarks/bench_sweep_solve.py [--seeds 8] [--first-seed 1000] [--max-points N] [--passes 2]
+                                           [--campaign-poses 20,50,100,200] [--scale-passes 4]
 
 Sweeps (issue 12's figure): the corner fixture of the simulated paper cell, eight 120 mm MoveL
 segments with 10 deg turns (cellcal.sweepplan.corner_segments), 120 mm/s, 1000 mm/s^2 at the
@@ -19,7 +19,7 @@ and acceleration (cellcal.simsweep.Motion; turns taken as free, so this underest
 per pose, api/runner.py's defaults: settle_s 0.05 s and scans_per_pose 5 scans at 600 Hz.
 
 Scale: one sweep of --scale-passes passes (20,000+ scans) solved with the default point budget
-and with a million points; the process's peak memory.
+(cellcal.sweepcal.MAX_POINTS) and with 400,000 points; the process's peak memory.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from cellcal.geometry import log_so3
 from cellcal.sim import paper_cell, simulate_campaign
 from cellcal.simdata import sim_to_campaign
 from cellcal.simsweep import CornerScene, Motion, simulate_sweep
-from cellcal.sweepcal import solve_sweep
+from cellcal.sweepcal import MAX_POINTS, solve_sweep
 from cellcal.sweepplan import corner_segments
 
 SPEED_MM_S = 120.0
@@ -87,6 +87,8 @@ def campaign_robot_s(T: np.ndarray) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--first-seed", type=int, default=1000, help="the first held-out seed (default 1000)")
+    ap.add_argument("--max-points", type=int, default=MAX_POINTS, help=f"the solve's point budget (default {MAX_POINTS})")
     ap.add_argument("--passes", type=int, default=2)
     ap.add_argument("--campaign-poses", default="20,50,100,200")
     ap.add_argument("--campaign-seeds", type=int, default=8)
@@ -95,16 +97,16 @@ def main() -> None:
     print(f"load average at start: {os.getloadavg()}")
 
     print(f"\nSweeps: 8 x 120 mm segments, 10 deg turns, {SPEED_MM_S:g} mm/s, {RATE_HZ:g} Hz, lambda 2 mm, "
-          f"offset {OFFSET_S * 1e3:g} ms, {a.passes} passes")
+          f"offset {OFFSET_S * 1e3:g} ms, {a.passes} passes, at most {a.max_points} points")
     head = ("seed", "scans", "robot s", "rot err deg", "trans err mm", "offset err ms", "offset sd ms",
             "max |err|/sd", "solve s", "cpu s")
     print(" | ".join(f"{h:>13}" for h in head))
     z_all, rot, trans, off = [], [], [], []
     robot = []
-    for seed in range(1000, 1000 + a.seeds):
+    for seed in range(a.first_seed, a.first_seed + a.seeds):
         sim = sweep_of(seed, a.passes)
         sweep = sim.sweep()
-        r, wall, cpu = solve_timed(sweep)
+        r, wall, cpu = solve_timed(sweep, max_points=a.max_points)
         dw, dt = errors(r.T_tool_lidar, sim.truth["T_tool_lidar"])
         u = r.uncertainty
         sd = np.r_[np.sqrt(np.diag(u.covariance)), r.time_offset_sd_s]
@@ -118,12 +120,13 @@ def main() -> None:
         row = (seed, len(sweep.scans), f"{sim.motion.duration_s:.2f}", f"{rot[-1]:.4f}", f"{trans[-1]:.3f}",
                f"{err[6] * 1e3:+.3f}", f"{r.time_offset_sd_s * 1e3:.3f}", f"{z.max():.2f}", f"{wall:.2f}", f"{cpu:.2f}")
         print(" | ".join(f"{v!s:>13}" for v in row), flush=True)
-    z_all = np.array(z_all)
-    print(f"max over seeds: rot {max(rot):.4f} deg, trans {max(trans):.3f} mm, offset {max(off):.3f} ms; "
-          f"median: rot {np.median(rot):.4f} deg, trans {np.median(trans):.3f} mm, offset {np.median(off):.3f} ms")
-    print(f"coverage |err| <= 2 sd: {np.mean(z_all <= 2.0) * 100:.1f} % of {z_all.size} axis errors "
-          f"(rotations {np.mean(z_all[:, :3] <= 2) * 100:.0f} %, translations {np.mean(z_all[:, 3:6] <= 2) * 100:.0f} %, "
-          f"offset {np.mean(z_all[:, 6] <= 2) * 100:.0f} %); |err| <= 1 sd: {np.mean(z_all <= 1.0) * 100:.1f} %")
+    z_all = np.array(z_all).reshape(-1, 7)
+    if a.seeds > 0:
+        print(f"max over seeds: rot {max(rot):.4f} deg, trans {max(trans):.3f} mm, offset {max(off):.3f} ms; "
+              f"median: rot {np.median(rot):.4f} deg, trans {np.median(trans):.3f} mm, offset {np.median(off):.3f} ms")
+        print(f"coverage |err| <= 2 sd: {np.mean(z_all <= 2.0) * 100:.1f} % of {z_all.size} axis errors "
+              f"(rotations {np.mean(z_all[:, :3] <= 2) * 100:.0f} %, translations {np.mean(z_all[:, 3:6] <= 2) * 100:.0f} %, "
+              f"offset {np.mean(z_all[:, 6] <= 2) * 100:.0f} %); |err| <= 1 sd: {np.mean(z_all <= 1.0) * 100:.1f} %")
 
     print("\nStop-and-scan (joint), same cell and noise: median errors over seeds")
     print(" | ".join(f"{h:>13}" for h in ("poses", "rot err deg", "trans err mm", "robot s")))
@@ -139,14 +142,15 @@ def main() -> None:
             rs.append(campaign_robot_s(sim.T_base_tool))
         print(" | ".join(f"{v:>13}" for v in (n, f"{np.median(rr):.4f}", f"{np.median(tt):.3f}", f"{np.median(rs):.1f}")),
               flush=True)
-    print(f"sweep: median robot time {np.median(robot):.2f} s")
+    if robot:
+        print(f"sweep: median robot time {np.median(robot):.2f} s")
 
     if a.scale_passes:
         sim = sweep_of(999, a.scale_passes)
         sweep = sim.sweep()
         print(f"\nScale: one sweep of {a.scale_passes} passes, {len(sweep.scans)} scans, "
               f"{sim.motion.duration_s:.1f} s of robot time")
-        for label, kw in (("default point budget", {}), ("a million points", {"max_points": 1_000_000})):
+        for label, kw in (("default point budget", {}), ("400,000 points", {"max_points": 400_000})):
             r, wall, cpu = solve_timed(sweep, **kw)
             dw, dt = errors(r.T_tool_lidar, sim.truth["T_tool_lidar"])
             print(f"  {label}: {r.extras['points_used']} points, wall {wall:.2f} s, cpu {cpu:.2f} s, "

@@ -32,8 +32,9 @@ the 3 x 3 of the planes and the offset (16 in all):
    planes and the offset marginalised out, and the offset's sd with it. Trust: the stop-and-scan
    rule (cellcal.calibrate's TrustLimits).
 
-Points are subsampled (evenly over the sweep, at most ``max_points``) so a sweep of 10,000+
-scans solves in seconds; the uncertainty is that of the points used.
+Points are subsampled (evenly over the sweep, at most ``max_points``) so the solve's time and
+memory stay bounded however long the sweep (10,000+ scans: about 10 s of CPU at the default
+budget); the uncertainty is that of the points used.
 """
 
 from __future__ import annotations
@@ -69,8 +70,12 @@ __all__ = [
     "solve_sweep",
 ]
 
-#: Points the solve uses at most (evenly spread over the sweep's face points).
-MAX_POINTS = 400_000
+#: Points the solve uses at most (evenly spread over the sweep's face points). The translation
+#: along the scan normal is seen only through the faces' tilt to the scan plane as the 10 deg
+#: turns change it, so its sd is the weakest (about 3x the other axes') and falls as 1 / sqrt
+#: of the points: a two-pass sweep at 600 Hz has about 3.3 million face points, and 1.6 million
+#: of them bring that sd to ~0.035 mm (benchmarks/bench_sweep_solve.py).
+MAX_POINTS = 1_600_000
 #: Scans the start's stop-and-scan extraction looks at (spread evenly over the sweep).
 START_SCANS = 120
 # Beams looked at per point kept: the candidates the faces are assigned among.

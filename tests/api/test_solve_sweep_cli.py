@@ -33,10 +33,11 @@ def test_solve_json_on_a_sweep(tmp_path, capsys, sim):
                 "sigma_hat_mm", "loss", "points_used", "scans_dropped", "scans_by_faces_seen"):
         assert key in out
     assert out["time_offset_source"] == "auto" and 0 < out["time_offset_sd_ms"] < 0.07  # measured 0.023
-    # Against truth.json, measured: 0.0026 deg, 0.035 mm, +0.0068 ms (400,000 points).
+    # Against truth.json, measured: 0.0022 deg, 0.028 mm, +0.0076 ms (every one of the 417,564
+    # face points: the default budget, cellcal.sweepcal.MAX_POINTS, is above them).
     assert abs(out["error_time_offset_ms"]) < 0.025 and out["time_offset_ms"] == pytest.approx(5.0, abs=0.025)
-    assert out["error_rot_deg"] < 0.008 and out["error_trans_mm"] < 0.11
-    assert out["loss"].startswith("linear") and out["points_used"] == 400_000
+    assert out["error_rot_deg"] < 0.008 and out["error_trans_mm"] < 0.09
+    assert out["loss"].startswith("linear") and out["points_used"] == out["points_on_faces"] > 300_000
     assert out["uncertainty"]["sd_trans_mm"] and max(out["uncertainty"]["sd_trans_mm"]) < 0.5
 
     assert main(["solve", str(path)]) == 0
@@ -69,9 +70,10 @@ def test_a_given_time_offset_is_held(tmp_path, capsys, sim):
     assert main(["solve", str(path), "--json", "--time-offset-ms", "5"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["time_offset_source"] == "given" and out["time_offset_ms"] == 5.0 and out["time_offset_sd_ms"] is None
-    assert out["error_time_offset_ms"] == pytest.approx(0.0, abs=1e-9) and out["error_trans_mm"] < 0.11
+    # Measured 0.027 mm.
+    assert out["error_time_offset_ms"] == pytest.approx(0.0, abs=1e-9) and out["error_trans_mm"] < 0.09
     # Held at 0 instead of the true 5 ms, every point moves 0.6 mm along the motion, and the
-    # translation takes it (tests/cellcal/test_sweepcal.py measured 2.28 mm).
+    # translation takes it (measured 2.23 mm).
     assert main(["solve", str(path), "--json", "--time-offset-ms", "0", "--no-trust-check"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["time_offset_ms"] == 0.0 and out["time_offset_source"] == "given" and out["error_trans_mm"] > 0.8
