@@ -89,6 +89,9 @@ def _add_cloud_parser(sub) -> None:
                         "sweep in one direction only says so and uses 0")
     c.add_argument("--out", required=True, metavar="FILE.ply|FILE.npz", help="output file; replaced if it exists")
     c.add_argument("--json", action="store_true", help="print one JSON object")
+    c.add_argument("--png", default=None, metavar="FILE|none",
+                   help="picture of the cloud (top and side views coloured by height); default: beside the cloud "
+                        "with .png; none: no picture")
     c.set_defaults(handler=_cmd_cloud)
 
 
@@ -114,6 +117,9 @@ def _cmd_cloud(a) -> int:
         raise UsageError(f"--out {a.out}: a cloud file ends in .ply or .npz")
     if not out.parent.is_dir():
         raise UsageError(f"--out {a.out}: directory {out.parent} does not exist")
+    png = None if (a.png or "").lower() == "none" else Path(a.png) if a.png else out.with_suffix(".png")
+    if png is not None and not png.parent.is_dir():
+        raise UsageError(f"--png {a.png}: directory {png.parent} does not exist")
     T = read_calibration(a.calibration)
     sweep = read_sweep(a.sweep_dir)
     if not sweep.scans:
@@ -127,14 +133,22 @@ def _cmd_cloud(a) -> int:
         raise UsageError(f"{a.sweep_dir}: no scan lies inside the pose stream ({span}): "
                          + ", ".join(f"{n} {r}" for r, n in cloud.scans_dropped.items()) + " dropped")
     write_cloud(out, cloud)
+    if png is not None:
+        from api.cloudplot import write_cloud_png
+
+        write_cloud_png(png, cloud.points_mm, title=f"{Path(a.sweep_dir).name}: {len(cloud)} points, "
+                        f"{_offset_text(offset)}, poses from the {cloud.pose_source} motion")
     dropped = sum(cloud.scans_dropped.values())
     if a.json:
         print(json.dumps({"points": len(cloud), "scans_used": cloud.scans_used, "scans_dropped": cloud.scans_dropped,
-                          **offset.to_json(), "out": str(out)}))
+                          "pose_source": cloud.pose_source, **offset.to_json(), "out": str(out),
+                          "png": None if png is None else str(png)}))
     else:
         why = ", ".join(f"{n} {r}" for r, n in cloud.scans_dropped.items())
         print(f"wrote {len(cloud)} points of {cloud.scans_used} scans to {out}"
-              + (f"; {dropped} scans dropped ({why})" if dropped else "") + f"; {_offset_text(offset)}")
+              + (f" (picture {png})" if png is not None else "")
+              + (f"; {dropped} scans dropped ({why})" if dropped else "") + f"; {_offset_text(offset)}"
+              + ("; poses from the planned motion" if cloud.pose_source == "planned" else ""))
     return 0
 
 

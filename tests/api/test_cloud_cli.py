@@ -163,7 +163,8 @@ def test_cloud_command_writes_ply_and_reports_json(tmp_path, capsys, sweep_dir, 
     obj = json.loads(out)
     assert obj == {"points": len(cloud), "scans_used": cloud.scans_used, "scans_dropped": {}, "time_offset_ms": 4.0,
                    "time_offset_sd_ms": None, "time_offset_source": "given",
-                   "time_offset_note": "time offset 4 ms as given", "out": str(tmp_path / "c.ply")}
+                   "time_offset_note": "time offset 4 ms as given", "out": str(tmp_path / "c.ply"),
+                   "pose_source": "stream", "png": str(tmp_path / "c.png")}
     back = read_cloud(tmp_path / "c.ply")
     # The dataset round trip and float32: every point within 3e-5 mm of the plane (measured 7e-6).
     assert np.max(np.abs(back.points_mm @ NORMAL)) < 3e-5
@@ -171,13 +172,30 @@ def test_cloud_command_writes_ply_and_reports_json(tmp_path, capsys, sweep_dir, 
 
 def test_cloud_command_text_summary_and_npz(tmp_path, capsys, sweep_dir):
     cal = calibration_file(tmp_path / "cal.json")
-    code, out, _ = run(capsys, "cloud", sweep_dir, "--calibration", cal, "--out", tmp_path / "c.npz")
+    code, out, _ = run(capsys, "cloud", sweep_dir, "--calibration", cal, "--out", tmp_path / "c.npz",
+                       "--png", "none")
     assert code == 0 and out.startswith("wrote ") and "time offset 0 ms (given)" in out
+    assert "picture" not in out and not (tmp_path / "c.png").exists()
     back = read_cloud(tmp_path / "c.npz")
     assert back.time_offset_s == 0.0
     # No offset given on data 4 ms off: the passes stand 0.5 mm off each side of the plane
     # (all but the points near the turnaround).
     assert np.percentile(np.abs(back.points_mm @ NORMAL), 10) == pytest.approx(0.5, abs=1e-6)
+
+
+def test_the_picture_beside_the_cloud_shows_it(tmp_path, capsys, sweep_dir):
+    import matplotlib.image
+
+    cal = calibration_file(tmp_path / "cal.json")
+    code, out, _ = run(capsys, "cloud", sweep_dir, "--calibration", cal, "--out", tmp_path / "c.ply")
+    assert code == 0 and f"(picture {tmp_path / 'c.png'})" in out
+    img = matplotlib.image.imread(tmp_path / "c.png")
+    assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 600
+    assert np.ptp(img[..., :3]) > 0.5  # drawn, not blank
+    code, _, err = run(capsys, "cloud", sweep_dir, "--calibration", cal, "--out", tmp_path / "d.ply",
+                       "--png", tmp_path / "missing" / "d.png")
+    assert code == 2 and "--png" in err and "does not exist" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "d.ply").exists()
 
 
 def test_dropped_scans_are_reported(tmp_path, capsys, sweep):
