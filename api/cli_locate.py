@@ -10,9 +10,6 @@ from pathlib import Path
 
 from api.cli import UsageError
 
-# The picture shows this many diameters either side of the located centre.
-_PICTURE_WINDOW_DIAMETERS = 3.0
-
 
 def add_locate_parser(sub) -> None:
     """Add the ``locate`` subcommand to the ``cellcal`` subparsers."""
@@ -31,7 +28,7 @@ def add_locate_parser(sub) -> None:
 
 def _cmd_locate(a) -> int:
     from api.cloudio import read_cloud
-    from api.cloudplot import write_cloud_png
+    from api.cloudplot import NOZZLE_WINDOW_DIAMETERS, write_cloud_png
     from cellcal.nozzle import TargetNotFound, locate_nozzle
 
     D = a.diameter_mm
@@ -51,7 +48,7 @@ def _cmd_locate(a) -> int:
         raise UsageError(f"{cloud_path}: {e}" + (f" (picture: {png})" if png is not None else "")) from None
     if png is not None:
         write_cloud_png(png, cloud.points_mm, center_mm=fit.center_mm, axis=fit.axis, title=title,
-                        window_mm=_PICTURE_WINDOW_DIAMETERS * D)
+                        window_mm=NOZZLE_WINDOW_DIAMETERS * D)
     if a.json:
         print(json.dumps({**fit.to_json(), "cloud": str(cloud_path), "points": len(cloud),
                           "cloud_time_offset_ms": cloud.time_offset_s * 1e3, "png": None if png is None else str(png)}))

@@ -20,10 +20,12 @@ from matplotlib.figure import Figure
 
 from api.cloudio import replace_atomically
 
-__all__ = ["MAX_DRAWN_POINTS", "write_cloud_png"]
+__all__ = ["MAX_DRAWN_POINTS", "NOZZLE_WINDOW_DIAMETERS", "write_cloud_png"]
 
 #: Points drawn at most: a larger cloud is drawn as every k-th point (the title says so).
 MAX_DRAWN_POINTS = 200_000
+#: A picture of a located nozzle shows this many diameters either side of its centre (window_mm).
+NOZZLE_WINDOW_DIAMETERS = 3.0
 # Share of the points left out at either end of each axis when framing a view without a window,
 # so a few spikes do not shrink the cloud to a dot.
 _FRAME_QUANTILE = 0.2

@@ -297,18 +297,22 @@ def picture(sweep_id: str, time_offset_ms: str = Query("auto", description="scan
             store: Store = Depends(get_store), settings: Settings = Depends(get_settings),
             _: Principal = Depends(require(Role.read))):
     rec = store.sweep(sweep_id)
-    from ..cloudplot import write_cloud_png
+    from ..cloudplot import NOZZLE_WINDOW_DIAMETERS, write_cloud_png
 
     _, cloud, est, cal = _cloud(sweep_id, _offset_ms(time_offset_ms), store, settings)
     located = Path(rec.directory) / LOCATED_FILE
-    center = axis = None
+    center = axis = window = None
     if located.is_file():
         found = read_json_file(located)
         if isinstance(found, dict) and found.get("calibration_id") == cal.id:
             center, axis = found.get("center_mm"), found.get("axis")
+            # Framed as cellcal locate frames it: the plate, metres across, would dwarf the nozzle.
+            radius = found.get("radius_mm")
+            if isinstance(radius, int | float) and radius > 0:
+                window = NOZZLE_WINDOW_DIAMETERS * 2.0 * float(radius)
     title = f"sweep {sweep_id}, time offset {est.offset_s * 1e3:.2f} ms ({est.source})"
     with tempfile.TemporaryDirectory(prefix="cellcal-picture-") as tmp:
         path = write_cloud_png(Path(tmp) / f"{sweep_id}.png", cloud.points_mm, center_mm=center, axis=axis,
-                               title=title)
+                               title=title, window_mm=window)
         data = Path(path).read_bytes()
     return Response(data, media_type="image/png", headers=_offset_headers(est, cloud))

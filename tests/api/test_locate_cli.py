@@ -34,7 +34,7 @@ def made(tmp_path_factory):
     truth = json.loads((sweep / "truth.json").read_text())
     for name in ("c.ply", "n.npz"):
         assert main(["cloud", str(sweep), "--calibration", str(sweep / "truth.json"),
-                     "--time-offset-ms", str(OFFSET_MS), "--out", str(root / name)]) == 0
+                     "--time-offset-ms", str(OFFSET_MS), "--out", str(root / name), "--png", "none"]) == 0
     return root, truth
 
 
