@@ -38,12 +38,17 @@ with TestClient(create_app(settings, keyring=KeyRing({}))) as c:
 """
 
 
-def _probe(tmp_path, value: str | None) -> dict:
+def _env(value: str | None) -> dict:
+    """This process's environment with CELLCAL_BLAS_THREADS set to value (None: unset)."""
     env = {k: v for k, v in os.environ.items() if k != BLAS_THREADS_ENV}
     if value is not None:
         env[BLAS_THREADS_ENV] = value
+    return env
+
+
+def _probe(tmp_path, value: str | None) -> dict:
     p = subprocess.run([sys.executable, "-c", _PROBE, str(tmp_path / "campaign")], capture_output=True,
-                       text=True, env=env, timeout=300)  # s: a bound for a loaded 2-core machine, not a measure
+                       text=True, env=_env(value), timeout=300)  # s: a bound for a loaded 2-core machine, not a measure
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout.strip().splitlines()[-1])
 
@@ -56,9 +61,8 @@ def test_cli_process_runs_blas_on_one_thread(tmp_path):
 
 
 def test_service_runs_blas_on_one_thread(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k != BLAS_THREADS_ENV}
     p = subprocess.run([sys.executable, "-c", _SERVICE_PROBE, str(tmp_path / "data")], capture_output=True,
-                       text=True, env=env, timeout=300)  # s: a bound, not a measure
+                       text=True, env=_env(None), timeout=300)  # s: a bound, not a measure
     assert p.returncode == 0, p.stderr
     blas = json.loads(p.stdout.strip().splitlines()[-1])
     assert blas and blas == [1] * len(blas)
@@ -80,9 +84,8 @@ def test_env_default_lifts_the_limit(tmp_path):
 
 
 def test_bad_value_is_refused_in_one_line(tmp_path):
-    env = dict(os.environ, **{BLAS_THREADS_ENV: "many"})
     p = subprocess.run([sys.executable, "-m", "api.cli", "simulate", str(tmp_path / "c"), "--poses", "12"],
-                       capture_output=True, text=True, env=env, timeout=300)  # s: a bound, not a measure
+                       capture_output=True, text=True, env=_env("many"), timeout=300)  # s: a bound, not a measure
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0
     assert BLAS_THREADS_ENV in p.stderr and "'many'" in p.stderr
