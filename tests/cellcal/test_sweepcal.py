@@ -79,6 +79,23 @@ def test_json_is_a_campaigns_plus_the_offset(result):
     assert sum(out["points_per_face"]) == MAX_POINTS and min(out["points_per_face"]) > 10_000
 
 
+def _sd_trans_lidar(result, sim) -> np.ndarray:
+    """(3,) translation sd (mm) along the lidar's axes x, y (in the scan plane) and z (its normal)."""
+    R = sim.truth["T_tool_lidar"][:3, :3]
+    return np.sqrt(np.diag(R.T @ result.uncertainty.covariance[3:6, 3:6] @ R))
+
+
+def test_the_scan_normal_translation_is_the_weakest_and_noise_limited(sim, result):
+    # Along the scan normal the translation shows only through the faces' tilt to the scan plane
+    # as the turns change it: its sd is the largest (measured 0.120 mm against 0.059 and 0.039 in
+    # the plane at 100,000 points) and falls as 1 / sqrt(points) (25,000: 0.241 mm, 2.01x), which
+    # is why cellcal.sweepcal.MAX_POINTS uses most of a 600 Hz sweep's points.
+    sd = _sd_trans_lidar(result, sim)
+    assert sd[2] > 1.5 * sd[:2].max()
+    fewer = _sd_trans_lidar(solve_sweep(sim.sweep(), max_points=MAX_POINTS // 4), sim)
+    assert 1.8 < fewer[2] / sd[2] < 2.25
+
+
 def test_partial_scans_count(sim):
     # Blank the second half of the fan in every other scan: those scans cut one or two faces
     # only and still carry their points; the result stays as accurate.
