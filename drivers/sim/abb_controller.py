@@ -615,16 +615,19 @@ class FakeIRC5:
 
     def _send_egm(self, t_mono: float) -> None:
         """One EgmRobot, its header.tm taken at ``t_mono`` (monotonic s): the instant the loop
-        found the controller streaming, so no datagram sent after a stall began carries a later tm."""
+        found the controller streaming, so no datagram sent after a stall began carries a later tm.
+        Its poses and speed are the arm's at the tick tm names (EgmSender.sample), the time the
+        driver stamps them with (drivers/abb/egm.py), however late the loop or the lock runs."""
+        egm = self._egm
+        tm, t_sample = egm.sample(t_mono)
         with self._lock:
-            T_fb = self.motion.reported_pose()
-            T_pl = self.motion.pose()
-            v, _ = self.motion.tcp_speed()
+            T_fb = self.motion.reported_pose(t_sample)
+            T_pl = self.motion.pose(t_sample)
+            v, _ = self.motion.tcp_speed(t_sample)
             motors_on = self.ctrlstate == "motoron"
             running = self.exec_running
             moves = self.motion.moves_started
-        egm = self._egm
-        msg = build_egm_robot(egm.next_seqno(), egm.tm_ms(t_mono), T_fb, pseudo_joints_deg(T_fb), T_pl,
+        msg = build_egm_robot(egm.next_seqno(), tm, T_fb, pseudo_joints_deg(T_fb), T_pl,
                               pseudo_joints_deg(T_pl), unix_s=time.time(), motors_on=motors_on,
                               rapid_running=running, move_index=moves,
                               utilization=min(100.0, 100.0 * float(np.linalg.norm(v)) / self.motion.settings.max_speed_mm_s))

@@ -8,6 +8,7 @@ and does not act on them (it streams poses; it is not position-guided by EGM).
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 
@@ -84,8 +85,16 @@ class EgmSender:
 
     def tm_ms(self, t_mono: float | None = None) -> int:
         """The controller clock (ms, u32) at monotonic ``t_mono`` s (default now)."""
+        return self.sample(t_mono)[0]
+
+    def sample(self, t_mono: float | None = None) -> tuple[int, float]:
+        """(tm, its instant): the controller clock's last millisecond tick at or before monotonic
+        ``t_mono`` s (default now), as u32 ms, and the monotonic time of that tick, s. A controller
+        measures the pose it sends at the tick its header.tm names, so the fake reads the arm's
+        pose at that instant, not at ``t_mono`` (up to 1 ms later)."""
         t = time.monotonic() if t_mono is None else t_mono
-        return int((t - self.t0) * 1000.0) % U32
+        ticks = math.floor((t - self.t0) * 1000.0)
+        return ticks % U32, self.t0 + ticks / 1000.0
 
     def send(self, msg: egm_pb2.EgmRobot) -> None:
         try:

@@ -24,9 +24,9 @@ tenths of a millimetre (scale 0.1), 841 beams from 55 deg (550000) in steps of 8
 (cellcal.scanner_model.LMS4121R_FAN), RSSI1 and the time block. The device clock and counters
 run from the server's start: scan k is taken at ``t0 + k / rate_hz``; its scan and telegram
 counters are u16 and its microsecond stamps u32, starting close to their wrap so that tests
-see them wrap. Telegrams at rest are encoded once
-per pose and configuration and only counters, stamps and checksum are patched per telegram;
-while the arm moves every scan is ray-cast on its own (about 1 ms).
+see them wrap. Telegrams at rest are cast once per pose and configuration without noise; each
+scan patches in its own range noise, counters, stamps and checksum. While the arm moves every scan
+is ray-cast on its own, each beam at its own time (FakeLMS4121R._moving_readings; about 1.5 ms).
 
 The scene is the cell's corner fixture and, when given one (``nozzle``, a
 cellcal.simsweep.NozzleScene; ``--nozzle X Y Z``), the ladle nozzle of the paper's moving-scan
@@ -104,6 +104,9 @@ _JITTER_TABLE = 1 << 16  # per-scan stamp errors drawn once, indexed by scan mod
 # The fan it sends, in the device's units: the LMS4121R's, whose BeamModel (cellcal/scanner_model.py)
 # is the beam of the simulated cell it ray-casts.
 FAN = LMS4121R_FAN
+#: mm: a beam whose ranges from the first and the last beam's pose of a moving scan differ by more
+#: crosses an edge within the scan (FakeLMS4121R._moving_readings)
+_EDGE_MM = 20.0
 TX_DELAY_S = 1.5e-3  # first shot to transmission: the sweep of one scan (1/600 s) and its encoding
 
 # Frame offsets of the per-telegram fields (docs/protocols/sick.md section 6).
@@ -127,11 +130,33 @@ def _xor(b: bytes) -> int:
     return functools.reduce(operator.xor, b, 0)
 
 
-class _Telegrams:
-    """The encoded scan telegrams of one pose and configuration, ``variants`` noise draws."""
+class _RangeNoise:
+    """Scan k's own range noise over a view standing still: ``ranges_mm`` (m,) the noise-free
+    DIST1 readings of the frame (mm, 0 = no return), written big-endian u16 in tenths of a mm at
+    byte ``offset``; each scan k reads them plus U[-noise_mm, noise_mm] drawn from
+    ``(seed, k)`` (a device's noise is new in every scan, so scans at one pose never repeat it),
+    0 where the reading leaves the working range [lo_mm, hi_mm]."""
 
-    def __init__(self, frames: list[bytes]):
+    def __init__(self, offset: int, ranges_mm: np.ndarray, noise_mm: float, lo_mm: float, hi_mm: float, seed: int):
+        self.offset, self.ranges_mm, self.noise_mm = offset, np.asarray(ranges_mm, dtype=float), float(noise_mm)
+        self.lo_mm, self.hi_mm, self.seed = float(lo_mm), float(hi_mm), int(seed)
+        self.end = offset + 2 * self.ranges_mm.size
+
+    def data(self, k: int) -> bytes:
+        r = self.ranges_mm
+        reading = r + np.random.default_rng([self.seed, k, 0x5EED]).uniform(-self.noise_mm, self.noise_mm, r.size)
+        ok = (r > 0) & (reading >= self.lo_mm) & (reading <= self.hi_mm)
+        return np.clip(np.rint(np.where(ok, reading, 0.0) * 10.0), 0, U16 - 1).astype(">u2").tobytes()
+
+
+class _Telegrams:
+    """The encoded scan telegrams of one pose and configuration: ``frames`` (one, or for a cell
+    whose noise cannot be drawn apart from its cast, ``variants`` noise draws), and ``noise``:
+    the per-scan range noise patched into the one frame (:class:`_RangeNoise`; None: as encoded)."""
+
+    def __init__(self, frames: list[bytes], noise: _RangeNoise | None = None):
         self.frames = []
+        self.noise = noise
         for f in frames:
             base = bytearray(f)
             base[_OFF_COUNTERS:_PATCH_END] = bytes(_PATCH.size)
@@ -140,6 +165,9 @@ class _Telegrams:
     def frame(self, k: int, fields: tuple[int, int, int, int], kind: bytes = b"sSN", corrupt: bool = False) -> bytes:
         base, x = self.frames[k % len(self.frames)]
         f = bytearray(base)
+        if self.noise is not None:
+            f[self.noise.offset:self.noise.end] = self.noise.data(k)
+            x = checksum(bytes(f[8:-1]))
         _PATCH.pack_into(f, _OFF_COUNTERS, *fields)
         x ^= _xor(f[_OFF_COUNTERS:_PATCH_END])
         if kind != b"sSN":
@@ -395,14 +423,54 @@ class FakeLMS4121R:
             return cached[1], 0, T[:3, 3], True
         if budget and time.monotonic() - t_k > self.view_budget_s:
             return self._refuse("late")
-        rng = np.random.default_rng([self.seed, k]) if self.noise_mm > 0 else None
-        tel = _Telegrams([self._encode_view(T, rng)])
+        moved = self._moving_readings(k, T)
+        if moved is None:
+            return self._refuse("unknown")
+        tel = _Telegrams([self._encode_readings(*moved)])
         with self._lock:
             self.views_cast += 1
             self._moving_views[k] = (T.tobytes(), tel)
             while len(self._moving_views) > 64:
                 self._moving_views.popitem(last=False)
         return tel, 0, T[:3, 3], True
+
+    def _moving_readings(self, k: int, T_first: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(m,) ranges (mm, 0 = no return) and |cos incidence| (m,) of moving scan k, whose first
+        shot is taken from T_first (4, 4, base frame, mm): the device measures beam j of its fan
+        j * beam_dt_s after the first shot (cellcal.simsweep.beam_dt_s; docs/protocols/sick.md,
+        section 7, item 5), so each output beam reads the range at its own time. The scan is cast
+        without noise from the poses of the output range's first and last beams and each beam's
+        range interpolated linearly in its time (over 0.32 ms the arm's path is a line to well
+        under a micrometre), or taken from the nearer cast where the two differ by more than
+        ``_EDGE_MM`` (a beam crossing an edge); then scan k's own noise is added. None when the
+        trajectory does not know the last beam's pose."""
+        from cellcal.simsweep import beam_dt_s
+
+        sl = self._beam_slice()
+        t_k = self.t0 + k / self.rate_hz
+        dt = beam_dt_s(self.cell.beam, self.rate_hz)
+        T_last = self._traj.view_at(t_k + (sl.stop - 1) * dt) if sl.stop > 1 else None
+        if T_last is HOLD or T_last is None:
+            return None
+        if sl.start > 0:
+            first = self._traj.view_at(t_k + sl.start * dt)
+            if first is HOLD or first is None:
+                return None
+            T_first = first[0]
+        r0, c0 = self._view_readings(T_first, None)
+        r1, _ = self._view_readings(T_last[0], None)
+        w = np.linspace(0.0, 1.0, r0.size) if r0.size > 1 else np.zeros(r0.size)
+        both = (r0 > 0) & (r1 > 0) & (np.abs(r1 - r0) <= _EDGE_MM)
+        ranges = np.where(both, r0 + w * (r1 - r0), np.where(w < 0.5, r0, r1))
+        if self.noise_mm > 0:
+            from cellcal.sim import range_noise
+
+            beam = self.cell.beam
+            rng = np.random.default_rng([self.seed, k])
+            reading = ranges + range_noise(rng, ranges.size, self.noise_mm, "uniform")
+            ok = (ranges > 0) & (reading >= beam.min_range_mm) & (reading <= beam.max_range_mm)
+            ranges = np.where(ok, reading, 0.0)
+        return ranges, c0
 
     def _refuse(self, reason: str):
         with self._lock:
@@ -416,10 +484,7 @@ class FakeLMS4121R:
             if tel is not None:
                 self._rest_views.move_to_end(key)
                 return tel
-        rng = np.random.default_rng(self.seed)
-        frames = [self._encode_view(T, rng if self.noise_mm > 0 else None)
-                  for _ in range(self.variants if self.noise_mm > 0 else 1)]
-        tel = _Telegrams(frames)
+        tel = self._still_telegrams(T)
         with self._lock:
             self._rest_views[key] = tel
             while len(self._rest_views) > 8:
@@ -444,17 +509,38 @@ class FakeLMS4121R:
         return slice(i0, i1 + 1)
 
     def _encode_telegrams(self) -> _Telegrams:
-        rng = np.random.default_rng(self.seed)
-        return _Telegrams([self._encode_view(self._pose, rng if self.noise_mm > 0 else None)
-                           for _ in range(self.variants if self.noise_mm > 0 else 1)])
+        return self._still_telegrams(self._pose)
+
+    def _still_telegrams(self, T_base_tool: np.ndarray) -> _Telegrams:
+        """The telegrams of a view from T_base_tool (4, 4, base frame, mm) standing still: cast
+        once without noise, each scan then drawing its own range noise (:class:`_RangeNoise`). A
+        cell with clutter draws its mixed edges and spikes in the cast, so it gets ``variants``
+        cast draws instead."""
+        if self.noise_mm <= 0:
+            return _Telegrams([self._encode_view(T_base_tool, None)])
+        if self.cell.clutter:
+            rng = np.random.default_rng(self.seed)
+            return _Telegrams([self._encode_view(T_base_tool, rng) for _ in range(self.variants)])
+        ranges, cos = self._view_readings(T_base_tool, None)
+        frame = self._encode_readings(ranges, cos)
+        data = np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(">u2").tobytes()
+        offset = frame.find(data)
+        if offset < 0 or frame.find(data, offset + 1) >= 0:
+            raise RuntimeError("fake scanner: the DIST1 block of a still view is not found once in its frame")
+        beam = self.cell.beam
+        return _Telegrams([frame], _RangeNoise(offset, ranges, self.noise_mm, beam.min_range_mm, beam.max_range_mm,
+                                               self.seed))
 
     def _encode_view(self, T_base_tool: np.ndarray, rng) -> bytes:
         """One scan telegram ray-cast from T_base_tool (4, 4, base frame, mm), counters zero."""
+        return self._encode_readings(*self._view_readings(T_base_tool, rng))
+
+    def _view_readings(self, T_base_tool: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+        """(m,) ranges (mm, 0 = no return) and |cos incidence| (m,) of the output range's beams,
+        ray-cast from T_base_tool (4, 4, base frame, mm); ``rng`` None: without noise."""
         from cellcal.sim import simulate_scan
 
         sl = self._beam_slice()
-        start = round(FAN.start_angle + sl.start * FAN.pitch)
-        cfg = self.scan_config
         noise_mm = self.noise_mm if rng is not None else 0.0
         n = self.cell.beam.n_beams
         if self.nozzle is None or self._may_see_corner(T_base_tool):
@@ -464,7 +550,13 @@ class FakeLMS4121R:
             ranges, cos, corner_true = np.zeros(n), np.zeros(n), np.zeros(n)  # what simulate_scan would read
         if self.nozzle is not None:
             ranges, cos = self._with_nozzle(T_base_tool, rng, noise_mm, corner_true, ranges, cos)
-        ranges, cos = ranges[sl], cos[sl]
+        return ranges[sl], cos[sl]
+
+    def _encode_readings(self, ranges: np.ndarray, cos: np.ndarray) -> bytes:
+        """One scan telegram of the output range's readings (ranges (m,) mm, |cos incidence| (m,)),
+        counters zero."""
+        start = round(FAN.start_angle + self._beam_slice().start * FAN.pitch)
+        cfg = self.scan_config
         dist = Channel("DIST1", 0.1, 0.0, start, FAN.step, np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(np.uint16))
         channels = [dist]
         if cfg.remission:

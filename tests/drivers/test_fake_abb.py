@@ -495,6 +495,36 @@ def test_egm_streams_poses_that_follow_a_move(make_fake, T_home):
         egm.socket.close()
 
 
+def test_an_egm_pose_is_the_arm_pose_at_the_instant_its_header_tm_names(make_fake, T_home):
+    # A controller measures the pose it streams at the servo tick its header.tm names, and the
+    # driver stamps the pose with that tm (drivers/abb/egm.py): a pose read later (when the loop
+    # got round to it) would lag its stamp by up to a millisecond and more on a loaded host.
+    port = free_udp_port()
+    egm = EGM(port=port)
+    try:
+        fake = make_fake(egm_port=port, rapid_running=True)
+        c = RWS(fake.base_url)
+        assert egm.receive_from_robot(WAIT_S)[0]
+        target = offset(T_home, 0.0, 300.0)
+        seq = command_move(c, target, 100.0)  # 100 mm/s: 1 ms of lag is 0.1 mm
+        got = []
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            ok, st = egm.receive_from_robot(0.1)
+            if ok:
+                got.append((st.robot_message.header.tm, np.array(st.cartesian[0])))
+            if int(float(c.get_rapid_variable("cc_done"))) == seq and len(got) > 50:
+                break
+        seg = fake.motion._seg  # the move's segment (no other move followed)
+        moving = [(tm, p) for tm, p in got if seg.moving_at(fake._egm.t0 + tm / 1000.0)]
+        assert len(moving) >= 5, len(got)
+        for tm, p in moving:
+            want = seg.pose_at(fake._egm.t0 + tm / 1000.0)[0][:3, 3]
+            np.testing.assert_allclose(p, want, atol=1e-3)  # mm: float round-off, not 0.1 mm of lag
+    finally:
+        egm.socket.close()
+
+
 def test_egm_goes_silent_during_a_stall(make_fake):
     port = free_udp_port()
     egm = EGM(port=port)

@@ -11,6 +11,7 @@ import pytest
 
 from cellcal.scanner_model import LMS4121R, BeamModel
 from cellcal.sim import SimCell, paper_cell, simulate_scan
+from cellcal.simsweep import beam_dt_s
 from drivers.errors import SopasError
 from drivers.sick.codec import (
     FrameDecoder,
@@ -21,6 +22,7 @@ from drivers.sick.codec import (
     access_mode_args,
     check_reply,
     decode_scandata,
+    decode_stream,
     decode_telegram,
     encode_command,
     encode_output_range,
@@ -374,12 +376,27 @@ def test_a_scan_sent_while_the_arm_moves_shows_the_pose_at_its_measuring_time(tm
     assert len(moving) >= 20, (len(moving), status)  # ~0.95 s of motion at 200 Hz, some may be refused
     rest_view = simulate_scan(cell, T0, None).scan.ranges_mm
     differs = 0
+    beam_times = np.arange(cell.beam.n_beams) * beam_dt_s(cell.beam, 200.0)  # s after the first shot
+    hits = offs = 0
     for sd in c.scans:
-        T_true = seg.pose_at(_measured_mono(fake, sd))[0]
+        t = _measured_mono(fake, sd)
+        # each beam from the flange pose at its own measuring time, as the device measures it
+        T_true = np.stack([seg.pose_at(t + tb)[0] for tb in beam_times])
         want = simulate_scan(cell, T_true, None).scan.ranges_mm
-        assert np.max(np.abs(sd.ranges_mm() - want)) <= 0.05 + 1e-9  # mm: the DIST1 quantum, exactly that pose
+        # mm: the DIST1 quantum plus the fake's linear interpolation between the first and the last
+        # beam's pose (second order in 1 ms of motion: well under 1e-3 mm); a beam that crosses a
+        # silhouette or a fold within the scan reads one of its two casts (at most one beam per
+        # edge: a hit against none, or within the 0.15 mm the arm moves in a scan).
+        got = sd.ranges_mm()
+        off = np.abs(got - want) > 0.05 + 1e-3
+        assert off.sum() <= 4, (np.flatnonzero(off), got[off], want[off])
+        assert np.all((got[off] == 0) | (want[off] == 0) | (np.abs(got - want)[off] <= 0.2)), (got[off], want[off])
+        hits += int(np.count_nonzero(want > 0))
+        offs += int(off.sum())
         differs += np.max(np.abs(sd.ranges_mm() - rest_view)) > 5.0
     assert differs >= 20  # the views really changed with the pose (the test could fail)
+    # edge beams are rare: one scan cast whole from its first shot's pose misses by more on ~1 %
+    assert offs <= 0.002 * hits, (offs, hits)
     # the send log and the motion log agree with what the client saw
     rows = {r["time_since_startup_us"]: r for r in map(json.loads, send_log.read_text().splitlines())}
     seg_row = [r for r in map(json.loads, motion_log.read_text().splitlines()) if r["id"] == seg.id][-1]
@@ -570,3 +587,26 @@ def test_what_the_robot_did_not_tell_is_never_served():
         st = fake.status()["trajectory"]
         assert st["conflicts"] == 1
         assert fake.pose_at(now + 2.5) is None
+
+
+def test_scans_standing_still_carry_noise_of_their_own():
+    # A device's range noise is new in every scan: averaging N scans of one pose shrinks it by
+    # sqrt(N). Scans that repeated a few cached noise draws would not average out, and a solver
+    # that counts them as independent would claim an accuracy the data do not hold.
+    fake = FakeLMS4121R(port=0, noise_mm=2.0, seed=5)
+    tel = fake.telegrams()
+    n = 64
+    scans = list(decode_stream(b"".join(tel.frame(k, fake.scan_fields(k)) for k in range(n))))
+    got = np.array([np.asarray(sd.channels16[0].data, dtype=float) * 0.1 for sd in scans])  # (n, m) mm
+    clean = simulate_scan(fake.cell, fake._pose, None).scan.ranges_mm
+    hit = clean > 0
+    assert hit.sum() >= 100 and np.all(got[:, hit] > 0)
+    err = got[:, hit] - clean[hit]
+    # U[-2, 2] mm (sd 1.155 mm) plus the 0.05 mm quantum, in every scan
+    assert np.all(np.abs(err) <= 2.0 + 0.05 + 1e-9)
+    assert 1.0 < err.std() < 1.3, err.std()
+    # the mean of 64 scans per beam: sd 1.155 / 8 = 0.144 mm if independent (4 repeated draws: 0.58)
+    assert 0.10 < err.mean(axis=0).std() < 0.20, err.mean(axis=0).std()
+    # the same scan sent twice reads the same (its noise is drawn from the seed and the scan)
+    again = next(decode_stream(tel.frame(3, fake.scan_fields(3))))
+    assert np.array_equal(np.asarray(again.channels16[0].data), np.asarray(scans[3].channels16[0].data))
