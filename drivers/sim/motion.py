@@ -382,8 +382,10 @@ class SimMotion:
 class MotionLog:
     """JSON lines, one per ended segment: ``id``, ``start_s`` / ``end_s`` (host wall clock, s),
     ``start_mono`` / ``end_mono`` (CLOCK_MONOTONIC, s), ``T_start`` / ``T_end`` ((4, 4) flange
-    poses, base frame, mm), and ``replaced`` / ``in_progress`` when it did not end at rest.
-    Flushed per line, so a reader sees the segments ended so far."""
+    poses, base frame, mm), ``segment`` (:meth:`Segment.to_dict`: the time law on
+    CLOCK_MONOTONIC, so a checker finds where the arm was at any instant), and ``replaced`` /
+    ``in_progress`` when it did not end at rest. Flushed per line, so a reader sees the segments
+    ended so far."""
 
     def __init__(self, path: str):
         self._fh = open(path, "a", encoding="utf-8")
@@ -395,7 +397,7 @@ class MotionLog:
         row = {"id": seg.id, "start_s": round(t0 + self._wall_minus_mono, 6),
                "end_s": round(t_end + self._wall_minus_mono, 6), "start_mono": round(t0, 6),
                "end_mono": round(t_end, 6), "T_start": np.round(seg.T0, 6).tolist(),
-               "T_end": np.round(T_end, 6).tolist()}
+               "T_end": np.round(T_end, 6).tolist(), "segment": seg.to_dict()}
         if replaced:
             row["replaced"] = True
         if in_progress:

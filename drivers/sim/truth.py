@@ -34,7 +34,7 @@ import numpy as np
 from cellcal.dataset import read_campaign
 from cellcal.geometry import rotation_error_deg
 
-__all__ = ["ScanTruth", "SampleTruth", "TruthReport", "check_campaign", "load_jsonl", "main"]
+__all__ = ["ScanTruth", "SampleTruth", "TruthReport", "check_campaign", "load_jsonl", "pose_stamp_lag_s", "main"]
 
 U32 = 1 << 32
 #: A u16 scan counter is matched to a send-log row only within this many seconds of the
@@ -96,6 +96,45 @@ class TruthReport:
     def to_dict(self) -> dict:
         return {"campaign": self.campaign, "samples_checked": len(self.samples), "stale": self.stale,
                 "unverified": self.unverified, "samples": [asdict(s) for s in self.samples]}
+
+
+def pose_stamp_lag_s(stamps_s, xyz_mm, motion_rows: list[dict]) -> np.ndarray:
+    """How late each pose's stamp is against when the arm really was there, s (stamp minus true
+    time): (L,) for the poses stamped while a logged segment cruised (at least half its speed,
+    where position tells time well). ``stamps_s`` (P,) host wall s and ``xyz_mm`` (P, 3) base
+    frame: a sweep's poses.jsonl; ``motion_rows``: the robot fake's motion log (its ``segment``
+    time law, drivers/sim/motion.py MotionLog). A sweep's time offset is the scanner's hidden
+    clock offset plus this lag: the pose clock is the controller's mapped by the lower envelope
+    of its messages' arrival (drivers/clock.py), which keeps the least latency in."""
+    from drivers.sim.motion import Segment
+
+    stamps = np.asarray(stamps_s, dtype=float).reshape(-1)
+    xyz = np.asarray(xyz_mm, dtype=float).reshape(-1, 3)
+    lags = []
+    for row in motion_rows:
+        seg_d = row.get("segment")
+        if not seg_d or seg_d.get("profile") is None:
+            continue
+        seg = Segment.from_dict(seg_d)
+        L2 = float(seg.dp @ seg.dp)
+        if L2 < 1.0:
+            continue
+        wall_minus_mono = float(row["start_s"]) - float(row["start_mono"])
+        sel = np.flatnonzero((stamps > float(row["start_s"])) & (stamps < float(row["end_s"])))
+        for i in sel:
+            t_stamp = stamps[i] - wall_minus_mono
+            u, du = seg.profile.at(t_stamp)
+            if du < 0.5 * seg.profile.v:
+                continue
+            u_seen = float((xyz[i] - seg.T0[:3, 3]) @ seg.dp) / L2
+            t = t_stamp
+            for _ in range(4):  # Newton on the time law: when was the arm at u_seen
+                t -= (u - u_seen) / du
+                u, du = seg.profile.at(t)
+                if du <= 0:
+                    break
+            lags.append(t_stamp - t)
+    return np.asarray(lags, dtype=float)
 
 
 def load_jsonl(path) -> list[dict]:

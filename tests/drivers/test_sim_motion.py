@@ -205,3 +205,25 @@ def test_scanner_link_tells_the_fake_scanner_the_trajectory_and_survives_a_missi
     wait_until(lambda: dead.failures > 0, 10.0, "the failed push counted")
     assert dead.failures >= 1 and arm.moving()
     dead.close()
+
+
+def test_the_motion_log_tells_how_late_pose_stamps_are(tmp_path):
+    from drivers.sim.motion import MotionLog, Profile
+    from drivers.sim.truth import load_jsonl, pose_stamp_lag_s
+
+    T0 = make_T(np.eye(3), [1000.0, 0.0, 500.0])
+    T1 = make_T(Rotation.from_euler("z", 10, degrees=True).as_matrix(), [1000.0, 120.0, 500.0])
+    seg = Segment(1, T0, T1, Profile(100.0, 120.0 / 120.0, 2000.0 / 120.0))  # 120 mm at 120 mm/s
+    log = MotionLog(str(tmp_path / "motion.jsonl"))
+    log.write(seg, seg.end_time(), seg.end_pose())
+    log.close()
+    rows = load_jsonl(tmp_path / "motion.jsonl")
+    wall_minus_mono = rows[0]["start_s"] - rows[0]["start_mono"]
+    true_mono = np.arange(100.0, seg.end_time(), 0.004)  # a pose every 4 ms, as EGM streams them
+    xyz = np.array([seg.pose_at(t)[0][:3, 3] for t in true_mono])
+    lag = 1.3e-3 + 0.2e-3 * np.sin(np.arange(true_mono.size))  # s: stamps late by 1.1-1.5 ms
+    got = pose_stamp_lag_s(true_mono + wall_minus_mono + lag, xyz, rows)
+    cruise = [seg.pose_at(t + lg)[1] >= 0.5 * seg.profile.v for t, lg in zip(true_mono, lag)]
+    assert got.size == int(np.sum(cruise)) >= 200
+    # s: the log's 1 us rounding of start_s / start_mono
+    np.testing.assert_allclose(got, lag[cruise], atol=2e-6)

@@ -8,10 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from api.simcell import TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR
+from api.simcell import TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR, SimCellProcesses
 from cellcal.geometry import rotation_error_deg, translation_error_mm
+from cellcal.sweep import read_sweep
+from drivers.sim.truth import load_jsonl, pose_stamp_lag_s
 
-from conftest import check, poll
+from conftest import FAKE_START_S, check, poll
 
 # The default sweep plan (issue 12's: 8 segments of 120 mm turning 10 deg, at 120 mm/s): 8 s of
 # robot time.
@@ -25,8 +27,13 @@ TRANS_TOL_MM = 1.5
 OFFSET_TOL_MS = 0.5
 
 
-@pytest.mark.parametrize("sim_cell", ["abb"], indirect=True)
-def test_a_sweep_campaign_over_the_real_protocols_calibrates_near_the_truth(sim_cell, service_factory):
+@pytest.mark.parametrize("kind", ["abb"])
+def test_a_sweep_campaign_over_the_real_protocols_calibrates_near_the_truth(kind, service_factory, tmp_path):
+    with SimCellProcesses(kind, seed=2, startup_timeout_s=FAKE_START_S, log_dir=tmp_path / "truth") as sim_cell:
+        _calibrate_on_the_move(sim_cell, service_factory)
+
+
+def _calibrate_on_the_move(sim_cell, service_factory):
     svc = service_factory(sim_cell).start()
     with svc.client() as c:
         assert check(c.post("/v1/devices/robot/arm"))["armed"]
@@ -39,10 +46,18 @@ def test_a_sweep_campaign_over_the_real_protocols_calibrates_near_the_truth(sim_
         res = cal["result"]
         T = np.asarray(cal["T_tool_lidar"]["matrix"])
         rot, trans = rotation_error_deg(T, TRUE_T_TOOL_LIDAR), translation_error_mm(T, TRUE_T_TOOL_LIDAR)
-        off_err = res["time_offset_ms"] - 1e3 * TRUE_CLOCK_OFFSET_S
+        # The offset between the two clocks is the scanner's hidden one plus how late the pose
+        # stamps are (the least latency the controller clock's lower envelope keeps in,
+        # drivers/clock.py), measured against the robot fake's motion log.
+        sweep = read_sweep(s["directory"])
+        lag = pose_stamp_lag_s(sweep.pose_stamps_s, sweep.T_base_tool[:, :3, 3], load_jsonl(sim_cell.motion_log))
+        assert lag.size >= 100, lag.size
+        off_err = res["time_offset_ms"] - 1e3 * (TRUE_CLOCK_OFFSET_S + float(np.median(lag)))
         print(f"{sim_cell.kind}: {s['scans']} scans {s['poses']} poses; rot {rot:.4f} deg, trans {trans:.3f} mm, "
-              f"offset {res['time_offset_ms']:.3f} +- {res['time_offset_sd_ms']:.3f} ms (error {off_err:.3f} ms), "
-              f"sd {res['uncertainty']['sd_rot_deg']} deg {res['uncertainty']['sd_trans_mm']} mm")
+              f"offset {res['time_offset_ms']:.3f} +- {res['time_offset_sd_ms']:.3f} ms (error {off_err:.3f} ms; pose "
+              f"stamps late by {1e3 * np.median(lag):.3f} ms, sd {1e3 * np.std(lag):.3f} ms), "
+              f"sd {res['uncertainty']['sd_rot_deg']} deg {res['uncertainty']['sd_trans_mm']} mm; translation error "
+              f"{np.round(T[:3, 3] - TRUE_T_TOOL_LIDAR[:3, 3], 3)} mm")
         assert cal["trusted"] and cal["method"] == "sweep", cal
         assert rot < ROT_TOL_DEG and trans < TRANS_TOL_MM, (rot, trans)
         assert abs(off_err) < OFFSET_TOL_MS, res
