@@ -182,7 +182,8 @@ class FakeLMS4121R:
     None opens no control channel, 0 any free port. ``rate_hz``: scan rate (600 native).
     ``clock_start_us`` / ``counter_start``: device clock and counters at scan 0 (defaults wrap
     the u32 clock after 30 s and the u16 counters after ~5 s at 600 Hz). ``cell``: a
-    cellcal.sim.SimCell (default paper_cell()). ``noise_mm``: uniform range noise, drawn for ``variants`` cached telegrams per pose from ``seed``.
+    cellcal.sim.SimCell (default paper_cell()). ``noise_mm``: uniform range noise, new in every scan (drawn from ``seed`` and the scan; a cell
+    with clutter standing still cycles through ``variants`` cached draws per pose).
     ``send_log``: path of the JSON-lines log of every scan telegram sent (module docstring).
     ``view_budget_s``: a moving view not made by this long after its measuring time is refused;
     ``hold_limit_s``: a scan past the robot's promised horizon for this long is refused.

@@ -34,7 +34,8 @@ import numpy as np
 from cellcal.dataset import read_campaign
 from cellcal.geometry import rotation_error_deg
 
-__all__ = ["ScanTruth", "SampleTruth", "TruthReport", "check_campaign", "load_jsonl", "pose_stamp_lag_s", "main"]
+__all__ = ["ScanTruth", "SampleTruth", "TruthReport", "check_campaign", "load_jsonl", "pose_stamp_lag_s", "scan_stamp_lag_s",
+           "main"]
 
 U32 = 1 << 32
 #: A u16 scan counter is matched to a send-log row only within this many seconds of the
@@ -135,6 +136,22 @@ def pose_stamp_lag_s(stamps_s, xyz_mm, motion_rows: list[dict]) -> np.ndarray:
                     break
             lags.append(t_stamp - t)
     return np.asarray(lags, dtype=float)
+
+
+def scan_stamp_lag_s(scan_stamps_s, send_rows: list[dict], hidden_offset_s: float, rate_hz: float = 600.0) -> np.ndarray:
+    """How late each scan's host stamp is against its true first shot once the scanner's hidden
+    ``hidden_offset_s`` is taken off, s: (S,) for the scans whose true first shot in the fake's
+    send log (``measured_s``, host wall s) lies within a quarter scan period of stamp + offset.
+    ``scan_stamps_s`` (S,): a sweep's scans.jsonl ``scan_stamp_s``. What is left is the per-scan
+    jitter and the host's mapping of the device clock (cellcal/timesync.py)."""
+    stamps = np.asarray(scan_stamps_s, dtype=float).reshape(-1) + float(hidden_offset_s)
+    measured = np.sort(np.array([float(r["measured_s"]) for r in send_rows]))
+    if measured.size == 0 or stamps.size == 0:
+        return np.zeros(0)
+    j = np.clip(np.searchsorted(measured, stamps), 1, measured.size - 1)
+    j = np.where(np.abs(measured[j - 1] - stamps) < np.abs(measured[j] - stamps), j - 1, j)
+    lag = stamps - measured[j]
+    return lag[np.abs(lag) < 0.25 / rate_hz]
 
 
 def load_jsonl(path) -> list[dict]:

@@ -227,3 +227,16 @@ def test_the_motion_log_tells_how_late_pose_stamps_are(tmp_path):
     assert got.size == int(np.sum(cruise)) >= 200
     # s: the log's 1 us rounding of start_s / start_mono
     np.testing.assert_allclose(got, lag[cruise], atol=2e-6)
+
+
+def test_the_send_log_tells_how_late_scan_stamps_are():
+    from drivers.sim.truth import scan_stamp_lag_s
+
+    measured = 1.8e9 + np.arange(600) / 600.0  # host wall s: a scan's true first shot, 600 Hz
+    rows = [{"measured_s": float(m)} for m in measured]
+    jitter = np.random.default_rng(4).normal(0.0, 50e-6, 300)  # s
+    stamps = measured[::2] - 0.006 + 20e-6 + jitter  # every other scan sent, stamped 6 ms early
+    lag = scan_stamp_lag_s(stamps, rows, 0.006)
+    assert lag.size == 300
+    np.testing.assert_allclose(lag, 20e-6 + jitter, atol=1e-6)  # s: float round-off at 1.8e9 s (2.4e-7)
+    assert scan_stamp_lag_s(stamps, rows, 0.0).size == 0  # 6 ms off: no scan matches

@@ -11,7 +11,7 @@ import pytest
 from api.simcell import TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR, SimCellProcesses
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.sweep import read_sweep
-from drivers.sim.truth import load_jsonl, pose_stamp_lag_s
+from drivers.sim.truth import load_jsonl, pose_stamp_lag_s, scan_stamp_lag_s
 
 from conftest import FAKE_START_S, check, poll
 
@@ -48,14 +48,19 @@ def _calibrate_on_the_move(sim_cell, service_factory):
         rot, trans = rotation_error_deg(T, TRUE_T_TOOL_LIDAR), translation_error_mm(T, TRUE_T_TOOL_LIDAR)
         # The offset between the two clocks is the scanner's hidden one plus how late the pose
         # stamps are (the least latency the controller clock's lower envelope keeps in,
-        # drivers/clock.py), measured against the robot fake's motion log.
+        # drivers/clock.py) less how late the scan stamps are (the device clock's mapping),
+        # measured against the fakes' motion and send logs.
         sweep = read_sweep(s["directory"])
         lag = pose_stamp_lag_s(sweep.pose_stamps_s, sweep.T_base_tool[:, :3, 3], load_jsonl(sim_cell.motion_log))
-        assert lag.size >= 100, lag.size
-        off_err = res["time_offset_ms"] - 1e3 * (TRUE_CLOCK_OFFSET_S + float(np.median(lag)))
+        scan_lag = scan_stamp_lag_s([x.scan_stamp_s for x in sweep.scans], load_jsonl(sim_cell.send_log),
+                                    TRUE_CLOCK_OFFSET_S)
+        assert lag.size >= 100 and scan_lag.size >= 0.9 * len(sweep.scans), (lag.size, scan_lag.size)
+        true_offset_s = TRUE_CLOCK_OFFSET_S + float(np.median(lag)) - float(np.mean(scan_lag))
+        off_err = res["time_offset_ms"] - 1e3 * true_offset_s
         print(f"{sim_cell.kind}: {s['scans']} scans {s['poses']} poses; rot {rot:.4f} deg, trans {trans:.3f} mm, "
               f"offset {res['time_offset_ms']:.3f} +- {res['time_offset_sd_ms']:.3f} ms (error {off_err:.3f} ms; pose "
-              f"stamps late by {1e3 * np.median(lag):.3f} ms, sd {1e3 * np.std(lag):.3f} ms), "
+              f"stamps late by {1e3 * np.median(lag):.3f} ms, sd {1e3 * np.std(lag):.3f} ms; scan stamps by "
+              f"{1e3 * np.mean(scan_lag):.3f} ms), "
               f"sd {res['uncertainty']['sd_rot_deg']} deg {res['uncertainty']['sd_trans_mm']} mm; translation error "
               f"{np.round(T[:3, 3] - TRUE_T_TOOL_LIDAR[:3, 3], 3)} mm")
         assert cal["trusted"] and cal["method"] == "sweep", cal
