@@ -18,13 +18,16 @@ from conftest import FAKE_START_S, check, poll
 # The default sweep plan (issue 12's: 8 segments of 120 mm turning 10 deg, at 120 mm/s): 8 s of
 # robot time.
 PLAN = {"mode": "sweep", "seed": 3}
-# Measured on the ABB cell (22:27 UTC, load 9.6): 0.022 deg, 0.44 mm, offset error -0.10 ms
-# (sd 0.016 ms); the tolerances are 3-5x that. The UR cell is left out: there the same plan gave
-# 0.099 deg and 2.17 mm with a translation sd of 0.31 mm (7 sd: not covered), a finding for the
-# sweep solve on RTDE poses, not a tolerance to widen.
-ROT_TOL_DEG = 0.1
-TRANS_TOL_MM = 1.5
-OFFSET_TOL_MS = 0.5
+# Measured on the ABB cell (22:52-22:57 UTC, load 5-7, three runs): 0.003-0.006 deg, 0.055-0.13 mm,
+# offset error -0.04..+0.01 ms against the clocks' true difference (sd 0.01 ms); each translation
+# axis and the offset within 2.2 sd. The tolerances are about 3x the worst of those. The UR cell
+# is left out (see the report of this change for its figures).
+ROT_TOL_DEG = 0.03
+TRANS_TOL_MM = 0.4
+OFFSET_TOL_MS = 0.1
+#: the uncertainty must cover the error: no translation axis nor the offset further off than this
+#: many of its sd (rest scans repeating 4 cached noise draws put the solve 5-7 sd off, trusted)
+COVER_SD = 4.0
 
 
 @pytest.mark.parametrize("kind", ["abb"])
@@ -66,3 +69,6 @@ def _calibrate_on_the_move(sim_cell, service_factory):
         assert cal["trusted"] and cal["method"] == "sweep", cal
         assert rot < ROT_TOL_DEG and trans < TRANS_TOL_MM, (rot, trans)
         assert abs(off_err) < OFFSET_TOL_MS, res
+        sd_t = np.asarray(res["uncertainty"]["sd_trans_mm"])
+        assert np.all(np.abs(T[:3, 3] - TRUE_T_TOOL_LIDAR[:3, 3]) <= COVER_SD * sd_t), (T[:3, 3], sd_t)
+        assert abs(off_err) <= COVER_SD * res["time_offset_sd_ms"], res
