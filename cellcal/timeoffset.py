@@ -13,23 +13,38 @@ others:
   whose velocity directions lie within ``_DIRECTION_DEG`` of each other.
 - Thinning: every m-th moving scan, m such that they lie about ``_SPACING_MM`` apart.
 - Informative points: on each direction's own cloud (which a wrong offset moves rigidly, so its
-  shape does not depend on the offset), a local plane by PCA of a point's ``_K_CLASSIFY``
-  nearest neighbours (scipy.spatial.cKDTree), fitted at every ``_CLASSIFY_EVERY``-th scan and
-  taken over by the same beam of the scans between. A point is a query when its surface faces the motion
-  (|n . v| >= ``_FACING`` of the speed) and is planar there; a point is a reference for the
-  other directions when its surface faces their motion at all. A level surface swept along
-  itself tells nothing (docs/DESIGN.md's known finding on the nozzle's bottom face) and is
-  skipped. Only scans holding such points are rebuilt, with the other beams blanked, and at most
-  ``_MAX_QUERIES`` queries are kept (every m-th): a 10 s sweep is estimated in a few seconds.
+  shape does not depend on the offset), a local plane by PCA of a window of the sweep's image
+  (scans x beams): the beams within ``_WINDOW_BEAMS`` in the scans of the same run whose flange
+  lies within ``_WINDOW_MM`` along the motion, however many scans are missing. (Nearest
+  neighbours in space are one beam's line along the motion, the scans a fraction of a millimetre
+  apart and the beams millimetres; cut short by missing scans, that line's PCA normal is set by
+  the range noise and turns level surfaces into false queries.) The planes are fitted at a scan
+  every ``_CLASSIFY_EVERY`` spacings and taken over by the same beam of the scans between. A
+  point is a query when its surface faces the motion (|n . v| >= ``_FACING`` of the speed) and
+  is planar there; a point is a reference for the other directions when its surface faces
+  their motion at all. A level surface swept along itself tells nothing (docs/DESIGN.md's
+  known finding on the nozzle's bottom face) and is skipped. Only scans holding such points are
+  rebuilt, with the other beams blanked, and at most ``_MAX_QUERIES`` queries are kept (every
+  m-th): a 10 s sweep is estimated in a few seconds.
 - Residual: for an offset, the kept beams are mapped with cellcal.cloud.build_cloud (the one
-  pose interpolation of the project); a query's residual is its distance, along its own normal,
-  to the centroid of its ``_K`` nearest reference points of the OTHER directions.
+  pose interpolation of the project); a query's residual is its height, along its own normal,
+  above the surface of its ``_K`` nearest reference points of the OTHER directions: the
+  intercept of their heights fitted linear in the two tangent coordinates and quadratic along
+  the motion (a centroid of neighbours to one side of a gap sits off a curved surface). A query
+  without reference points on both sides of it along the motion, within ``_BRACKET_MM``, has
+  no residual: where scans are missing (a loaded recorder drops them in bursts) it is not
+  guessed across the gap.
 - Search: a grid over +-search_s whose step moves the passes apart by about a quarter of c, on
-  the bounded loss r^2 / (r^2 + c^2) (a query without reference points near costs 1, as an
-  outlier, whatever the offset; c is 3x the robust spread of the residuals); from its best point
+  the bounded loss r^2 / (r^2 + c^2) (a query without a residual costs 1, as an outlier,
+  whatever the offset; c is 3x the robust spread of the residuals); from its best point
   Gauss-Newton with Cauchy weights, the neighbours held fixed within a step and the residuals'
-  derivative by a finite difference of ``_DIFF_S``.
-- sd: a delete-a-group jackknife. Queries are binned in ``_CELL_MM`` cubes and the cubes dealt to
+  derivative by a finite difference of ``_DIFF_S``. Unresolved, saying why: fewer than
+  ``_MIN_MATCHED`` queries with a residual at the grid's best point (too few overlapping
+  surface points between the directions), or a second basin of the grid's cost within
+  ``_BASIN_MARGIN`` of the best (two offsets fit about equally well; the jackknife sees one
+  basin only and would give a small sd to a wrong one).
+- sd: a delete-a-group jackknife. Queries are binned in ``_CELL_MM`` cubes (large: the errors
+  of a sweep thinned in bursts are correlated over tens of millimetres) and the cubes dealt to
   ``_GROUPS`` groups; the last Gauss-Newton step's sums are sums over groups, so the step
   without group g, and so the estimate without it, follows from them. The spread of those
   estimates, with a floor of ``_SD_FLOOR_S`` added in quadrature for the small bias seen on
@@ -66,25 +81,36 @@ _DIRECTION_DEG = 5.0
 # Scans are thinned to about this spacing along the motion before anything else, mm: a sweep's
 # 0.1-0.4 mm between scans is far denser than a local plane needs.
 _SPACING_MM = 0.4
-# Neighbours of a query among the other directions' points, and of the planes that classify the
-# points (more: noisy normals tilt a level surface towards the motion and bias the estimate).
+# Neighbours of a query among the other directions' points.
 _K = 10
-_K_CLASSIFY = 30
-# The local planes that classify the points are fitted on every this many (thinned) scans.
+# The local planes that classify the points are fitted on a scan every this many spacings along the motion.
 _CLASSIFY_EVERY = 4
+# Their window: the beams within this many of a point's own, in the scans within this of its
+# own along the motion (mm), and the points it needs.
+_WINDOW_BEAMS = 2
+_WINDOW_MM = 10.0
+_MIN_WINDOW = 12
 # Neighbours farther than this are not of the same surface patch, mm.
 _RADIUS_MM = 20.0
+# A query's neighbours of the other passes lie on both sides of it along the motion, the nearest
+# on each side within this, mm.
+_BRACKET_MM = 2.0
+# Ridge on the slopes of the neighbours' height fit, mm^2 (per neighbour): neighbours on one line
+# leave the slope across it to the ridge (0), not to the noise.
+_RIDGE_MM2 = 0.05
+# Ridge on the curvature term (height ~ s^2 along the motion), per neighbour, unitless (s in mm).
+_CURVE_RIDGE = 1.0
 # A query's surface normal has at least this component along its motion's direction...
 _FACING = 0.3
 # ...and a reference point's normal at least this along the queries' motion.
 _REF_FACING = 0.1
 # A local plane is a plane when its smallest scatter eigenvalue is below this fraction of the middle one.
-_PLANAR = 0.2
+_PLANAR = 0.1
 # Queries kept at most (every m-th of the informative points).
 _MAX_QUERIES = 40_000
 # Jackknife: groups, and the side of the cubes dealt to them, mm.
 _GROUPS = 20
-_CELL_MM = 15.0
+_CELL_MM = 80.0
 # Most grid points of the first stage.
 _MAX_GRID = 41
 # The smallest loss scale c, mm.
@@ -93,8 +119,12 @@ _MIN_C_MM = 0.3
 # 250 mm/s, benchmarks/bench_time_offset.py) the estimate sits 0.02-0.05 ms low on average, a bias
 # the jackknife cannot see (alone it covered 35 % of the nozzle's errors at 2 sd).
 _SD_FLOOR_S = 50e-6
-# Points a resolved estimate needs.
+# A second basin of the grid's cost within this fraction of the cost's range above the least
+# leaves the offset unresolved.
+_BASIN_MARGIN = 0.25
+# Points a resolved estimate needs, and of them with the other directions' points around them.
 _MIN_QUERIES = 200
+_MIN_MATCHED = 100
 # Gauss-Newton: most rounds, the step of the offset's finite difference, and the step that ends it, s.
 _GN_ROUNDS = 8
 _DIFF_S = 0.5e-3
@@ -244,24 +274,6 @@ def _directions(sweep: Sweep, track, search_s: float) -> _Motion:
 # ----------------------------------------------------------------------------- local planes
 
 
-def _plane_of(nb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """PCA planes of (Q, k, 3) neighbour sets, mm: (unit normal (Q, 3), centroid (Q, 3) mm,
-    planarity (Q,): smallest / middle scatter eigenvalue)."""
-    centroid = nb.mean(axis=1)
-    d = nb - centroid[:, None, :]
-    lam, vec = np.linalg.eigh(np.einsum("qki,qkj->qij", d, d))
-    return vec[:, :, 0], centroid, lam[:, 0] / np.maximum(lam[:, 1], 1e-12)
-
-
-def _local_planes(points: np.ndarray, tree: cKDTree, queries: np.ndarray, k: int = _K):
-    """Planes through each query's k nearest ``points``: (normal (Q, 3) unit, centroid (Q, 3) mm,
-    planarity (Q,), ok (Q,): all k within _RADIUS_MM)."""
-    dist, idx = tree.query(queries, k=k, distance_upper_bound=_RADIUS_MM)
-    ok = np.isfinite(dist).all(axis=1)
-    normal, centroid, planarity = _plane_of(points[np.where(ok[:, None], idx, 0)])
-    return normal, centroid, planarity, ok
-
-
 # ----------------------------------------------------------------------------- the problem
 
 
@@ -279,6 +291,7 @@ class _Problem:
     normal: np.ndarray  # (Q, 3) unit surface normal at each query (of its own direction's points)
     group: np.ndarray  # (Q,) jackknife group of each query
     speed: float  # top speed, mm/s
+    units: np.ndarray  # (D, 3) unit direction of motion of each direction, base frame
     n_directions: int
     stride: int
 
@@ -313,7 +326,7 @@ class _Problem:
         sub = _blanked(scans, idx[uj], ub, sweep)
         qn = nrm[q]  # (Q, 3) in scan then beam order, as the queries among the kept beams
         problem = cls(sub, X, track, keys, sdir[uj], q[uj, ub], r[:, uj, ub], qn, np.zeros(0, dtype=np.int64),
-                      float(motion.speed.max()), motion.n_directions, stride)
+                      float(motion.speed.max()), motion.units, motion.n_directions, stride)
         pts = problem.points(offset0)
         cells = np.floor(np.nan_to_num(pts[problem.is_query]) / _CELL_MM).astype(np.int64)
         # A fixed mix of the cube's indices deals the cubes to the groups.
@@ -350,14 +363,37 @@ class _Problem:
         return nb, ok
 
     def plane_residuals(self, pts: np.ndarray, nb: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """(Q,) distance of each query in ``pts`` to the plane along its surface through the
-        centroid of its neighbours ``nb``, mm (NaN where not ok). The normal is the query's own
-        (a large patch of its own direction, fixed): the few neighbours of the other passes would
-        tilt a plane of their own by the noise."""
+        """(Q,) height of each query in ``pts`` above the surface of its neighbours ``nb``, along
+        its own normal, mm (NaN where not ok or not surrounded).
+
+        The normal is the query's own (a large patch of its own direction, fixed): the few
+        neighbours of the other passes would tilt a plane of their own by the noise. The height
+        of the other passes' surface at the query is the intercept of a least-squares fit of
+        their heights, linear in the two tangent coordinates (the motion's, and across it) and
+        quadratic along the motion (ridged by ``_RIDGE_MM2`` and ``_CURVE_RIDGE``): a
+        centroid of neighbours that all lie to one side, across a gap of missing scans, sits off
+        a curved surface by (distance)^2 / (2 radius) and that bias changes with the offset. A
+        query whose neighbours do not lie on both sides of it along the motion, within
+        ``_BRACKET_MM``, is not surrounded and has no residual."""
         q = pts[self.is_query]
         out = np.full(q.shape[0], np.nan)
         rows = np.flatnonzero(ok)
-        out[rows] = np.einsum("qi,qi->q", q[rows] - pts[nb[rows]].mean(axis=1), self.normal[rows])
+        n = self.normal[rows]
+        d = pts[nb[rows]] - q[rows][:, None, :]  # (R, K, 3) mm
+        u = self.units[self.direction[self.is_query][rows]]
+        t1 = u - np.einsum("ri,ri->r", u, n)[:, None] * n
+        t1 /= np.maximum(np.linalg.norm(t1, axis=1), 1e-12)[:, None]
+        t2 = np.cross(n, t1)
+        h = np.einsum("rki,ri->rk", d, n)
+        s = np.einsum("rki,ri->rk", d, t1)
+        w = np.einsum("rki,ri->rk", d, t2)
+        near = (s.min(axis=1) <= 0.0) & (s.max(axis=1) >= 0.0) & (np.abs(s).min(axis=1) <= _BRACKET_MM)
+        near &= (np.where(s <= 0, -s, np.inf).min(axis=1) <= _BRACKET_MM) & (np.where(s >= 0, s, np.inf).min(axis=1)
+                                                                            <= _BRACKET_MM)
+        A = np.stack([np.ones_like(s), s, w, s * s], axis=2)  # (R, K, 4)
+        M = np.einsum("rki,rkj->rij", A, A) + np.diag([0.0, _RIDGE_MM2, _RIDGE_MM2, _CURVE_RIDGE]) * s.shape[1]
+        coef = np.linalg.solve(M, np.einsum("rki,rk->ri", A, h)[:, :, None])[:, :, 0]
+        out[rows] = np.where(near, -coef[:, 0], np.nan)
         return out
 
     def residuals(self, offset_s: float) -> np.ndarray:
@@ -379,8 +415,23 @@ class _Problem:
         c = _scale(r)
         step = max(c / (4.0 * self.speed), 2.0 * search_s / (_MAX_GRID - 1))
         grid = np.arange(-search_s, search_s + 0.5 * step, step)
-        totals = [self.cost(float(t), c)[0].sum() for t in grid]
-        x = float(grid[int(np.argmin(totals))])
+        costs = [self.cost(float(t), c) for t in grid]
+        totals = np.array([loss.sum() for loss, _ in costs])
+        best = int(np.argmin(totals))
+        matched = int(np.isfinite(costs[best][1]).sum())
+        if matched < _MIN_MATCHED:
+            return OffsetEstimate(fallback_s, None, "auto-unresolved", self.n_directions, matched,
+                                  f"{where}: too few overlapping surface points between the directions ({matched} "
+                                  f"of its {self.n_queries} points facing the motion have the other directions' "
+                                  f"points around them, fewer than {_MIN_MATCHED}): the offset cannot be told from "
+                                  f"it; using {fallback_s * 1e3:g} ms")
+        rival = _rival_basin(totals, best)
+        if rival is not None:
+            return OffsetEstimate(fallback_s, None, "auto-unresolved", self.n_directions, matched,
+                                  f"{where}: its passes fit about as well at {grid[rival] * 1e3:.1f} ms as at "
+                                  f"{grid[best] * 1e3:.1f} ms (too few overlapping surface points between the "
+                                  f"directions): the offset cannot be told from it; using {fallback_s * 1e3:g} ms")
+        x = float(grid[best])
         for _ in range(_GN_ROUNDS):
             pts = self.points(x)
             nb, ok = self.matches(pts)
@@ -410,6 +461,27 @@ class _Problem:
                               f"surfaces facing the motion, {self.n_directions} directions of motion")
 
 
+def _rival_basin(totals: np.ndarray, best: int) -> int | None:
+    """The grid index of another local minimum of the grid's ``totals`` whose cost is within
+    ``_BASIN_MARGIN`` of the cost's range above the least (at ``best``), or None. Such a rival
+    means the passes are matched about as well at two offsets: the data do not tell which (a
+    sweep thinned to few overlapping points), and the jackknife, which sees only the basin of
+    the least, would give a small sd to a wrong one."""
+    span = float(totals.max() - totals[best])
+    if not span > 0:
+        return None
+    for i in range(totals.size):
+        if i == best:
+            continue
+        lower = (i == 0 or totals[i] <= totals[i - 1]) and (i == totals.size - 1 or totals[i] <= totals[i + 1])
+        # A rival lies beyond a ridge: the cost rises between it and the least.
+        lo, hi = sorted((i, best))
+        ridge = float(totals[lo:hi + 1].max())
+        if lower and totals[i] - totals[best] < _BASIN_MARGIN * span and ridge > totals[i] + 0.02 * span:
+            return i
+    return None
+
+
 def _scale(r: np.ndarray) -> float:
     """The loss scale c, mm: 3x the robust spread (1.4826 MAD) of the residuals r (mm), at least _MIN_C_MM."""
     r = r[np.isfinite(r)]
@@ -432,10 +504,15 @@ def _classify(sweep: Sweep, scans: list, sdir: np.ndarray, X: np.ndarray, track,
     direction (D, S, n), unit normal (S, n, 3)), from each direction's own local planes (module
     docstring); None when the scans do not share one fan size or hold no point.
 
-    The planes are fitted at the beams of every _CLASSIFY_EVERY-th scan (among all the points of
-    its direction); a beam of the scans between takes the plane of the same beam of the nearest
-    fitted scan of its direction (the sweep is an image, scans x beams, and neighbouring scans
-    lie a fraction of a millimetre apart)."""
+    The sweep is an image, scans x beams. A local plane is fitted, by PCA, to the points of a
+    window of that image: the beams within ``_WINDOW_BEAMS`` of its own in the scans of its run
+    (consecutive scans of one direction) whose flange lies within ``_WINDOW_MM`` of its own along
+    the motion. The window spans the surface across the fan and along the motion, however many
+    scans are missing: nearest neighbours in space would be one beam's line along the motion (the
+    scans lie a fraction of a millimetre apart, the beams millimetres), whose PCA normal is
+    decided by the range noise. Planes are fitted at a scan every ``_CLASSIFY_EVERY`` spacings
+    along the motion; a scan between takes the plane of the same beam of the nearest fitted scan
+    of its run."""
     n = scans[0].scan.n_beams if scans else 0
     if n == 0 or any(s.scan.n_beams != n for s in scans):
         return None
@@ -448,23 +525,39 @@ def _classify(sweep: Sweep, scans: list, sdir: np.ndarray, X: np.ndarray, track,
     rows = np.searchsorted(idx, cloud.scan_index)
     beams = cloud.beam_index
     pdir = sdir[rows]
+    img = np.full((S, n, 3), np.nan)
+    img[rows, beams] = cloud.points_mm - cloud.points_mm.mean(axis=0)
+    mid = np.array([s.scan_stamp_s + 0.5 * (n - 1) * s.beam_dt_s for s in scans]) + offset0
+    at = track.at(mid)
+    pos = np.einsum("si,si->s", at.T_base_tool[:, :3, 3], motion.units[sdir])  # (S,) mm along each row's motion
+    run = np.concatenate([[0], np.cumsum(sdir[1:] != sdir[:-1])])
     normal = np.zeros((S, n, 3))
     planar = np.zeros((S, n), dtype=bool)
-    fitted = rows % _CLASSIFY_EVERY == 0
-    for d in range(D):
-        mine = pdir == d
-        if mine.sum() < _K_CLASSIFY:
-            continue
-        pts = cloud.points_mm[mine]
-        at = np.flatnonzero(mine & fitted)
-        nrm, _, pl, ok = _local_planes(pts, cKDTree(pts), cloud.points_mm[at], _K_CLASSIFY)
-        normal[rows[at], beams[at]] = nrm
-        planar[rows[at], beams[at]] = ok & (pl < _PLANAR)
-    rep = np.minimum((rows + _CLASSIFY_EVERY // 2) // _CLASSIFY_EVERY * _CLASSIFY_EVERY,
-                     (S - 1) // _CLASSIFY_EVERY * _CLASSIFY_EVERY)
-    same = sdir[rep] == pdir
-    nrm = normal[rep, beams]  # (K, 3)
-    flat = planar[rep, beams] & same
+    rep = np.zeros(S, dtype=np.int64)
+    step = _CLASSIFY_EVERY * _SPACING_MM
+    for r in range(int(run[-1]) + 1):
+        rr = np.flatnonzero(run == r)
+        p = pos[rr]
+        order = np.argsort(p, kind="stable")
+        rr, p = rr[order], p[order]
+        fitted = [0]
+        for j in range(1, rr.size):
+            if p[j] - p[fitted[-1]] >= step:
+                fitted.append(j)
+        fitted = np.array(fitted)
+        for j in fitted:
+            lo, hi = np.searchsorted(p, [p[j] - _WINDOW_MM, p[j] + _WINDOW_MM], side="left")
+            nrm, pl = _window_planes(img[rr[lo:max(hi, j + 1)]])
+            normal[rr[j]] = nrm
+            planar[rr[j]] = pl
+        # The nearest fitted scan of the run, along the motion.
+        fp = p[fitted]
+        k = np.clip(np.searchsorted(fp, p), 1, max(fp.size - 1, 1))
+        k = np.where(np.abs(p - fp[k - 1]) <= np.abs(p - fp[np.minimum(k, fp.size - 1)]), k - 1,
+                     np.minimum(k, fp.size - 1))
+        rep[rr] = rr[fitted[k]]
+    nrm = normal[rep[rows], beams]  # (K, 3)
+    flat = planar[rep[rows], beams]
     facing = np.abs(nrm @ motion.units.T).T  # (D, K): |n . u_d|
     own = facing[pdir, np.arange(len(cloud))]
     query = flat & (own >= _FACING)
@@ -479,6 +572,28 @@ def _classify(sweep: Sweep, scans: list, sdir: np.ndarray, X: np.ndarray, track,
     out = np.zeros((S, n, 3))
     out[rows, beams] = nrm
     return q, r, out
+
+
+def _window_planes(win: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PCA planes of the image windows centred on each beam of a window of scans ``win`` (R, n, 3)
+    mm (NaN: no point): the window of beam b is every scan's beams b +- _WINDOW_BEAMS. Returns
+    (unit normal (n, 3), planar (n,) bool: at least _MIN_WINDOW points, its smallest scatter
+    eigenvalue below _PLANAR of the middle one)."""
+    ok = np.isfinite(win[..., 0])
+    x = np.where(ok[..., None], win, 0.0)
+    mom = np.concatenate([ok[..., None].astype(float), x, (x[..., :, None] * x[..., None, :]).reshape(*x.shape[:2], 9)],
+                         axis=2).sum(axis=0)  # (n, 13): count, sums, second moments
+    c = np.concatenate([np.zeros((1, mom.shape[1])), np.cumsum(mom, axis=0)])
+    b = np.arange(mom.shape[0])
+    lo = np.maximum(b - _WINDOW_BEAMS, 0)
+    hi = np.minimum(b + _WINDOW_BEAMS + 1, mom.shape[0])
+    m = c[hi] - c[lo]
+    cnt = np.maximum(m[:, 0], 1.0)
+    mean = m[:, 1:4] / cnt[:, None]
+    cov = m[:, 4:].reshape(-1, 3, 3) / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    lam, vec = np.linalg.eigh(cov)
+    planar = (m[:, 0] >= _MIN_WINDOW) & (lam[:, 0] < _PLANAR * np.maximum(lam[:, 1], 1e-12)) & ok.any(axis=0)
+    return vec[:, :, 0], planar
 
 
 def _blanked(scans, scan_index: np.ndarray, beam_index: np.ndarray, sweep: Sweep) -> Sweep:

@@ -12,7 +12,7 @@ import pytest
 from cellcal.errors import CalibrationError
 from cellcal.simsweep import simulate_sweep
 from cellcal.sweep import Sweep
-from cellcal.timeoffset import OffsetEstimate, estimate_time_offset
+from cellcal.timeoffset import OffsetEstimate, _rival_basin, estimate_time_offset
 
 
 def _sim(seed: int, **kw):
@@ -109,3 +109,59 @@ def test_a_given_offset_says_so():
                              "time_offset_note": "time offset -3.5 ms as given"}
     with pytest.raises(CalibrationError, match="not finite"):
         OffsetEstimate.given(float("inf"))
+
+
+def _bursty(sweep: Sweep, rng: np.random.Generator) -> Sweep:
+    """``sweep`` with its scans kept in bursts, as a loaded recorder delivers them: runs of 20-60
+    scans kept, 30-90 dropped (about 40 % kept)."""
+    n = len(sweep.scans)
+    keep = np.zeros(n, dtype=bool)
+    i = 0
+    while i < n:
+        k = int(rng.integers(20, 60))
+        keep[i:i + k] = True
+        i += k + int(rng.integers(30, 90))
+    return Sweep(sweep.meta, tuple(s for s, k in zip(sweep.scans, keep, strict=True) if k), sweep.pose_stamps_s,
+                 sweep.T_base_tool)
+
+
+def test_a_sweep_thinned_in_bursts_is_right_or_unresolved_never_confidently_wrong():
+    # The paper's 80 mm/s, two passes, 6 ms, scans kept in bursts: nearest neighbours across a
+    # gap gave 1.9 ms (sd 0.4 ms) here, 11 sd off. Over 4 simulated seeds x burst patterns the
+    # errors measured are within 0.16 ms but one (1.35 ms, 2.3 sd) with the 80 mm jackknife cubes.
+    sim = _sim(1, speed_mm_s=80.0, time_offset_s=0.006)
+    est = estimate_time_offset(_bursty(sim.sweep(), np.random.default_rng(2)), sim.truth["T_tool_lidar"])
+    assert est.source == "auto", est.message
+    err = abs(est.offset_s - 0.006)
+    assert err < 0.2e-3, est.message  # ms: measured 0.02 ms
+    assert err <= 3.0 * est.sd_s, est.message
+
+
+@pytest.mark.parametrize("rate_hz", [200.0, 100.0])
+def test_a_low_rate_sweep_is_right_or_says_it_cannot_tell(rate_hz):
+    # 250 mm/s at 200 Hz: the scans 1.25 mm apart (the estimate was -0.06 ms, sd 0.1 ms, for a
+    # true 6 ms). At 100 Hz (2.5 mm apart) too few points have the other pass's points on both
+    # sides along the motion: unresolved, saying so.
+    sim = _sim(4, time_offset_s=0.006, rate_hz=rate_hz, sweep_mm=200.0)
+    est = estimate_time_offset(sim.sweep(), sim.truth["T_tool_lidar"])
+    if rate_hz == 200.0:
+        assert est.source == "auto", est.message
+        assert abs(est.offset_s - 0.006) < 0.2e-3, est.message  # ms: measured 0.001-0.06 ms over seeds 1-4
+        assert abs(est.offset_s - 0.006) <= 3.0 * est.sd_s, est.message
+    else:
+        assert est.source == "auto-unresolved" or abs(est.offset_s - 0.006) <= 3.0 * est.sd_s, est.message
+        if est.source == "auto-unresolved":
+            assert "too few overlapping surface points" in est.message and est.sd_s is None
+
+
+def test_two_equally_good_basins_of_the_grid_leave_the_offset_unresolved():
+    x = np.linspace(-1.0, 1.0, 41)
+    one = 100.0 - 90.0 * np.exp(-((x - 0.3) / 0.1) ** 2)
+    assert _rival_basin(one, int(np.argmin(one))) is None
+    two = one - 85.0 * np.exp(-((x + 0.5) / 0.1) ** 2)
+    best = int(np.argmin(two))
+    assert x[best] == pytest.approx(0.3)
+    assert x[_rival_basin(two, best)] == pytest.approx(-0.5)
+    # A shoulder of the same basin (no ridge between) is no rival.
+    shoulder = one - 80.0 * np.exp(-((x - 0.4) / 0.1) ** 2)
+    assert _rival_basin(shoulder, int(np.argmin(shoulder))) is None
