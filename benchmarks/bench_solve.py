@@ -27,7 +27,7 @@ from cellcal.calibrate import extract, solve, start_estimate
 from cellcal.carlson import refine_carlson
 from cellcal.features import extract_corner
 from cellcal.geometry import rotation_error_deg, translation_error_mm
-from cellcal.joint import _retract, fit_planes_tls, range_residuals, solve_joint
+from cellcal.joint import fit_planes_tls, range_residuals, retract, solve_joint
 from cellcal.refine import refine_paper
 from cellcal.sim import paper_cell, simulate_campaign
 from cellcal.simdata import sim_to_campaign
@@ -87,7 +87,7 @@ def main() -> None:
     t_joint = timed(lambda: solve_joint(obs, X0, planes0), a.repeats)[0]
 
     def residual(delta):
-        X, planes = _retract(X0, planes0, delta)
+        X, planes = retract(X0, planes0, delta)
         return range_residuals(obs, X, planes)
 
     def baseline():
@@ -95,7 +95,7 @@ def main() -> None:
 
     t_base = timed(baseline, max(3, a.repeats // 3))[0]
     b = baseline()
-    Xb, _ = _retract(X0, planes0, b.x)
+    Xb, _ = retract(X0, planes0, b.x)
     rows.append(("joint solve (solve_joint)", t_joint, None))
     rows.append(("same objective, scipy least_squares", t_base, None))
 

@@ -30,7 +30,7 @@ from .validation import Validation, holdout_indices, validate
 
 __all__ = [
     "CalibrationResult", "Extraction", "RejectedScan", "METHODS", "DEFAULT_ITERATIONS", "HANDEYE_METHODS", "solve", "extract",
-    "start_estimate", "initial_estimate", "fixture_aware_estimate",
+    "start_estimate", "initial_estimate", "fixture_aware_estimate", "TrustLimits", "check_trust",
 ]
 
 METHODS = ("joint", "paper", "carlson", "handeye")
@@ -545,7 +545,7 @@ def solve(
         loss=used_loss, **common,
     )
     if trust is not None:
-        _check_trust(result, trust)
+        check_trust(result, trust)
     return result
 
 
@@ -562,7 +562,10 @@ def _auto_loss(obs: PlaneObservations, linear, iterations: int):
     return h, f"huber ({why})"
 
 
-def _check_trust(result: CalibrationResult, trust: TrustLimits) -> None:
+def check_trust(result: CalibrationResult, trust: TrustLimits) -> None:
+    """Raise UntrustedResultError (holding result) naming every reason result is not to be
+    trusted under trust's limits (sd per axis, undetermined parameters, no uncertainty, an
+    iteration that does not contract or stopped short of its fixed point)."""
     u = result.uncertainty
     problems = []
     if u is None:

@@ -42,8 +42,8 @@ from cellcal.observations import PlaneObservations
 from cellcal.refine import check_iterations
 
 __all__ = [
-    "LOSSES", "N_PARAMS", "JointResult", "fit_planes_tls", "jacobian", "range_residuals", "robust_tail", "solve_joint",
-    "tangent_basis",
+    "LOSSES", "N_PARAMS", "JointResult", "fit_planes_tls", "jacobian", "range_residuals", "retract", "robust_objective",
+    "robust_tail", "robust_weights", "solve_joint", "tangent_basis",
 ]
 
 N_FACES = 3
@@ -418,7 +418,7 @@ def _fit_planes_tls(prob: _Problem, X: np.ndarray) -> np.ndarray:
 # --- the solver -------------------------------------------------------------------------------
 
 
-def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
+def robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
     """(P,) IRLS weights of whitened residuals z for the loss."""
     if loss == "linear":
         return np.ones_like(z)
@@ -426,7 +426,7 @@ def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
     return np.where(a <= k, 1.0, k / np.maximum(a, k))
 
 
-def _objective(z: np.ndarray, loss: str, k: float) -> float:
+def robust_objective(z: np.ndarray, loss: str, k: float) -> float:
     """2 sum rho(z): sum z^2 for linear; Huber's rho (quadratic within k, linear beyond) otherwise."""
     if not np.all(np.isfinite(z)):
         return np.inf
@@ -461,7 +461,10 @@ def robust_tail(residuals_mm: np.ndarray, k_sd: float = 4.0) -> tuple[float, flo
     return float(np.count_nonzero(np.abs(r) > k_sd * sd)) / max(r.size, 1), sd
 
 
-def _retract(X: np.ndarray, planes: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def retract(X: np.ndarray, planes: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T_tool_lidar, planes) moved by delta (N_PARAMS,): rotation (rad, left-multiplied on X's
+    rotation), translation (mm), then per plane a step of its normal in its tangent plane (two
+    components, rad to first order; renormalised) and of its offset (mm)."""
     Xn = X.copy()
     Xn[:3, :3] = exp_so3(delta[0:3]) @ X[:3, :3]
     Xn[:3, 3] = X[:3, 3] + delta[3:6]
@@ -557,7 +560,7 @@ def solve_joint(
         k += 1
         sigma = _scale(ev.r, sigma_mm, loss)
         z = ev.r / sigma
-        w = _robust_weights(z, loss, huber_k)
+        w = robust_weights(z, loss, huber_k)
         H, g = _normal_equations(prob, ev, w / (ev.c * ev.c * sigma * sigma))
         cond = _scaled_condition(H)
         if not cond <= MAX_CONDITION:
@@ -565,13 +568,13 @@ def solve_joint(
                 f"joint solve, iteration {k}: the normal equations are singular (condition number {cond:.3g} "
                 f"after scaling, limit {MAX_CONDITION:.0e}): the poses do not determine all 15 parameters"
             )
-        obj = _objective(z, loss, huber_k)
+        obj = robust_objective(z, loss, huber_k)
         D = np.diag(np.diag(H))
         while True:
             delta = np.linalg.solve(H + lam * D, -g)
-            X_try, planes_try = _retract(X, planes, delta)
+            X_try, planes_try = retract(X, planes, delta)
             ev_try = _evaluate(prob, X_try, planes_try, with_jacobian=True)
-            obj_try = _objective(ev_try.r / sigma, loss, huber_k)
+            obj_try = robust_objective(ev_try.r / sigma, loss, huber_k)
             small = _step_size_mm(delta) <= step_tol
             if obj_try <= obj:
                 X, planes, ev = X_try, planes_try, ev_try
@@ -596,7 +599,7 @@ def solve_joint(
 def _result(prob, X, planes, ev, sigma_mm, loss, huber_k, k, converged, history) -> JointResult:
     r = ev.r
     sigma = _scale(r, sigma_mm, loss)
-    w = _robust_weights(r / sigma, loss, huber_k)
+    w = robust_weights(r / sigma, loss, huber_k)
     m = prob.n_points
     sigma_hat = float(np.sqrt(np.sum(w * r * r) / (m - N_PARAMS)))
     info, _ = _normal_equations(prob, ev, w / (ev.c * ev.c))  # whitened with sigma = 1 mm

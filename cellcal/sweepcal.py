@@ -50,7 +50,7 @@ from .calibrate import (
     CalibrationResult,
     RejectedScan,
     TrustLimits,
-    _check_trust,
+    check_trust,
     extract,
     start_estimate,
 )
@@ -58,7 +58,7 @@ from .dataset import Campaign, Sample
 from .errors import CalibrationError, UntrustedResultError
 from .faces import NO_FACE, assign_faces
 from .fixture import FixtureKind
-from .joint import N_PARAMS, _objective, _retract, _robust_weights, robust_tail, solve_joint, tangent_basis
+from .joint import N_PARAMS, retract, robust_objective, robust_tail, robust_weights, solve_joint, tangent_basis
 from .quality import uncertainty
 from .sweep import Sweep
 from .trajectory import PoseTrack, track_of
@@ -401,7 +401,7 @@ def _weights(r: np.ndarray, loss: str) -> tuple[np.ndarray, float]:
     if loss == "linear":
         return np.ones_like(r), 1.0
     scale = robust_tail(r)[1]
-    return _robust_weights(r / scale, loss, HUBER_K), scale
+    return robust_weights(r / scale, loss, HUBER_K), scale
 
 
 @dataclass(frozen=True, eq=False)
@@ -428,7 +428,7 @@ def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_
     while k < _ITERATIONS and not converged:
         k += 1
         w, scale = _weights(ev.r, loss)
-        obj = _objective(ev.r / scale, loss, HUBER_K)
+        obj = robust_objective(ev.r / scale, loss, HUBER_K)
         H, g = _normal_equations(prob, ev, w)
         H, g = H[:n_free, :n_free], g[:n_free]
         D = np.diag(np.diag(H))
@@ -438,14 +438,14 @@ def _fit(prob: _Problem, track: PoseTrack, mid_s: np.ndarray, X, planes, offset_
             except np.linalg.LinAlgError:
                 raise CalibrationError("sweep solve: the normal equations are singular: the sweep does not "
                                        "determine every parameter") from None
-            X_try, planes_try = _retract(X, planes, delta[:N_PARAMS])
+            X_try, planes_try = retract(X, planes, delta[:N_PARAMS])
             off_try = offset_s + (float(delta[N_PARAMS]) if free_offset else 0.0)
             if abs(off_try - offset0) > OFFSET_RANGE_S:  # beyond the scans' pose margin
                 obj_try = np.inf
             else:
                 mo_try = _scan_motion(track, mid_s, off_try) if free_offset else mo
                 ev_try = _evaluate(prob, mo_try, X_try, planes_try, True)
-                obj_try = _objective(ev_try.r / scale, loss, HUBER_K)
+                obj_try = robust_objective(ev_try.r / scale, loss, HUBER_K)
             if obj_try <= obj:
                 X, planes, offset_s, mo, ev = X_try, planes_try, off_try, mo_try, ev_try
                 converged = (obj - obj_try) <= _REL_TOL * obj_try
@@ -592,7 +592,7 @@ def solve_sweep(
         time_offset_source="auto" if free else "given",
     )
     if trust is not None:
-        _check_trust(result, trust)
+        check_trust(result, trust)
     if offset_sd is not None and not math.isfinite(offset_sd) and trust is not None:
         raise UntrustedResultError(f"calibration not trusted from sweep: {unc.warnings[-1]}", result)
     return result
