@@ -35,7 +35,7 @@ others:
   no residual: where scans are missing (a loaded recorder drops them in bursts) it is not
   guessed across the gap.
 - Search: a grid over +-search_s whose step moves the passes apart by about a quarter of c, on
-  the bounded loss r^2 / (r^2 + c^2) (a query without a residual costs 1, as an outlier,
+  the bounded loss r^2 / (r^2 + c^2) over at most ``_GRID_QUERIES`` queries (a query without a residual costs 1, as an outlier,
   whatever the offset; c is 3x the robust spread of the residuals); from its best point
   Gauss-Newton with Cauchy weights, the neighbours held fixed within a step and the residuals'
   derivative by a finite difference of ``_DIFF_S``. Unresolved, saying why: fewer than
@@ -58,7 +58,7 @@ offset: the estimate is then "auto-unresolved", uses the fallback, and its messa
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -111,6 +111,8 @@ _MAX_QUERIES = 40_000
 # Jackknife: groups, and the side of the cubes dealt to them, mm.
 _GROUPS = 20
 _CELL_MM = 80.0
+# Queries of the grid (every m-th), at most: the grid finds the basin, Gauss-Newton uses them all.
+_GRID_QUERIES = 5_000
 # Most grid points of the first stage.
 _MAX_GRID = 41
 # The smallest loss scale c, mm.
@@ -334,6 +336,17 @@ class _Problem:
         problem.group = np.mod(h, _GROUPS)
         return problem
 
+    def thinned(self, most: int) -> _Problem:
+        """The problem with every m-th of its queries, at most ``most`` (the grid's)."""
+        m = -(-self.n_queries // most)
+        if m <= 1:
+            return self
+        qi = np.flatnonzero(self.is_query)
+        take = np.arange(0, qi.size, m)
+        is_query = np.zeros_like(self.is_query)
+        is_query[qi[take]] = True
+        return replace(self, is_query=is_query, normal=self.normal[take], group=self.group[take])
+
     def points(self, offset_s: float) -> np.ndarray:
         """(P,) kept beams' base-frame points at ``offset_s``, mm (NaN for a beam not mapped)."""
         cloud = build_cloud(self.sub, self.X, offset_s, track=self.track)
@@ -415,11 +428,12 @@ class _Problem:
         c = _scale(r)
         step = max(c / (4.0 * self.speed), 2.0 * search_s / (_MAX_GRID - 1))
         grid = np.arange(-search_s, search_s + 0.5 * step, step)
-        costs = [self.cost(float(t), c) for t in grid]
+        coarse = self.thinned(_GRID_QUERIES)
+        costs = [coarse.cost(float(t), c) for t in grid]
         totals = np.array([loss.sum() for loss, _ in costs])
         best = int(np.argmin(totals))
         matched = int(np.isfinite(costs[best][1]).sum())
-        if matched < _MIN_MATCHED:
+        if matched < min(_MIN_MATCHED, coarse.n_queries):
             return OffsetEstimate(fallback_s, None, "auto-unresolved", self.n_directions, matched,
                                   f"{where}: too few overlapping surface points between the directions ({matched} "
                                   f"of its {self.n_queries} points facing the motion have the other directions' "
