@@ -137,7 +137,8 @@ def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: boo
         data = Path(data_dir) if data_dir else Path(tmp)
         say(f"starting the simulated cell: fake SICK LMS4121R (CoLa-B) and a fake {robot.upper()} controller "
             + ("(RWS + EGM)" if robot == "abb" else "(RTDE, dashboard, script)") + " ...")
-        with SimCellProcesses(robot, seed=seed) as cell:
+        # A sweep's true clock offset is told from the fakes' truth logs (drivers/sim/truth.py).
+        with SimCellProcesses(robot, seed=seed, log_dir=Path(tmp) / "truth" if sweep else None) as cell:
             raw = cell.settings_dict()
             raw["service"] = {"data_dir": str(data)}
             raw["plan"]["n_poses"] = n_poses
@@ -149,7 +150,7 @@ def run_demo(robot: str = "abb", *, n_poses: int = 30, seed: int = 0, quiet: boo
             timing["start_s"] = time.monotonic() - t0
             try:
                 result = _drive(service.url, keys[0], n_poses, robot, say, progress, timing, t0,
-                                Path(out_dir) if sweep else None)
+                                Path(out_dir) if sweep else None, cell)
             except httpx.HTTPError as e:
                 raise DemoError(f"the service at {service.url} did not answer: {type(e).__name__}: {e}") from e
             finally:
@@ -169,7 +170,7 @@ LONG_WORK_TIMEOUT = httpx.Timeout(30.0, read=600.0)
 
 
 def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: dict, t0: float,
-           sweep_dir: Path | None) -> dict:
+           sweep_dir: Path | None, cell) -> dict:
     with httpx.Client(base_url=url, headers={"X-API-Key": key}, timeout=60.0) as c:
         dev = check_response(c.get("/v1/devices", params={"connect": "true"}), "device status")
         for name in ("robot", "scanner"):
@@ -208,7 +209,7 @@ def _drive(url: str, key: str, n_poses: int, robot: str, say, progress, timing: 
         if sweep_dir is not None:
             from .demo_sweep import run_sweep
 
-            out["sweep"] = run_sweep(c, cal["id"], sweep_dir, say, progress)
+            out["sweep"] = run_sweep(c, cal["id"], sweep_dir, say, progress, truth_logs=(cell.send_log, cell.motion_log))
             timing["sweep_s"] = time.monotonic() - t0
         return out
 

@@ -8,8 +8,10 @@ the simulated cell, over the service's sweep endpoints (api/routes/sweeps.py).
 3. ``POST /v1/sweeps/{id}/locate`` with ``time_offset_ms`` "auto": the scanner clock's offset
    estimated from the two passes, then the centre of the nozzle's bottom face in the base frame;
 4. ``GET /v1/sweeps/{id}/picture.png`` saved into the output directory;
-5. the offset and the centre against the cell's hidden truth (api.simcell TRUE_CLOCK_OFFSET_S,
-   the nozzle scene's centre).
+5. the offset and the centre against the cell's truth: the nozzle scene's centre, and the true
+   difference of the two clocks (the scanner's hidden TRUE_CLOCK_OFFSET_S plus the pose stamps'
+   least delivery delay, which no host can see, less the scan stamps' mapping lag: measured
+   from the fakes' logs by drivers.sim.truth.true_time_offset_s).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import httpx
 import numpy as np
 
 from cellcal.geometry import T_to_xyz_quat
+from cellcal.sweep import read_sweep
+from drivers.sim.truth import TruthError, true_time_offset_s
 
 from .demo import LONG_WORK_TIMEOUT, DemoError, check_response
 from .simcell import TRUE_CLOCK_OFFSET_S, cell_nozzle
@@ -38,9 +42,10 @@ def _pose(T: np.ndarray) -> dict:
     return {"xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()}
 
 
-def run_sweep(c: httpx.Client, calibration_id: str, out_dir: Path, say, progress) -> dict:
+def run_sweep(c: httpx.Client, calibration_id: str, out_dir: Path, say, progress, *, truth_logs) -> dict:
     """Steps 1-5 of the module docstring on the service ``c`` talks to (DemoError naming the
-    step that failed). Returns the sweep's part of the demo's result (see sweep_summary)."""
+    step that failed); truth_logs: the fakes' (send log, motion log) paths. Returns the sweep's
+    part of the demo's result (see sweep_summary)."""
     check = check_response
     scene, waypoints = cell_nozzle()
     check(c.post(f"/v1/calibrations/{calibration_id}/activate"), "activate the calibration")
@@ -78,7 +83,10 @@ def run_sweep(c: httpx.Client, calibration_id: str, out_dir: Path, say, progress
     png.write_bytes(r.content)
     center = np.asarray(found["center_mm"], dtype=float)
     axis = np.asarray(found["axis"], dtype=float)
-    true_ms = TRUE_CLOCK_OFFSET_S * 1e3
+    try:
+        true_ms = 1e3 * true_time_offset_s(read_sweep(sweep["directory"]), *truth_logs, TRUE_CLOCK_OFFSET_S)
+    except TruthError as e:
+        raise DemoError(f"sweep {sid}: {e}") from e
     return {
         "sweep_id": sid,
         "time_offset_ms": found["time_offset_ms"],

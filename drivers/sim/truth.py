@@ -35,6 +35,7 @@ from cellcal.dataset import read_campaign
 from cellcal.geometry import rotation_error_deg
 
 __all__ = ["ScanTruth", "SampleTruth", "TruthReport", "check_campaign", "load_jsonl", "pose_stamp_lag_s", "scan_stamp_lag_s",
+           "true_time_offset_s",
            "main"]
 
 U32 = 1 << 32
@@ -152,6 +153,22 @@ def scan_stamp_lag_s(scan_stamps_s, send_rows: list[dict], hidden_offset_s: floa
     j = np.where(np.abs(measured[j - 1] - stamps) < np.abs(measured[j] - stamps), j - 1, j)
     lag = stamps - measured[j]
     return lag[np.abs(lag) < 0.25 / rate_hz]
+
+
+def true_time_offset_s(sweep, send_log, motion_log, hidden_offset_s: float) -> float:
+    """The true time_offset_s of a sweep recorded over the fakes, s: what the scan clock and the
+    pose clock really differ by, as the host maps them. That is the scanner's hidden offset plus
+    how late the pose stamps are (the least latency the controller clock's lower envelope keeps
+    in, drivers/clock.py) less how late the scan stamps are (the device clock's mapping),
+    measured against the fakes' motion and send logs. sweep: a cellcal.sweep.Sweep; the logs:
+    paths (api.simcell.SimCellProcesses(log_dir=...)). TruthError when the logs match too few
+    poses (100) or scans (90 %) to say."""
+    lag = pose_stamp_lag_s(sweep.pose_stamps_s, sweep.T_base_tool[:, :3, 3], load_jsonl(motion_log))
+    scan_lag = scan_stamp_lag_s([x.scan_stamp_s for x in sweep.scans], load_jsonl(send_log), hidden_offset_s)
+    if lag.size < 100 or scan_lag.size < 0.9 * len(sweep.scans):
+        raise TruthError(f"the fakes' logs match {lag.size} poses (need 100) and {scan_lag.size} of "
+                         f"{len(sweep.scans)} scans (need 90 %): the sweep's true clock offset cannot be told")
+    return float(hidden_offset_s) + float(np.median(lag)) - float(np.mean(scan_lag))
 
 
 def load_jsonl(path) -> list[dict]:

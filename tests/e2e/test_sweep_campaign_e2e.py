@@ -11,7 +11,7 @@ import pytest
 from api.simcell import TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR, SimCellProcesses
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.sweep import read_sweep
-from drivers.sim.truth import load_jsonl, pose_stamp_lag_s, scan_stamp_lag_s
+from drivers.sim.truth import true_time_offset_s
 
 from conftest import FAKE_START_S, check, poll
 
@@ -54,16 +54,11 @@ def _calibrate_on_the_move(sim_cell, service_factory):
         # drivers/clock.py) less how late the scan stamps are (the device clock's mapping),
         # measured against the fakes' motion and send logs.
         sweep = read_sweep(s["directory"])
-        lag = pose_stamp_lag_s(sweep.pose_stamps_s, sweep.T_base_tool[:, :3, 3], load_jsonl(sim_cell.motion_log))
-        scan_lag = scan_stamp_lag_s([x.scan_stamp_s for x in sweep.scans], load_jsonl(sim_cell.send_log),
-                                    TRUE_CLOCK_OFFSET_S)
-        assert lag.size >= 100 and scan_lag.size >= 0.9 * len(sweep.scans), (lag.size, scan_lag.size)
-        true_offset_s = TRUE_CLOCK_OFFSET_S + float(np.median(lag)) - float(np.mean(scan_lag))
+        true_offset_s = true_time_offset_s(sweep, sim_cell.send_log, sim_cell.motion_log, TRUE_CLOCK_OFFSET_S)
         off_err = res["time_offset_ms"] - 1e3 * true_offset_s
         print(f"{sim_cell.kind}: {s['scans']} scans {s['poses']} poses; rot {rot:.4f} deg, trans {trans:.3f} mm, "
-              f"offset {res['time_offset_ms']:.3f} +- {res['time_offset_sd_ms']:.3f} ms (error {off_err:.3f} ms; pose "
-              f"stamps late by {1e3 * np.median(lag):.3f} ms, sd {1e3 * np.std(lag):.3f} ms; scan stamps by "
-              f"{1e3 * np.mean(scan_lag):.3f} ms), "
+              f"offset {res['time_offset_ms']:.3f} +- {res['time_offset_sd_ms']:.3f} ms (error {off_err:.3f} ms; "
+              f"true {1e3 * true_offset_s:.3f} ms), "
               f"sd {res['uncertainty']['sd_rot_deg']} deg {res['uncertainty']['sd_trans_mm']} mm; translation error "
               f"{np.round(T[:3, 3] - TRUE_T_TOOL_LIDAR[:3, 3], 3)} mm")
         assert cal["trusted"] and cal["method"] == "sweep", cal
