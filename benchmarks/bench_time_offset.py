@@ -10,10 +10,14 @@ cellcal.timeoffset.estimate_time_offset with the calibration named. Cases:
   nozzle-80         the same at the paper's 80 mm/s (a 7.8 s recording)
   nozzle-neg        250 mm/s, offset -5 ms
   corner            the inner corner fixture, 120 mm forward and back at 120 mm/s, offset 6 ms
+  nozzle-80-bursts  nozzle-80 with the scans kept in bursts as a loaded recorder delivers them
+                    (runs of 20-60 kept, 30-90 dropped: about 40 % kept)
+  nozzle-200hz      250 mm/s, the scanner at 200 Hz (scans 1.25 mm apart), offset 6 ms
+  nozzle-100hz      the same at 100 Hz (2.5 mm apart: expected unresolved)
   nozzle-wrongcal   250 mm/s, 8 ms, the calibration 0.05 deg and 0.5 mm off the truth
   corner-wrongcal   corner, 6 ms, the calibration 0.05 deg and 0.5 mm off the truth
 
-Columns: the sweep's recording length (s), CPU and wall seconds per estimate (mean), the error
+Columns: ok, the seeds resolved ("auto"; the others are printed with the reason); the sweep's recording length (s), CPU and wall seconds per estimate (mean), the error
 against truth.json's time_offset_s (mean and max |error|, ms), the median sd (ms), and the
 coverage: the share of seeds with |error| <= 2 sd (a 95 % interval should hold about 95 %).
 The load average is printed with the table: on a shared machine the wall figures move with it.
@@ -34,11 +38,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellcal.geometry import make_T
 from cellcal.simsweep import simulate_sweep
+from cellcal.sweep import Sweep
 from cellcal.timeoffset import estimate_time_offset
 
 CASES = {
     "nozzle-250": dict(target="nozzle", speed_mm_s=250.0, offsets=(0.004, 0.008)),
     "nozzle-80": dict(target="nozzle", speed_mm_s=80.0, offsets=(0.004, 0.008)),
+    "nozzle-80-bursts": dict(target="nozzle", speed_mm_s=80.0, offsets=(0.006,), bursts=True),
+    "nozzle-200hz": dict(target="nozzle", speed_mm_s=250.0, offsets=(0.006,), rate_hz=200.0),
+    "nozzle-100hz": dict(target="nozzle", speed_mm_s=250.0, offsets=(0.006,), rate_hz=100.0),
     "nozzle-neg": dict(target="nozzle", speed_mm_s=250.0, offsets=(-0.005,)),
     "corner": dict(target="inner-corner", speed_mm_s=120.0, offsets=(0.006,)),
     "nozzle-wrongcal": dict(target="nozzle", speed_mm_s=250.0, offsets=(0.008,), wrong=True),
@@ -53,6 +61,18 @@ def perturbed(T: np.ndarray, rng: np.random.Generator, deg: float = 0.05, mm: fl
     return T @ make_T(R, mm * shift / np.linalg.norm(shift))
 
 
+def in_bursts(sweep: Sweep, rng: np.random.Generator) -> Sweep:
+    """``sweep`` with runs of 20-60 scans kept and 30-90 dropped, the poses all kept."""
+    keep = np.zeros(len(sweep.scans), dtype=bool)
+    i = 0
+    while i < keep.size:
+        k = int(rng.integers(20, 60))
+        keep[i:i + k] = True
+        i += k + int(rng.integers(30, 90))
+    return Sweep(sweep.meta, tuple(s for s, k in zip(sweep.scans, keep, strict=True) if k), sweep.pose_stamps_s,
+                 sweep.T_base_tool)
+
+
 def run_case(name: str, seeds: list[int]) -> dict:
     spec = CASES[name]
     cpu, wall, err, sd, length = [], [], [], [], []
@@ -60,12 +80,15 @@ def run_case(name: str, seeds: list[int]) -> dict:
         offset = spec["offsets"][k % len(spec["offsets"])]
         rng = np.random.default_rng(seed)
         sim = simulate_sweep(rng, target=spec["target"], speed_mm_s=spec["speed_mm_s"], passes=2,
-                             time_offset_s=offset)
+                             time_offset_s=offset, rate_hz=spec.get("rate_hz", 600.0))
+        sweep = sim.sweep()
+        if spec.get("bursts"):
+            sweep = in_bursts(sweep, np.random.default_rng(500 + seed))
         X = sim.truth["T_tool_lidar"]
         if spec.get("wrong"):
             X = perturbed(X, np.random.default_rng(1000 + seed))
         c0, w0 = time.process_time(), time.perf_counter()
-        est = estimate_time_offset(sim.sweep(), X)
+        est = estimate_time_offset(sweep, X)
         cpu.append(time.process_time() - c0)
         wall.append(time.perf_counter() - w0)
         length.append(sim.motion.duration_s)

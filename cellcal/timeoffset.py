@@ -436,7 +436,8 @@ class _Problem:
         if matched < min(_MIN_MATCHED, coarse.n_queries):
             return OffsetEstimate(fallback_s, None, "auto-unresolved", self.n_directions, matched,
                                   f"{where}: too few overlapping surface points between the directions ({matched} "
-                                  f"of its {self.n_queries} points facing the motion have the other directions' "
+                                  f"of the {coarse.n_queries} points facing the motion the grid tried have the other "
+                                  f"directions' "
                                   f"points around them, fewer than {_MIN_MATCHED}): the offset cannot be told from "
                                   f"it; using {fallback_s * 1e3:g} ms")
         rival = _rival_basin(totals, best)
