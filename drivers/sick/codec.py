@@ -35,6 +35,7 @@ from drivers.errors import DeviceFault, ProtocolError, SopasError
 
 __all__ = [
     "STX",
+    "channel_data_offset",
     "FRAME_OVERHEAD",
     "MAX_PAYLOAD",
     "checksum",
@@ -753,6 +754,17 @@ def _pack_header(sd: ScanData) -> bytes:
         for f, fmt, v in zip(_HEADER_FIELDS, _HEADER_FORMATS, values):
             _pack_checked(">" + fmt, v, f"LMDscandata field {f}")
         raise
+
+
+def channel_data_offset(frame: bytes, name: str) -> int:
+    """Byte offset, in an encoded LMDscandata frame, of the first raw value of channel ``name``
+    (5 ASCII characters): just after its 21-byte header. The header is found by the channel's
+    name; the first occurrence is the header, since every channel's header precedes its data and
+    the fields before the channels hold no such text. ProtocolError if the frame has none."""
+    i = frame.find(name.encode("ascii"))
+    if i < 0:
+        raise ProtocolError(f"LMDscandata frame: no channel {name!r}")
+    return i + _CHANNEL.size
 
 
 def _pack_channels(channels: Sequence[Channel], bits: int) -> list[bytes]:

@@ -85,6 +85,7 @@ from drivers.sick.codec import (
     ScanData,
     ScanDataConfig,
     Telegram,
+    channel_data_offset,
     checksum,
     decode_output_range,
     decode_telegram,
@@ -525,9 +526,11 @@ class FakeLMS4121R:
         ranges, cos = self._view_readings(T_base_tool, None)
         frame = self._encode_readings(ranges, cos)
         data = np.clip(np.rint(ranges * 10.0), 0, U16 - 1).astype(">u2").tobytes()
-        offset = frame.find(data)
-        if offset < 0 or frame.find(data, offset + 1) >= 0:
-            raise RuntimeError("fake scanner: the DIST1 block of a still view is not found once in its frame")
+        # Found by the channel's header, not by its bytes: a view without returns has DIST1 and
+        # RSSI1 blocks of the same zeros.
+        offset = channel_data_offset(frame, "DIST1")
+        if frame[offset:offset + len(data)] != data:
+            raise RuntimeError("fake scanner: the DIST1 block of a still view is not where its header says")
         beam = self.cell.beam
         return _Telegrams([frame], _RangeNoise(offset, ranges, self.noise_mm, beam.min_range_mm, beam.max_range_mm,
                                                self.seed))

@@ -610,3 +610,18 @@ def test_scans_standing_still_carry_noise_of_their_own():
     # the same scan sent twice reads the same (its noise is drawn from the seed and the scan)
     again = next(decode_stream(tel.frame(3, fake.scan_fields(3))))
     assert np.array_equal(np.asarray(again.channels16[0].data), np.asarray(scans[3].channels16[0].data))
+
+
+def test_a_still_view_without_returns_streams_empty_scans():
+    # Looking away from everything, DIST1 and RSSI1 are blocks of the same zeros: the noise patch
+    # must find DIST1 by its channel header, not by its bytes.
+    fake = FakeLMS4121R(port=0, noise_mm=2.0, seed=5)
+    away = np.array(fake._pose, dtype=float)
+    away[:3, :3] = away[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # the scanner turned to face the other way
+    away[:3, 3] += 50_000.0 * away[:3, 2]
+    fake.set_pose(away)
+    tel = fake.telegrams()
+    scans = list(decode_stream(b"".join(tel.frame(k, fake.scan_fields(k)) for k in range(3))))
+    assert len(scans) == 3
+    for sd in scans:
+        assert not np.any(np.asarray(sd.channels16[0].data)), "a view of nothing has no returns"
