@@ -186,7 +186,8 @@ class SweepEvent(Event):
 @dataclass(frozen=True)
 class SweepStarted(SweepEvent):
     """The sweep is at its start pose and recording: ``passes`` straight moves at ``speed_mm_s``
-    (mm/s) follow, from the start pose to the end pose and back."""
+    (mm/s) follow (a sweep: from the start pose to the end pose and back; a sweep campaign: its
+    plan's segments)."""
 
     kind: ClassVar[str] = "sweep_started"
     passes: int
@@ -195,7 +196,8 @@ class SweepStarted(SweepEvent):
 
 @dataclass(frozen=True)
 class SweepPassStarted(SweepEvent):
-    """Pass ``number`` of ``of`` began: the robot moves to the ``toward`` pose ("to" or "from")."""
+    """Pass ``number`` of ``of`` began: the robot moves to the ``toward`` pose ("to" or "from" in a
+    sweep, "waypoint k" in a sweep campaign)."""
 
     kind: ClassVar[str] = "sweep_pass"
     number: int
