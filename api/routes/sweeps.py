@@ -270,7 +270,7 @@ def sweep_cloud(sweep_id: str, format: Literal["ply", "npz"] = Query("ply", desc
                      "and its axis, base frame, with their sd; 422 when the cloud does not show it")
 def locate(sweep_id: str, body: LocateRequest | None = None, store: Store = Depends(get_store),
            settings: Settings = Depends(get_settings), _: Principal = Depends(require(Role.operate))):
-    from cellcal.nozzle import locate_nozzle
+    from cellcal.nozzle import TargetNotFound, locate_nozzle
 
     body = body or LocateRequest()
     rec = store.sweep(sweep_id)
@@ -281,7 +281,13 @@ def locate(sweep_id: str, body: LocateRequest | None = None, store: Store = Depe
             raise BadRequest(f"sweep {sweep_id} looks at a {target.get('kind', 'none')!r} target: give diameter_mm")
         diameter = float(target["diameter_mm"])
     _, cloud, est, cal = _cloud(sweep_id, body.time_offset_ms, store, settings)
-    fit = locate_nozzle(cloud.points_mm, diameter)  # TargetNotFound: a CalibrationError, 422 with its message
+    try:
+        fit = locate_nozzle(cloud.points_mm, diameter)
+    except TargetNotFound as e:  # a CalibrationError: 422, with what the cloud was made of
+        dropped = sum(cloud.scans_dropped.values())
+        why = ", ".join(f"{n} {r}" for r, n in cloud.scans_dropped.items())
+        raise TargetNotFound(f"{e} (the cloud holds {cloud.scans_used} scans"
+                             + (f"; {dropped} dropped: {why}" if dropped else "") + ")") from None
     j = est.to_json()
     out = LocateOut(sweep_id=sweep_id, **fit.to_json(), points=len(cloud), time_offset_ms=j["time_offset_ms"],
                     time_offset_sd_ms=j["time_offset_sd_ms"], time_offset_source=j["time_offset_source"],

@@ -463,6 +463,7 @@ def test_locate_finds_the_nozzle_of_a_simulated_sweep_and_refuses_a_cloud_withou
     r = client.post("/v1/sweeps/swp-corner/locate", json={"diameter_mm": 120.0, "time_offset_ms": 0.0},
                     headers=H["operate"])
     assert r.status_code == 422 and "no nozzle" in r.json()["detail"], r.text
+    assert "(the cloud holds " in r.json()["detail"] and " scans" in r.json()["detail"], r.text  # what it was made of
     r = client.post("/v1/sweeps/swp-corner/locate", json={}, headers=H["operate"])
     assert r.status_code == 422 and "diameter_mm" in r.json()["detail"], r.text
 
