@@ -49,25 +49,46 @@ def _median_last(a: np.ndarray) -> np.ndarray:
     return (srt[..., h - 1] + srt[..., h]) / 2.0
 
 
+# Scans per block of _motion_invariants: its temporaries take about 40 kB a scan for the inner
+# corner's six readings and eight references, so a block stays near 20 MB at any campaign size.
+_INVARIANT_BLOCK_SCANS = 512
+
+
 def _motion_invariants(R: np.ndarray, t: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """handeye.screw_invariants of B_kr(c, d) = T_r[d] inv(T_k[c]) for every scan k, reading c,
     reference r, reading d: (angle_rad, pitch_mm), each (N, C, M, C).
 
     R: (N, C, 3, 3), t: (N, C, 3) candidate corner poses (lidar frame, mm); refs: (M,) scans.
-    The rotations R_r[d] R_k[c]^T of all pairs are one matrix product of the stacked 3 x 3
-    blocks, and the translations t_r[d] - R_r[d] (R_k[c]^T t_k[c]) another; the invariants
-    follow as geometry.rotvecs computes them, from the antisymmetric part and the trace.
+    Computed in blocks of scans (every entry depends on its own scan k and the references only).
     """
     N, C = R.shape[:2]
     M = refs.size
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise HandEyeError("screw_invariants: input holds non-finite values")
+    angle = np.empty((N, C, M, C))
+    pitch = np.empty((N, C, M, C))
     Rr = R[refs].transpose(2, 0, 1, 3).reshape(3 * M * C, 3)  # rows (a, r, d): row a of R_r[d]
+    tr = t[refs].reshape(M * C, 3).T[:, None, :]
+    for a in range(0, N, _INVARIANT_BLOCK_SCANS):
+        b = min(a + _INVARIANT_BLOCK_SCANS, N)
+        angle[a:b], pitch[a:b] = _invariants_block(R[a:b], t[a:b], Rr, tr, M)
+    return angle, pitch
+
+
+def _invariants_block(R: np.ndarray, t: np.ndarray, Rr: np.ndarray, tr: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """_motion_invariants for the scans of R (N, C, 3, 3), t (N, C, 3) against the references'
+    stacked rotation rows Rr (3 M C, 3) and translations tr (3, 1, M C).
+
+    The rotations R_r[d] R_k[c]^T of all pairs are one matrix product of the stacked 3 x 3
+    blocks, and the translations t_r[d] - R_r[d] (R_k[c]^T t_k[c]) another; the invariants
+    follow as geometry.rotvecs computes them, from the antisymmetric part and the trace.
+    """
+    N, C = R.shape[:2]
     Rk = R.transpose(2, 0, 1, 3).reshape(3 * N * C, 3)  # rows (b, k, c)
     # X[b, (k, c), a, (r, d)] = (R_r[d] R_k[c]^T)[a, b]: every block (N C, M C) is in cost order.
     X = (Rk @ Rr.T).reshape(3, N * C, 3, M * C)
     u = np.einsum("kcba,kcb->kca", R, t).reshape(N * C, 3)  # R_k[c]^T t_k[c]
-    tB = t[refs].reshape(M * C, 3).T[:, None, :] - (u @ Rr.T).reshape(N * C, 3, M * C).transpose(1, 0, 2)
+    tB = tr - (u @ Rr.T).reshape(N * C, 3, M * C).transpose(1, 0, 2)
     vx = X[1, :, 2] - X[2, :, 1]
     vy = X[2, :, 0] - X[0, :, 2]
     vz = X[0, :, 1] - X[1, :, 0]
