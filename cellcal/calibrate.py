@@ -24,6 +24,7 @@ from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .joint import fit_planes_tls, jacobian, range_residuals, robust_tail, solve_joint
 from .labelling import resolve_labelling_arrays
 from .observations import PlaneObservations
+from .partial import add_partial_scans
 from .quality import Uncertainty, fixed_point_uncertainty, uncertainty
 from .refine import PaperIteration, check_iterations, refine_paper
 from .validation import Validation, holdout_indices, validate
@@ -47,6 +48,8 @@ LOSSES = ("auto", "linear", "huber")
 AUTO_TAIL_SD = 4.0
 AUTO_TAIL_FRACTION = 1e-3
 MIN_SCANS = 3
+# How extract() begins the reason of a scan the consistency check rejects.
+_INCONSISTENT = "corner pose disagrees"
 # A scan whose corner pose, mapped to the base with the AX = XB estimate, is this far from the
 # consensus fixture pose is not the same fixture reading as the others (wrong segments, a
 # reading the labelling could not settle, a bumped fixture).
@@ -89,6 +92,10 @@ class CalibrationResult:
     point; None for handeye, with uncertainty_note saying why (such a result is never trusted).
     loss: the loss solved with, and for loss="auto" why, e.g. "huber (auto: 2.1 % of points
     beyond 4 sd)".
+    scans_used: the scans whose corner entered (the start, the consistency check, validation).
+    scans_partial: sample indices of scans rejected as corner readings (two faces, nearly
+    parallel lines, too few lines: they stay in scans_rejected with that reason) whose face
+    points entered the joint solve (cellcal.partial); partial_points: how many points they gave.
     """
 
     T_tool_lidar: np.ndarray
@@ -108,6 +115,8 @@ class CalibrationResult:
     extras: dict = field(default_factory=dict)
     uncertainty_note: str | None = None
     loss: str = "linear"
+    scans_partial: tuple[int, ...] = ()
+    partial_points: int = 0
 
     def plane_angles_deg(self) -> list[float] | None:
         """Dihedral angles (deg) between the fitted faces: (floor, x-z), (floor, y-z), (x-z, y-z).
@@ -132,6 +141,8 @@ class CalibrationResult:
             "scans_used": len(self.scans_used),
             "scans_used_indices": list(self.scans_used),
             "scans_rejected": [{"index": r.index, "reason": r.reason} for r in self.scans_rejected],
+            "scans_partial": list(self.scans_partial),
+            "partial_points": int(self.partial_points),
             "T_tool_lidar_initial": {"xyz_mm": xyz0.tolist(), "quat_wxyz": q0.tolist()},
             "rms_mm": self.rms_mm,
             "plane_angles_deg": self.plane_angles_deg(),
@@ -516,10 +527,16 @@ def solve(
     obs = _subset(ex.obs, train)
     cb = (lambda k, T: progress("refine", k, iterations)) if progress else None
     used_loss = "linear" if loss == "auto" else loss
+    partial = None
     if method == "joint":
         j = solve_joint(obs, X0, loss=used_loss, iterations=iterations, callback=cb)
+        solved = obs
+        if iterations > 0:
+            j, partial = add_partial_scans(obs, _partial_candidates(campaign, ex), j, loss=used_loss,
+                                           iterations=iterations)
+            solved = partial.obs
         if loss == "auto":
-            j, used_loss = _auto_loss(obs, j, iterations)
+            j, used_loss = _auto_loss(solved, j, iterations)
         X, planes, n_it, conv, hist = j.T_tool_lidar, j.planes, j.iterations, j.converged, j.history
         unc, sigma = uncertainty(j), j.sigma_hat_mm
     else:
@@ -543,10 +560,20 @@ def solve(
         T_tool_lidar=X, iterations=n_it, converged=conv, planes=planes, rms_mm=_rms(obs, val, used), history=hist,
         validation=val, uncertainty=unc, sigma_hat_mm=sigma, uncertainty_note=HANDEYE_NOTE if unc is None else None,
         loss=used_loss, **common,
+        **({} if partial is None else {"scans_partial": partial.sample_index, "partial_points": partial.n_points}),
     )
     if trust is not None:
         check_trust(result, trust)
     return result
+
+
+def _partial_candidates(campaign: Campaign, ex: Extraction) -> list:
+    """The samples rejected for want of a corner (two faces, nearly parallel lines, too few
+    lines...), not those whose corner pose disagrees with the others (their flange pose is
+    suspect) nor those without returns."""
+    why = {r.index: r.reason for r in ex.rejected}
+    return [s for s in campaign.samples
+            if s.index in why and not why[s.index].startswith(_INCONSISTENT) and s.scan.valid().any()]
 
 
 def _auto_loss(obs: PlaneObservations, linear, iterations: int):

@@ -20,10 +20,34 @@ import numpy as np
 
 from .errors import CalibrationError
 
-__all__ = ["NO_FACE", "assign_faces", "plane_distances"]
+__all__ = ["NO_FACE", "assign_faces", "face_tolerance_mm", "fixture_extent", "plane_distances"]
 
 #: The label of a point on no face.
 NO_FACE = -1
+#: Face assignment after a fit: points within this many robust sd of the fit's residuals (and
+#: at least MIN_TOL_MM) of a plane, along the beam, are on it.
+TOL_SIGMAS = 5.0
+MIN_TOL_MM = 1.0
+# The fixture's extent: the farthest face point of a fit from the vertex, times this, plus EXTENT_MM.
+EXTENT_FACTOR = 1.1
+EXTENT_MM = 20.0
+
+
+def face_tolerance_mm(robust_sd_mm: float) -> float:
+    """The assignment tolerance (mm) after a fit whose range residuals have this robust sd (mm,
+    cellcal.joint.robust_tail's, which outliers do not inflate): TOL_SIGMAS of it, at least
+    MIN_TOL_MM."""
+    return max(TOL_SIGMAS * float(robust_sd_mm), MIN_TOL_MM)
+
+
+def fixture_extent(points_base_mm, planes) -> tuple[np.ndarray, float]:
+    """(vertex (3,), radius mm): the planes' (3, 4) common point and the radius about it within
+    which points may be the fixture's, from the (K, 3) base-frame points (mm) of a fit's faces:
+    EXTENT_FACTOR times the farthest of them, plus EXTENT_MM (assign_faces' center_mm, radius_mm)."""
+    pl = _planes(planes)
+    vertex = np.linalg.solve(pl[:, :3], pl[:, 3])
+    reach = float(np.linalg.norm(np.asarray(points_base_mm, dtype=float) - vertex, axis=1).max())
+    return vertex, EXTENT_FACTOR * reach + EXTENT_MM
 
 
 def _planes(planes) -> np.ndarray:

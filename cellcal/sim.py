@@ -533,6 +533,7 @@ class _PoseRules:
     min_points_per_face: int
     min_cos_incidence: float
     min_corner_angle_rad: float
+    faces: int = 3
 
 
 def _pose_ok(cell: SimCell, T_corner_lidar: np.ndarray, rules: _PoseRules) -> bool:
@@ -547,6 +548,10 @@ def _pose_ok(cell: SimCell, T_corner_lidar: np.ndarray, rules: _PoseRules) -> bo
     if np.nanmin(cast.cos_incidence) <= rules.min_cos_incidence:
         return False
     segs = _segments(cast.face)
+    if rules.faces < 3:
+        # A partial view: exactly that many faces, one run each; it has no corner triangle.
+        shown = [f for f, _ in segs]
+        return len(shown) == len(set(shown)) == rules.faces and min(c for _, c in segs) >= rules.min_points_per_face
     if not _expected_pattern(cell.fixture.kind, tuple(f for f, _ in segs)):
         return False
     if min(c for _, c in segs) < rules.min_points_per_face:
@@ -645,6 +650,7 @@ def sample_tool_poses(
     yaw_rad: float = radians(25.0),
     min_cos_incidence: float = 0.25,
     min_corner_angle_rad: float = radians(10.0),
+    faces: int = 3,
 ) -> np.ndarray:
     """(n, 4, 4) flange poses T_base_tool (base frame, mm) from which the corner scans well.
 
@@ -659,15 +665,20 @@ def sample_tool_poses(
     (inner: one per face; outer: floor, wall, wall, floor) with at least min_points_per_face
     beams each, every plate hit inside the working range, no plate hidden by clutter,
     |cos incidence| > min_cos_incidence on every plate beam and every angle of the corner
-    triangle P1 P2 P3 at least min_corner_angle_rad. Raises CalibrationError (a ValueError)
+    triangle P1 P2 P3 at least min_corner_angle_rad. faces = 1 or 2 asks for partial views
+    instead: exactly that many faces, one run each with at least min_points_per_face beams (the
+    range, clutter and incidence rules as before; no corner triangle), the scans a corner
+    extraction rejects and cellcal.partial still uses. Raises CalibrationError (a ValueError)
     if max_tries proposals (default 400 n + 1000) do not give n poses.
     """
     n = int(n)
     if n < 0:
         raise CalibrationError(f"sample_tool_poses: n {n} must be >= 0")
+    if faces not in (1, 2, 3):
+        raise CalibrationError(f"sample_tool_poses: faces {faces!r} must be 1, 2 or 3")
     if max_tries is None:
         max_tries = 400 * n + 1000
-    rules = _PoseRules(int(min_points_per_face), float(min_cos_incidence), float(min_corner_angle_rad))
+    rules = _PoseRules(int(min_points_per_face), float(min_cos_incidence), float(min_corner_angle_rad), int(faces))
     T_lidar_tool = inv_T(cell.T_tool_lidar)
     out = []
     tries = 0
@@ -677,8 +688,9 @@ def sample_tool_poses(
         if _pose_ok(cell, T_cl, rules):
             out.append(cell.T_base_corner @ T_cl @ T_lidar_tool)
     if len(out) < n:
+        which = "all three" if faces == 3 else f"exactly {faces}"
         raise CalibrationError(
-            f"sample_tool_poses: found only {len(out)} of {n} poses in {max_tries} tries that show all three "
+            f"sample_tool_poses: found only {len(out)} of {n} poses in {max_tries} tries that show {which} "
             f"faces with >= {min_points_per_face} beams each for a {cell.fixture.kind.short} corner and a "
             f"{cell.beam.n_beams}-beam scanner; lower min_points_per_face or widen the stand-off"
         )

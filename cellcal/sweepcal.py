@@ -56,7 +56,7 @@ from .calibrate import (
 )
 from .dataset import Campaign, Sample
 from .errors import CalibrationError, UntrustedResultError
-from .faces import NO_FACE, assign_faces
+from .faces import NO_FACE, assign_faces, face_tolerance_mm, fixture_extent
 from .fixture import FixtureKind
 from .joint import N_PARAMS, retract, robust_objective, robust_tail, robust_weights, solve_joint, tangent_basis
 from .quality import uncertainty
@@ -98,13 +98,8 @@ _DT_S = 1e-3
 #: the pose stream's ends (or a gap) is dropped, since at some offset within reach it has no pose.
 OFFSET_RANGE_S = 0.05
 _GRID_S = 2e-3
-# Face assignment: the first pass's tolerance (mm) and later ones' in fitted sigmas.
+# Face assignment: the first pass's tolerance (mm); later ones' cellcal.faces.face_tolerance_mm.
 _FIRST_TOL_MM = 10.0
-_TOL_SIGMAS = 5.0
-_MIN_TOL_MM = 1.0
-# The fixture's extent: the start's farthest face point from the vertex, times this, plus _EXTENT_MM.
-_EXTENT_FACTOR = 1.1
-_EXTENT_MM = 20.0
 _CORNER_KINDS = tuple(k.value for k in FixtureKind)
 
 
@@ -208,9 +203,8 @@ def _start(sweep: Sweep, track: PoseTrack, usable: np.ndarray, offset_s: float, 
         raise CalibrationError(f"{_name(sweep)}: too few scans cut all three faces for a start ({e})") from None
     X0 = start_estimate(ex, fixture_aware=False) if start is None else _rigid(start)
     j = solve_joint(ex.obs, X0, iterations=10)
-    vertex = np.linalg.solve(j.planes[:, :3], j.planes[:, 3])
-    reach = np.linalg.norm(ex.obs.points_base(j.T_tool_lidar) - vertex, axis=1).max()
-    return X0, j.T_tool_lidar, j.planes, vertex, _EXTENT_FACTOR * reach + _EXTENT_MM
+    vertex, radius = fixture_extent(ex.obs.points_base(j.T_tool_lidar), j.planes)
+    return X0, j.T_tool_lidar, j.planes, vertex, radius
 
 
 def _rigid(T) -> np.ndarray:
@@ -530,7 +524,7 @@ def solve_sweep(
         X, planes, offset = fit.X, fit.planes, fit.offset_s
         history.append(X)
         tail, scale = robust_tail(fit.r, AUTO_TAIL_SD)
-        tol = max(_TOL_SIGMAS * scale, _MIN_TOL_MM)
+        tol = face_tolerance_mm(scale)
         switched = False
         if use_loss == "linear" and loss == "auto":
             why = f"auto: {100.0 * tail:.2g} % of points beyond {AUTO_TAIL_SD:g} sd"
