@@ -17,7 +17,8 @@ from .carlson import CarlsonIteration, refine_carlson
 from .corner import FLOOR, WALL_XZ, WALL_YZ, corner_poses_planes, corner_readings, reading_parity
 from .dataset import Campaign, read_campaign
 from .errors import CalibrationError, FeatureError, UntrustedResultError
-from .features import CornerFeature, FeatureParams, extract_corner
+from .features import CornerFeature, FeatureParams
+from .features.batch import extract_corners
 from .features.fast import beam_trig
 from .geometry import T_to_xyz_quat, consensus_pose, rotation_angles_deg
 from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
@@ -209,6 +210,10 @@ class Extraction:
     T_tool_lidar_handeye: np.ndarray | None = None
 
 
+# Scans whose features are extracted together between two progress reports.
+_FEATURE_BATCH = 512
+
+
 def extract(
     campaign: Campaign,
     feature_params: FeatureParams | None = None,
@@ -222,16 +227,17 @@ def extract(
     kept: list[int] = []
     feats: list[CornerFeature] = []
     samples = campaign.samples
-    for n, s in enumerate(samples):
-        try:
-            f = extract_corner(s.scan, kind=kind, scan_id=s.index, params=feature_params)
-        except FeatureError as e:
-            rejected.append(RejectedScan(s.index, e.reason))
-            continue
-        kept.append(n)
-        feats.append(f)
-        if progress:
-            progress("features", n + 1, len(samples))
+    for a in range(0, len(samples), _FEATURE_BATCH):
+        part = samples[a : a + _FEATURE_BATCH]
+        got = extract_corners([s.scan for s in part], kind, [s.index for s in part], feature_params)
+        for n, s, f in zip(range(a, a + len(part)), part, got):
+            if isinstance(f, FeatureError):
+                rejected.append(RejectedScan(s.index, f.reason))
+                continue
+            kept.append(n)
+            feats.append(f)
+            if progress:
+                progress("features", n + 1, len(samples))
     beams = _Beams.of(feats, [samples[n].scan for n in kept])
     sums, counts = beams.line_sums()
     line_pd = np.array([[(l.point_mm, l.direction) for l in f.lines] for f in feats]).reshape(-1, 3, 2, 2)

@@ -22,6 +22,7 @@ from cellcal.corner import (
 )
 from cellcal.errors import CalibrationError
 from cellcal.features import extract_corner
+from cellcal.features.batch import extract_corners
 from cellcal.features.fast import _grow_down, _grow_up
 from cellcal.geometry import inv_T
 from cellcal.handeye import screw_invariants
@@ -158,8 +159,11 @@ def test_validation_distances_are_point_to_plane(campaign):
 def test_extracted_observations_are_the_labelled_beams(campaign):
     ex = extract(campaign)
     assert ex.obs.n_scans == len(campaign.samples)  # no scan rejected in this campaign
-    for k, s in enumerate(campaign.samples):
-        f = extract_corner(s.scan)
+    # The solve extracts in batches (its lines equal extract_corner's to rounding, see
+    # test_batch_features.py); the observations are those features' beams and lines exactly.
+    batched = extract_corners([s.scan for s in campaign.samples], campaign.fixture_kind)
+    for k, (s, f) in enumerate(zip(campaign.samples, batched)):
+        assert np.array_equal(f.labels, extract_corner(s.scan).labels)
         beams = np.flatnonzero(f.labels >= 0)
         mine = ex.obs.scan == k
         np.testing.assert_array_equal(ex.obs.xy_mm[mine], s.scan.points_xy()[beams])
