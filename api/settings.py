@@ -122,7 +122,10 @@ class WorkspaceBox(_Strict):
 
 class RobotSettings(_Strict):
     """The robot controller. tool / work_object: the controller's names for the flange (or TCP)
-    frame and the base frame the poses are read in (ABB tooldata / wobjdata; UR: informational)."""
+    frame and the base frame the poses are read in (ABB tooldata / wobjdata; UR: informational).
+    accel_mm_s2: the TCP acceleration of a MoveL, mm/s^2, for sweeps on an ABB without EGM, whose
+    poses come from the planned motion (api/sweeps.py): unset, the ABB fake's 2000 mm/s^2 is
+    assumed and the scans in each pass's ramps, where that is a guess, are dropped ("ramp")."""
 
     kind: Literal["abb", "ur"]
     address: str = Field(min_length=1)
@@ -136,6 +139,7 @@ class RobotSettings(_Strict):
     username: str = "Default User"
     password: str = "robotics"
     egm_port: int | None = Field(None, ge=1, le=65535)
+    accel_mm_s2: float | None = Field(None, gt=0, le=100000)
     tcp_offset: PoseSettings | None = None
 
 

@@ -29,6 +29,23 @@ scans.jsonl is its unwrapped scan counter from the first one, so the gaps stay v
 measured (docs/protocols/sick.md, section 7, item 5 "Per-point time"; cellcal.simsweep.beam_dt_s),
 0 for a scan before the period is known.
 
+Without a pose stream (an ABB without EGM: the robot's stream gives no measured time, and the
+driver has ``bracketed_pose``, drivers/abb/robot.py) the poses come from the planned motion
+(docs/protocols/moving-scans.md, "What the paper did"; cellcal.trajectory.PlannedTrack): no pose
+stream is recorded, and during each pass a timer thread reads the arm's position over RWS every
+``position_poll_s``, each read bracketed by its request's send and its reply's arrival on the host
+clock. After the pass, cellcal.motionfit.fit_segment_start measures when the MoveL started from
+the polls in its cruise phase, with an sd from the brackets; the pass becomes a planned segment
+(its programmed speed, ``[robot] accel_mm_s2`` or, unset, the ABB fake's acceleration, whose
+ramps are then refused: the segment's ``ramp_mm`` is the cruise guard) and sweep.json is
+rewritten with the motion so far (SweepWriter.write_motion), with each pass's measurement in
+``motion.passes``. A pass whose start cannot be measured (too few polls in cruise, polls that
+contradict the plan, an sd whose distance at the pass's speed is above ``start_sd_max_mm``,
+polls that failed) is no segment: the next
+one follows a gap, so its scans get no pose, never a guessed one. ``counts`` says
+``pose_source`` "planned", each pass's start and sd (``pass_starts``) and the scans the plan
+gives no pose (``scans_without_pose``, by reason). No pass measured: the sweep fails, its data kept.
+
 A lost link (a DriverConnectionError of the robot's move, a scanner whose driver says its link is
 down or that sends nothing for ``scan_timeout_s``, a pose stream silent for ``pose_timeout_s``),
 a write that fails (DatasetError, OSError) or an abort ends the sweep ``failed`` with the reason:
@@ -51,14 +68,17 @@ import numpy as np
 
 from cellcal.errors import CalibrationError, DatasetError
 from cellcal.geometry import T_to_xyz_quat
+from cellcal.motionfit import cruise_guard_mm, fit_segment_start
 from cellcal.scanner_model import BeamModel
 from cellcal.simsweep import beam_dt_s
-from cellcal.sweep import SweepWriter, read_sweep
+from cellcal.sweep import SweepWriter, planned_motion_to_json, read_sweep
 from cellcal.timesync import unwrap_counter
+from cellcal.trajectory import PlannedSegment, PlannedTrack
 from drivers.errors import DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, MotionRefused
+from drivers.sim.motion import MotionSettings
 
 from .events import SweepFinished, SweepPassDone, SweepPassStarted, SweepProgress, SweepStarted
-from .runner import RunnerBusy, ScannerLinkLost
+from .runner import CampaignRunner, RunnerBusy, ScannerLinkLost
 from .settings import limits_from_settings
 from .store import new_id
 
@@ -70,6 +90,9 @@ COUNTER_BITS = 16  # the scanner's scan counter is a u16
 U32 = 1 << 32  # the scanner's device clock (time_since_startup_us) wraps here
 #: scan periods (device clock) the beam_dt_s estimate is the median of
 PERIODS_KEPT = 64
+#: The MoveL acceleration assumed where ``[robot] accel_mm_s2`` is unset, mm/s^2: the ABB fake's
+#: arm (drivers/sim/motion.py MotionSettings). Assumed, its ramps are refused.
+DEFAULT_ACCEL_MM_S2 = MotionSettings().accel_mm_s2
 
 
 class SweepState:
@@ -85,7 +108,10 @@ class SweepOptions:
     ``to``; scan_timeout_s / pose_timeout_s: no scan / no pose for this long while recording is a
     lost link (s); drain_s: after the last pass, how long to wait for a scan and a pose measured
     after the robot settled (s); poll_s: how often the recorder drains the buffers (s);
-    progress_s: how often progress is published and stored (s)."""
+    progress_s: how often progress is published and stored (s). Planned motion (module
+    docstring): position_poll_s: how often the arm's position is read during a pass (s);
+    start_sd_max_mm: a pass whose start's sd times its speed (how far along its line the plan
+    may be off) is above this is no segment (mm); position_tol_mm: the error of a position read (mm)."""
 
     speed_mm_s: float = 80.0
     passes: int = 2
@@ -94,6 +120,9 @@ class SweepOptions:
     drain_s: float = 1.0
     poll_s: float = 0.02
     progress_s: float = 1.0
+    position_poll_s: float = 0.01
+    start_sd_max_mm: float = 0.5
+    position_tol_mm: float = 0.01
 
     def move_timeout_s(self, T_a: np.ndarray, T_b: np.ndarray) -> float:
         """The time a straight move from T_a to T_b (4, 4, mm) may take: three times its
@@ -115,6 +144,12 @@ class SweepCounts:
     passes_done: int = 0
     #: scans the scanner's driver refused to stamp during the sweep, by the driver's reason
     unstamped: dict = field(default_factory=dict)
+    #: "stream" (the controller's measured poses) or "planned" (sweep.json's planned motion)
+    pose_source: str = "stream"
+    #: planned motion: each pass's measured start (cellcal.motionfit.StartFit.to_json + "pass")
+    pass_starts: list = field(default_factory=list)
+    #: planned motion: scans written that the plan gives no pose, by reason (trajectory.REASONS)
+    scans_without_pose: dict = field(default_factory=dict)
 
     def dropped(self) -> dict:
         """Every scan left out, by reason: the sweep's own and the driver's."""
@@ -126,7 +161,8 @@ class SweepCounts:
     def to_json(self) -> dict:
         return {"scans": self.scans, "poses": self.poses, "scans_dropped": self.dropped(),
                 "poses_dropped": dict(sorted(self.poses_dropped.items())), "scans_missed": self.scans_missed,
-                "passes_done": self.passes_done}
+                "passes_done": self.passes_done, "pose_source": self.pose_source,
+                "pass_starts": list(self.pass_starts), "scans_without_pose": dict(sorted(self.scans_without_pose.items()))}
 
 
 def _count(d: dict, reason: str, n: int = 1) -> None:
@@ -160,6 +196,9 @@ class _Recorder(threading.Thread):
         self._dt = 0.0
         self._unstamped0 = dict(getattr(scanner, "unstamped_reasons", None) or {})
         self.last_scan_s = -math.inf  # newest stamps written, host wall s
+        self.planned = job.plan is not None  # no pose stream: the poses are the plan's
+        #: (first beam, last beam) host time of every scan written, s (planned motion's count)
+        self.scan_spans: list[tuple[float, float]] = []
         now = time.monotonic()
         self._scan_seen = self._pose_seen = now
 
@@ -180,7 +219,7 @@ class _Recorder(threading.Thread):
                     why = (" (its driver refused to stamp " + ", ".join(f"{n} {r}" for r, n in refused.items()) + ")"
                            if refused else "")
                     raise ScannerLinkLost(f"the scanner sent no scan for {o.scan_timeout_s:g} s during the sweep{why}")
-                if now - self._pose_seen > o.pose_timeout_s:
+                if not self.planned and now - self._pose_seen > o.pose_timeout_s:
                     raise DriverConnectionError(f"the robot's pose stream sent no pose for {o.pose_timeout_s:g} s "
                                                 "during the sweep")
                 if now >= next_progress:
@@ -201,7 +240,7 @@ class _Recorder(threading.Thread):
 
     def _caught_up(self) -> bool:
         t = self._stop_at
-        return t is None or (self.last_scan_s >= t and self._last_pose_s >= t)
+        return t is None or (self.last_scan_s >= t and (self.planned or self._last_pose_s >= t))
 
     # --- draining --------------------------------------------------------------------------
 
@@ -212,17 +251,18 @@ class _Recorder(threading.Thread):
             batch = self.scanner.latest()
         except DriverConnectionError as e:
             raise ScannerLinkLost(f"the scanner link is lost: {e}") from e
-        poses = self.robot.poses.take()
+        poses = self.robot.poses.take() if not self.planned else None
         c = self.job.counts
         with self.lock:
-            for p in poses.scans:
-                self._add_pose(p, c)
-            _count(c.poses_dropped, "buffer_full", poses.dropped)
+            if poses is not None:
+                for p in poses.scans:
+                    self._add_pose(p, c)
+                _count(c.poses_dropped, "buffer_full", poses.dropped)
             for s in batch.scans:
                 self._add_scan(s, c)
             _count(c.scans_dropped, "buffer_full", batch.dropped)
             self._unstamped(c)
-        if poses.scans or poses.dropped:
+        if poses is not None and (poses.scans or poses.dropped):
             self._pose_seen = time.monotonic()
         if batch.scans or batch.dropped:
             self._scan_seen = time.monotonic()
@@ -258,7 +298,10 @@ class _Recorder(threading.Thread):
         if last is not None:
             c.scans_missed += index - last[0] - 1
             self._periods.append(((device_us - last[2]) % U32) / (index - last[0]) * 1e-6)
-        self.job.writer.add_scan(index, t, s.scan, self._beam_dt(s.scan))
+        dt = self._beam_dt(s.scan)
+        self.job.writer.add_scan(index, t, s.scan, dt)
+        if self.planned:
+            self.scan_spans.append((t, t + dt * max(s.scan.n_beams - 1, 0)))
         self._last_scan = (index, t, device_us)
         self.last_scan_s = t
         c.scans += 1
@@ -278,6 +321,55 @@ class _Recorder(threading.Thread):
         """The scans the driver refused to stamp since the sweep began, by its reason."""
         now = getattr(self.scanner, "unstamped_reasons", None) or {}
         c.unstamped = {r: d for r, n in now.items() if (d := int(n) - int(self._unstamped0.get(r, 0))) > 0}
+
+
+class _PassTimer(threading.Thread):
+    """Reads the arm's position (robot.bracketed_pose) every ``period_s`` until :meth:`finish`:
+    ``xyz`` (mm), ``sent`` and ``received`` (host s) of each read; the first DriverError ends
+    the reads and is kept in ``error``."""
+
+    def __init__(self, robot, period_s: float, name: str):
+        super().__init__(name=name, daemon=True)
+        self.robot, self.period_s = robot, float(period_s)
+        self.xyz: list = []
+        self.sent: list[float] = []
+        self.received: list[float] = []
+        self.error: DriverError | None = None
+        self._stop_reads = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop_reads.is_set():
+            try:
+                p = self.robot.bracketed_pose()
+            except DriverError as e:
+                self.error = e
+                return
+            self.xyz.append(np.asarray(p.T_base_tool, dtype=float)[:3, 3])
+            self.sent.append(float(p.sent_s))
+            self.received.append(float(p.received_s))
+            self._stop_reads.wait(self.period_s)
+
+    def finish(self, timeout_s: float = 5.0) -> None:
+        self._stop_reads.set()
+        self.join(timeout_s)
+
+
+@dataclass
+class _Plan:
+    """A sweep's planned motion as its passes are measured: accel_mm_s2 (mm/s^2) and whether it
+    was configured (else its ramps are refused); the measured segments; whether the next one
+    follows a pass that is no segment."""
+
+    accel_mm_s2: float
+    accel_configured: bool
+    segments: list = field(default_factory=list)
+    gap: bool = False
+
+    def motion_json(self, passes: list) -> dict:
+        """sweep.json's motion object: the planned segments (none yet: a description only)."""
+        extra = {"measured_by": "rws_position_polls", "accel_source": "setting" if self.accel_configured else "assumed",
+                 "passes": list(passes)}
+        return planned_motion_to_json(self.segments, **extra) if self.segments else extra
 
 
 @dataclass
@@ -301,6 +393,8 @@ class _Job:
     thread: threading.Thread | None = None
     state: str = SweepState.RUNNING
     on_end: object = None
+    #: the planned motion being measured (None: the poses are the controller's stream)
+    plan: _Plan | None = None
 
     def progress(self) -> None:
         c = self.counts
@@ -388,17 +482,21 @@ class SweepRunner:
             if problems:
                 raise MotionRefused("sweep refused: " + "; ".join(problems))
             scanner = self.devices.scanner()
-            self._start_stream(robot, options)
+            plan = self._start_stream(robot, options)
             sweep_id = new_id("swp")
             directory = self.directory / sweep_id
             meta = self._meta(sweep_id, request, target, started_by)
+            if plan is not None:
+                meta["motion"] = plan.motion_json([])
             try:
                 writer = SweepWriter.create(directory, meta)
             except BaseException:
                 robot.stop_stream()
                 raise
             job = _Job(sweep_id, directory, path, names, replace(options, passes=len(path) - 1), writer, self, robot,
-                       on_end=on_end)
+                       on_end=on_end, plan=plan)
+            if plan is not None:
+                job.counts.pose_source = "planned"
             try:
                 self.store.add_sweep(sweep_id, directory, SweepState.RUNNING, job.counts.to_json(), meta)
                 if on_created is not None:
@@ -413,11 +511,12 @@ class SweepRunner:
             job.thread.start()
             return sweep_id
 
-    @staticmethod
-    def _start_stream(robot, options: SweepOptions) -> None:
-        """Start the pose stream and check that its poses carry the controller's measured time;
-        DeviceStateError (the stream stopped again) for a stream without it, whose poses the
-        sweep could only drop (an ABB without EGM polls RWS poses stamped on arrival)."""
+    def _start_stream(self, robot, options: SweepOptions) -> _Plan | None:
+        """Start the pose stream and check that its poses carry the controller's measured time
+        (None: the sweep records them). A stream without it (an ABB without EGM polls RWS poses
+        stamped on arrival) is stopped again: a robot whose position reads come bracketed
+        (``bracketed_pose``, read once here) gets its poses from the planned motion (the _Plan
+        returned), any other is refused (DeviceStateError)."""
         robot.start_stream()
         try:
             first = robot.poses.get(options.pose_timeout_s + 1.0)
@@ -425,11 +524,16 @@ class SweepRunner:
             robot.stop_stream()
             raise DriverTimeout(f"sweep refused: the robot's pose stream sent no pose within "
                                 f"{options.pose_timeout_s + 1.0:g} s of its start") from e
-        if first.measured_stamp_s is None:
-            robot.stop_stream()
+        if first.measured_stamp_s is not None:
+            return None
+        robot.stop_stream()
+        if not callable(getattr(robot, "bracketed_pose", None)):
             raise DeviceStateError("sweep refused: the robot's pose stream gives no measured time (the "
-                                   "controller's clock) for its poses, so no pose can be put beside a scan; "
-                                   "an ABB needs its EGM stream for sweeps (egm_port in [robot])")
+                                   "controller's clock) for its poses, and its position reads say no time "
+                                   "either, so no pose can be put beside a scan")
+        robot.bracketed_pose()  # the reads a pass is timed by work before anything moves
+        accel = getattr(self.settings.robot, "accel_mm_s2", None) if self.settings.robot is not None else None
+        return _Plan(DEFAULT_ACCEL_MM_S2 if accel is None else float(accel), accel is not None)
 
     def _meta(self, sweep_id, request: dict, target: dict, started_by: str) -> dict:
         r, s = self.settings.robot, self.settings.scanner
@@ -453,13 +557,7 @@ class SweepRunner:
         j.abort.set()
         self._stop_robot(j)
 
-    def wait(self, timeout_s: float) -> bool:
-        """Block until the current sweep's thread ends (True) or timeout_s passes."""
-        j = self._job
-        if j is None or j.thread is None:
-            return True
-        j.thread.join(timeout_s)
-        return not j.thread.is_alive()
+    wait = CampaignRunner.wait  # block until the current sweep's thread ends (True) or timeout_s passes
 
     def recover(self) -> list[str]:
         """At service start: sweeps a dead service left running are marked failed, with the
@@ -513,14 +611,27 @@ class SweepRunner:
             for k in range(n):
                 T = job.path[k + 1]
                 self.events.publish(job.sweep_id, SweepPassStarted(number=k + 1, of=n, toward=job.names[k + 1]))
-                settled = robot.move_to(T, job.options.speed_mm_s, job.options.move_timeout_s(job.path[k], T))
+                timer = None
+                if job.plan is not None:
+                    timer = _PassTimer(robot, job.options.position_poll_s, f"sweep-{job.sweep_id}-pass-{k + 1}")
+                    timer.start()
+                try:
+                    settled = robot.move_to(T, job.options.speed_mm_s, job.options.move_timeout_s(job.path[k], T))
+                finally:
+                    if timer is not None:
+                        timer.finish()
                 self._check_abort(job, recorder)
+                if timer is not None:
+                    self._measure_pass(job, recorder, k, timer)
                 job.counts.passes_done = k + 1
                 self.events.publish(job.sweep_id, SweepPassDone(number=k + 1, of=n, scans=job.counts.scans,
                                                                 poses=job.counts.poses))
             stamp = None if settled is None else (settled.measured_stamp_s or settled.host_stamp_s)
             recorder.finish(stamp, job.options.drain_s + 10.0)
             self._check_abort(job, recorder)
+            if job.plan is not None and not job.plan.segments:
+                why = "; ".join(f"pass {p['pass']}: {p['reason']}" for p in job.counts.pass_starts)
+                raise _Unmeasured(f"no pass's start could be measured ({why}), so no scan has a pose (the data is kept)")
         except BaseException as e:  # the thread must leave a state behind, whatever happened
             cause = recorder.error if recorder is not None and recorder.error is not None else e
             reason = job.abort_reason if job.abort.is_set() and job.abort_reason else f"{type(cause).__name__}: {cause}"
@@ -529,6 +640,46 @@ class SweepRunner:
             self._stop_robot(job)
         finally:
             self._end(job, robot, recorder, reason)
+
+    @staticmethod
+    def _measure_pass(job: _Job, recorder: _Recorder, k: int, timer: _PassTimer) -> None:
+        """Pass k (0-based) ended at rest: measure its start from the timer's reads
+        (cellcal.motionfit), make it the next planned segment or, unmeasured, a gap before the
+        next, and rewrite sweep.json's motion."""
+        o, plan = job.options, job.plan
+        T0, T1 = job.path[k], job.path[k + 1]
+        n = len(timer.xyz)
+        xyz = np.asarray(timer.xyz, dtype=float).reshape(n, 3)
+        fit = fit_segment_start(T0[:3, 3], T1[:3, 3], o.speed_mm_s, plan.accel_mm_s2, xyz, timer.sent, timer.received,
+                                position_tol_mm=o.position_tol_mm)
+        reason = fit.reason
+        if timer.error is not None:
+            reason = f"position reads failed: {timer.error}"
+        elif fit.ok and fit.sd_s * o.speed_mm_s > o.start_sd_max_mm:
+            reason = (f"start_sd {fit.sd_s * 1e3:.3g} ms, {fit.sd_s * o.speed_mm_s:.3g} mm along the line at "
+                      f"{o.speed_mm_s:g} mm/s, above {o.start_sd_max_mm:g} mm")
+        segment = None
+        if not reason:
+            ramp_mm = 0.0 if plan.accel_configured else cruise_guard_mm(o.speed_mm_s, plan.accel_mm_s2)
+            segment = PlannedSegment(T0, T1, fit.start_s, o.speed_mm_s, plan.accel_mm_s2, ramp_mm=ramp_mm,
+                                     after_gap=plan.gap and bool(plan.segments), start_sd_s=fit.sd_s)
+            if plan.segments:
+                prev = PlannedTrack(plan.segments[-1:])
+                if fit.start_s < prev.span_s[1]:
+                    reason = (f"starts {1e3 * (prev.span_s[1] - fit.start_s):.3g} ms before pass {k} ends as "
+                              f"planned (is [robot] accel_mm_s2 too low?)")
+                    segment = None
+        entry = {"pass": k + 1, **fit.to_json(), "reason": reason}
+        if segment is None:
+            plan.gap = True
+        else:
+            plan.segments.append(segment)
+            plan.gap = False
+        job.counts.pass_starts.append(entry)
+        if reason:
+            log.warning("sweep %s: pass %d gives no planned segment: %s", job.sweep_id, k + 1, reason)
+        with recorder.lock:
+            job.writer.write_motion(plan.motion_json(job.counts.pass_starts))
 
     @staticmethod
     def _check_abort(job: _Job, recorder: _Recorder | None = None) -> None:
@@ -549,6 +700,8 @@ class SweepRunner:
             job.writer.close()
         except OSError as e:
             reason = reason or f"{type(e).__name__}: {e}"
+        if job.plan is not None and recorder is not None:
+            job.counts.scans_without_pose = _unposed(job.plan, recorder.scan_spans)
         state = SweepState.FAILED if reason is not None else SweepState.DONE
         job.state = state
         c = job.counts
@@ -563,5 +716,26 @@ class SweepRunner:
                 log.exception("sweep %s: recording its end in its campaign failed", job.sweep_id)
 
 
+def _unposed(plan: _Plan, spans: list) -> dict:
+    """The scans (first and last beam host times, s) the plan gives no pose (its time offset
+    taken as 0), by the reason of the first beam without one: all of them without a segment."""
+    if not spans:
+        return {}
+    if not plan.segments:
+        return {"no_planned_motion": len(spans)}
+    t = np.asarray(spans, dtype=float)
+    track = PlannedTrack(plan.segments)
+    first, last = track.at(t[:, 0]), track.at(t[:, 1])
+    why = np.where(first.ok, last.reason, first.reason)
+    out: dict = {}
+    for r in why[~(first.ok & last.ok)]:
+        _count(out, str(r))
+    return dict(sorted(out.items()))
+
+
 class _Aborted(DriverError):
     """The sweep was aborted (its reason is the message)."""
+
+
+class _Unmeasured(DriverError):
+    """No pass of a planned-motion sweep had its start measured (the reasons are the message)."""

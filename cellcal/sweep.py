@@ -17,11 +17,19 @@ sweep.json holds the planned motion instead (docs/protocols/moving-scans.md, "Wh
 did")::
 
     "motion": {"source": "planned", "segments": [{"from": pose, "to": pose, "start_s": t,
-               "speed_mm_s": v, "accel_mm_s2": a}, ...]}
+               "speed_mm_s": v, "accel_mm_s2": a, "start_sd_s": sd (optional),
+               "ramp_mm": r (optional), "after_gap": true (optional)}, ...]}
 
 pose as {"xyz_mm", "quat_wxyz"} (T_base_tool, mm), start_s the host time the MoveL starts on
-the pose clock; cellcal.trajectory.PlannedTrack is what it means. A "motion" object without
-"source" (or with "source": "stream") only describes the motion; its other keys are kept.
+the pose clock (start_sd_s its sd where it was measured), ramp_mm the distance from either end
+inside which the plan gives no pose, after_gap where the motion before the segment is unknown;
+cellcal.trajectory.PlannedSegment and PlannedTrack are what they mean. The motion object's other
+keys are kept (a recorder says there how each pass was measured). A "motion" object without
+"source" (or with "source": "stream") only describes the motion.
+
+A recorder that learns the motion while it records rewrites sweep.json with it
+(:meth:`SweepWriter.write_motion`, atomically), so a sweep cut short holds the motion measured
+until then.
 
 Two clocks (docs/protocols/moving-scans.md, "Time"): ``scan_stamp_s`` is the host time of a
 scan's first beam as cellcal.timesync maps the scanner's clock; beam i is measured at
@@ -201,7 +209,7 @@ def _validate_meta(meta, file) -> dict:
 
 
 _MOTION_SOURCES = ("stream", "planned")
-_SEGMENT_KEYS = frozenset(("from", "to", "start_s", "speed_mm_s", "accel_mm_s2"))
+_SEGMENT_KEYS = frozenset(("from", "to", "start_s", "speed_mm_s", "accel_mm_s2", "start_sd_s", "ramp_mm", "after_gap"))
 
 
 def _planned_segments(meta: dict, file) -> tuple[PlannedSegment, ...] | None:
@@ -229,20 +237,39 @@ def _planned_segments(meta: dict, file) -> tuple[PlannedSegment, ...] | None:
         for k, v in zip(("speed_mm_s", "accel_mm_s2"), numbers[1:]):
             if v <= 0:
                 raise DatasetError(file, None, f"{fld}.{k}", f"{v!r} is not > 0")
-        out.append(PlannedSegment(*poses, *numbers))
+        optional = {}
+        for k in ("start_sd_s", "ramp_mm"):
+            if k in seg:
+                v = finite_number(seg[k], file, None, f"{fld}.{k}")
+                if v < 0:
+                    raise DatasetError(file, None, f"{fld}.{k}", f"{v!r} is not >= 0")
+                optional[k] = v
+        if "after_gap" in seg:
+            if not isinstance(seg["after_gap"], bool):
+                raise DatasetError(file, None, f"{fld}.after_gap", f"needs true or false, got {show(seg['after_gap'])}")
+            optional["after_gap"] = seg["after_gap"]
+        out.append(PlannedSegment(*poses, *numbers, **optional))
     return tuple(out)
 
 
-def planned_motion_to_json(segments) -> dict:
+def planned_motion_to_json(segments, **extra) -> dict:
     """sweep.json's "motion" object of a planned motion: PlannedSegment-like objects (T_from,
-    T_to (4, 4) mm, start_s s, speed_mm_s, accel_mm_s2) as the module docstring lays it out."""
+    T_to (4, 4) mm, start_s s, speed_mm_s, accel_mm_s2; ramp_mm, after_gap, start_sd_s where
+    they are set) as the module docstring lays it out, and ``extra`` JSON values beside them."""
     out = []
     for j, seg in enumerate(segments):
         fld = f"motion.segments[{j}]"
-        out.append({"from": pose_to_json(seg.T_from, field=f"{fld}.from"), "to": pose_to_json(seg.T_to, field=f"{fld}.to"),
-                    "start_s": float(seg.start_s), "speed_mm_s": float(seg.speed_mm_s),
-                    "accel_mm_s2": float(seg.accel_mm_s2)})
-    return {"source": "planned", "segments": out}
+        obj = {"from": pose_to_json(seg.T_from, field=f"{fld}.from"), "to": pose_to_json(seg.T_to, field=f"{fld}.to"),
+               "start_s": float(seg.start_s), "speed_mm_s": float(seg.speed_mm_s),
+               "accel_mm_s2": float(seg.accel_mm_s2)}
+        if getattr(seg, "start_sd_s", None) is not None:
+            obj["start_sd_s"] = float(seg.start_sd_s)
+        if getattr(seg, "ramp_mm", 0.0):
+            obj["ramp_mm"] = float(seg.ramp_mm)
+        if getattr(seg, "after_gap", False):
+            obj["after_gap"] = True
+        out.append(obj)
+    return {**extra, "source": "planned", "segments": out}
 
 
 # ----------------------------------------------------------------------------- lines
@@ -578,6 +605,16 @@ class SweepWriter:
             check_json_value(value, path, None, key)
             obj[key] = value
         write_json_atomic(path, obj)
+
+    def write_motion(self, motion: dict) -> None:
+        """Rewrite sweep.json atomically with ``motion`` as its "motion" object (module
+        docstring; planned_motion_to_json makes a planned one); DatasetError, and sweep.json
+        unchanged, for one that does not validate. Allowed after close: the motion of a sweep is
+        often known only once its last pass ended."""
+        path = self.directory / SWEEP_FILE
+        meta = _validate_meta({**self.meta, "motion": motion}, path)
+        write_json_atomic(path, meta)
+        self.meta = meta
 
     def close(self) -> None:
         """fsync and close both streams; closing again does nothing."""

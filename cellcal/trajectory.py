@@ -59,8 +59,9 @@ __all__ = [
     "track_of",
 ]
 
-#: Why a time gets no pose ("" = it has one).
-REASONS = ("", "before_stream", "after_stream", "gap")
+#: Why a time gets no pose ("" = it has one): outside the stream or plan, in a gap of the stream
+#: (or between planned segments with no measured motion between them), in a planned ramp refused.
+REASONS = ("", "before_stream", "after_stream", "gap", "ramp")
 #: The default max_gap_s, in median pose periods.
 GAP_PERIODS = 3.0
 _REASON_DTYPE = "<U13"
@@ -556,6 +557,11 @@ class PlannedSegment:
     start_s:      host time the move starts, on the pose clock, s.
     speed_mm_s:   programmed TCP speed, mm/s > 0.
     accel_mm_s2:  acceleration and deceleration, mm/s^2 > 0.
+    ramp_mm:      no pose within this planned distance of either end (mm >= 0; "ramp"): where
+                  the acceleration is a guess, the plan does not vouch for the time law.
+    after_gap:    the motion before this segment is unknown: it need not start where the one
+                  before it ended, and between the two there is no pose ("gap").
+    start_sd_s:   sd of start_s where it was measured, s (None: not stated); informational.
     """
 
     T_from: np.ndarray
@@ -563,6 +569,9 @@ class PlannedSegment:
     start_s: float
     speed_mm_s: float
     accel_mm_s2: float
+    ramp_mm: float = 0.0
+    after_gap: bool = False
+    start_sd_s: float | None = None
 
 
 # A segment must start where the one before it ended (mm, rad): the plan says nothing of how
@@ -577,12 +586,13 @@ _JOIN_S = 1e-9
 class PlannedTrack:
     """The flange pose at any time of a planned sequence of straight MoveLs, and nowhere else.
 
-    segments: PlannedSegment, in time order, each starting where the one before it ended and
-    no earlier than its end. Along a segment the position moves by trapezoid()'s profile and the
-    orientation turns with the distance travelled (slerp from T_from to T_to); between segments
-    the flange stands at the last end. Outside [first start, last end] there is no pose
-    ("before_stream" / "after_stream", as PoseTrack's refusals: the plan is this track's
-    stream). Same interface as PoseTrack: span_s, at, apply, apply_fans; pose_source "planned".
+    segments: PlannedSegment, in time order, each starting where the one before it ended (unless
+    after_gap) and no earlier than its end. Along a segment the position moves by trapezoid()'s
+    profile and the orientation turns with the distance travelled (slerp from T_from to T_to);
+    between segments the flange stands at the last end, and before a segment after_gap there is
+    no pose ("gap"); within ramp_mm of a segment's ends neither ("ramp"). Outside [first start,
+    last end] there is no pose ("before_stream" / "after_stream", as PoseTrack's refusals: the
+    plan is this track's stream). Same interface as PoseTrack: span_s, at, apply, apply_fans; pose_source "planned".
     Raises PlanError naming the segment field that cannot be followed.
     """
 
@@ -603,6 +613,9 @@ class PlannedTrack:
                 v = float(getattr(seg, name))
                 if not (np.isfinite(v) and v > 0):
                     raise PlanError(f"segments[{j}].{name}", f"{v!r} is not a finite number > 0")
+            ramp = float(getattr(seg, "ramp_mm", 0.0))
+            if not (np.isfinite(ramp) and ramp >= 0):
+                raise PlanError(f"segments[{j}].ramp_mm", f"{ramp!r} is not a finite distance >= 0 mm")
             if not np.isfinite(float(seg.start_s)):
                 raise PlanError(f"segments[{j}].start_s", f"{seg.start_s!r} is not finite")
         W = np.stack(poses)  # (2 S, 4, 4): from_0, to_0, from_1, to_1, ...
@@ -614,10 +627,14 @@ class PlannedTrack:
         speed = np.array([float(s.speed_mm_s) for s in segments])
         accel = np.array([float(s.accel_mm_s2) for s in segments])
         peak, dur = trapezoid(length, speed, accel)
+        after_gap = np.array([bool(getattr(s, "after_gap", False)) for s in segments])
+        after_gap[0] = False
         for j in range(1, len(segments)):
             if start[j] < start[j - 1] + dur[j - 1] - _JOIN_S:
                 raise PlanError(f"segments[{j}].start_s", f"{start[j]!r} s is before segment {j - 1} ends "
                                 f"({start[j - 1] + dur[j - 1]!r} s)")
+            if after_gap[j]:
+                continue
             step = np.linalg.norm(W[2 * j, :3, 3] - W[2 * j - 1, :3, 3])
             turn = np.linalg.norm(Rotation.from_matrix(W[2 * j - 1, :3, :3].T @ W[2 * j, :3, :3]).as_rotvec())
             if step > _JOIN_MM or turn > _JOIN_RAD:
@@ -625,6 +642,9 @@ class PlannedTrack:
                                 f"{j - 1} ends; the plan must be continuous")
         self.segments = segments
         self._start, self._length, self._peak, self._dur, self._accel = start, length, peak, dur, accel
+        self._ramp = np.array([float(getattr(s, "ramp_mm", 0.0)) for s in segments])
+        # (S,) the next segment follows a gap: standing after this one's end is not known
+        self._gap_after = np.append(after_gap[1:], False)
         # Path parameter x: 2 j + s / L_j along segment j, 2 j + 1 standing at its end; the
         # waypoint track interpolates the poses W at the integers as the stream's track does.
         self._path = PoseTrack(np.arange(W.shape[0], dtype=float), W, max_gap_s=1.5)
@@ -674,8 +694,10 @@ class PlannedTrack:
         ramp = self._peak[j] / self._accel[j]
         cruising = (a >= ramp) & (b <= dur[j] - ramp)
         end = np.append(start[1:], np.inf)[j]  # the next segment's start
-        standing = (a > dur[j]) & (tl < end) & (j < start.size - 1)
-        linear = np.flatnonzero((t0 >= start[0]) & (cruising | standing))
+        standing = (a > dur[j]) & (tl < end) & (j < start.size - 1) & ~self._gap_after[j]
+        _, first_ok, _ = self._parameter(t0)
+        _, last_ok, _ = self._parameter(tl)
+        linear = np.flatnonzero((t0 >= start[0]) & (cruising | standing) & first_ok & last_ok)
         other = np.setdiff1d(np.arange(S), linear)
         out = np.empty((S, n, 3))
         ok = np.ones(S, dtype=bool)
@@ -695,15 +717,23 @@ class PlannedTrack:
         t = PoseTrack._times(times_s)
         j = np.clip(np.searchsorted(self._start, t, side="right") - 1, 0, self._start.size - 1)
         tau = t - self._start[j]
-        s = trapezoid_distance(tau, self._length[j], self._peak[j], self._accel[j], self._dur[j])
-        x = np.where(tau <= self._dur[j], 2.0 * j + s / self._length[j], 2.0 * j + 1.0)
+        L = self._length[j]
+        s = trapezoid_distance(tau, L, self._peak[j], self._accel[j], self._dur[j])
+        moving = tau <= self._dur[j]
+        x = np.where(moving, 2.0 * j + s / L, 2.0 * j + 1.0)
         lo, hi = self.span_s
         before, after = t < lo, t > hi
-        x = np.where(before | after, 0.0, x)
+        inside = ~(before | after)
+        ramp = inside & moving & ((s < self._ramp[j]) | (s > L - self._ramp[j]))
+        gap = inside & ~moving & self._gap_after[j]
+        bad = before | after | ramp | gap
+        x = np.where(bad, 0.0, x)
         reason = np.full(t.size, "", dtype=_REASON_DTYPE)
         reason[before] = "before_stream"
         reason[after] = "after_stream"
-        return x, ~(before | after), reason
+        reason[ramp] = "ramp"
+        reason[gap] = "gap"
+        return x, ~bad, reason
 
 
 _FIELD = {"T_from": "from", "T_to": "to"}

@@ -93,6 +93,11 @@ class SweepOut(BaseModel):
     scans_missed: int = Field(description="scans the device counted that the sweep does not hold")
     passes: int
     passes_done: int
+    pose_source: str = Field("stream", description='where the poses come from: "stream" (the controller\'s measured '
+                             'poses) or "planned" (an ABB without EGM: the planned MoveLs, each start measured)')
+    pass_starts: list[dict] = Field([], description="planned poses: each pass's measured start (start_s, start_sd_s, "
+                                    "polls, cruise_polls, reason: why it is no segment, \"\" when it is one)")
+    scans_without_pose: dict[str, int] = Field({}, description="planned poses: scans the plan gives no pose, by reason")
     speed_mm_s: float = Field(description="TCP speed, mm/s")
     target: dict = Field(description="sweep.json's target")
     created: float = Field(description="host time it was started, s")
@@ -134,6 +139,8 @@ def _out(rec: SweepRecord) -> SweepOut:
                     scans=c.get("scans", 0), poses=c.get("poses", 0), scans_dropped=c.get("scans_dropped", {}),
                     poses_dropped=c.get("poses_dropped", {}), scans_missed=c.get("scans_missed", 0),
                     passes=req.get("passes", 0), passes_done=c.get("passes_done", 0),
+                    pose_source=c.get("pose_source", "stream"), pass_starts=c.get("pass_starts", []),
+                    scans_without_pose=c.get("scans_without_pose", {}),
                     speed_mm_s=req.get("speed_mm_s", 0.0), target=rec.meta.get("target", {}),
                     created=rec.created_s, finished=rec.finished_s)
 

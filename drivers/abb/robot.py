@@ -26,6 +26,11 @@ inside 1 s. :meth:`connect` again after the controller came back builds a fresh 
 Pose stream: with ``egm_port`` set, an :class:`EgmReceiver` on that UDP port (the controller's
 EGM streaming target) feeds :attr:`poses`; without it, a thread polls the robtarget over RWS at
 about 20 Hz (no controller stamp: ``controller_stamp_s`` is None).
+
+Without EGM no pose carries the time the controller measured it; :meth:`bracketed_pose` gives
+what RWS can say: the position read and the host times its request left and its reply came back
+(the controller read it in between). A sweep times its planned MoveLs by them
+(cellcal/motionfit.py).
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from __future__ import annotations
 import re
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -57,7 +63,7 @@ from drivers.errors import (
     DriverTimeout,
 )
 
-__all__ = ["FAULT_CTRLSTATES", "AbbRobot"]
+__all__ = ["FAULT_CTRLSTATES", "AbbRobot", "BracketedPose"]
 
 #: Controller states that are a fault (motion impossible until someone acts).
 FAULT_CTRLSTATES = {
@@ -71,6 +77,18 @@ FAULT_CTRLSTATES = {
 CONTRACT_SYMBOLS = ("cc_target", "cc_speed", "cc_seq", "cc_done", "cc_status", "cc_msg", "cc_tool", "cc_wobj")
 
 _RWS_POLL_STREAM_S = 0.05
+
+
+@dataclass(frozen=True)
+class BracketedPose:
+    """A pose read over RWS and when it was read: T_base_tool (4, 4) flange in base, mm; the
+    controller read it at some instant in [sent_s, received_s] (host wall clock, s: the
+    monotonic clock read just before the request and just after the reply, plus the wall offset
+    read when the driver was made, as the other drivers map their clocks)."""
+
+    T_base_tool: np.ndarray
+    sent_s: float
+    received_s: float
 
 
 class AbbRobot(Robot):
@@ -119,6 +137,7 @@ class AbbRobot(Robot):
         self.egm: EgmReceiver | None = None
         self._connected = False
         self._moving = False
+        self._wall_minus_mono = time.time() - time.monotonic()
         self._poller: threading.Thread | None = None
         self._poller_stop = threading.Event()
         #: Why the last state() said not armed (empty when armed).
@@ -259,6 +278,15 @@ class AbbRobot(Robot):
         """The flange pose read over RWS now (tool0, Base coordinates, mm)."""
         rt = self._client().robtarget("tool0", "wobj0", coordinate="Base")
         return StampedPose(rt.T, time.time(), None)
+
+    def bracketed_pose(self) -> BracketedPose:
+        """The flange pose read over RWS now (tool0, Base coordinates, mm) with the host times
+        its request was sent and its reply arrived (BracketedPose); what pose() raises."""
+        rws = self._client()
+        sent = time.monotonic()
+        rt = rws.robtarget("tool0", "wobj0", coordinate="Base")
+        received = time.monotonic()
+        return BracketedPose(rt.T, sent + self._wall_minus_mono, received + self._wall_minus_mono)
 
     def joints_deg(self) -> np.ndarray:
         """(6,) axis angles, deg."""

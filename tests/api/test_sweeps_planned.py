@@ -1,0 +1,206 @@
+"""Sweeps on an ABB without EGM (api/sweeps.py, planned motion): the service's real drivers
+(drivers/abb/robot.py over RWS, drivers/sick/device.py over CoLa-B) against the protocol fakes
+run in this process (drivers/sim/abb_controller.py FakeIRC5 without EGM, drivers/sim/scanner.py
+FakeLMS4121R with the simulated cell's nozzle, its hidden clock offset and jitter), the arm's
+trajectory told to the scanner fake over its control port. No pose stream: each pass's start is
+measured from RWS position reads and checked against the fake's motion log
+(drivers/sim/motion.py MotionLog); the nozzle is located in the cloud of the planned poses."""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+
+import numpy as np
+import pytest
+
+from waiting import When, wait_until
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from fastapi.testclient import TestClient
+
+from api.app import create_app
+from api.security import KeyRing, Principal, Role, hash_key
+from api.settings import settings_from_dict
+from api.simcell import CLOCK_JITTER_S, TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR, cell_nozzle, cell_settings_dict
+from api.store import Store
+from api.sweeps import DEFAULT_ACCEL_MM_S2, SweepOptions
+from cellcal.errors import CalibrationError
+from cellcal.geometry import T_to_xyz_quat
+from cellcal.motionfit import cruise_guard_mm
+from cellcal.sweep import read_sweep
+from cellcal.trajectory import track_of
+from drivers.sim.abb_controller import FakeIRC5
+from drivers.sim.scanner import FakeLMS4121R
+from drivers.sim.truth import load_jsonl
+
+KEYS = {"read": "k-read", "operate": "k-operate"}
+H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
+SPEED = 80.0  # mm/s, the paper's
+# The scanner fake casts every moving scan on its own in this process, beside the service: at its
+# native 600 Hz a loaded 2-core host refuses many views (counted, never sent stale).
+RATE_HZ = 100.0
+DEADLINE_S = 120.0  # a sweep takes about 9 s; generous for a busy host
+
+
+def _keyring():
+    return KeyRing({hash_key(k): Principal(f"{role}-client", Role[role]) for role, k in KEYS.items()})
+
+
+def _pose(T) -> dict:
+    xyz, q = T_to_xyz_quat(T)
+    return {"xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()}
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    """(client, app, fake robot, motion log path, tmp dir), shared by the tests below."""
+    tmp_path = tmp_path_factory.mktemp("planned")
+    with abb_without_egm(tmp_path) as made:
+        yield (*made, tmp_path)
+
+
+@contextlib.contextmanager
+def abb_without_egm(tmp_path, *, robot: dict | None = None):
+    """(client, app, fake robot, motion log path): the service on the fakes above; ``robot``:
+    [robot] settings over the cell's."""
+    scene, waypoints = cell_nozzle()
+    log = tmp_path / "robot-motion.jsonl"
+    with FakeLMS4121R(port=0, control_port=0, rate_hz=RATE_HZ, noise_mm=2.0, seed=3, nozzle=scene,
+                      clock_offset_s=TRUE_CLOCK_OFFSET_S, clock_jitter_s=CLOCK_JITTER_S) as scanner, \
+            FakeIRC5(rws_port=0, egm_port=None, scanner_control=scanner.control_address, rapid_running=True,
+                     T_home=waypoints[0], motion_log=str(log)) as irc5:
+        raw = cell_settings_dict("abb", "127.0.0.1", scanner.address, rws_port=irc5.rws_address[1], egm_port=None)
+        raw["robot"].update(robot or {})
+        raw["service"] = {"data_dir": str(tmp_path / "data")}
+        app = create_app(settings_from_dict(raw), keyring=_keyring())
+        with TestClient(app) as client:
+            scn = app.state.devices.scanner()
+            wait_until(lambda: scn.clock.ready, DEADLINE_S, "the scanner's clock map is fitted")
+            yield client, app, irc5, log
+
+
+def _sweep(client, to=None, **over) -> dict:
+    scene, waypoints = cell_nozzle()
+    body = {"from": _pose(waypoints[0]), "to": _pose(waypoints[1] if to is None else to), "speed_mm_s": SPEED,
+            "passes": 2,
+            "target": {"kind": "nozzle", "diameter_mm": scene.diameter_mm}, **over}
+    r = client.post("/v1/sweeps", json=body, headers=H["operate"])
+    assert r.status_code == 201, r.text
+    sweep_id = r.json()["id"]
+
+    def ended():
+        s = client.get(f"/v1/sweeps/{sweep_id}", headers=H["read"]).json()
+        return s if s["state"] != "running" else None
+
+    return wait_until(ended, DEADLINE_S, f"sweep {sweep_id} ends")
+
+
+def _activate(app, T_tool_lidar, tmp_path) -> None:
+    store: Store = app.state.store
+    cmp = store.add_campaign(tmp_path / "calibration-campaign", "complete", 0, {})
+    cal = store.add_calibration(cmp.id, "joint", {}, T_tool_lidar, {}, trusted=True)
+    store.activate(app.state.settings.service.cell, cal.id, "test")
+
+
+def _true_starts_mono(log, skip: int = 0) -> list[float]:
+    """The start (CLOCK_MONOTONIC, s) of every move the fake's arm made after its first ``skip``
+    segments, in order (its motion log)."""
+    return [row["segment"]["profile"]["t0"] for row in load_jsonl(log)[skip:] if row["segment"].get("profile")]
+
+
+def test_an_abb_without_egm_sweeps_with_planned_poses_whose_starts_are_measured_and_locates_the_nozzle(cell):
+    client, app, _irc5, log, tmp_path = cell
+    n_log = len(load_jsonl(log))
+    s = _sweep(client)
+    assert s["state"] == "done", s
+    assert s["pose_source"] == "planned" and s["poses"] == 0 and s["passes_done"] == 2, s
+    starts = s["pass_starts"]
+    assert [p["pass"] for p in starts] == [1, 2] and all(p["reason"] == "" for p in starts), starts
+
+    # each start against the fake's truth, on one clock (the driver's wall offset taken off)
+    wall_minus_mono = app.state.devices.robot()._wall_minus_mono
+    true = _true_starts_mono(log, n_log)
+    assert len(true) == 2, true  # the approach to `from` is no move: the arm starts there
+    for p, t in zip(starts, true, strict=True):
+        err = p["start_s"] - wall_minus_mono - t
+        assert p["start_sd_s"] * SPEED < SweepOptions().start_sd_max_mm, p
+        assert abs(err) < 3.0 * p["start_sd_s"], (err, p)  # measured 0.01-0.2 ms (once 1.1) off, sd 0.7-1.6 ms
+        assert p["lo_s"] - wall_minus_mono <= t <= p["hi_s"] - wall_minus_mono, (t, p)
+
+    sweep = read_sweep(s["directory"])
+    motion = sweep.meta["motion"]
+    assert motion["source"] == "planned" and motion["accel_source"] == "assumed", motion
+    assert [p["start_s"] for p in motion["passes"]] == [p["start_s"] for p in starts]
+    guard = cruise_guard_mm(SPEED, DEFAULT_ACCEL_MM_S2)
+    assert all(seg.ramp_mm == pytest.approx(guard) for seg in sweep.planned_motion)
+    assert track_of(sweep).pose_source == "planned"
+    # the acceleration is assumed: the scans in each pass's ramps get no pose, and say so
+    assert s["scans_without_pose"].get("ramp", 0) > 0, s["scans_without_pose"]
+
+    _activate(app, TRUE_T_TOOL_LIDAR, tmp_path)
+    r = client.post(f"/v1/sweeps/{s['id']}/locate", json={}, headers=H["operate"])
+    assert r.status_code == 200, r.text
+    out = r.json()
+    # a busy host thins the fake's scans (views refused, counted as missed), and a thinned sweep may
+    # leave the offset unresolved (then 0 is used, and the centre's sd says how blurred it is)
+    assert out["pose_source"] == "planned" and out["time_offset_source"] in ("auto", "auto-unresolved"), out
+    scene, _ = cell_nozzle()
+    err = np.array(out["center_mm"]) - scene.truth()["center_mm"]
+    # Along the motion (base x) the passes' start errors e1, e2 shift the cloud by v (e2 - e1) / 2
+    # once the auto offset has taken their mean: its sd joins the located centre's.
+    sd = np.array(out["center_sd_mm"])
+    sd[0] = np.hypot(sd[0], 0.5 * SPEED * np.hypot(starts[0]["start_sd_s"], starts[1]["start_sd_s"]))
+    assert np.all(np.abs(err) < 3.0 * sd), (err, sd, out)
+    assert np.linalg.norm(err) < 0.5, (err, out)  # mm, issue 12's bound; measured 0.003-0.034 mm (load 5-12)
+
+
+def test_a_pass_the_speed_override_slowed_is_no_segment_and_its_scans_get_no_pose(cell):
+    client, app, irc5, log, _ = cell
+    scene, waypoints = cell_nozzle()
+    half = waypoints[0].copy()
+    half[0, 3] += 150.0
+    m0 = irc5.counters["move"]  # the approach is one command, pass 1 the next
+
+    def override(percent):
+        def act():
+            irc5.speedratio = percent
+        return act
+
+    # the operator turns the override to 50 % during pass 1 and back during pass 2: pass 2 runs
+    # at 40 mm/s while the plan says 80, and its reads contradict the plan
+    slow = When(lambda: irc5.counters["move"] >= m0 + 2, override(50), "pass 1 is commanded")
+    back = When(lambda: irc5.counters["move"] >= m0 + 3, override(100), "pass 2 is commanded")
+    try:
+        s = _sweep(client, to=half, passes=3)
+    finally:
+        irc5.speedratio = 100
+    slow.check()
+    back.check()
+    assert s["state"] == "done", s
+    assert [p["reason"] for p in s["pass_starts"]] == ["", "inconsistent", ""], s["pass_starts"]
+    sweep = read_sweep(s["directory"])
+    plan = sweep.planned_motion
+    assert len(plan) == 2 and not plan[0].after_gap and plan[1].after_gap, plan
+    # pass 2's scans (and the standing around it) have no pose, counted as the gap, never guessed
+    track = track_of(sweep)
+    stamps = sweep.scan_stamps_s()
+    pass2 = (stamps > track.span_s[0] + 2.0) & (stamps < plan[1].start_s)
+    assert np.count_nonzero(pass2) > 50 and np.all(track.at(stamps[pass2]).reason != ""), np.count_nonzero(pass2)
+    assert s["scans_without_pose"].get("gap", 0) >= np.count_nonzero(track.at(stamps).reason == "gap") > 50, s
+
+
+def test_a_sweep_with_no_pass_measured_fails_with_its_data_kept(cell):
+    client, app, irc5, log, _ = cell
+    irc5.speedratio = 50
+    try:
+        s = _sweep(client, passes=1)
+    finally:
+        irc5.speedratio = 100
+    assert s["state"] == "failed" and "no pass's start could be measured (pass 1: inconsistent)" in s["reason"], s
+    sweep = read_sweep(s["directory"])
+    assert len(sweep.scans) == s["scans"] > 100 and s["scans_without_pose"] == {"no_planned_motion": s["scans"]}, s
+    assert sweep.planned_motion is None and sweep.meta["motion"]["passes"][0]["reason"] == "inconsistent"
+    with pytest.raises(CalibrationError, match="no planned motion"):
+        track_of(sweep)
