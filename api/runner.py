@@ -364,7 +364,8 @@ class CampaignRunner:
         self.wait(timeout_s)
 
     def wait(self, timeout_s: float) -> bool:
-        """Block until the current campaign's thread ends (True) or timeout_s passes."""
+        """Block until the current job's thread ends (True) or timeout_s passes (a campaign's here,
+        a sweep's in api.sweeps.SweepRunner, which shares this definition)."""
         j = self._job
         if j is None or j.thread is None:
             return True

@@ -557,7 +557,7 @@ class SweepRunner:
         j.abort.set()
         self._stop_robot(j)
 
-    wait = CampaignRunner.wait  # block until the current sweep's thread ends (True) or timeout_s passes
+    wait = CampaignRunner.wait  # the one definition: both runners keep their job in _job, its thread in .thread
 
     def recover(self) -> list[str]:
         """At service start: sweeps a dead service left running are marked failed, with the

@@ -21,6 +21,7 @@ from cellcal.sweep import (
     SweepScan,
     SweepWriter,
     _fast_scan_line,
+    _pose_to_line,
     planned_motion_to_json,
     read_sweep,
 )
@@ -552,6 +553,10 @@ BAD_PLANS = {
                 "motion.segments[1].start_s", "before segment 0 ends"),
     "jump": (lambda m: m["segments"][1]["from"]["xyz_mm"].__setitem__(0, m["segments"][1]["from"]["xyz_mm"][0] + 1.0),
              "motion.segments[1].from", "must be continuous"),
+    "negative ramp": (lambda m: m["segments"][0].update(ramp_mm=-1.0), "motion.segments[0].ramp_mm", "not >= 0"),
+    "negative start sd": (lambda m: m["segments"][0].update(start_sd_s=-1e-3), "motion.segments[0].start_sd_s",
+                          "not >= 0"),
+    "gap not a bool": (lambda m: m["segments"][1].update(after_gap=1), "motion.segments[1].after_gap", "true or false"),
 }
 
 
@@ -567,3 +572,62 @@ def test_a_plan_that_cannot_be_followed_is_refused_naming_the_field(tmp_path, ca
     with pytest.raises(DatasetError) as e:
         SweepWriter.create(tmp_path / "w", meta)
     assert e.value.field == fld
+
+
+def test_the_motion_written_after_each_pass_reads_back_from_a_sweep_cut_short(tmp_path):
+    """A recorder learns each pass's start after the pass (api/sweeps.py): sweep.json is rewritten
+    with the motion so far, and a sweep whose writer died mid-pass reads with that motion."""
+    rng = np.random.default_rng(17)
+    first, second = plan(rng)
+    first = PlannedSegment(first.T_from, first.T_to, first.start_s, 250.0, 2000.0, ramp_mm=4.0, start_sd_s=7e-4)
+    # a third pass after an unmeasured second: from A to B again, after a gap
+    second = PlannedSegment(first.T_from, first.T_to, second.start_s + 5.0, 250.0, 2000.0, after_gap=True)
+    w = SweepWriter.create(tmp_path / "s", {**META, "motion": {"measured_by": "rws_position_polls", "passes": []}})
+    w.add_scan(0, T0 + 0.1, make_scan(rng), BEAM_DT_S)
+    assert read_sweep(tmp_path / "s").planned_motion is None  # before the first pass is measured
+    w.write_motion(planned_motion_to_json([first], passes=[{"pass": 1, "reason": ""}]))
+    with pytest.raises(DatasetError) as e:  # a motion that does not validate leaves sweep.json as it was
+        w.write_motion({"source": "planned", "segments": []})
+    assert e.value.field == "motion.segments"
+    w.add_scan(1, T0 + 0.2, make_scan(rng), BEAM_DT_S)
+    # the writer dies mid-line: the last scan line is cut off
+    w._scans.fh.write(b'{"index": 2, "scan_stamp_s": 17')
+    got = read_sweep(tmp_path / "s")
+    assert got.truncated == ("scans.jsonl",) and len(got.scans) == 2
+    (seg,) = got.planned_motion
+    assert seg.ramp_mm == 4.0 and seg.start_sd_s == 7e-4 and not seg.after_gap
+    assert got.meta["motion"]["passes"] == [{"pass": 1, "reason": ""}]  # the motion object is replaced whole
+    w.close()
+    w.write_motion(planned_motion_to_json([first, second]))  # after close: the last pass ends after recording
+    both = read_sweep(tmp_path / "s").planned_motion
+    assert [x.after_gap for x in both] == [False, True] and both[1].ramp_mm == 0.0 and both[1].start_sd_s is None
+    # the second segment starts where the first began: only a gap lets a plan jump
+    assert np.abs(both[1].T_from - first.T_to).max() > 1.0
+    with pytest.raises(DatasetError, match="continuous"):
+        w.write_motion(planned_motion_to_json([first, PlannedSegment(first.T_from, first.T_to, second.start_s, 250.0,
+                                                                     2000.0)]))
+
+
+def test_a_pose_line_holds_scipys_quaternion_within_1e_12():
+    """The writer's poses go through cellcal.geometry.T_to_xyz_quat's closed form (scipy's formula
+    written out, for the recorder's hot path): the same quaternion as scipy's Rotation, w >= 0,
+    over random rotations, half turns and the identity; a matrix off orthonormal takes scipy's own."""
+    from scipy.spatial.transform import Rotation
+
+    from cellcal.geometry import T_to_xyz_quat
+
+    def scipy_quat(R):
+        x, y, z, w = Rotation.from_matrix(R).as_quat()
+        q = np.array([w, x, y, z])
+        return -q if q[0] < 0 else q
+
+    Rs = list(Rotation.random(2000, random_state=5).as_matrix()) + [np.eye(3)]
+    Rs += [Rotation.from_rotvec(axis * a).as_matrix() for axis in np.eye(3) for a in (math.pi, math.pi - 1e-9)]
+    for R in Rs:
+        line = _pose_to_line(T0, make_T(R, [1.0, -2.0, 3.0]), "poses.jsonl", 1)
+        q, want = np.array(line["T_base_tool"]["quat_wxyz"]), scipy_quat(R)
+        if abs(want[0]) < 1e-12:  # a half turn: q and -q are the same rotation, both with w = 0
+            q = q if np.abs(q - want).max() < np.abs(q + want).max() else -q
+        assert np.abs(q - want).max() < 1e-12, (R, q, want)
+    off = Rs[0] + 1e-9  # off orthonormal: scipy's nearest rotation
+    assert np.abs(T_to_xyz_quat(make_T(off, np.zeros(3)))[1] - scipy_quat(off)).max() == 0.0
