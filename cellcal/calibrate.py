@@ -500,6 +500,9 @@ def solve(
     Huber when more than AUTO_TAIL_FRACTION of its residuals lie beyond AUTO_TAIL_SD robust sd;
     the other methods have no robust loss and solve linear), "linear" or "huber" (joint only:
     robust to outlier points); result.loss says which was used and, for auto, why. trust: limits on the result's standard deviations; None returns any result.
+    Joint only: scans rejected for want of a corner (two faces, nearly parallel lines) give
+    their face points to a second joint solve from the full scans' one (cellcal.partial; result
+    .scans_partial, .partial_points), and loss="auto" judges all points; holdout scans are full.
     Every result carries its validation and, except handeye's, its uncertainty (the covariance of
     that method's estimator, scaled by the residual variance, with observability warnings);
     a result without an honest uncertainty is never trusted.

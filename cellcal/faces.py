@@ -45,7 +45,10 @@ def fixture_extent(points_base_mm, planes) -> tuple[np.ndarray, float]:
     which points may be the fixture's, from the (K, 3) base-frame points (mm) of a fit's faces:
     EXTENT_FACTOR times the farthest of them, plus EXTENT_MM (assign_faces' center_mm, radius_mm)."""
     pl = _planes(planes)
-    vertex = np.linalg.solve(pl[:, :3], pl[:, 3])
+    try:
+        vertex = np.linalg.solve(pl[:, :3], pl[:, 3])
+    except np.linalg.LinAlgError:
+        raise CalibrationError("fixture_extent: the three planes do not meet in one point (two are parallel)") from None
     reach = float(np.linalg.norm(np.asarray(points_base_mm, dtype=float) - vertex, axis=1).max())
     return vertex, EXTENT_FACTOR * reach + EXTENT_MM
 

@@ -89,3 +89,24 @@ def test_along_the_beam_the_edge_rule_ignores_the_points_own_noise():
 def test_rays_must_match_the_points():
     with pytest.raises(CalibrationError, match="rays must be"):
         assign_faces(np.zeros((2, 3)), PLANES, 5.0, rays=np.zeros((3, 3)))
+
+
+def test_fixture_extent_is_the_vertex_and_the_farthest_point_with_margin():
+    from cellcal.faces import EXTENT_FACTOR, EXTENT_MM, fixture_extent
+
+    shifted = PLANES.copy()
+    shifted[:, 3] = [10.0, 20.0, 30.0]  # floor z = 10, walls y = 20, x = 30: vertex (30, 20, 10)
+    vertex, radius = fixture_extent(np.array([[30.0, 20.0, 110.0], [30.0, 70.0, 10.0]]), shifted)
+    np.testing.assert_allclose(vertex, [30.0, 20.0, 10.0], atol=1e-12)
+    assert radius == pytest.approx(EXTENT_FACTOR * 100.0 + EXTENT_MM)
+    parallel = PLANES.copy()
+    parallel[1] = [0.0, 0.0, 1.0, 50.0]
+    with pytest.raises(CalibrationError, match="do not meet in one point"):
+        fixture_extent(np.zeros((1, 3)), parallel)
+
+
+def test_face_tolerance_is_five_robust_sd_and_at_least_1_mm():
+    from cellcal.faces import face_tolerance_mm
+
+    assert face_tolerance_mm(1.2) == pytest.approx(6.0)
+    assert face_tolerance_mm(0.05) == 1.0

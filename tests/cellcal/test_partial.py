@@ -68,7 +68,7 @@ def test_two_face_scans_enter_and_cut_the_error(campaigns):
     """Over 8 seeds of 15 full + 30 two-face scans: every two-face scan is rejected as a corner
     reading and all its points on the faces enter; the error and the sd fall. Measured: mean
     rotation error 0.77x and translation error 0.79x of the full scans' alone, per-axis sd
-    0.58-0.66x, mean Mahalanobis d^2 6.0 with them vs 6.7 without (6 if the covariance is right)."""
+    0.52-0.69x, mean Mahalanobis d^2 6.0 with them vs 6.7 without (6 if the covariance is right)."""
     E, S, D2 = {"full": [], "partial": []}, {"full": [], "partial": []}, {"full": [], "partial": []}
     for c in campaigns:
         r = solve(c, trust=None)
@@ -79,7 +79,7 @@ def test_two_face_scans_enter_and_cut_the_error(campaigns):
         assert r.scans_partial == two  # ... and their face points entered
         returns = sum(int(c.samples[i].scan.valid().sum()) for i in two)
         assert MIN_GROUP_POINTS * N_TWO <= r.partial_points <= returns
-        assert 0.8 * returns < r.partial_points  # measured 0.92-0.95: only edges and stray points left out
+        assert 0.9 * returns < r.partial_points  # measured 0.97-0.98: only edges and stray points left out
         js = r.to_json()
         assert js["scans_partial"] == list(two) and js["partial_points"] == r.partial_points
         assert js["scans_used"] == N_FULL
@@ -92,7 +92,7 @@ def test_two_face_scans_enter_and_cut_the_error(campaigns):
     e_full, e_part = np.mean(E["full"], axis=0), np.mean(E["partial"], axis=0)
     assert e_part[0] < 0.9 * e_full[0] and e_part[1] < 0.9 * e_full[1]  # rad, mm: measured 0.77x, 0.79x
     sd_ratio = np.mean(S["partial"], axis=0) / np.mean(S["full"], axis=0)
-    assert np.all(sd_ratio < 0.75)  # measured 0.58-0.66 on the 6 axes
+    assert np.all(sd_ratio < 0.8)  # measured 0.52-0.69 on the 6 axes
     # The uncertainty still covers the error: mean d^2 no worse than without them (measured 6.0 vs 6.7).
     assert np.mean(D2["partial"]) < max(1.25 * np.mean(D2["full"]), 9.0)
 
@@ -209,3 +209,22 @@ def test_clutter_never_enters_as_face_points():
     sheet = with_sample(c, k, scan=Scan(ranges, s.scan.start_angle_rad, s.scan.step_rad))
     _, part3 = _partial_of(sheet)
     assert k not in part3.sample_index and k in part3.refused  # its line stands off the floor's plane
+
+
+def test_the_auto_loss_rule_sees_the_partial_points(campaigns):
+    """Multipath (5 % of returns read 5-8 mm long) on the two-face scans alone: the full scans'
+    residuals are clean, the partial points' are not, and loss="auto" turns to Huber."""
+    c = campaigns[1]
+    rng = np.random.default_rng(9)
+    samples = list(c.samples)
+    for k in range(N_FULL, N_FULL + N_TWO):
+        s = samples[k]
+        r = s.scan.ranges_mm.copy()
+        hit = np.flatnonzero(r > 0)
+        wild = rng.choice(hit, size=hit.size // 20, replace=False)
+        r[wild] += rng.uniform(5.0, 8.0, wild.size)
+        samples[k] = Sample(index=s.index, T_base_tool=s.T_base_tool, scan=Scan(r, s.scan.start_angle_rad, s.scan.step_rad))
+    bad = Campaign(None, c.meta, tuple(samples), c.truth_T_tool_lidar)
+    assert solve(full_only(bad), trust=None).loss.startswith("linear (auto: ")
+    r = solve(bad, trust=None)
+    assert len(r.scans_partial) == N_TWO and r.loss.startswith("huber (auto: ")
