@@ -26,6 +26,7 @@ from api.blas import BLAS_THREADS_ENV, limit_blas_threads
 from cellcal.calibrate import extract, solve, start_estimate
 from cellcal.carlson import refine_carlson
 from cellcal.features import extract_corner
+from cellcal.features.batch import extract_corners
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.joint import fit_planes_tls, range_residuals, retract, solve_joint
 from cellcal.refine import refine_paper
@@ -71,7 +72,9 @@ def main() -> None:
     rows.append(("  of which extraction + reading + start", *timed(lambda: start_estimate(extract(campaign)), a.repeats)))
     rows.append(("  of which extract (features, corner, reading, check)", *timed(lambda: extract(campaign), a.repeats)))
     kind = campaign.fixture_kind
-    rows.append(("  of which feature extraction", *timed(lambda: [extract_corner(s.scan, kind) for s in campaign.samples], a.repeats)))
+    scans = [s.scan for s in campaign.samples]
+    rows.append(("  of which feature extraction (batched, as solve)", *timed(lambda: extract_corners(scans, kind), a.repeats)))
+    rows.append(("  the same scan by scan (extract_corner)", *timed(lambda: [extract_corner(s, kind) for s in scans], a.repeats)))
 
     def per_iteration(fn, n=20):
         one = timed(lambda: fn(1), a.repeats)[0]

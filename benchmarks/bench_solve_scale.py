@@ -9,7 +9,9 @@ subprocess, then read and solved with the defaults of cellcal.calibrate.solve (j
 start, loss auto) by a fresh one, so that its peak memory is the solve's alone. Columns: the time
 to simulate the campaign (its pose sampler's rejection sampling: not part of a solve), the
 solve's wall time, its extraction part (features, corner poses, reading, consistency check),
-the solving process's peak resident memory (ru_maxrss: interpreter, campaign read, solve), the
+the features alone (cellcal.features.batch.extract_corners over every scan), how many scans the
+careful pass decided (the fast pass, batched or not, does not answer them: counted per scan
+with cellcal.features.fast.fast_extract, untimed), the solving process's peak resident memory (ru_maxrss: interpreter, campaign read, solve), the
 peak of the solve's own allocations (tracemalloc, in a second, untimed solve), and the rotation
 (deg) and translation (mm) error of the result against the simulation's truth.
 
@@ -43,6 +45,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from api.blas import BLAS_THREADS_ENV, limit_blas_threads
 from cellcal.calibrate import extract, solve
 from cellcal.dataset import read_campaign
+from cellcal.features.batch import extract_corners
+from cellcal.features.fast import fast_extract
+from cellcal.features.feature import DEFAULT_PARAMS
 from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.handeye import AXXB_METHODS, pair_indices, solve_axxb
 from cellcal.sim import paper_cell, simulate_campaign
@@ -72,6 +77,12 @@ def solve_dir(directory: str) -> dict:
     t0 = time.perf_counter()
     extract(campaign)
     t_extract = time.perf_counter() - t0
+    scans = [s.scan for s in campaign.samples]
+    t0 = time.perf_counter()
+    extract_corners(scans, campaign.fixture_kind)
+    t_features = time.perf_counter() - t0
+    kind = campaign.fixture_kind
+    fallback = sum(fast_extract(s, kind, DEFAULT_PARAMS) is None for s in scans)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
     tracemalloc.start()
     solve(campaign, trust=None)
@@ -80,6 +91,7 @@ def solve_dir(directory: str) -> dict:
     truth = campaign.truth_T_tool_lidar
     return {
         "scans": n, "used": len(r.scans_used), "solve_s": t_solve, "extract_s": t_extract,
+        "features_s": t_features, "careful": fallback,
         "rss_mb": rss_mb, "traced_mb": traced_mb,
         "rot_deg": rotation_error_deg(r.T_tool_lidar, truth), "trans_mm": translation_error_mm(r.T_tool_lidar, truth),
     }
@@ -120,7 +132,8 @@ def main() -> None:
         print(json.dumps(solve_dir(a.solve)))
         return
     print(f"load {os.getloadavg()[0]:.2f}; BLAS threads {a.blas_threads or os.environ.get(BLAS_THREADS_ENV) or 1}")
-    print(f"{'scans':>6s} {'used':>6s} {'sim s':>7s} {'solve s':>8s} {'extract s':>10s} {'peak RSS MB':>12s} "
+    print(f"{'scans':>6s} {'used':>6s} {'sim s':>7s} {'solve s':>8s} {'extract s':>10s} {'features s':>11s} "
+          f"{'careful':>8s} {'peak RSS MB':>12s} "
           f"{'solve alloc MB':>15s} {'rot err deg':>12s} {'trans err mm':>13s}")
     def run(*args) -> dict:
         out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, check=True)
@@ -132,6 +145,7 @@ def main() -> None:
             r = run("--simulate", str(n), directory, "--seed", str(a.seed), "--noise-mm", str(a.noise_mm))
             r.update(run("--solve", directory, *([] if a.blas_threads is None else ["--blas-threads", a.blas_threads])))
         print(f"{r['scans']:6d} {r['used']:6d} {r['sim_s']:7.1f} {r['solve_s']:8.2f} {r['extract_s']:10.2f} "
+              f"{r['features_s']:11.2f} {r['careful']:8d} "
               f"{r['rss_mb']:12.0f} {r['traced_mb']:15.0f} {r['rot_deg']:12.5f} {r['trans_mm']:13.4f}", flush=True)
     if not a.no_pairs:
         pairs_table(a.seed, a.noise_mm)

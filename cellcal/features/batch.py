@@ -438,19 +438,21 @@ def _chains_lines(mom: np.ndarray, first: np.ndarray, last: np.ndarray, kind: Fi
     return lines
 
 
-def _runs_from(member: np.ndarray, at: np.ndarray, c: np.ndarray, beams: np.ndarray, gap: int, up: bool) -> np.ndarray:
-    """fast._grow_down / _grow_up of every chain at once: the last (up) or first point reached
-    from the point ``at`` of each chain over ``member`` points (at itself among them, the
-    others all on one side of it) with at most ``gap`` beams between neighbours.
+def _run_ends(ok: np.ndarray, at: np.ndarray, c: np.ndarray, beams: np.ndarray, gap: int, up: bool) -> np.ndarray:
+    """fast._grow_down / _grow_up of every chain at once: the first (down) or last (up) point
+    of the run through the point ``at`` of each chain over in-band points (at itself counts as
+    one), neighbours at most ``gap`` beams apart.
 
-    member, at (P,) bool over the chains' points (one ``at`` per chain, chains in order);
-    c (P,) chain of each point; beams (P,) beam index. Returns (K,) point positions (into P).
+    ok (P,) in band; at (K,) one point position per chain, chains in order; c (P,) the chain
+    of each point; beams (P,) beam index. Returns (K,) point positions (into P).
     """
+    member = ok.copy()
+    member[at] = True
     pos = np.flatnonzero(member)
     mc, mb = c[pos], beams[pos]
     step = (mc[1:] != mc[:-1]) | (mb[1:] - mb[:-1] > gap + 1)
     k = np.arange(pos.size)
-    origin = np.flatnonzero(at[pos])
+    origin = np.searchsorted(pos, at)
     if up:
         end = np.where(np.r_[step, True], k, pos.size)
         end = np.minimum.accumulate(end[::-1])[::-1]
@@ -506,21 +508,28 @@ def _batch_refine(b: _Batch, scans, mom, head, tail, kind: FixtureKind, step: fl
                 u[:, j] = ref + np.arctan2(np.sin(delta), np.cos(delta)) / step
         bad |= (np.diff(u, axis=1) <= 0).any(axis=1) | (u[:, 0] < fb0[act]) | (u[:, -1] > lb[act, -1])
         bad |= ~np.isfinite(u).all(axis=1)
-        loc, bm = w.loc, w.beams
-        i0 = np.repeat(head[act, 0], w.size)
-        at = loc == i0
-        lo = loc[_runs_from((ok[lop[0]] & (loc < i0)) | at, at, w.pc, bm, G, up=False)]
-        i1 = np.repeat(tail[act, -1], w.size)
-        at = loc == i1
-        hi = loc[_runs_from((ok[lop[-1]] & (loc > i1)) | at, at, w.pc, bm, G, up=True)] + 1
+        loc = w.loc
+        # Growth from each chain's end points: members after (before) the start point do not
+        # change the run that ends (begins) there, so every in-band point is a member.
+        at = w.start[:-1] + head[act, 0]
+        lo = loc[_run_ends(ok[lop[0]], at, w.pc, w.beams, G, up=False)]
+        at = w.start[:-1] + tail[act, -1]
+        hi = loc[_run_ends(ok[lop[-1]], at, w.pc, w.beams, G, up=True)] + 1
         # Piece j holds the points from the first beam at or past u[j - 1] up to the one before
-        # u[j], within [lo, hi) (fast._fast_assign's cuts).
-        piece = np.zeros(loc.size, dtype=np.int64)
+        # u[j], within [lo, hi) (fast._fast_assign's cuts): the beams below u are those below
+        # ceil(u), found in the (chain, beam) keys.
+        step_at = np.zeros(loc.size + 1, dtype=np.int64)  # +1 where the piece index steps up
         for j in range(q - 1):
-            below = np.add.reduceat(bm < np.repeat(u[:, j], w.size), w.start[:-1])
-            cut = np.minimum(np.maximum(below, lo), hi)
-            piece += loc >= np.repeat(cut, w.size)
-        inside = (loc >= np.repeat(lo, w.size)) & (loc < np.repeat(hi, w.size))
+            ceil_u = np.ceil(np.where(bad, 0.0, u[:, j])).astype(np.int64)
+            below = np.searchsorted(w.key, w.chains_key + ceil_u) - w.start[:-1]
+            np.add.at(step_at, w.start[:-1] + np.minimum(np.maximum(below, lo), hi), 1)
+        # Each chain's steps end at its own last point: take them off again at the next chain.
+        np.add.at(step_at, w.start[1:], -(q - 1))
+        piece = np.cumsum(step_at[:-1])
+        edge = np.zeros(loc.size + 1, dtype=np.int64)
+        np.add.at(edge, w.start[:-1] + lo, 1)
+        np.add.at(edge, w.start[:-1] + hi, -1)
+        inside = np.cumsum(edge[:-1]) > 0
         new = np.where(inside & np.choose(piece, [ok[lk] for lk in lop]), piece, -1)
         status[act[bad]] = -1
         if fitted:
@@ -539,7 +548,8 @@ def _batch_refine(b: _Batch, scans, mom, head, tail, kind: FixtureKind, step: fl
         on = (new >= 0) & np.repeat(go, w.size)
         key = w.pc[on] * q + new[on]
         gon = w.g[on]
-        m = np.stack([np.bincount(key, weights=b.A[j][gon], minlength=k * q) for j in range(6)], axis=1)
+        A6 = b.A[:6].take(gon, axis=1)
+        m = np.stack([np.bincount(key, weights=A6[j], minlength=k * q) for j in range(6)], axis=1)
         m = m.reshape(k, q, 6)
         counts = m[:, :, 2]
         floor = counts[:, 0] + counts[:, -1] if q == 4 else counts[:, 0]
@@ -591,6 +601,10 @@ class _Work:
         self.g = np.repeat(b.off[scans[chains]], self.size) + self.loc
         self.x, self.y, self.beams = b.A[_X][self.g], b.A[_Y][self.g], b.beams[self.g]
         self.band = np.repeat(b.band[scans[chains]], self.size)
+        # (chain, beam) of every point as one sorted key: a chain's beams below a bound are
+        # a binary search away.
+        self.chains_key = np.arange(chains.size, dtype=np.int64) * (1 << 20)
+        self.key = np.repeat(self.chains_key, self.size) + self.beams
         self.lab = np.full(self.pc.size, -1, dtype=np.int64)
 
     def keep(self, which: np.ndarray) -> _Work:
