@@ -148,10 +148,14 @@ def _prepare(obs: PlaneObservations) -> _Problem:
     _check_observations(obs)
     gid = obs.scan * N_FACES + obs.face
     order = np.argsort(gid, kind="stable")
-    ids, starts, counts = np.unique(gid[order], return_index=True, return_counts=True)
+    sorted_gid = gid[order]
+    # Groups of the sorted ids (np.unique would sort them again).
+    starts = np.flatnonzero(np.r_[True, sorted_gid[1:] != sorted_gid[:-1]]) if gid.size else np.zeros(0, dtype=np.int64)
+    ids = sorted_gid[starts]
+    counts = np.diff(np.r_[starts, gid.size])
     x, y = obs.xy_mm[order].T
     ray = obs.ray_xy[order]
-    ray = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    ray = ray / _norms(ray)[:, None]
     return _Problem(
         order=order,
         x=np.ascontiguousarray(x),
@@ -167,6 +171,13 @@ def _prepare(obs: PlaneObservations) -> _Problem:
     )
 
 
+def _norms(v: np.ndarray) -> np.ndarray:
+    """(P,) Euclidean norms of the rows of v (P, 2): np.linalg.norm(v, axis=1) to the bit (the
+    same squares summed in the same order), without its generic reduction."""
+    x, y = v[:, 0], v[:, 1]
+    return np.sqrt(x * x + y * y)
+
+
 def _check_observations(obs: PlaneObservations) -> None:
     if not isinstance(obs, PlaneObservations):
         raise RefinementError(f"obs must be PlaneObservations, got {type(obs).__name__}")
@@ -175,7 +186,7 @@ def _check_observations(obs: PlaneObservations) -> None:
         raise RefinementError(f"scan {bad[0]}: T_base_tool holds non-finite values")
     if obs.face.size and (obs.face.min() < 0 or obs.face.max() >= N_FACES):
         raise RefinementError(f"face labels must lie in 0..{N_FACES - 1}, got {obs.face.min()}..{obs.face.max()}")
-    norm = np.linalg.norm(obs.ray_xy, axis=1)
+    norm = _norms(obs.ray_xy)
     bad = np.flatnonzero(~(np.isfinite(norm) & (norm > 0.5)))
     if bad.size:
         raise RefinementError(f"scan {obs.scan[bad[0]]}: {bad.size} beam directions in ray_xy are not unit vectors")
