@@ -41,6 +41,18 @@ class ControllerClock:
         self._map.update(us, host_mono_s)
         return self._map.to_host(us) + self._wall_minus_mono
 
+    def to_host(self, controller: float) -> float:
+        """A controller stamp (as for :meth:`update`) mapped onto the host wall clock with the map
+        as it stands, s, without adding a sample: for stamps received earlier, once later
+        samples have lowered the envelope."""
+        if self._wrap_bits is None:
+            us = int(round(float(controller) * 1e6))
+        elif self._ms is None:
+            us = int(controller) * 1000
+        else:
+            us = unwrap_counter(self._ms, int(controller), self._wrap_bits) * 1000
+        return self._map.to_host(us) + self._wall_minus_mono
+
     @property
     def ready(self) -> bool:
         """True once offset and drift are fitted (a few seconds of stream)."""

@@ -149,6 +149,7 @@ class FakeUR:
         self._q_out = np.array(Q_READY)
         self._q_goal: np.ndarray | None = None
         self._q_t = -math.inf
+        self._tcp_pose_of: tuple[bytes, list[float]] = (b"", [])
         self._q_last = np.array(Q_READY)
         # counters and faults
         self.commands_received = {k: 0 for k in (*_CMD_KIND.values(), "other")}
@@ -405,7 +406,7 @@ class FakeUR:
         moveJ target once it is reached, else the solution nearest the previous joints, else
         (out of the UR10e's reach) the pseudo joints."""
         T = self.motion.pose()
-        if self._q_pose is not None and np.allclose(T, self._q_pose, atol=1e-12, rtol=0):
+        if self._q_pose is not None and float(np.max(np.abs(T - self._q_pose))) <= 1e-12:
             return self._q_out
         q = None
         if self._q_goal is not None and np.allclose(ur10e_fk(self._q_goal), T, atol=1e-9, rtol=0):
@@ -438,8 +439,14 @@ class FakeUR:
             q = self._q_last
             T_tcp = T_flange @ self.T_flange_tcp
             r = T_flange[:3, :3] @ self.T_flange_tcp[:3, 3]
-            v_tcp = (v_lin + np.cross(w, r)) / 1000.0
-            tcp_pose = T_to_ur_pose(T_tcp)
+            w_x_r = [w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]]
+            v_tcp = (v_lin + np.array(w_x_r)) / 1000.0  # (np.cross costs ~0.3 ms on 3-vectors)
+            # The rotation vector costs ~0.3 ms; every RTDE connection samples the same control
+            # cycles and an arm at rest the same pose, so the last one is reused for equal poses.
+            key = T_tcp.tobytes()
+            if key != self._tcp_pose_of[0]:
+                self._tcp_pose_of = (key, T_to_ur_pose(T_tcp))
+            tcp_pose = list(self._tcp_pose_of[1])
             status = 0
             if self.robot_mode in (4, 5, 7):
                 status |= STATUS_BIT_POWER_ON

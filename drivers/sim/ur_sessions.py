@@ -47,26 +47,39 @@ def spawn(fn, name: str) -> threading.Thread:
 class CycleSchedule:
     """Which control cycle an RTDE output stream sends, and when. The controller samples its
     state every ``cycle_s`` (2 ms on e-Series, 8 ms on CB3, s); a recipe at ``frequency_hz`` gets
-    every n-th cycle, n = round(1 / (frequency_hz * cycle_s)), at least 1. Asked at controller
-    time ``now`` (s), :meth:`next` gives the latest due cycle if it has not been sent yet: a late
-    ask (a busy host) skips the cycles missed meanwhile, it never repeats one or makes up a stamp
-    off the cycle grid."""
+    every n-th cycle, n = round(1 / (frequency_hz * cycle_s)), at least 1. The controller is a
+    real-time system and sends every period; this fake is a process on a shared host that may be
+    scheduled late. Asked at controller time ``now`` (s), :meth:`next` gives the oldest period not
+    sent yet once it is due, so a late fake catches up period by period (each sampled at its own
+    time: the arm's state is a function of time) and the client sees the stream the controller
+    would have sent, only delivered late. Only a fake more than ``max_backlog_s`` behind (a stall
+    of its own, not the device's) skips ahead to the latest period. :meth:`restart` (after a
+    pause or a stall) starts afresh at the latest due period."""
 
-    def __init__(self, cycle_s: float):
+    def __init__(self, cycle_s: float, max_backlog_s: float = 1.0):
         self.cycle_s = float(cycle_s)
-        self.last = -math.inf  # s on the controller clock: the latest cycle handed out
+        self.max_backlog_s = float(max_backlog_s)
+        self.last = -math.inf  # s on the controller clock: the latest period handed out
 
     def step_s(self, frequency_hz: float) -> float:
         """The stream's period (s): a whole number of control cycles."""
         return self.cycle_s * max(1, round(1.0 / (frequency_hz * self.cycle_s)))
 
+    def restart(self) -> None:
+        """Forget what was sent: the next ask gets the latest due period."""
+        self.last = -math.inf
+
     def next(self, now: float, frequency_hz: float) -> tuple[float | None, float]:
-        """(stamp of the cycle to send now, s on the controller clock, or None if none is due;
+        """(stamp of the period to send now, s on the controller clock, or None if none is due;
         s to wait before asking again)."""
         step = self.step_s(frequency_hz)
-        due = (now // step) * step
-        if due <= self.last:
-            return None, due + step - now + 1e-5
+        latest = math.floor(now / step + 1e-9) * step
+        if latest - self.last > self.max_backlog_s:  # also the first ask (last is -inf)
+            due = latest
+        else:
+            due = round(self.last / step + 1.0) * step
+        if due > now + 1e-9 or due <= self.last:
+            return None, max(0.0, self.last + step - now) + 1e-5
         self.last = due
         return due, 0.0
 
@@ -210,16 +223,19 @@ class RtdeSession(_Session):
         self.reply(rtde.SETUP_OUTPUTS, rtde.encode_setup_reply(rid, types))
 
     def _stream_loop(self) -> None:
-        """As a controller: each due cycle of :class:`CycleSchedule` is sampled at that cycle's
-        time (the arm's state is a function of time) and sent in every output recipe."""
+        """As a controller: every period of :class:`CycleSchedule` is sampled at its cycle's
+        time (the arm's state is a function of time) and sent in every output recipe; a paused
+        or stalled stream sends nothing and resumes at the present."""
         dev = self.dev
         schedule = CycleSchedule(1.0 / dev.cycle_hz)
         while not self.closed.is_set() and dev.running:
+            if not self.streaming.is_set() or dev.stalled:
+                schedule.restart()  # a paused or stalled stream resumes at the present
+                time.sleep(0.001)
+                continue
             due, wait_s = schedule.next(dev.clock() - dev.t0, self.frequency)
             if due is None:
                 time.sleep(wait_s)
-                continue
-            if not self.streaming.is_set() or dev.stalled:
                 continue
             snap = dev.snapshot(dev.t0 + due)
             for rec in list(self.outputs.values()):

@@ -48,8 +48,13 @@ from drivers.errors import (
 )
 from drivers.ur import rtde
 from drivers.ur.rtde import DASHBOARD_PORT, ROBOT_MODE_NAMES, ROBOT_MODE_RUNNING, RTDE_PORT, SAFETY_NORMAL
+from drivers.ur.stream import RtdePoseStream
 
-__all__ = ["UrRobot", "read_controller_version"]
+__all__ = ["UrRobot", "read_controller_version", "STREAM_WARMUP_S"]
+
+#: Controller time (s) of the pose stream's first packages held back until the clock map has
+#: seen them all (see UrRobot.start_stream): 50 packages at 500 Hz.
+STREAM_WARMUP_S = 0.1
 
 SAFETY_FAULTS = {3: "protective stop", 4: "safety recovery mode", 5: "safeguard stop",
                  6: "system emergency stop", 7: "robot emergency stop", 8: "safety violation", 9: "safety fault",
@@ -133,20 +138,7 @@ def _sample(r, c) -> dict:
     }
 
 
-def _stream_loop(r, out, on: threading.Event, lock: threading.Lock) -> None:
-    last = None
-    while True:
-        on.wait()
-        ts = r.getTimestamp()
-        if ts != last:
-            last = ts
-            msg = (ts, time.time(), list(r.getActualTCPPose()))
-            with lock:
-                out.send(msg)
-        time.sleep(0.0002)
-
-
-def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control: bool,
+def _worker_main(host: str, frequency_hz: float, conn, with_control: bool,
                  in_use_until: float = 0.0) -> None:
     """The child: builds the ur_rtde objects, then answers ``(op, *args)`` requests on ``conn``
     with ``("ok", result)`` or ``("err", text)`` until the pipe closes.
@@ -180,9 +172,6 @@ def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control
         conn.send(("err", f"{type(e).__name__}: {e}"))
         return
     conn.send(("ok", None))
-    streaming = threading.Event()
-    stream_lock = threading.Lock()
-    threading.Thread(target=_stream_loop, args=(r, stream_conn, streaming, stream_lock), daemon=True).start()
     while True:
         try:
             op, *args = conn.recv()
@@ -198,9 +187,6 @@ def _worker_main(host: str, frequency_hz: float, conn, stream_conn, with_control
                 res = None
             elif op == "tcp_offset":
                 res = list(c.getTCPOffset())
-            elif op == "stream":
-                (streaming.set if args[0] else streaming.clear)()
-                res = None
             else:
                 raise ValueError(f"unknown request {op!r}")
             conn.send(("ok", res))
@@ -241,13 +227,11 @@ class UrRobot(Robot):
         self.controller_version: tuple[int, int, int, int] | None = None
         self._proc = None
         self._conn = None
-        self._stream_conn = None
         self._req_lock = threading.Lock()
         self._lost: str | None = "not connected"
         self._last_ts: float | None = None
         self._last_adv_host = 0.0
-        self._stream_thread: threading.Thread | None = None
-        self._streaming = threading.Event()
+        self._stream: RtdePoseStream | None = None
         self._stops = 0  # stop() calls so far: a move stopped before it began still ends
 
     # ------------------------------------------------------------------ link
@@ -260,16 +244,13 @@ class UrRobot(Robot):
         self.controller_version = read_controller_version(self.host, timeout_s=min(timeout_s, VERSION_TIMEOUT_S))
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
-        s_parent, s_child = ctx.Pipe(duplex=False)
         # the child stops retrying busy registers a little before our deadline, to say why
         in_use_until = deadline - min(1.0, 0.25 * timeout_s)
-        proc = ctx.Process(target=_worker_main, args=(self.host, self.frequency_hz, child, s_child, True,
-                                                      in_use_until),
+        proc = ctx.Process(target=_worker_main, args=(self.host, self.frequency_hz, child, True, in_use_until),
                            name=f"ur-rtde-{self.host}", daemon=True)
         proc.start()
         child.close()
-        s_child.close()
-        self._proc, self._conn, self._stream_conn = proc, parent, s_parent
+        self._proc, self._conn = proc, parent
         try:
             left = deadline - time.monotonic()
             if not parent.poll(max(0.0, left)):
@@ -310,10 +291,8 @@ class UrRobot(Robot):
             if proc.is_alive():
                 proc.kill()  # a child stuck inside ur_rtde ignores nothing this way
                 proc.join(timeout=2.0)
-        for c in (conn, self._stream_conn):
-            if c is not None:
-                c.close()
-        self._stream_conn = None
+        if conn is not None:
+            conn.close()
         self._lost = "not connected"
 
     def _link_lost(self, reason: str) -> DriverConnectionError:
@@ -534,47 +513,47 @@ class UrRobot(Robot):
     # ------------------------------------------------------------------ stream
 
     def start_stream(self, timeout_s: float | None = None) -> None:
-        """Every new RTDE sample (timestamp advanced) goes into :attr:`poses` as a StampedPose
-        of the flange, until stop_stream()."""
-        if self._streaming.is_set():
+        """Every RTDE package of the controller goes into :attr:`poses` as a StampedPose of the
+        flange, in order, until stop_stream(): read on an RTDE connection of the stream's own
+        (drivers/ur/stream.py: ur_rtde's receive interface keeps only the latest package, which
+        a busy PC loses). Raises what the controller refused, within ``timeout_s`` (2 s)."""
+        if self._stream is not None:
             return
-        self._request("stream", True)
-        self._streaming.set()
-        self._stream_thread = threading.Thread(target=self._stream_reader, name=f"ur-stream-{self.host}", daemon=True)
-        self._stream_thread.start()
-
-    def _stream_reader(self) -> None:
-        conn, T_inv = self._stream_conn, inv_T(self.T_flange_tcp)
-        last = -math.inf
+        if self._conn is None or self._lost is not None:
+            raise DriverConnectionError(f"UR {self.host}: {self._lost or 'not connected'}")
+        T_inv = inv_T(self.T_flange_tcp)
         clock = ControllerClock()  # RTDE timestamp: s since controller start, no wrap
         wall_minus_mono = time.time() - time.monotonic()
-        while self._streaming.is_set():
-            try:
-                if not conn.poll(0.1):
-                    continue
-                ts, host_t, pose = conn.recv()
-            except (EOFError, OSError):
+        last = [-math.inf]
+        held: list | None = []  # the first STREAM_WARMUP_S of packages, until the map has seen them
+
+        def emit(ts: float, host_mono: float, pose: list) -> None:
+            self.poses.put(StampedPose(T_from_ur_pose(pose) @ T_inv, host_mono + wall_minus_mono, ts,
+                                       clock.to_host(ts)))
+
+        def on_package(ts: float, host_mono: float, pose: list) -> None:
+            nonlocal held
+            if not ts > last[0]:
                 return
-            if ts > last:
-                last = ts
-                measured = clock.update(ts, host_t - wall_minus_mono)  # the child stamps wall time
-                self.poses.put(StampedPose(T_from_ur_pose(pose) @ T_inv, host_t, ts, measured))
+            last[0] = ts
+            clock.update(ts, host_mono)
+            if held is None:
+                emit(ts, host_mono, pose)
+                return
+            held.append((ts, host_mono, pose))
+            if ts - held[0][0] >= STREAM_WARMUP_S:
+                # The first packages come in one late chunk (those sent while the reader
+                # started), so their arrival times overstate the delay until a prompt one is
+                # seen: mapped before it, they would be stamped late, and later poses earlier.
+                for item in held:
+                    emit(*item)
+                held = None
+
+        stream = RtdePoseStream(self.host, on_package, port=RTDE_PORT, frequency_hz=self.frequency_hz)
+        stream.start(2.0 if timeout_s is None else float(timeout_s))
+        self._stream = stream
 
     def stop_stream(self) -> None:
-        if not self._streaming.is_set():
-            return
-        self._streaming.clear()
-        try:
-            self._request("stream", False)
-        except DriverError:
-            pass
-        if self._stream_thread is not None:
-            self._stream_thread.join(timeout=1.0)
-        self._stream_thread = None
-        # Drain what the child sent before it saw the stop.
-        conn = self._stream_conn
-        try:
-            while conn is not None and conn.poll(0):
-                conn.recv()
-        except (EOFError, OSError):
-            pass
+        stream, self._stream = self._stream, None
+        if stream is not None:
+            stream.stop()

@@ -30,6 +30,19 @@ def test_float_clock_with_drift_and_one_sided_delays_is_mapped_to_the_envelope()
     assert np.max(np.abs(errors)) < 0.5e-3
 
 
+def test_stamps_received_in_a_late_chunk_are_mapped_again_once_a_prompt_one_lowers_the_envelope():
+    """A reader that starts late gets its first messages in one chunk: at that arrival they all
+    look late. to_host maps them again with the envelope that later, prompt messages give (what
+    the UR stream's warm-up relies on, drivers/ur/robot.py)."""
+    clock = ControllerClock()
+    first = [clock.update(10.0 + 0.002 * k, 500.0 + 0.020) for k in range(5)]  # all read at once
+    assert np.allclose(np.diff(first), 0.0)  # s: each the chunk's arrival (the envelope so far)
+    for k in range(5, 50):  # then read as they come, 0.3 ms after they were sent
+        clock.update(10.0 + 0.002 * k, 500.0 + 0.002 * k + 0.0003)
+    again = np.array([clock.to_host(10.0 + 0.002 * k) for k in range(5)]) - clock._wall_minus_mono
+    assert np.allclose(again, 500.0 + 0.002 * np.arange(5) + 0.0003, atol=1e-9)  # s: the prompt envelope
+
+
 def test_wrapping_millisecond_clock_is_unwrapped():
     clock = ControllerClock(wrap_ms_bits=32)
     host = 50.0

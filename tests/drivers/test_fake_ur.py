@@ -333,9 +333,9 @@ def test_raw_rtde_protocol_replies(fake):
         assert b.setup_outputs(125.0, ["timestamp"])[0] == 1
         assert b.start() is True
         # Stamps are the controller clock of the 2 ms control cycle a sample was taken in, so
-        # the rate shows in them however busy the host: a send that comes late skips cycles,
-        # it never moves a stamp off the cycle grid or sends a cycle twice. (That every period
-        # is sent when the host keeps up is checked on a manual clock, below.)
+        # the rate shows in them however busy the host: never off the cycle grid, never a cycle
+        # twice. (That every period is sent, even when the fake looks late, is checked on a
+        # manual clock, below.)
         for conn, recipe, hz in ((a, rtde.Recipe(1, names, types), 500.0),
                                  (b, rtde.Recipe(1, ["timestamp"], ["DOUBLE"]), 125.0)):
             stamps = [conn.next_data(recipe)[0] for _ in range(200)]
@@ -373,10 +373,12 @@ def in_process_fake(clock, host="127.0.0.25"):
 
 
 @pytest.mark.parametrize("version, hz, cycles", [("5.11.0", 500.0, 1), ("5.11.0", 125.0, 4), ("3.15.0", 125.0, 1)])
-def test_output_stream_sends_each_period_on_the_cycle_and_skips_what_a_late_send_missed(version, hz, cycles):
+def test_output_stream_sends_every_period_on_the_cycle_even_when_the_fake_looks_late(version, hz, cycles):
     """On the controller's clock: every period of the recipe's rate is sent once, stamped with its
-    control cycle (2 ms on e-Series, 8 ms on CB3, s since start); when the clock has moved on by
-    several periods before the stream looks (a busy host), only the latest is sent."""
+    control cycle (2 ms on e-Series, 8 ms on CB3, s since start). The controller is real-time and
+    never late; when the fake's own process is (the clock moved on by several periods before its
+    stream looks), it sends each missed period, sampled at its own time, as the controller would
+    have. Only a fake more than max_backlog_s (1 s) behind skips ahead."""
     cycle = 0.002 if version.startswith("5") else 0.008
     step = cycles * cycle  # s: the period asked for, in whole control cycles
     clock = ManualClock()
@@ -393,9 +395,13 @@ def test_output_stream_sends_each_period_on_the_cycle_and_skips_what_a_late_send
             got = []
             for periods in jumps:
                 clock.advance(periods * step)
-                got.append(c.next_data(recipe)[0])
-            want = first + np.cumsum(jumps) * step
-            assert np.allclose(got, want, atol=1e-9, rtol=0)  # s: each period once, skipped ones never
+                got += [c.next_data(recipe)[0] for _ in range(periods)]
+            want = first + np.arange(1, sum(jumps) + 1) * step
+            assert np.allclose(got, want, atol=1e-9, rtol=0)  # s: each period once, none skipped
+            # A fake 2 s behind (its own stall) resumes at the latest period, not 2 s late.
+            clock.advance(2.0)
+            latest = c.next_data(recipe)[0]
+            assert abs(latest - (want[-1] + round(2.0 / step) * step)) < 1e-9
         finally:
             c.close()
 

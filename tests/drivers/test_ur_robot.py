@@ -107,6 +107,32 @@ def test_version_and_pose_read(fake, robot):
     assert st.connected and st.armed and not st.moving and st.fault is None and st.mode == "RUNNING"
 
 
+def test_the_pose_stream_carries_every_package_of_the_controller(fake, robot):
+    """The stream reads the RTDE packages from its own connection (drivers/ur/stream.py; ur_rtde's
+    receive interface keeps only the latest one, which a reader on a busy PC loses): the
+    controller stamps advance by exactly one 2 ms control cycle from pose to pose, however late
+    the reader was scheduled."""
+    robot.poses.clear()
+    robot.start_stream(timeout_s=WAIT_S)
+    got = []
+    try:
+        def enough():
+            got.extend(robot.poses.take().scans)
+            return len(got) >= 750  # 1.5 s of stream
+
+        wait_until(enough, WAIT_S, "750 poses of the stream")
+    finally:
+        robot.stop_stream()
+    ts = np.array([p.controller_stamp_s for p in got])
+    assert np.allclose(np.diff(ts), 0.002, rtol=0, atol=1e-9)  # s: every cycle once, none lost
+    # Measured stamps map the controller's cycles by the lower envelope of the arrival times:
+    # never after a pose arrived.
+    measured = np.array([p.measured_stamp_s for p in got])
+    assert np.all(measured <= np.array([p.host_stamp_s for p in got]) + 1e-6)  # s
+    T_fake = fake_pose(fake)  # the arm stands still: the stream shows where it is
+    assert translation_error_mm(got[-1].T_base_tool, T_fake) < 1e-6  # mm
+
+
 def test_scanner_link_receives_the_settled_flange_pose():
     """--scanner-control: the fake tells a scanner fake's control port the arm's trajectory; a
     stand-in JSON server here records the segments (and acks, as drivers/sim/scanner.py does)."""
