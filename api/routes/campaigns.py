@@ -26,6 +26,7 @@ from ..filecache import StatCache
 from ..security import Principal, Role, require
 from ..settings import Settings
 from ..store import CampaignRecord, Store, new_id
+from ..sweep_campaigns import is_sweep_campaign
 from .deps import get_settings, get_store
 
 router = APIRouter(tags=["campaigns"])
@@ -78,10 +79,11 @@ class CampaignSummary(BaseModel):
 
 
 class CampaignDetail(CampaignSummary):
-    meta: dict = Field(description="campaign.json as stored")
+    meta: dict = Field(description="campaign.json as stored (a sweep campaign: its record's meta)")
     has_truth: bool
     truncated_tail: bool
-    samples: list[SampleSummary]
+    samples: list[SampleSummary] = Field(description="stop-and-scan samples (none for a sweep campaign: see sweep)")
+    sweep: str | None = Field(None, description="a sweep campaign's sweep (its scans, poses, events and cloud)")
 
 
 def campaign_url(campaign_id: str) -> str:
@@ -139,6 +141,10 @@ def _detail_parts(directory: str) -> dict:
 @router.get("/campaigns/{campaign_id}", response_model=CampaignDetail, summary="one campaign: status, fixture, samples")
 async def get_campaign(campaign_id: str, store: Store = Depends(get_store), _: Principal = Depends(require(Role.read))):
     rec = store.campaign(campaign_id)
+    if is_sweep_campaign(rec.meta):
+        return CampaignDetail(**_summary(rec).model_dump(), meta=rec.meta,
+                              has_truth=(Path(rec.directory) / "truth.json").is_file(), truncated_tail=False,
+                              samples=[], sweep=f"/v1/sweeps/{rec.id}")
     parts = CACHE.peek("detail:" + rec.directory, _detail_files(rec.directory))
     if parts is None:  # parsing the samples takes long enough to matter: off the event loop
         parts = await asyncio.to_thread(_detail_parts, rec.directory)

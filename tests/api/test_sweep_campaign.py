@@ -70,6 +70,9 @@ def test_a_sweep_campaign_runs_its_plan_on_the_move_and_calibrates_near_the_trut
     assert s["state"] == "done" and s["passes_done"] == 6 and s["scans"] > 300, s
     mine = [c for c in client.get("/v1/campaigns", headers=H["read"]).json() if c["id"] == cid]
     assert mine and mine[0]["status"] == "done" and mine[0]["sample_count"] == s["scans"], mine
+    d = client.get(f"/v1/campaigns/{cid}", headers=H["read"])  # the detail says where its data are
+    assert d.status_code == 200 and d.json()["sweep"] == f"/v1/sweeps/{cid}" and d.json()["samples"] == [], d.text
+    assert d.json()["meta"]["mode"] == "sweep" and d.json()["sample_count"] == s["scans"]
     # The path reached the plan's last waypoint (where the arm stands at the end).
     last = np.asarray(plan["plan"]["targets"][-1]["matrix"])
     assert translation_error_mm(made["robot"].pose().T_base_tool, last) < 0.5
