@@ -128,10 +128,12 @@ def _summary(result, truth=None) -> str:
     lines = [
         f"method           {result.method} (start: {result.handeye_method}), {result.iterations} iterations"
         + ("" if result.converged else " (iteration limit reached)"),
-        f"scans            {len(result.scans_used)} used, {len(result.scans_rejected)} rejected",
+        f"scans            {len(result.scans_used)} used, {len(result.scans_rejected)} rejected"
+        + (f" ({len(result.scans_partial)} of them gave {result.partial_points} face points)" if result.scans_partial else ""),
     ]
+    partial = set(result.scans_partial)
     for r in result.scans_rejected:
-        lines.append(f"  rejected scan {r.index}: {r.reason}")
+        lines.append(f"  rejected scan {r.index}: {r.reason}" + ("; its face points used" if r.index in partial else ""))
     lines.append("T_tool_lidar (mm)")
     for row in result.T_tool_lidar:
         lines.append("  [" + "  ".join(f"{v:12.6f}" for v in row) + "]")
