@@ -6,8 +6,8 @@ Simulated campaigns of the paper's cell (inner corner, U[-2, 2] mm range noise, 
 and the paper's fixture errors, optionally clutter): --full poses that show all three faces and
 --partial poses that show exactly --faces faces (cellcal.sim.sample_tool_poses(faces=...)), which
 the corner extraction rejects. Each campaign is solved with the joint method twice: from its
-full scans alone (what the solve gave before partial scans entered: the rejected scans then
-carried nothing) and whole (their face points enter). Per case the table gives the mean over
+full scans alone (the same as the whole campaign without the partial step, where rejected
+scans carry nothing) and whole (their face points enter). Per case the table gives the mean over
 the seeds of the rotation error (deg, norm of log(R_est R_true^T)), the translation error (mm),
 the largest reported sd on a rotation and a translation axis, the mean Mahalanobis d^2 of the
 6-DoF error under the reported covariance (6 if it is right), the share of the 6 axes whose

@@ -110,7 +110,7 @@ def test_without_partial_scans_the_result_is_the_full_scans_solve(monkeypatch):
     assert {x.index for x in r.scans_rejected} == {3, 5} and r.scans_partial == () and r.partial_points == 0
     calls = []
 
-    def off(obs, samples, fit, **kw):  # the solve as it was before partial scans entered
+    def off(obs, samples, fit, **kw):  # the solve with the partial step switched off
         calls.append(len(samples))
         return fit, Partial(obs, (), (), ())
 
@@ -134,7 +134,7 @@ def test_a_two_face_scan_from_a_wrong_pose_cannot_enter(campaigns):
         r = solve(with_sample(c, k, T_base_tool=T), trust=None)
         assert k not in r.scans_partial and len(r.scans_partial) == N_TWO - 1
         assert k in {x.index for x in r.scans_rejected}
-    # A 1 deg turn of the flange about its x axis moves the points 15-35 mm: refused too.
+    # A 1 deg turn of the flange about its x axis moves points 1-2 m away by 17-35 mm: refused too.
     T = c.samples[k].T_base_tool.copy()
     a = np.radians(1.0)
     T[:3, :3] = T[:3, :3] @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
