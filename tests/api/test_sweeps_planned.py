@@ -27,7 +27,7 @@ from api.simcell import CLOCK_JITTER_S, TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR, 
 from api.store import Store
 from api.sweeps import DEFAULT_ACCEL_MM_S2, SweepOptions
 from cellcal.errors import CalibrationError
-from cellcal.geometry import T_to_xyz_quat
+from cellcal.geometry import T_to_xyz_quat, rotation_error_deg, translation_error_mm
 from cellcal.motionfit import cruise_guard_mm
 from cellcal.sweep import read_sweep
 from cellcal.trajectory import track_of
@@ -35,7 +35,7 @@ from drivers.sim.abb_controller import FakeIRC5
 from drivers.sim.scanner import FakeLMS4121R
 from drivers.sim.truth import load_jsonl
 
-KEYS = {"read": "k-read", "operate": "k-operate"}
+KEYS = {"read": "k-read", "operate": "k-operate", "admin": "k-admin"}
 H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
 SPEED = 80.0  # mm/s, the paper's
 # The scanner fake casts every moving scan on its own in this process, beside the service: at its
@@ -204,3 +204,49 @@ def test_a_sweep_with_no_pass_measured_fails_with_its_data_kept(cell):
     assert sweep.planned_motion is None and sweep.meta["motion"]["passes"][0]["reason"] == "inconsistent"
     with pytest.raises(CalibrationError, match="no planned motion"):
         track_of(sweep)
+    # a failed sweep stops the program (api/sweeps.py): armed again for what follows
+    r = client.post("/v1/devices/robot/arm", headers=H["admin"])
+    assert r.status_code == 200 and r.json()["armed"], r.text
+
+
+# Tolerances about 3x the worst of three runs (seed 3 plan, 100 Hz with a third to half of the views
+# refused, load 12-20): 0.021-0.040 deg, 0.37-1.56 mm, its sd 0.16 mm on x. The pass starts'
+# errors (measured up to 2.7 ms on such a host, each within its sd of 1-3 ms) are not in the
+# solve's uncertainty (api/sweep_campaigns.py): with the true starts the same data give 0.32 mm,
+# and with the ramps kept too 0.16 mm. A sweep over EGM gets 0.06-0.13 mm (tests/e2e).
+CAMPAIGN_ROT_TOL_DEG = 0.12
+CAMPAIGN_TRANS_TOL_MM = 4.5
+
+
+def test_a_sweep_campaign_on_an_abb_without_egm_runs_on_planned_poses_and_calibrates(cell):
+    client, app, _irc5, _log, _ = cell
+    r = client.post("/v1/plans", json={"mode": "sweep", "segments": 6, "length_mm": 100.0, "seed": 3},
+                    headers=H["operate"])
+    assert r.status_code == 201, r.text
+    r = client.post("/v1/campaigns/run", json={"plan_id": r.json()["id"], "mode": "sweep"}, headers=H["operate"])
+    assert r.status_code == 201, r.text
+    cid = r.json()["id"]
+
+    def ended():
+        s = client.get(f"/v1/sweeps/{cid}", headers=H["read"]).json()
+        return s if s["state"] != "running" else None
+
+    s = wait_until(ended, DEADLINE_S, f"sweep campaign {cid} ends")
+    assert s["pose_source"] == "planned" and s["passes_done"] == 6 and len(s["pass_starts"]) == 6, s
+    bound = SweepOptions().start_sd_max_mm
+    measured = [p for p in s["pass_starts"] if not p["reason"]]
+    # a pass is a segment with its sd within the bound, or refused for its sd (a host so busy that
+    # no RWS read came back quickly): never guessed
+    assert all(p["start_sd_s"] * 120.0 <= bound for p in measured), measured
+    assert all(f"above {bound:g} mm" in p["reason"] for p in s["pass_starts"] if p["reason"]), s["pass_starts"]
+    plan = read_sweep(s["directory"]).planned_motion or ()
+    assert len(plan) == len(measured) and s["state"] == ("done" if measured else "failed"), s
+    if len(measured) < 4:
+        return
+    r = client.post(f"/v1/campaigns/{cid}/calibrate", json={}, headers=H["operate"])
+    assert r.status_code == 201, r.text
+    cal = r.json()
+    T = np.asarray(cal["T_tool_lidar"]["matrix"])
+    rot, trans = rotation_error_deg(T, TRUE_T_TOOL_LIDAR), translation_error_mm(T, TRUE_T_TOOL_LIDAR)
+    res = cal["result"]
+    assert cal["trusted"] and rot < CAMPAIGN_ROT_TOL_DEG and trans < CAMPAIGN_TRANS_TOL_MM, (rot, trans, res)
