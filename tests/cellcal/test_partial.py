@@ -228,3 +228,19 @@ def test_the_auto_loss_rule_sees_the_partial_points(campaigns):
     assert solve(full_only(bad), trust=None).loss.startswith("linear (auto: ")
     r = solve(bad, trust=None)
     assert len(r.scans_partial) == N_TWO and r.loss.startswith("huber (auto: ")
+
+
+def test_scans_with_nearly_parallel_lines_give_their_face_points():
+    """Views whose corner triangle is a sliver (no corner-angle rule in the sampler): the corner
+    extraction rejects a few for nearly parallel lines (3 of these 300), and their points enter."""
+    cell = paper_cell()
+    rng = np.random.default_rng(3)
+    poses = sample_tool_poses(cell, 300, rng, min_corner_angle_rad=0.0, min_points_per_face=20, min_cos_incidence=0.1)
+    c = sim_to_campaign(simulate_campaign(cell, 0, rng, noise_mm=2.0, T_base_tool=poses))
+    parallel = [r.index for r in extract(c).rejected if "nearly parallel" in r.reason]
+    assert len(parallel) >= 2
+    keep = sorted(set(range(20)) - set(parallel)) + parallel
+    sub = Campaign(None, c.meta, tuple(c.samples[i] for i in sorted(keep)), c.truth_T_tool_lidar)
+    r = solve(sub, trust=None)
+    assert set(r.scans_partial) == set(parallel) and not set(parallel) & set(r.scans_used)
+    assert r.partial_points >= 2 * MIN_GROUP_POINTS * len(parallel)
