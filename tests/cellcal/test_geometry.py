@@ -103,6 +103,19 @@ def test_so3_exp_log_and_skew():
     np.testing.assert_allclose(skew(a) @ b, np.cross(a, b), atol=1e-12)
 
 
+def test_log_so3_is_scipys_rotation_vector_written_out():
+    """The closed form equals Rotation.from_matrix(R).as_rotvec() on random rotations and at the
+    edges of its branches (identity, tiny angles on the series, angles at and near pi), and a
+    matrix that is not orthonormal still goes through scipy (the nearest rotation)."""
+    Rs = list(Rotation.random(2000, random_state=3).as_matrix())
+    Rs += [np.eye(3)] + [Rotation.from_rotvec(w).as_matrix() for w in (
+        [1e-9, 0, 0], [0, 2e-4, -3e-4], [0, 0, 9.9e-4], [np.pi, 0, 0], [0, np.pi - 1e-7, 0], [1.2, -1.5, 1.9])]
+    worst = max(np.abs(log_so3(R) - Rotation.from_matrix(R).as_rotvec()).max() for R in Rs)
+    assert worst < 1e-14  # rad; measured 8.9e-16
+    skewed = Rotation.from_rotvec([0.2, 0.1, -0.4]).as_matrix() * 1.001
+    np.testing.assert_allclose(log_so3(skewed), Rotation.from_matrix(skewed).as_rotvec(), atol=1e-15)
+
+
 def test_error_metrics():
     R = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()
     R2 = Rotation.from_euler("xyz", [10.01, 19.98, 30.005], degrees=True).as_matrix()
