@@ -258,14 +258,16 @@ class NozzleScene:
         return Background(np.array([[0.0, 0.0, 1.0]]), np.array([L]), np.zeros((1, 2)), self.radius_mm, (0.0, L))
 
     def true_ranges_mm(self, T_base_tool: np.ndarray) -> np.ndarray:
-        """(n,) noise-free range of each beam to the nearest surface (inf = none), mm, from
-        T_base_tool (n, 4, 4): the flange pose when each beam was measured (base frame, mm)."""
+        """(..., n) noise-free range of each beam to the nearest surface (inf = none), mm, from
+        T_base_tool (..., n, 4, 4): the flange pose when each beam was measured (base frame, mm),
+        for one scan or several."""
+        shape = T_base_tool.shape[:-2]
         # Beam i's direction and the optical centre in the base frame, then in the nozzle frame
-        # (products with the fixed rotations as (n, 3) @ (3, 3): no batched 4 x 4 products).
-        R_bt, t_bt = T_base_tool[:, :3, :3], T_base_tool[:, :3, 3]
+        # (products with the fixed rotations as (N, 3) @ (3, 3): no batched 4 x 4 products).
+        R_bt, t_bt = T_base_tool[..., :3, :3], T_base_tool[..., :3, 3]
         R_nb, t_nb = self.T_base_nozzle[:3, :3].T, self.T_base_nozzle[:3, 3]
-        dirs = np.einsum("nij,nj->ni", R_bt, self._beams_in_tool) @ R_nb.T
-        origin = (np.einsum("nij,j->ni", R_bt, self.T_tool_lidar[:3, 3]) + t_bt - t_nb) @ R_nb.T
+        dirs = np.einsum("...nij,nj->...ni", R_bt, self._beams_in_tool).reshape(-1, 3) @ R_nb.T
+        origin = (np.einsum("...ij,j->...i", R_bt, self.T_tool_lidar[:3, 3]) + t_bt - t_nb).reshape(-1, 3) @ R_nb.T
         # The plate and the side (from outside) as cellcal.sim casts its background ...
         t = cast_background(origin, dirs, self._background())
         # ... and the bottom face, a disc in z = 0.
@@ -273,14 +275,16 @@ class NozzleScene:
             t_disc = -origin[:, 2] / dirs[:, 2]
             hit = origin[:, :2] + t_disc[:, None] * dirs[:, :2]
             on_disc = (t_disc > _MIN_T_MM) & (np.einsum("ij,ij->i", hit, hit) <= self.radius_mm**2)
-        return np.minimum(t, np.where(on_disc, t_disc, np.inf))
+        return np.minimum(t, np.where(on_disc, t_disc, np.inf)).reshape(shape)
 
-    def scan(self, T_base_tool: np.ndarray, rng: np.random.Generator, noise_mm: float, noise: str) -> Scan:
-        """One scan with a pose per beam, T_base_tool (n, 4, 4): cellcal.sim's range noise, then
-        as the device reports it (0 = no return, 0.1 mm steps)."""
+    def scans(self, T_base_tool: np.ndarray, rng: np.random.Generator, noise_mm: float, noise: str) -> list[Scan]:
+        """Scans with a pose per beam, T_base_tool (S, n, 4, 4): cellcal.sim's range noise, drawn
+        scan by scan, then as the device reports it (0 = no return, 0.1 mm steps). The rays of
+        all S scans are cast at once (a beam's range depends on its own pose only)."""
+        n = T_base_tool.shape[1]
         true = self.true_ranges_mm(T_base_tool)
-        reading = true + range_noise(rng, true.size, noise_mm, noise)
-        return Scan(_device_ranges(reading, self.beam), float(self.beam.start_angle_rad), float(self.beam.step_rad))
+        start, step = float(self.beam.start_angle_rad), float(self.beam.step_rad)
+        return [Scan(_device_ranges(t + range_noise(rng, n, noise_mm, noise), self.beam), start, step) for t in true]
 
     def distance_mm(self, points_mm: np.ndarray) -> np.ndarray:
         """(K,) distance of base-frame points (K, 3, mm) to the nearest surface of the scene."""
@@ -321,9 +325,13 @@ class CornerScene:
         return {"T_base_corner": pose_to_json(T, file="truth.json", line=None, field="T_base_corner"),
                 "planes_base": np.column_stack([n, d]).tolist()}
 
-    def scan(self, T_base_tool: np.ndarray, rng: np.random.Generator, noise_mm: float, noise: str) -> Scan:
-        sim = simulate_scan(self.cell, T_base_tool, rng, noise_mm=noise_mm, noise=noise)
-        return Scan(_device_ranges(sim.scan.ranges_mm, self.beam), sim.scan.start_angle_rad, sim.scan.step_rad)
+    def scans(self, T_base_tool: np.ndarray, rng: np.random.Generator, noise_mm: float, noise: str) -> list[Scan]:
+        """Scans with a pose per beam, T_base_tool (S, n, 4, 4), one cellcal.sim.simulate_scan each."""
+        out = []
+        for T in T_base_tool:
+            sim = simulate_scan(self.cell, T, rng, noise_mm=noise_mm, noise=noise)
+            out.append(Scan(_device_ranges(sim.scan.ranges_mm, self.beam), sim.scan.start_angle_rad, sim.scan.step_rad))
+        return out
 
     def distance_mm(self, points_mm: np.ndarray) -> np.ndarray:
         """(K,) distance of base-frame points (K, 3, mm) to the nearest plate of the fixture
@@ -533,9 +541,8 @@ def simulate_sweep(
     for b0 in range(0, n_scans, _BATCH_SCANS):
         t_batch = true_t[b0:b0 + _BATCH_SCANS]
         poses = motion.pose_at((t_batch[:, None] + beam_offsets[None]).reshape(-1)).reshape(-1, n, 4, 4)
-        for k, T_beams in enumerate(poses):
-            i = b0 + k
-            scans.append(SweepScan(i, float(stamps[i]), scene.scan(T_beams, rng, noise_mm, noise), dt))
+        for i, scan in enumerate(scene.scans(poses, rng, noise_mm, noise), start=b0):
+            scans.append(SweepScan(i, float(stamps[i]), scan, dt))
 
     pose_t = np.arange(int(np.floor(motion.duration_s * pose_rate_hz)) + 1) / pose_rate_hz
     meta = {

@@ -90,6 +90,8 @@ _CLASSIFY_EVERY = 4
 _WINDOW_BEAMS = 2
 _WINDOW_MM = 10.0
 _MIN_WINDOW = 12
+# Fitted scans whose windows' planes are solved together (bounds the memory of their moments).
+_PLANE_BATCH = 32
 # Neighbours farther than this are not of the same surface patch, mm.
 _RADIUS_MM = 20.0
 # A query's neighbours of the other passes lie on both sides of it along the motion, the nearest
@@ -369,7 +371,9 @@ class _Problem:
             mine = np.flatnonzero((self.direction[qi] == d) & found[qi])
             if ref.size < _K or mine.size == 0:
                 continue
-            dist, idx = cKDTree(pts[ref]).query(pts[qi[mine]], k=_K, distance_upper_bound=_RADIUS_MM)
+            # A tree per offset, queried once: the unbalanced, uncompacted one builds in half the time.
+            tree = cKDTree(pts[ref], balanced_tree=False, compact_nodes=False)
+            dist, idx = tree.query(pts[qi[mine]], k=_K, distance_upper_bound=_RADIUS_MM)
             good = np.isfinite(dist).all(axis=1)
             nb[mine[good]] = ref[idx[good]]
             ok[mine[good]] = True
@@ -560,11 +564,12 @@ def _classify(sweep: Sweep, scans: list, sdir: np.ndarray, X: np.ndarray, track,
             if p[j] - p[fitted[-1]] >= step:
                 fitted.append(j)
         fitted = np.array(fitted)
-        for j in fitted:
-            lo, hi = np.searchsorted(p, [p[j] - _WINDOW_MM, p[j] + _WINDOW_MM], side="left")
-            nrm, pl = _window_planes(img[rr[lo:max(hi, j + 1)]])
-            normal[rr[j]] = nrm
-            planar[rr[j]] = pl
+        lo = np.searchsorted(p, p[fitted] - _WINDOW_MM, side="left")
+        hi = np.maximum(np.searchsorted(p, p[fitted] + _WINDOW_MM, side="left"), fitted + 1)
+        run_img = img[rr]
+        for a in range(0, fitted.size, _PLANE_BATCH):
+            b = slice(a, a + _PLANE_BATCH)
+            normal[rr[fitted[b]]], planar[rr[fitted[b]]] = _window_planes(run_img, lo[b], hi[b])
         # The nearest fitted scan of the run, along the motion.
         fp = p[fitted]
         k = np.clip(np.searchsorted(fp, p), 1, max(fp.size - 1, 1))
@@ -589,26 +594,40 @@ def _classify(sweep: Sweep, scans: list, sdir: np.ndarray, X: np.ndarray, track,
     return q, r, out
 
 
-def _window_planes(win: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """PCA planes of the image windows centred on each beam of a window of scans ``win`` (R, n, 3)
-    mm (NaN: no point): the window of beam b is every scan's beams b +- _WINDOW_BEAMS. Returns
-    (unit normal (n, 3), planar (n,) bool: at least _MIN_WINDOW points, its smallest scatter
-    eigenvalue below _PLANAR of the middle one)."""
+def _window_planes(run: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PCA planes of image windows of the scans of one run ``run`` (R, n, 3) mm (NaN: no point),
+    in order along the motion: window k holds the scans lo[k]:hi[k] and, around beam b, their
+    beams b +- _WINDOW_BEAMS. Returns (unit normal (K, n, 3), planar (K, n) bool: at least
+    _MIN_WINDOW points, its smallest scatter eigenvalue below _PLANAR of the middle one, and a
+    point of beam b itself in the window's scans; the normal is 0 where not planar).
+
+    The windows' moments (count, sums, second moments) are differences of running sums over
+    the scans lo[0]:hi.max() only, so each scan's moments are formed once, and the running
+    sums stay over a few hundred scans (their rounding is some 1e-12 of the scatter)."""
+    first, last = int(lo.min()), int(hi.max())
+    win = run[first:last]
     ok = np.isfinite(win[..., 0])
     x = np.where(ok[..., None], win, 0.0)
     mom = np.concatenate([ok[..., None].astype(float), x, (x[..., :, None] * x[..., None, :]).reshape(*x.shape[:2], 9)],
-                         axis=2).sum(axis=0)  # (n, 13): count, sums, second moments
-    c = np.concatenate([np.zeros((1, mom.shape[1])), np.cumsum(mom, axis=0)])
-    b = np.arange(mom.shape[0])
-    lo = np.maximum(b - _WINDOW_BEAMS, 0)
-    hi = np.minimum(b + _WINDOW_BEAMS + 1, mom.shape[0])
-    m = c[hi] - c[lo]
-    cnt = np.maximum(m[:, 0], 1.0)
-    mean = m[:, 1:4] / cnt[:, None]
-    cov = m[:, 4:].reshape(-1, 3, 3) / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
+                         axis=2)  # (R, n, 13): count, sums, second moments
+    c = np.concatenate([np.zeros((1, *mom.shape[1:])), np.cumsum(mom, axis=0)])
+    per_beam = c[hi - first] - c[lo - first]  # (K, n, 13): each window's scans, beam by beam
+    seen = per_beam[:, :, 0] > 0
+    cb = np.concatenate([np.zeros((per_beam.shape[0], 1, 13)), np.cumsum(per_beam, axis=1)], axis=1)
+    b = np.arange(per_beam.shape[1])
+    m = cb[:, np.minimum(b + _WINDOW_BEAMS + 1, b.size)] - cb[:, np.maximum(b - _WINDOW_BEAMS, 0)]  # (K, n, 13)
+    enough = (m[..., 0] >= _MIN_WINDOW) & seen
+    normal = np.zeros((*m.shape[:2], 3))
+    planar = np.zeros(m.shape[:2], dtype=bool)
+    mk = m[enough]
+    cnt = mk[:, 0]
+    mean = mk[:, 1:4] / cnt[:, None]
+    cov = mk[:, 4:].reshape(-1, 3, 3) / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
     lam, vec = np.linalg.eigh(cov)
-    planar = (m[:, 0] >= _MIN_WINDOW) & (lam[:, 0] < _PLANAR * np.maximum(lam[:, 1], 1e-12)) & ok.any(axis=0)
-    return vec[:, :, 0], planar
+    flat = lam[:, 0] < _PLANAR * np.maximum(lam[:, 1], 1e-12)
+    normal[enough] = np.where(flat[:, None], vec[:, :, 0], 0.0)
+    planar[enough] = flat
+    return normal, planar
 
 
 def _blanked(scans, scan_index: np.ndarray, beam_index: np.ndarray, sweep: Sweep) -> Sweep:

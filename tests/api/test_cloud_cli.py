@@ -202,7 +202,7 @@ def test_dropped_scans_are_reported(tmp_path, capsys, sweep):
     keep = slice(20, None)  # the stream starts 80 ms late: the first scans are before it
     d = write_sweep(tmp_path / "late", sweep, poses=(sweep.pose_stamps_s[keep], sweep.T_base_tool[keep]))
     code, out, _ = run(capsys, "cloud", d, "--calibration", calibration_file(tmp_path / "cal.json"),
-                       "--time-offset-ms", "4", "--out", tmp_path / "c.ply", "--json")
+                       "--time-offset-ms", "4", "--out", tmp_path / "c.ply", "--png", "none", "--json")
     obj = json.loads(out)
     assert code == 0 and obj["scans_dropped"] == {"before_stream": 45}  # 600 Hz scans from 5 ms to 80 ms
     assert obj["scans_used"] == len(sweep.scans) - 45
@@ -265,7 +265,7 @@ def test_a_simulated_corner_sweep_lies_on_its_planes_with_the_true_offset(tmp_pa
     spread = {}
     for offset_ms in ("6", "0"):
         code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", offset_ms,
-                           "--out", tmp_path / "c.npz", "--json")
+                           "--out", tmp_path / "c.npz", "--png", "none", "--json")
         assert code == 0 and json.loads(out)["scans_dropped"] == {}
         p = read_cloud(tmp_path / "c.npz").points_mm
         spread[offset_ms] = np.min(np.abs(p @ planes[:, :3].T - planes[:, 3]), axis=1)
@@ -280,9 +280,10 @@ def test_auto_time_offset_recovers_the_hidden_offset_of_a_nozzle_sweep(tmp_path,
     assert run(capsys, "simulate-sweep", d, "--target", "nozzle", "--speed", "250", "--offset-ms", "8",
                "--seed", "5")[0] == 0
     code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", "auto",
-                       "--out", tmp_path / "c.npz", "--json")
+                       "--out", tmp_path / "c.npz", "--png", "none", "--json")
     assert code == 0
     obj = json.loads(out)
+    assert obj["png"] is None
     assert obj["time_offset_source"] == "auto"
     assert abs(obj["time_offset_ms"] - 8.0) < 0.2
     assert 0.05 <= obj["time_offset_sd_ms"] < 0.1  # the jackknife's with the 0.05 ms floor
@@ -296,11 +297,11 @@ def test_auto_time_offset_of_a_one_way_sweep_says_it_cannot_tell(tmp_path, capsy
     assert run(capsys, "simulate-sweep", d, "--target", "corner", "--speed", "250", "--passes", "1",
                "--offset-ms", "6", "--seed", "2")[0] == 0
     code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", "auto",
-                       "--out", tmp_path / "c.ply")
+                       "--out", tmp_path / "c.ply", "--png", "none")
     assert code == 0
     assert "time offset 0 ms (auto-unresolved:" in out and "moves in one direction only" in out
     code, out, _ = run(capsys, "cloud", d, "--calibration", d / "truth.json", "--time-offset-ms", "auto",
-                       "--out", tmp_path / "c.ply", "--json")
+                       "--out", tmp_path / "c.ply", "--png", "none", "--json")
     obj = json.loads(out)
     assert obj["time_offset_source"] == "auto-unresolved"
     assert obj["time_offset_ms"] == 0.0 and obj["time_offset_sd_ms"] is None
