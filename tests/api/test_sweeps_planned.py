@@ -13,6 +13,7 @@ import warnings
 
 import numpy as np
 import pytest
+from test_sweeps import H, _activate, _ended, _keyring, _pose
 
 from waiting import When, wait_until
 
@@ -21,13 +22,11 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 from api.app import create_app
-from api.security import KeyRing, Principal, Role, hash_key
 from api.settings import settings_from_dict
 from api.simcell import CLOCK_JITTER_S, TRUE_CLOCK_OFFSET_S, TRUE_T_TOOL_LIDAR, cell_nozzle, cell_settings_dict
-from api.store import Store
 from api.sweeps import DEFAULT_ACCEL_MM_S2, SweepOptions
 from cellcal.errors import CalibrationError
-from cellcal.geometry import T_to_xyz_quat, rotation_error_deg, translation_error_mm
+from cellcal.geometry import rotation_error_deg, translation_error_mm
 from cellcal.motionfit import cruise_guard_mm
 from cellcal.sweep import read_sweep
 from cellcal.trajectory import track_of
@@ -35,22 +34,11 @@ from drivers.sim.abb_controller import FakeIRC5
 from drivers.sim.scanner import FakeLMS4121R
 from drivers.sim.truth import load_jsonl
 
-KEYS = {"read": "k-read", "operate": "k-operate", "admin": "k-admin"}
-H = {role: {"X-API-Key": key} for role, key in KEYS.items()}
 SPEED = 80.0  # mm/s, the paper's
 # The scanner fake casts every moving scan on its own in this process, beside the service: at its
 # native 600 Hz a loaded 2-core host refuses many views (counted, never sent stale).
 RATE_HZ = 100.0
-DEADLINE_S = 120.0  # a sweep takes about 9 s; generous for a busy host
-
-
-def _keyring():
-    return KeyRing({hash_key(k): Principal(f"{role}-client", Role[role]) for role, k in KEYS.items()})
-
-
-def _pose(T) -> dict:
-    xyz, q = T_to_xyz_quat(T)
-    return {"xyz_mm": xyz.tolist(), "quat_wxyz": q.tolist()}
+DEADLINE_S = 120.0  # s; the scanner's clock map is fitted in a few, generous for a busy host
 
 
 @pytest.fixture(scope="module")
@@ -88,20 +76,7 @@ def _sweep(client, to=None, **over) -> dict:
             "target": {"kind": "nozzle", "diameter_mm": scene.diameter_mm}, **over}
     r = client.post("/v1/sweeps", json=body, headers=H["operate"])
     assert r.status_code == 201, r.text
-    sweep_id = r.json()["id"]
-
-    def ended():
-        s = client.get(f"/v1/sweeps/{sweep_id}", headers=H["read"]).json()
-        return s if s["state"] != "running" else None
-
-    return wait_until(ended, DEADLINE_S, f"sweep {sweep_id} ends")
-
-
-def _activate(app, T_tool_lidar, tmp_path) -> None:
-    store: Store = app.state.store
-    cmp = store.add_campaign(tmp_path / "calibration-campaign", "complete", 0, {})
-    cal = store.add_calibration(cmp.id, "joint", {}, T_tool_lidar, {}, trusted=True)
-    store.activate(app.state.settings.service.cell, cal.id, "test")
+    return _ended(client, r.json()["id"])
 
 
 def _true_starts_mono(log, skip: int = 0) -> list[float]:
@@ -225,13 +200,7 @@ def test_a_sweep_campaign_on_an_abb_without_egm_runs_on_planned_poses_and_calibr
     assert r.status_code == 201, r.text
     r = client.post("/v1/campaigns/run", json={"plan_id": r.json()["id"], "mode": "sweep"}, headers=H["operate"])
     assert r.status_code == 201, r.text
-    cid = r.json()["id"]
-
-    def ended():
-        s = client.get(f"/v1/sweeps/{cid}", headers=H["read"]).json()
-        return s if s["state"] != "running" else None
-
-    s = wait_until(ended, DEADLINE_S, f"sweep campaign {cid} ends")
+    s = _ended(client, r.json()["id"])
     assert s["pose_source"] == "planned" and s["passes_done"] == 6 and len(s["pass_starts"]) == 6, s
     bound = SweepOptions().start_sd_max_mm
     measured = [p for p in s["pass_starts"] if not p["reason"]]
@@ -243,7 +212,7 @@ def test_a_sweep_campaign_on_an_abb_without_egm_runs_on_planned_poses_and_calibr
     assert len(plan) == len(measured) and s["state"] == ("done" if measured else "failed"), s
     if len(measured) < 4:
         return
-    r = client.post(f"/v1/campaigns/{cid}/calibrate", json={}, headers=H["operate"])
+    r = client.post(f"/v1/campaigns/{s['id']}/calibrate", json={}, headers=H["operate"])
     assert r.status_code == 201, r.text
     cal = r.json()
     T = np.asarray(cal["T_tool_lidar"]["matrix"])
