@@ -219,3 +219,44 @@ def test_a_sweep_campaign_on_an_abb_without_egm_runs_on_planned_poses_and_calibr
     rot, trans = rotation_error_deg(T, TRUE_T_TOOL_LIDAR), translation_error_mm(T, TRUE_T_TOOL_LIDAR)
     res = cal["result"]
     assert cal["trusted"] and rot < CAMPAIGN_ROT_TOL_DEG and trans < CAMPAIGN_TRANS_TOL_MM, (rot, trans, res)
+
+
+class _NoEgmRobot:
+    """What the sweep runner sees of an ABB without EGM before anything moves: a pose stream whose
+    poses carry no measured time, and position reads that say when (drivers/abb/robot.py)."""
+
+    def __init__(self):
+        from drivers.base import ScanBuffer
+
+        self.poses = ScanBuffer(8)
+        self.reads = 0
+
+    def start_stream(self):
+        from drivers.base import StampedPose
+
+        self.poses.put(StampedPose(np.eye(4), 1.0))
+
+    def stop_stream(self):
+        pass
+
+    def bracketed_pose(self):
+        self.reads += 1
+
+
+@pytest.mark.parametrize("accel, configured", [(None, False), (1500.0, True)])
+def test_the_configured_acceleration_is_the_plans_and_only_an_assumed_one_refuses_the_ramps(tmp_path, accel,
+                                                                                              configured):
+    from api.sweeps import SweepRunner
+
+    raw = cell_settings_dict("abb", "127.0.0.1", ("127.0.0.1", 2112), rws_port=1, egm_port=None)
+    if accel is not None:
+        raw["robot"]["accel_mm_s2"] = accel
+    runner = SweepRunner(None, None, None, settings_from_dict(raw), tmp_path)
+    robot = _NoEgmRobot()
+    plan = runner._start_stream(robot, SweepOptions())
+    assert robot.reads == 1  # the reads a pass is timed by were tried before anything moves
+    assert (plan.accel_mm_s2, plan.accel_configured) == (accel or DEFAULT_ACCEL_MM_S2, configured)
+    assert plan.motion_json([])["accel_source"] == ("setting" if configured else "assumed")
+    raw["robot"]["accel_mm_s2"] = 0.0
+    with pytest.raises(ValueError, match="accel_mm_s2"):
+        settings_from_dict(raw)
