@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -153,15 +154,17 @@ def _prepare(obs: PlaneObservations) -> _Problem:
     starts = np.flatnonzero(np.r_[True, sorted_gid[1:] != sorted_gid[:-1]]) if gid.size else np.zeros(0, dtype=np.int64)
     ids = sorted_gid[starts]
     counts = np.diff(np.r_[starts, gid.size])
-    x, y = obs.xy_mm[order].T
-    ray = obs.ray_xy[order]
-    ray = ray / _norms(ray)[:, None]
+    # One column at a time: a (P, 2) copy of the sorted points would double the peak.
+    ux, uy = obs.ray_xy[:, 0].take(order), obs.ray_xy[:, 1].take(order)
+    norm = np.sqrt(ux * ux + uy * uy)  # _norms of the sorted rays
+    ux /= norm
+    uy /= norm
     return _Problem(
         order=order,
-        x=np.ascontiguousarray(x),
-        y=np.ascontiguousarray(y),
-        ux=np.ascontiguousarray(ray[:, 0]),
-        uy=np.ascontiguousarray(ray[:, 1]),
+        x=obs.xy_mm[:, 0].take(order),
+        y=obs.xy_mm[:, 1].take(order),
+        ux=ux,
+        uy=uy,
         g_scan=ids // N_FACES,
         g_face=ids % N_FACES,
         starts=starts,
@@ -300,25 +303,46 @@ def _groups(prob: _Problem, X: np.ndarray, planes: np.ndarray, with_jacobian: bo
 class _Eval:
     """Point-level model at one parameter point, sorted order: s (P,) signed point-to-plane
     distance (mm), c (P,) n . u (signed incidence cosine), r (P,) = s / |c| (mm), and xp, yp
-    (P,) the point moved along its beam onto the plane, lidar frame (mm)."""
+    (P,) the point moved along its beam onto the plane, lidar frame (mm), made when first
+    asked for (a trial step the solve rejects never needs them)."""
 
     groups: _Groups
     s: np.ndarray
     c: np.ndarray
     r: np.ndarray
-    xp: np.ndarray
-    yp: np.ndarray
+    prob: _Problem
+
+    @cached_property
+    def _projected(self) -> tuple[np.ndarray, np.ndarray]:
+        p = self.prob
+        with np.errstate(divide="ignore", invalid="ignore"):
+            along = self.s / self.c
+        return p.x - along * p.ux, p.y - along * p.uy
+
+    @property
+    def xp(self) -> np.ndarray:
+        return self._projected[0]
+
+    @property
+    def yp(self) -> np.ndarray:
+        return self._projected[1]
 
 
 def _evaluate(prob: _Problem, X: np.ndarray, planes: np.ndarray, with_jacobian: bool) -> _Eval:
     gr = _groups(prob, X, planes, with_jacobian)
+    # s = a x + b y + gamma and c = a u_x + b u_y with few (P,) temporaries: at millions of
+    # points each is tens of MB, and the solve holds two evaluations at once.
     a, b = prob.spread(gr.alpha), prob.spread(gr.beta)
-    s = a * prob.x + b * prob.y + prob.spread(gr.gamma)
-    c = a * prob.ux + b * prob.uy
+    s = a * prob.x
+    tmp = b * prob.y
+    s += tmp
+    s += prob.spread(gr.gamma)
+    c = np.multiply(a, prob.ux, out=a)
+    c += np.multiply(b, prob.uy, out=b)
+    del b
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = s / np.abs(c)
-        along = s / c
-    return _Eval(gr, s, c, r, prob.x - along * prob.ux, prob.y - along * prob.uy)
+        r = np.divide(s, np.abs(c, out=tmp), out=tmp)
+    return _Eval(gr, s, c, r, prob)
 
 
 def _normal_equations(prob: _Problem, ev: _Eval, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
