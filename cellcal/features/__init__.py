@@ -36,6 +36,11 @@ the fast pass answers about 98 % of scans (every noise-free one, 94-97 % in clut
 both answer, they agree, except that now and then a noisy beam beside a joint lands on the
 other side.
 
+Many scans at once: cellcal.features.batch.extract_corners runs the fast pass over the
+concatenated returns of up to 128 scans as array operations and leaves the careful pass the
+scans it does not answer; every scan gets what extract_corner gives it (the lines to rounding).
+The stop-and-scan solve (cellcal.calibrate.extract) extracts that way.
+
 Line order (the corner solver depends on it): inner corner, three lines in the beam order of
 their segments; outer corner, ``lines[0]`` is the floor fitted jointly to both floor pieces,
 ``lines[1]`` and ``lines[2]`` the two walls in beam order. ``labels`` index into ``lines``.
