@@ -41,8 +41,8 @@ ramps are then refused: the segment's ``ramp_mm`` is the cruise guard) and sweep
 rewritten with the motion so far (SweepWriter.write_motion), with each pass's measurement in
 ``motion.passes``. A pass whose start cannot be measured (too few polls in cruise, polls that
 contradict the plan, an sd whose distance at the pass's speed is above ``start_sd_max_mm``,
-polls that failed) is no segment: the next
-one follows a gap, so its scans get no pose, never a guessed one. ``counts`` says
+polls that failed) is no segment and the next one follows a gap: its scans get no pose, never a
+guessed one. ``counts`` says
 ``pose_source`` "planned", each pass's start and sd (``pass_starts``) and the scans the plan
 gives no pose (``scans_without_pose``, by reason). No pass measured: the sweep fails, its data kept.
 
