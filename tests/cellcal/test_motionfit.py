@@ -43,9 +43,11 @@ def test_the_start_is_within_its_bounds_and_three_sd_of_the_truth_over_many_pass
         errors.append(fit.start_s - start)
         sds.append(fit.sd_s)
     z = np.abs(errors) / np.array(sds)
-    assert np.max(z) < 3.0, np.max(z)  # measured 1.6 at most (the uniform's edge is at 1.73 sd)
-    assert np.median(sds) < 0.5e-3, np.median(sds)  # s; measured 0.15 ms: the tightest reads set it
-    assert np.max(np.abs(errors)) < 1e-3, np.max(np.abs(errors))  # s; measured 0.3 ms
+    # the claim: within 3 sd (measured 0.38 sd at most: the middle of the bounds is better than
+    # the uniform the sd assumes, whose edge is at 1.73 sd)
+    assert np.max(z) < 3.0, np.max(z)
+    assert np.median(sds) < 0.5e-3, np.median(sds)  # s; measured 0.16 ms: the tightest reads set it
+    assert np.max(np.abs(errors)) < 0.2e-3, np.max(np.abs(errors))  # s; measured 0.064 ms
 
 
 def test_position_noise_within_the_stated_tolerance_keeps_the_truth_inside():
