@@ -13,7 +13,8 @@ For each scene the table gives the median, 90th percentile and largest time of o
 extract_corner call (ms; every scan is timed --repeat times and its best time kept, so the
 figures show the algorithm rather than the other processes sharing the machine), how many
 scans gave a feature (ok) or a FeatureError (rej), and how many the fast pass answered
-(fast) or left to the careful pass (fallbk).
+(fast) or left to the careful pass (fallbk); batch ms: the scene's scans all in one call of
+cellcal.features.batch.extract_corners (the solve's path; best of --repeat), per scan.
 
 --module FILE times a single-file features.py on the same scans, e.g. one from a revision
 that holds cellcal/features.py as one module (the package cellcal/features/ splits it by pass):
@@ -38,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cellcal import features as features_mod
 from cellcal.errors import FeatureError
+from cellcal.features.batch import extract_corners
 from cellcal.features.fast import fast_extract
 from cellcal.fixture import FixtureKind
 from cellcal.sim import paper_cell, simulate_campaign
@@ -99,6 +101,17 @@ def time_scene(mod, scans, kind: str, repeat: int, other=None):
     return times, ok, len(scans) - ok, (fast, len(scans) - fast), other_times
 
 
+def time_batch(scans, kind: str, repeat: int) -> float:
+    """Best of ``repeat`` wall times (s) of cellcal.features.batch.extract_corners over all
+    ``scans`` at once (what the solve runs), per scan."""
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        extract_corners(list(scans), kind)
+        best = min(best, time.perf_counter() - t0)
+    return best / len(scans)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--poses", type=int, default=50, help="scans per scene (default 50)")
@@ -115,7 +128,7 @@ def main(argv=None) -> None:
         print(f"against {Path(other.__file__).resolve()} (its median ms; ratio = median of per-scan time ratios)")
     print(f"{args.poses} scans per scene, best of {args.repeat} timings per scan")
     head = f"{'kind':6} {'scene':8} {'median ms':>10} {'p90 ms':>8} {'max ms':>8} {'ok':>4} {'rej':>4}"
-    head += f" {'fast':>5} {'fallbk':>6}"
+    head += f" {'fast':>5} {'fallbk':>6} {'batch ms':>9}"
     if other is not None:
         head += f" {'against':>8} {'ratio':>6}"
     print(head)
@@ -135,7 +148,7 @@ def main(argv=None) -> None:
             ms = 1e3 * t
             row = (
                 f"{kind:6} {name:8} {np.median(ms):10.3f} {np.percentile(ms, 90):8.3f} {ms.max():8.3f}"
-                f" {ok:4d} {rej:4d} {fast!s:>5} {fallback!s:>6}"
+                f" {ok:4d} {rej:4d} {fast!s:>5} {fallback!s:>6} {1e3 * time_batch(camp.scans, kind, args.repeat):9.3f}"
             )
             if t_other is not None:
                 row += f" {1e3 * np.median(t_other):8.3f} {np.median(t / t_other):6.3f}"
