@@ -25,8 +25,14 @@ def sim():
                           speed_mm_s=120.0, passes=1, time_offset_s=OFFSET_S, noise_mm=2.0, rate_hz=150.0)
 
 
-def test_solve_json_on_a_sweep(tmp_path, capsys, sim):
-    path = write_sim_sweep(tmp_path / "sweep", sim)
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory, sim):
+    """``sim`` written once for the module; the tests only read it."""
+    return write_sim_sweep(tmp_path_factory.mktemp("solve") / "sweep", sim)
+
+
+def test_solve_json_on_a_sweep(capsys, sweep_dir):
+    path = sweep_dir
     assert main(["solve", str(path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     for key in ("T_tool_lidar", "uncertainty", "scans_used", "scans_rejected", "rms_mm", "plane_angles_deg",
@@ -45,7 +51,7 @@ def test_solve_json_on_a_sweep(tmp_path, capsys, sim):
     assert "clock offset" in text and "offset vs truth" in text and "T_tool_lidar (mm)" in text
 
 
-def test_what_cannot_be_solved_exits_2_in_one_line(tmp_path, capsys, sim):
+def test_what_cannot_be_solved_exits_2_in_one_line(tmp_path, capsys, sim, sweep_dir):
     blank = dataclasses.replace(sim, scans=tuple(
         dataclasses.replace(s, scan=dataclasses.replace(s.scan, ranges_mm=np.zeros(s.scan.n_beams))) for s in sim.scans))
     path = write_sim_sweep(tmp_path / "blank", blank)
@@ -59,14 +65,13 @@ def test_what_cannot_be_solved_exits_2_in_one_line(tmp_path, capsys, sim):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "target 'nozzle' is not a corner fixture" in err
 
-    good = write_sim_sweep(tmp_path / "good", sim)
-    assert main(["solve", str(good), "--method", "paper"]) == 2
+    assert main(["solve", str(sweep_dir), "--method", "paper"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--method paper: a sweep is solved by the joint estimator only" in err
 
 
-def test_a_given_time_offset_is_held(tmp_path, capsys, sim):
-    path = write_sim_sweep(tmp_path / "sweep", sim)
+def test_a_given_time_offset_is_held(capsys, sweep_dir):
+    path = sweep_dir
     assert main(["solve", str(path), "--json", "--time-offset-ms", "5"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["time_offset_source"] == "given" and out["time_offset_ms"] == 5.0 and out["time_offset_sd_ms"] is None

@@ -39,16 +39,15 @@ def small(target="nozzle", seed=5, **kw):
 def base_points(sim, times_of_scan):
     """(K, 3) base-frame points of every return, each beam through the motion's true pose at
     times_of_scan(scan k) + i * beam_dt_s; and (K,) the scan index of each point."""
-    pts, idx = [], []
-    T_tl = sim.truth["T_tool_lidar"]
-    for k, s in enumerate(sim.scans):
-        v = s.scan.valid()
-        t = times_of_scan(k) + s.beam_dt_s * np.arange(s.scan.n_beams)
-        T = sim.motion.pose_at(t[v] - sim.pose_stamps_s[0]) @ T_tl
-        xy = s.scan.points_xy()[v]
-        pts.append(np.einsum("nij,nj->ni", T[:, :3, :2], xy) + T[:, :3, 3])
-        idx.append(np.full(int(v.sum()), k))
-    return np.vstack(pts), np.concatenate(idx)
+    # Every return of every scan through one pose_at call (scans share the fan's beam count).
+    valid = np.array([s.scan.valid() for s in sim.scans])  # (S, n)
+    xy = np.array([s.scan.points_xy() for s in sim.scans])  # (S, n, 2)
+    t0 = np.array([times_of_scan(k) for k in range(len(sim.scans))])
+    dt = np.array([s.beam_dt_s for s in sim.scans])
+    t = t0[:, None] + dt[:, None] * np.arange(valid.shape[1])
+    T = sim.motion.pose_at(t[valid] - sim.pose_stamps_s[0]) @ sim.truth["T_tool_lidar"]
+    pts = np.einsum("nij,nj->ni", T[:, :3, :2], xy[valid]) + T[:, :3, 3]
+    return pts, np.nonzero(valid)[0]
 
 
 @pytest.fixture(scope="module")

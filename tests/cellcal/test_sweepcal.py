@@ -200,7 +200,11 @@ def test_cellcal_solve_dispatches_on_sweep_json(tmp_path, sim, result):
     res = cellcal.solve(path, max_points=MAX_POINTS)
     assert isinstance(res, SweepCalibrationResult)
     np.testing.assert_allclose(res.T_tool_lidar, result.T_tool_lidar, atol=1e-9)
-    assert isinstance(cellcal.solve(sim.sweep(), max_points=MAX_POINTS), SweepCalibrationResult)
+    # A Sweep in memory goes to solve_sweep too, with its keywords (a given offset and few points
+    # keep this second solve cheap; the one above is the accurate one).
+    in_memory = cellcal.solve(sim.sweep(), max_points=1000, time_offset=OFFSET_S, trust=None)
+    assert isinstance(in_memory, SweepCalibrationResult) and in_memory.time_offset_source == "given"
+    assert in_memory.to_json()["points_used"] == 1000
     with pytest.raises(ValueError, match="joint estimator only"):
         cellcal.solve(path, method="paper")
     assert isinstance(sim.sweep(), Sweep)
