@@ -25,7 +25,7 @@ from .handeye import AXXB_METHODS, solve_axxb, solve_axzb
 from .joint import fit_planes_tls, jacobian, range_residuals, robust_tail, solve_joint
 from .labelling import resolve_labelling_arrays
 from .observations import PlaneObservations
-from .partial import add_partial_scans
+from .partial import INCONSISTENT, add_partial_scans, is_partial_candidate
 from .quality import Uncertainty, fixed_point_uncertainty, uncertainty
 from .refine import PaperIteration, check_iterations, refine_paper
 from .validation import Validation, holdout_indices, validate
@@ -49,8 +49,6 @@ LOSSES = ("auto", "linear", "huber")
 AUTO_TAIL_SD = 4.0
 AUTO_TAIL_FRACTION = 1e-3
 MIN_SCANS = 3
-# How extract() begins the reason of a scan the consistency check rejects.
-_INCONSISTENT = "corner pose disagrees"
 # A scan whose corner pose, mapped to the base with the AX = XB estimate, is this far from the
 # consensus fixture pose is not the same fixture reading as the others (wrong segments, a
 # reading the labelling could not settle, a bumped fixture).
@@ -260,7 +258,7 @@ def extract(
         rejected.append(
             RejectedScan(
                 samples[kept[k]].index,
-                f"corner pose disagrees with the other scans by {good.d_rot[k]:.2f} deg / {good.d_t[k]:.1f} mm",
+                f"{INCONSISTENT} with the other scans by {good.d_rot[k]:.2f} deg / {good.d_t[k]:.1f} mm",
             )
         )
     use = np.flatnonzero(good.mask)
@@ -579,10 +577,9 @@ def solve(
 def _partial_candidates(campaign: Campaign, ex: Extraction) -> list:
     """The samples rejected for want of a corner (two faces, nearly parallel lines, too few
     lines...), not those whose corner pose disagrees with the others (their flange pose is
-    suspect) nor those without returns."""
+    suspect) nor those with too few returns (cellcal.partial.is_partial_candidate)."""
     why = {r.index: r.reason for r in ex.rejected}
-    return [s for s in campaign.samples
-            if s.index in why and not why[s.index].startswith(_INCONSISTENT) and s.scan.valid().any()]
+    return [s for s in campaign.samples if s.index in why and is_partial_candidate(s.scan, why[s.index])]
 
 
 def _auto_loss(obs: PlaneObservations, linear, iterations: int):

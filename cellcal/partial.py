@@ -29,7 +29,8 @@ from .features import FeatureParams
 from .joint import JointResult, robust_tail, solve_joint
 from .observations import PlaneObservations
 
-__all__ = ["DEVIATION_FLOOR_MM", "MAX_DEVIATION_SD", "MIN_GROUP_POINTS", "PARTIAL_PASSES", "Partial", "add_partial_scans"]
+__all__ = ["DEVIATION_FLOOR_MM", "INCONSISTENT", "MAX_DEVIATION_SD", "MIN_GROUP_POINTS", "PARTIAL_PASSES", "Partial",
+           "add_partial_scans", "is_partial_candidate"]
 
 #: A group's fitted residual line may stand off its plane at its ends by this many sd of the
 #: fitted value (a right pose exceeds it with probability ~6e-7 per end) ...
@@ -44,6 +45,19 @@ DEVIATION_FLOOR_MM = 0.5
 PARTIAL_PASSES = 2
 #: Fewest points of one face in one scan that enter (fewer cannot be tested as a line).
 MIN_GROUP_POINTS = FeatureParams().min_points_per_face
+#: How the reason of a scan begins whose corner pose disagrees with the other scans' (the
+#: consistency check of cellcal.calibrate.extract): its flange pose is suspect.
+INCONSISTENT = "corner pose disagrees"
+
+
+def is_partial_candidate(scan, reason: str) -> bool:
+    """True if a scan rejected as a corner reading for ``reason`` may still give face points:
+    it was refused for what it shows (two faces, nearly parallel lines, too few lines...), not
+    because its corner pose disagrees with the other scans' (INCONSISTENT), and it has at least
+    MIN_GROUP_POINTS returns (fewer can form no group). scan: cellcal.scan.Scan. The one test of
+    the stop-and-scan solve (cellcal.calibrate) and of the service's runner (api/runner.py),
+    which keeps such a scan as a sample with its pose."""
+    return not reason.startswith(INCONSISTENT) and int(np.count_nonzero(scan.valid())) >= MIN_GROUP_POINTS
 
 
 @dataclass(frozen=True, eq=False)
