@@ -15,8 +15,10 @@ raises before motion (MotionRefused, RunnerBusy, DriverError). Then, on a worker
    cellcal.timesync) into one SweepWriter, every ``poll_s``;
 3. ``passes`` straight moves at ``speed_mm_s`` (the drivers' ``move_to`` is MoveL / moveL):
    pass 1 to ``to``, pass 2 back to ``from``, ...;
-4. after the last pass the recorder waits (at most ``drain_s``) for a scan and a pose measured
-   after the robot settled, stops, and the writer is closed.
+4. after the last pass the recorder waits for a scan and a pose measured after the robot
+   settled, as long as newer data keeps coming (a busy host's drivers deliver late), stops, and
+   the writer is closed; when nothing newer comes for ``drain_s`` before that, the sweep fails
+   (RecordingBehind, the data kept): a sweep cut short never reads as done.
 
 What is dropped is counted, never guessed (``counts``): a pose without a measured stamp
 ("unstamped") or not later than the last ("not_increasing"); a scan whose stamp is after its
@@ -82,7 +84,7 @@ from .runner import CampaignRunner, RunnerBusy, ScannerLinkLost
 from .settings import limits_from_settings
 from .store import new_id
 
-__all__ = ["SweepState", "SweepOptions", "SweepRunner", "SweepCounts"]
+__all__ = ["SweepState", "SweepOptions", "SweepRunner", "SweepCounts", "RecordingBehind"]
 
 log = logging.getLogger("cellcal.sweeps")
 
@@ -106,8 +108,8 @@ class SweepState:
 class SweepOptions:
     """speed_mm_s: TCP speed of every pass (mm/s); passes: straight moves, the first toward
     ``to``; scan_timeout_s / pose_timeout_s: no scan / no pose for this long while recording is a
-    lost link (s); drain_s: after the last pass, how long to wait for a scan and a pose measured
-    after the robot settled (s); poll_s: how often the recorder drains the buffers (s);
+    lost link (s); drain_s: after the last pass, how long the recorder waits without newer data
+    for a scan and a pose measured after the robot settled (s); poll_s: how often the recorder drains the buffers (s);
     progress_s: how often progress is published and stored (s). Planned motion (module
     docstring): position_poll_s: how often the arm's position is read during a pass (s);
     start_sd_max_mm: a pass whose start's sd times its speed (how far along its line the plan
@@ -187,6 +189,7 @@ class _Recorder(threading.Thread):
         self.error: BaseException | None = None
         self._stop_at: float | None = None  # host wall time the data must reach before stopping
         self._stopping = threading.Event()
+        self._progress_mark: tuple[float, float] | None = None
         self._unwrapped: int | None = None
         self._first_counter: int | None = None
         self._last_scan: tuple[int, float, int] | None = None  # (index, stamp_s, device us)
@@ -211,9 +214,14 @@ class _Recorder(threading.Thread):
             while True:
                 self.drain()
                 now = time.monotonic()
-                if self._stopping.is_set() and (self._caught_up() or now >= self._drain_deadline):
-                    self.drain()
-                    return
+                if self._stopping.is_set():
+                    if self._caught_up():
+                        self.drain()
+                        return
+                    if self._advanced():
+                        self._drain_deadline = now + o.drain_s  # the data still comes: a busy host, late
+                    elif now >= self._drain_deadline:
+                        raise RecordingBehind(self._behind())
                 if now - self._scan_seen > o.scan_timeout_s:
                     refused = self.job.counts.unstamped
                     why = (" (its driver refused to stamp " + ", ".join(f"{n} {r}" for r, n in refused.items()) + ")"
@@ -241,6 +249,21 @@ class _Recorder(threading.Thread):
     def _caught_up(self) -> bool:
         t = self._stop_at
         return t is None or (self.last_scan_s >= t and (self.planned or self._last_pose_s >= t))
+
+    def _advanced(self) -> bool:
+        """Whether newer stamps were written since the last ask."""
+        now = (self.last_scan_s, self._last_pose_s)
+        moved, self._progress_mark = now != self._progress_mark, now
+        return moved
+
+    def _behind(self) -> str:
+        t = self._stop_at
+        parts = [f"the newest scan written was measured {t - self.last_scan_s:.2f} s before"
+                 if self.last_scan_s < t else ""]
+        if not self.planned and self._last_pose_s < t:
+            parts.append(f"the newest pose {t - self._last_pose_s:.2f} s before")
+        return ("the recording stopped short of the end of the last pass: " + ", ".join(p for p in parts if p)
+                + f" the robot settled, and nothing newer came for {self.job.options.drain_s:g} s (the data is kept)")
 
     # --- draining --------------------------------------------------------------------------
 
@@ -692,6 +715,10 @@ class SweepRunner:
         """Stop recording, close the writer (everything written stays), store and publish the end."""
         if recorder is not None and recorder.is_alive():
             recorder.finish(None, job.options.drain_s + 10.0)  # one last drain: what arrived is kept
+        if recorder is not None and recorder.is_alive() and reason is None:
+            reason = "the recorder did not finish writing what arrived (the data written is kept)"
+        if recorder is not None and recorder.error is not None and reason is None:
+            reason = f"{type(recorder.error).__name__}: {recorder.error}"
         try:
             robot.stop_stream()
         except DriverError as e:
@@ -735,6 +762,11 @@ def _unposed(plan: _Plan, spans: list) -> dict:
 
 class _Aborted(DriverError):
     """The sweep was aborted (its reason is the message)."""
+
+
+class RecordingBehind(DriverError):
+    """After the last pass, the scans or poses stopped coming before one measured after the robot
+    settled was written (a driver that fell too far behind, or went quiet at the end)."""
 
 
 class _Unmeasured(DriverError):

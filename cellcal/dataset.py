@@ -22,6 +22,7 @@ same radians. Poses go through a quaternion, so a matrix comes back within a few
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -305,6 +306,7 @@ def pose_from_json(obj, file, line: int | None, field: str) -> np.ndarray:
     return T_from_xyz_quat(xyz, q)
 
 
+@functools.lru_cache(maxsize=256)  # a stream's scans share their few angles
 def _angle_to_deg(angle_rad: float) -> float:
     """Shortest decimal degree value whose math.radians is exactly angle_rad (exact round trip)."""
     d = math.degrees(angle_rad)

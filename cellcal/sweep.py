@@ -66,9 +66,9 @@ from cellcal.dataset import (
     check_index,
     check_json_value,
     check_kind_object,
-    dumps,
     existing_directory,
     finite_number,
+    json_default,
     parse_json,
     parse_jsonl,
     pose_from_json,
@@ -478,7 +478,9 @@ class _Stream:
         self.dirty = False
 
     def append(self, obj: dict) -> None:
-        data = (dumps(obj) + "\n").encode("ascii")
+        # orjson writes a scan's arrays ~20x faster than json.dumps, the same JSON values; every
+        # value was validated finite before (what json's allow_nan=False would refuse).
+        data = orjson.dumps(obj, default=json_default) + b"\n"
         append_line(self.fh, data, self.size, fsync=False)
         self.size += len(data)
         self.lines += 1
