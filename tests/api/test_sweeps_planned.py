@@ -193,7 +193,7 @@ CAMPAIGN_ROT_TOL_DEG = 0.12
 CAMPAIGN_TRANS_TOL_MM = 4.5
 
 
-def test_a_sweep_campaign_on_an_abb_without_egm_runs_on_planned_poses_and_calibrates(cell):
+def test_a_sweep_campaign_on_an_abb_without_egm_runs_on_planned_poses_and_is_not_trusted(cell):
     client, app, _irc5, _log, _ = cell
     r = client.post("/v1/plans", json={"mode": "sweep", "segments": 6, "length_mm": 100.0, "seed": 3},
                     headers=H["operate"])
@@ -215,17 +215,21 @@ def test_a_sweep_campaign_on_an_abb_without_egm_runs_on_planned_poses_and_calibr
     if len(measured) < 4:
         return
     r = client.post(f"/v1/campaigns/{s['id']}/calibrate", json={}, headers=H["operate"])
-    assert r.status_code == 201, r.text
-    cal = r.json()
+    # Stored but refused: an error in a pass's start moves its points along its motion, a pose
+    # error the uncertainty does not include (measured at load 12-20: 0.4-1.6 mm off where the
+    # sd said 0.16 mm), so a calibration on planned poses is never trusted.
+    assert r.status_code == 422 and "planned poses" in r.json()["detail"] and "EGM" in r.json()["detail"], r.text
+    cal = client.get(r.json()["url"], headers=H["read"]).json()
+    assert not cal["trusted"] and cal["untrusted_reason"] == r.json()["detail"]
+    assert client.post(f"/v1/calibrations/{cal['id']}/activate", headers=H["admin"]).status_code in (409, 422)
     T = np.asarray(cal["T_tool_lidar"]["matrix"])
     rot, trans = rotation_error_deg(T, TRUE_T_TOOL_LIDAR), translation_error_mm(T, TRUE_T_TOOL_LIDAR)
-    res = cal["result"]
-    # the starts' errors move the segments along their lines by up to v sd sqrt(3), which tilts the
-    # fitted mount by about that over a 100 mm segment: the tolerances grow with the largest sd
+    # the estimate is still near: the starts' errors move the segments along their lines by up to
+    # v sd sqrt(3), which tilts the fitted mount by about that over a 100 mm segment
     along_mm = 120.0 * max(p["start_sd_s"] for p in measured) * np.sqrt(3.0)
     rot_tol = CAMPAIGN_ROT_TOL_DEG + 3.0 * np.degrees(along_mm / 100.0)
     trans_tol = CAMPAIGN_TRANS_TOL_MM + 3.0 * along_mm
-    assert cal["trusted"] and rot < rot_tol and trans < trans_tol, (rot, rot_tol, trans, trans_tol, res)
+    assert rot < rot_tol and trans < trans_tol, (rot, rot_tol, trans, trans_tol, cal["result"])
 
 
 class _NoEgmRobot:

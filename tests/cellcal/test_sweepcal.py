@@ -15,7 +15,7 @@ import pytest
 import cellcal
 from cellcal.calibrate import TrustLimits
 from cellcal.errors import CalibrationError, UntrustedResultError
-from cellcal.geometry import log_so3
+from cellcal.geometry import log_so3, rotation_error_deg, translation_error_mm
 from cellcal.sim import paper_cell
 from cellcal.simsweep import CornerScene, simulate_sweep, write_sim_sweep
 from cellcal.sweep import Sweep
@@ -193,6 +193,24 @@ def test_untrusted_and_bad_input_are_refused(sim):
                       ({"loss": "cauchy"}, "loss 'cauchy'"), ({"max_points": 10}, "at least 100")):
         with pytest.raises(CalibrationError, match=words):
             solve_sweep(sweep, **kw)
+
+
+def test_a_calibration_on_planned_poses_is_never_trusted(tmp_path, sim):
+    """Planned poses (no pose stream, sweep.json's motion): an error in a pass's start moves its
+    points along the motion, which the uncertainty does not include, so the result is refused
+    with the reason (and still there for inspection); a plan that is the true motion estimates as
+    well as the stream."""
+    from cellcal.sweep import read_sweep
+
+    planned = read_sweep(write_sim_sweep(tmp_path / "planned", sim, poses="planned"))
+    with pytest.raises(UntrustedResultError, match="planned poses: .*uncertainty does not include") as e:
+        solve_sweep(planned, max_points=MAX_POINTS)
+    got = e.value.result
+    assert got.to_json()["pose_source"] == "planned"
+    X = sim.truth["T_tool_lidar"]
+    # near the truth as the streamed solve is (measured 0.0074 deg / 0.085 mm against 0.0058 / 0.060)
+    assert rotation_error_deg(got.T_tool_lidar, X) < 0.025 and translation_error_mm(got.T_tool_lidar, X) < 0.25
+    assert solve_sweep(planned, max_points=MAX_POINTS, trust=None).T_tool_lidar.shape == (4, 4)  # asked for: returned
 
 
 def test_cellcal_solve_dispatches_on_sweep_json(tmp_path, sim, result):
