@@ -100,14 +100,16 @@ class RunStarted(Event):
 @dataclass(frozen=True)
 class StateChanged(Event):
     """The campaign's status became ``state`` (api.runner.CampaignState: running, paused, done,
-    failed, aborted, interrupted) with ``samples`` stored; ``error`` says why it failed,
-    ``target`` where it paused, resumed or stopped. The stream ends after done, failed or aborted."""
+    failed, aborted, interrupted) with ``samples`` stored (``partial`` of them partial, left out
+    while none); ``error`` says why it failed, ``target`` where it paused, resumed or stopped.
+    The stream ends after done, failed or aborted."""
 
     kind: ClassVar[str] = "state"
     state: str
     samples: int
     error: str | None = None
     target: int | None = None
+    partial: int | None = None
 
 
 @dataclass(frozen=True)
@@ -134,13 +136,18 @@ class MovedWhileScanning(Event):
 @dataclass(frozen=True)
 class SampleStored(Event):
     """Target ``target`` of ``of`` gave a sample, stored (fsynced): ``samples`` in the campaign,
-    ``progress`` how far through the plan, percent of ``of`` (target + 1; 0.1)."""
+    ``progress`` how far through the plan, percent of ``of`` (target + 1; 0.1). A partial
+    sample (no corner in its scan, but face points the solve uses: cellcal.partial) has
+    ``reason``, why its corner was not found; ``partial`` counts the partial ones among
+    ``samples`` (left out while there are none)."""
 
     kind: ClassVar[str] = "sample"
     target: int
     of: int
     samples: int
     progress: float
+    partial: int | None = None
+    reason: str | None = None
 
 
 @dataclass(frozen=True)

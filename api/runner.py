@@ -16,8 +16,17 @@ thread. For each target of the campaign's plan:
    the view of one of the last targets although the robot moved, that the corner is in it
    (cellcal.features) and that the fixture pose it implies through the pose agrees with the
    campaign's (cellcal.consistency: a stale view, another pose's scan, does neither); a sample
-   failing a check is kept in ``rejected.jsonl`` with the reason, not in the samples;
+   failing a check is kept in ``rejected.jsonl`` with the reason, not in the samples. A scan
+   whose corner is not found but whose face points the solve still uses (two faces, nearly
+   parallel lines, too few lines: cellcal.partial.is_partial_candidate) is stored as a partial
+   sample, its pose and stamps checked as for any sample, marked ``extra["corner"] = False``
+   with the ``reason``; it has no corner pose, so the consistency check cannot judge it (the
+   solve tests its points against the fitted planes instead, cellcal.partial);
 5. append the sample (cellcal.dataset, fsynced) and update the campaign's status in the store.
+
+``sample_count`` and the events' ``samples`` count every stored sample (the lines of
+samples.jsonl, as for an imported campaign), ``partial`` the partial ones among them;
+``min_samples`` counts corner samples only.
 
 Both links are treated alike: a DriverConnectionError of the robot or the scanner, or no scan
 for ``scan_timeout_s`` while the scanner streams, is a lost link (event ``link_lost``); robot
@@ -47,10 +56,11 @@ import numpy as np
 
 from cellcal.consistency import FixtureConsistency, corner_pose_candidates, repeated_view
 from cellcal.dataset import CampaignWriter, Sample, read_campaign
-from cellcal.errors import CalibrationError
+from cellcal.errors import CalibrationError, FeatureError
 from cellcal.features import extract_corner
 from cellcal.fixture import FixtureKind
 from cellcal.geometry import rotation_error_deg
+from cellcal.partial import is_partial_candidate
 from cellcal.scan import Scan
 from drivers.errors import DeviceStateError, DriverConnectionError, DriverError, DriverTimeout, MotionRefused
 
@@ -70,7 +80,7 @@ from .events import (
 from .planning import SWEEP_MODE
 
 __all__ = ["CampaignState", "RunOptions", "CampaignRunner", "RunnerBusy", "ScannerLinkLost", "median_scan",
-           "device_after", "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
+           "device_after", "is_partial_sample", "PLAN_FILE", "REJECTED_FILE", "create_campaign"]
 
 log = logging.getLogger("cellcal.runner")
 
@@ -136,7 +146,8 @@ class RunOptions:
     the robot reports settled; scans_per_pose: scans combined per sample; scan_timeout_s: the
     longest wait for the next scan measured after the settle time (longer: the scanner link is
     lost); still_mm / still_deg: how far the pose may move while scanning; retries: re-scans
-    of one pose before it counts as failed; min_samples: fewer accepted samples fail the run;
+    of one pose before it counts as failed; min_samples: fewer corner samples (partial ones
+    not counted) fail the run;
     reconnect_s: after a lost robot or scanner link, how long to try to connect again (and, for
     the scanner, to receive a scan again) before the run fails (the target is then taken again
     from the start, once; 0: fail at once)."""
@@ -196,7 +207,9 @@ class _Job:
     thread: threading.Thread | None = None
     state: str = CampaignState.RUNNING
     current: int = 0
+    #: samples stored (corner and partial), partial ones among them, targets rejected
     accepted: int = 0
+    partial: int = 0
     rejected: int = 0
     error: str | None = None
     interrupted: bool = False
@@ -230,8 +243,14 @@ def create_campaign(store, directory: Path, targets: np.ndarray, options: RunOpt
     return campaign_id
 
 
-def _done_targets(directory: Path) -> tuple[set[int], int, int]:
-    """Target indices already handled (stored or rejected), and how many of each."""
+def is_partial_sample(sample: Sample) -> bool:
+    """True for a partial sample (stored without a corner, see the module docstring)."""
+    return sample.extra.get("corner") is False
+
+
+def _done_targets(directory: Path) -> tuple[set[int], int, int, int]:
+    """Target indices already handled (stored or rejected), and how many samples, partial ones
+    among them, and rejected targets."""
     done: set[int] = set()
     campaign = read_campaign(directory)
     for s in campaign.samples:
@@ -245,7 +264,7 @@ def _done_targets(directory: Path) -> tuple[set[int], int, int]:
                 rejected += 1
             except (ValueError, KeyError, TypeError):
                 continue  # a line cut by a crash: that target is simply taken again
-    return done, len(campaign.samples), rejected
+    return done, len(campaign.samples), sum(map(is_partial_sample, campaign.samples)), rejected
 
 
 class CampaignRunner:
@@ -387,7 +406,8 @@ class CampaignRunner:
         else:
             log.info("campaign %s: %s (%d samples)", job.campaign_id, state, job.accepted)
         # The event first: a reader that sees the final status in the store finds its event.
-        self.events.publish(job.campaign_id, StateChanged(state=state, samples=job.accepted, error=error, target=target))
+        self.events.publish(job.campaign_id, StateChanged(state=state, samples=job.accepted, error=error, target=target,
+                                                          partial=job.partial or None))
         self.store.update_campaign(job.campaign_id, status=state, sample_count=job.accepted)
 
     @staticmethod
@@ -403,7 +423,7 @@ class CampaignRunner:
             self._set_state(job, CampaignState.FAILED, error=job.error)
 
     def _run_targets(self, job: _Job) -> None:
-        done, job.accepted, job.rejected = _done_targets(job.directory)
+        done, job.accepted, job.partial, job.rejected = _done_targets(job.directory)
         n = len(job.targets)
         self.events.publish(job.campaign_id, RunStarted(targets=n, already=len(done), samples=job.accepted))
         job.consistency = self._consistency(job)
@@ -451,8 +471,9 @@ class CampaignRunner:
                         self._set_state(job, CampaignState.FAILED, error=job.error, target=i)
                         return
                     break
-        if job.accepted < job.options.min_samples:
-            job.error = f"only {job.accepted} of {n} targets gave a usable sample (need {job.options.min_samples})"
+        if job.accepted - job.partial < job.options.min_samples:
+            job.error = (f"only {job.accepted - job.partial} of {n} targets gave a usable corner sample "
+                         f"(need {job.options.min_samples}; {job.partial} partial)")
             self._set_state(job, CampaignState.FAILED, error=job.error)
             return
         self._set_state(job, CampaignState.DONE)
@@ -464,6 +485,8 @@ class CampaignRunner:
         check = FixtureConsistency(job.fixture_kind, job.prior.get("T_tool_lidar_nominal"),
                                    job.prior.get("T_base_corner_nominal"))
         for s in read_campaign(job.directory).samples:
+            if is_partial_sample(s):
+                continue  # no corner: nothing to judge a fixture pose by
             try:
                 cand = corner_pose_candidates(s.scan, extract_corner(s.scan, job.fixture_kind, scan_id=s.index), s.index)
             except CalibrationError:
@@ -598,7 +621,11 @@ class CampaignRunner:
             feature = extract_corner(scan, job.fixture_kind, scan_id=f"target {i}")
             candidates = corner_pose_candidates(scan, feature, scan_id=f"target {i}")
         except CalibrationError as e:
-            self._reject(job, i, scan, str(e))
+            reason = e.reason if isinstance(e, FeatureError) else str(e)
+            if isinstance(e, FeatureError) and is_partial_candidate(scan, reason):
+                self._store(job, writer, i, settled, stamped, settle_us, scan, {"corner": False, "reason": reason})
+            else:
+                self._reject(job, i, scan, str(e))
             job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
             return
         verdict = job.consistency.check(settled.T_base_tool, candidates)
@@ -606,6 +633,15 @@ class CampaignRunner:
             self._reject(job, i, scan, verdict.reason, consistency=verdict.to_json())
             job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
             return
+        self._store(job, writer, i, settled, stamped, settle_us, scan, {"consistency": verdict.to_json()})
+        job.consistency.accept(settled.T_base_tool, candidates, verdict)
+        job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
+
+    def _store(self, job: _Job, writer: CampaignWriter, i: int, settled, stamped: list, settle_us: int, scan: Scan,
+               extra: dict) -> None:
+        """Append target i's sample (settled pose, the combined scan of the stamped scans, their
+        stamps; ``extra`` added: the consistency verdict, or the partial marks), count it in the
+        store and publish SampleStored."""
         sample = Sample(
             index=writer.next_index, T_base_tool=settled.T_base_tool, scan=scan,
             robot_stamp_s=settled.host_stamp_s,
@@ -614,16 +650,18 @@ class CampaignRunner:
                    "controller_stamp_s": settled.controller_stamp_s,
                    "scan_counters": [s.scan_counter for s in stamped],
                    "scan_device_us": [int(s.time_since_startup_us) for s in stamped],
-                   "settle_device_us": settle_us,
-                   "consistency": verdict.to_json()},
+                   "settle_device_us": settle_us, **extra},
         )
         writer.append(sample)
-        job.consistency.accept(settled.T_base_tool, candidates, verdict)
         job.accepted += 1
+        partial = is_partial_sample(sample)
+        job.partial += partial
         self.store.update_campaign(job.campaign_id, sample_count=job.accepted)
+        n = len(job.targets)
         self.events.publish(job.campaign_id, SampleStored(target=i, of=n, samples=job.accepted,
-                                                             progress=round(100.0 * (i + 1) / n, 1)))
-        job.timings.append({**timing, "overhead_s": time.perf_counter() - t_start - sum(timing.values())})
+                                                          progress=round(100.0 * (i + 1) / n, 1),
+                                                          partial=job.partial or None,
+                                                          reason=extra.get("reason") if partial else None))
 
     @staticmethod
     def _pose_after_scans(robot, attempts: int = 3):
