@@ -153,7 +153,8 @@ class SampleStored(Event):
 @dataclass(frozen=True)
 class TargetRejected(Event):
     """Target ``target`` of ``of`` gave no sample, for ``reason`` (kept in rejected.jsonl): a
-    refused move, a pose that kept moving, no corner, a repeated view, an inconsistent pose."""
+    refused move, a pose that kept moving, no corner and too few returns for a partial sample, a
+    repeated view, an inconsistent pose."""
 
     kind: ClassVar[str] = "rejected"
     target: int
