@@ -65,6 +65,8 @@ class SampleSummary(BaseModel):
     returns: int
     robot_stamp_s: float | None
     scan_stamp_s: float | None
+    corner: bool = Field(True, description="false for a partial sample: no corner in its scan, but face points "
+                                           "the solve uses (extra.reason says why)")
 
 
 class CampaignSummary(BaseModel):
@@ -104,6 +106,7 @@ def _samples(campaign: Campaign) -> list[SampleSummary]:
         out.append(SampleSummary(
             index=s.index, xyz_mm=xyz.tolist(), quat_wxyz=q.tolist(), beams=int(s.scan.ranges_mm.size),
             returns=int(np.count_nonzero(s.scan.ranges_mm > 0)), robot_stamp_s=s.robot_stamp_s, scan_stamp_s=s.scan_stamp_s,
+            corner=s.extra.get("corner", True) is not False,
         ))
     return out
 

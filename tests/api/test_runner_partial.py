@@ -128,7 +128,10 @@ def test_events_and_the_record_count_partial_samples_apart(run):
     final = events[-1]
     assert final["type"] == StateChanged.kind and final["state"] == CampaignState.DONE
     assert final["samples"] == len(targets) and final["partial"] == N_TWO
-    assert client.get(f"/v1/campaigns/{cid}", headers=H["read"]).json()["sample_count"] == len(targets)
+    detail = client.get(f"/v1/campaigns/{cid}", headers=H["read"]).json()
+    assert detail["sample_count"] == len(targets)
+    # the detail marks each partial sample (sample index order: the targets' order, one each)
+    assert [k for k, smp in enumerate(detail["samples"]) if not smp["corner"]] == two
     prog = client.get(f"/v1/campaigns/{cid}/progress", headers=H["read"]).json()
     assert prog["samples"] == len(targets) and prog["progress_percent"] == 100.0
 
