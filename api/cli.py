@@ -215,8 +215,8 @@ def _cmd_solve(a) -> int:
 def _solve_sweep(a) -> int:
     """solve on a sweep directory: cellcal.sweepcal.solve_sweep (joint; the clock offset estimated, or held
     at --time-offset-ms)."""
-    import math
 
+    from api.cli_sweep import parse_time_offset_ms
     from cellcal.calibrate import TrustLimits
     from cellcal.sweep import read_sweep
     from cellcal.sweepcal import solve_sweep
@@ -226,15 +226,7 @@ def _solve_sweep(a) -> int:
         if value != default:
             raise UsageError(f"{flag} {value}: a sweep is solved by the joint estimator only, "
                              f"with its own start; leave {flag} out")
-    text = "auto" if a.time_offset_ms is None else a.time_offset_ms.strip().lower()
-    offset = "auto"
-    if text != "auto":
-        try:
-            offset = float(text) / 1000.0
-        except ValueError:
-            raise UsageError(f"--time-offset-ms {a.time_offset_ms}: needs a number of ms or auto") from None
-        if not math.isfinite(offset):
-            raise UsageError(f"--time-offset-ms {a.time_offset_ms}: must be finite")
+    offset = "auto" if a.time_offset_ms is None else parse_time_offset_ms(a.time_offset_ms)
     sweep = read_sweep(a.dir)
     result = solve_sweep(sweep, time_offset=offset, loss=a.loss, trust=None if a.no_trust_check else TrustLimits())
     truth = sweep.truth or {}

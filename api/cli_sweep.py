@@ -5,6 +5,7 @@ api/cloudio.py). Exit statuses as in api/cli.py."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +97,6 @@ def _add_cloud_parser(sub) -> None:
 
 
 def _cmd_cloud(a) -> int:
-    import math
 
     from api.cloudio import read_calibration, write_cloud
     from cellcal.cloud import build_cloud
@@ -104,14 +104,8 @@ def _cmd_cloud(a) -> int:
     from cellcal.timeoffset import OffsetEstimate, estimate_time_offset
     from cellcal.trajectory import track_of
 
-    auto = a.time_offset_ms.strip().lower() == "auto"
-    if not auto:
-        try:
-            offset_ms = float(a.time_offset_ms)
-        except ValueError:
-            raise UsageError(f"--time-offset-ms {a.time_offset_ms!r}: needs a number of ms or auto") from None
-        if not math.isfinite(offset_ms):
-            raise UsageError(f"--time-offset-ms {a.time_offset_ms}: must be finite")
+    offset_s = parse_time_offset_ms(a.time_offset_ms)
+    auto = offset_s == "auto"
     out = Path(a.out)
     if out.suffix.lower() not in (".ply", ".npz"):
         raise UsageError(f"--out {a.out}: a cloud file ends in .ply or .npz")
@@ -125,7 +119,7 @@ def _cmd_cloud(a) -> int:
     if not sweep.scans:
         raise UsageError(f"{a.sweep_dir}: the sweep holds no scans")
     track = track_of(sweep)
-    offset = estimate_time_offset(sweep, T, track=track) if auto else OffsetEstimate.given(offset_ms / 1000.0)
+    offset = estimate_time_offset(sweep, T, track=track) if auto else OffsetEstimate.given(offset_s)
     cloud = build_cloud(sweep, T, offset.offset_s, track=track)
     if cloud.scans_used == 0:
         p = np.asarray(sweep.pose_stamps_s)
@@ -150,6 +144,20 @@ def _cmd_cloud(a) -> int:
               + (f"; {dropped} scans dropped ({why})" if dropped else "") + f"; {_offset_text(offset)}"
               + ("; poses from the planned motion" if cloud.pose_source == "planned" else ""))
     return 0
+
+
+def parse_time_offset_ms(text: str) -> str | float:
+    """``--time-offset-ms`` of `cellcal cloud` and `cellcal solve SWEEP`: "auto", or the offset
+    given in ms, returned in s; UsageError for anything else or a value that is not finite."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        offset_ms = float(text)
+    except ValueError:
+        raise UsageError(f"--time-offset-ms {text}: needs a number of ms or auto") from None
+    if not math.isfinite(offset_ms):
+        raise UsageError(f"--time-offset-ms {text}: must be finite")
+    return offset_ms / 1000.0
 
 
 def _offset_text(offset) -> str:

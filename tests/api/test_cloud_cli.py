@@ -218,7 +218,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, sweep_dir, sweep):
     cal = calibration_file(tmp_path / "cal.json")
     out = tmp_path / "c.ply"
     err = bad(capsys, "cloud", sweep_dir, "--calibration", cal, "--time-offset-ms", "x", "--out", out)
-    assert err == "cellcal cloud: --time-offset-ms 'x': needs a number of ms or auto\n"
+    assert err == "cellcal cloud: --time-offset-ms x: needs a number of ms or auto\n"
     assert "needs a number of ms or auto" in err
     assert "must be finite" in bad(capsys, "cloud", sweep_dir, "--calibration", cal, "--time-offset-ms", "inf",
                                    "--out", out)
