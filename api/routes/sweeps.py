@@ -23,6 +23,7 @@ import tempfile
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -115,7 +116,10 @@ class LocateOut(BaseModel):
     sweep_id: str
     center_mm: list[float] = Field(description="centre of the nozzle's bottom face, base frame, mm")
     axis: list[float] = Field(description="unit axis from the bottom face up into the nozzle, base frame")
-    center_sd_mm: list[float] = Field(description="sd of center_mm per base axis, mm")
+    center_sd_mm: list[float] = Field(description="sd of center_mm per base axis, mm: the fit's and, on planned poses, "
+                                               "start_sd_mm's (not the calibration's)")
+    start_sd_mm: list[float] | None = Field(None, description="planned poses: the passes' measured starts' share of "
+                                                            "center_sd_mm per base axis, mm (along the motion)")
     axis_sd_deg: float
     radius_mm: float
     bottom_points: int
@@ -287,7 +291,7 @@ def locate(sweep_id: str, body: LocateRequest | None = None, store: Store = Depe
         if target.get("kind") != "nozzle":
             raise BadRequest(f"sweep {sweep_id} looks at a {target.get('kind', 'none')!r} target: give diameter_mm")
         diameter = float(target["diameter_mm"])
-    _, cloud, est, cal = _cloud(sweep_id, body.time_offset_ms, store, settings)
+    sweep, cloud, est, cal = _cloud(sweep_id, body.time_offset_ms, store, settings)
     try:
         fit = locate_nozzle(cloud.points_mm, diameter)
     except TargetNotFound as e:  # a CalibrationError: 422, with what the cloud was made of
@@ -296,11 +300,33 @@ def locate(sweep_id: str, body: LocateRequest | None = None, store: Store = Depe
         raise TargetNotFound(f"{e} (the cloud holds {cloud.scans_used} scans"
                              + (f"; {dropped} dropped: {why}" if dropped else "") + ")") from None
     j = est.to_json()
-    out = LocateOut(sweep_id=sweep_id, **fit.to_json(), points=len(cloud), time_offset_ms=j["time_offset_ms"],
+    located = fit.to_json()
+    start_sd = _start_share_sd_mm(sweep) if cloud.pose_source == "planned" else None
+    if start_sd is not None:
+        located["center_sd_mm"] = np.hypot(located["center_sd_mm"], start_sd).tolist()
+        located["start_sd_mm"] = start_sd.tolist()
+    out = LocateOut(sweep_id=sweep_id, **located, points=len(cloud), time_offset_ms=j["time_offset_ms"],
                     time_offset_sd_ms=j["time_offset_sd_ms"], time_offset_source=j["time_offset_source"],
                     calibration_id=cal.id, pose_source=cloud.pose_source)
     write_json_atomic(Path(rec.directory) / LOCATED_FILE, out.model_dump())
     return out
+
+
+def _start_share_sd_mm(sweep) -> np.ndarray | None:
+    """(3,) sd per base axis (mm) that the measured starts of a planned sweep's passes add to a
+    centre located from all of them: an error e_k in pass k's start moves its points by
+    v_k e_k along its direction u_k, and the centre by their mean over the passes (the auto
+    offset takes the errors' common part, which passes in opposite directions cancel anyway), so
+    cov = sum_k (v_k sd_k / N)^2 u_k u_k^T. None when a pass states no sd."""
+    segments = sweep.planned_motion or ()
+    if not segments or any(seg.start_sd_s is None for seg in segments):
+        return None
+    cov = np.zeros((3, 3))
+    for seg in segments:
+        d = np.asarray(seg.T_to, dtype=float)[:3, 3] - np.asarray(seg.T_from, dtype=float)[:3, 3]
+        u = d / max(float(np.linalg.norm(d)), 1e-12)
+        cov += (seg.speed_mm_s * seg.start_sd_s / len(segments)) ** 2 * np.outer(u, u)
+    return np.sqrt(np.diag(cov))
 
 
 @router.get("/sweeps/{sweep_id}/picture.png", summary="the sweep's cloud from above and from the side, coloured by "
