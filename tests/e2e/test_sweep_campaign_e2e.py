@@ -20,8 +20,9 @@ from conftest import FAKE_START_S, check, poll
 PLAN = {"mode": "sweep", "seed": 3}
 # Measured on the ABB cell (22:52-22:57 UTC, load 5-7, three runs): 0.003-0.006 deg, 0.055-0.13 mm,
 # offset error -0.04..+0.01 ms against the clocks' true difference (sd 0.01 ms); each translation
-# axis and the offset within 2.2 sd. The tolerances are about 3x the worst of those. The UR cell
-# is left out (see the report of this change for its figures).
+# axis and the offset within 2.2 sd. The UR cell (01:40 UTC, 4 busy processes beside it, two
+# runs): 0.0024-0.0040 deg, 0.018-0.042 mm, offset error 0.002-0.021 ms (sd 0.006 ms). The
+# tolerances are about 3x the worst of those.
 ROT_TOL_DEG = 0.03
 TRANS_TOL_MM = 0.4
 OFFSET_TOL_MS = 0.1
@@ -30,7 +31,7 @@ OFFSET_TOL_MS = 0.1
 COVER_SD = 4.0
 
 
-@pytest.mark.parametrize("kind", ["abb"])
+@pytest.mark.parametrize("kind", ["abb", "ur"])
 def test_a_sweep_campaign_over_the_real_protocols_calibrates_near_the_truth(kind, service_factory, tmp_path):
     with SimCellProcesses(kind, seed=2, startup_timeout_s=FAKE_START_S, log_dir=tmp_path / "truth") as sim_cell:
         _calibrate_on_the_move(sim_cell, service_factory)
