@@ -22,8 +22,10 @@ from api.cloudio import replace_atomically
 
 __all__ = ["MAX_DRAWN_POINTS", "NOZZLE_WINDOW_DIAMETERS", "write_cloud_png"]
 
-#: Points drawn at most: a larger cloud is drawn as every k-th point (the title says so).
-MAX_DRAWN_POINTS = 200_000
+#: Points drawn at most: a larger cloud is drawn as every k-th point (the title says so). A view
+#: is about 500 x 450 pixels, so 60,000 points already cover it as densely as a pixel shows, at
+#: a quarter of 200,000's drawing time (3-5 s a picture).
+MAX_DRAWN_POINTS = 60_000
 #: A picture of a located nozzle shows this many diameters either side of its centre (window_mm).
 NOZZLE_WINDOW_DIAMETERS = 3.0
 # Share of the points left out at either end of each axis when framing a view without a window,
