@@ -116,17 +116,16 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta2) * K @ K
 
 
-def log_so3(R: np.ndarray) -> np.ndarray:
-    """(3,) rotation vector (axis * angle, rad, angle in [0, pi]) of a (3, 3) rotation.
-
-    scipy's Rotation.from_matrix(R).as_rotvec() written out for an orthonormal R (to 1e-12):
-    the same quaternion (the largest of the trace and the diagonal picks the column) and the
-    same angle formula, equal within 1e-15 rad and ~20x faster than the calls (0.3 ms on a busy
-    host, where the UR fake converts 500 poses a second); any other R goes through scipy, which
-    takes the nearest rotation first."""
+def _quat_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z), w >= 0, of a (3, 3) rotation: scipy's Rotation.from_matrix
+    written out for an orthonormal R (to 1e-12; the largest of the trace and the diagonal picks
+    the column, then normalise), equal to it within 1e-15 and ~20x faster than the call, which
+    costs up to 0.5 ms on a busy host (the sweep recorder and the UR fake convert hundreds of
+    poses a second); any other R goes through scipy, which takes the nearest rotation first."""
     R = np.asarray(R, dtype=float)
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-12:
-        return Rotation.from_matrix(R).as_rotvec()
+    if np.abs(R.T @ R - _I3).max() > 1e-12:
+        x, y, z, w = Rotation.from_matrix(R).as_quat()
+        return (-w, -x, -y, -z) if w < 0 else (w, x, y, z)
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
     tr = m00 + m11 + m22
     k = max(range(4), key=(m00, m11, m22, tr).__getitem__)
@@ -141,7 +140,16 @@ def log_so3(R: np.ndarray) -> np.ndarray:
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if w < 0:
         n = -n
-    w, x, y, z = w / n, x / n, y / n, z / n
+    return w / n, x / n, y / n, z / n
+
+
+_I3 = np.eye(3)
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector (axis * angle, rad, angle in [0, pi]) of a (3, 3) rotation: scipy's
+    as_rotvec formula on :func:`_quat_wxyz`'s quaternion."""
+    w, x, y, z = _quat_wxyz(R)
     s = math.sqrt(x * x + y * y + z * z)
     angle = 2.0 * math.atan2(s, w)
     if angle <= 1e-3:  # as scipy: the series of angle / sin(angle / 2)
@@ -166,37 +174,9 @@ def T_from_xyz_quat(xyz_mm, quat_wxyz) -> np.ndarray:
 
 
 def T_to_xyz_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(xyz_mm (3,), quat_wxyz (4,)) of a transform; the quaternion has w >= 0.
-
-    An orthonormal rotation (to 1e-12) takes scipy's own formula (Rotation.from_matrix: the
-    largest of the trace and the diagonal picks the column, then normalise) written out, equal
-    to it within 1e-15 and 20x faster than the call, which costs up to 0.5 ms on a busy host
-    (a sweep recorder converts 250 poses a second); any other goes through scipy, which takes
-    the nearest rotation first."""
+    """(xyz_mm (3,), quat_wxyz (4,)) of a transform; the quaternion has w >= 0 (:func:`_quat_wxyz`)."""
     T = np.asarray(T, dtype=float)
-    R = T[:3, :3]
-    if np.abs(R.T @ R - _I3).max() > 1e-12:
-        x, y, z, w = Rotation.from_matrix(R).as_quat()
-        q = np.array([w, x, y, z])
-        return T[:3, 3].copy(), -q if q[0] < 0 else q
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
-    tr = m00 + m11 + m22
-    k = max(range(4), key=(m00, m11, m22, tr).__getitem__)
-    if k == 3:
-        q = (1.0 + tr, m21 - m12, m02 - m20, m10 - m01)
-    elif k == 0:
-        q = (m21 - m12, 1.0 - tr + 2.0 * m00, m01 + m10, m02 + m20)
-    elif k == 1:
-        q = (m02 - m20, m01 + m10, 1.0 - tr + 2.0 * m11, m12 + m21)
-    else:
-        q = (m10 - m01, m02 + m20, m12 + m21, 1.0 - tr + 2.0 * m22)
-    s = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if q[0] < 0:
-        s = -s
-    return T[:3, 3].copy(), np.array([s * q[0], s * q[1], s * q[2], s * q[3]])
-
-
-_I3 = np.eye(3)
+    return T[:3, 3].copy(), np.array(_quat_wxyz(T[:3, :3]))
 
 
 def T_from_ur_pose(pose) -> np.ndarray:

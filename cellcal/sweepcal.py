@@ -599,9 +599,9 @@ def _planned_note(track) -> str:
     its sd, cellcal.motionfit), and an error in it moves that pass's points along its motion by
     speed x error, a pose error of the pass the solve's uncertainty does not include (measured on
     the fakes: errors of 0.4-1.6 mm where the sd said 0.16 mm)."""
-    along = [seg.speed_mm_s * seg.start_sd_s for seg in track.segments if seg.start_sd_s is not None]
-    known = (f"each pass's start is known to {1e3 * max(s.start_sd_s for s in track.segments if s.start_sd_s is not None):.2f} ms "
-             f"at worst, so its points may lie {max(along):.2f} mm off along the motion" if along
-             else "the passes' start times carry no sd")
+    stated = [seg for seg in track.segments if seg.start_sd_s is not None]
+    known = (f"each pass's start is known to {1e3 * max(seg.start_sd_s for seg in stated):.2f} ms at worst, so its "
+             f"points may lie {max(seg.speed_mm_s * seg.start_sd_s for seg in stated):.2f} mm off along the motion"
+             if stated else "the passes' start times carry no sd")
     return ("calibration not trusted from a sweep on planned poses: " + known + ", an error the uncertainty does "
             "not include; calibrate on a measured pose stream (an ABB's EGM)")

@@ -27,12 +27,15 @@ class ControllerClock:
         self._ms: int | None = None
         self._wall_minus_mono = time.time() - time.monotonic()
 
-    def _device_us(self, controller: float) -> int:
+    def _device_us(self, controller: float, advance: bool = True) -> int:
+        """The stamp in us, a wrapping one unwrapped nearest the latest (which ``advance`` moves on)."""
         if self._wrap_bits is None:
             return int(round(float(controller) * 1e6))
         raw = int(controller)
-        self._ms = raw if self._ms is None else unwrap_counter(self._ms, raw, self._wrap_bits)
-        return self._ms * 1000
+        ms = raw if self._ms is None else unwrap_counter(self._ms, raw, self._wrap_bits)
+        if advance:
+            self._ms = ms
+        return ms * 1000
 
     def update(self, controller: float, host_mono_s: float) -> float:
         """Add one message: its controller stamp (ms counter value for a wrapping clock, else
@@ -45,12 +48,7 @@ class ControllerClock:
         """A controller stamp (as for :meth:`update`) mapped onto the host wall clock with the map
         as it stands, s, without adding a sample: for stamps received earlier, once later
         samples have lowered the envelope."""
-        if self._wrap_bits is None:
-            us = int(round(float(controller) * 1e6))
-        elif self._ms is None:
-            us = int(controller) * 1000
-        else:
-            us = unwrap_counter(self._ms, int(controller), self._wrap_bits) * 1000
+        us = self._device_us(controller, advance=False)
         return self._map.to_host(us) + self._wall_minus_mono
 
     @property
